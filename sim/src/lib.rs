@@ -1,0 +1,32 @@
+//! h2r-sim: the simulated robot workspace of the h2r harness.
+//!
+//! - [`robot`]: the xArm 7 from its URDF, forward and inverse kinematics.
+//! - [`physics`]: rapier world, the robot as a multibody with friction-grasping fingers, objects.
+//! - [`controller`]: TCP targets at 30 Hz → IK → joint motor targets.
+//! - [`render`]: the renderer-side scene and the headless wgpu renderer.
+//! - [`scene_fill`]: the renderer-side scene filled from the simulated world.
+//!
+//! Conventions (DESIGN.md §4): SI units, z up, table top at z = 0, robot base at the origin.
+
+pub mod controller;
+pub mod math;
+pub mod physics;
+pub mod render;
+pub mod rng;
+pub mod robot;
+pub mod scene_fill;
+
+/// Path of the asset folder: `H2R_ASSETS` if set, else `assets/` at the workspace root.
+#[must_use]
+pub fn assets_dir() -> std::path::PathBuf {
+    if let Ok(p) = std::env::var("H2R_ASSETS") {
+        return p.into();
+    }
+    std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("..").join("assets")
+}
+
+/// The bundled xArm 7 URDF.
+#[must_use]
+pub fn xarm7_urdf() -> std::path::PathBuf {
+    assets_dir().join("robots").join("xarm7").join("xarm7.urdf")
+}
