@@ -17,9 +17,9 @@ use crate::robot::{JointKind, RobotModel};
 #[derive(Clone, Debug, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct ArmConfig {
-    /// Arm joint motor stiffness (acceleration-based, 1/s²). Default 6400 (ω = 80 rad/s).
+    /// Arm joint motor stiffness (acceleration-based, 1/s²). Default 22500 (ω = 150 rad/s).
     pub arm_stiffness: f32,
-    /// Arm joint motor damping (1/s). Default 160 (critically damped at ω = 80).
+    /// Arm joint motor damping (1/s). Default 300 (critically damped at ω = 150).
     pub arm_damping: f32,
     /// Finger motor stiffness (acceleration-based). Default 2000.
     pub finger_stiffness: f32,
@@ -38,8 +38,8 @@ pub struct ArmConfig {
 impl Default for ArmConfig {
     fn default() -> Self {
         Self {
-            arm_stiffness: 6400.0,
-            arm_damping: 160.0,
+            arm_stiffness: 22500.0,
+            arm_damping: 300.0,
             finger_stiffness: 2000.0,
             finger_damping: 80.0,
             armature: 0.1,

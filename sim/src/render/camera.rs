@@ -52,7 +52,7 @@ impl Camera {
     /// table and slightly to its left.
     #[must_use]
     pub fn default_third_person() -> Self {
-        Self::look_at(Intrinsics::d435_424x240(), [1.15, 0.42, 0.62], [0.36, -0.02, 0.05])
+        Self::look_at(Intrinsics::d435_424x240(), [1.22, 0.5, 0.78], [0.3, -0.02, 0.13])
     }
 
     /// Projects a world point to pixel coordinates and depth (z along the optical axis, metres).

@@ -1,0 +1,53 @@
+//! The headless renderer: the robot scene renders, is repeatable, and the camera model agrees with
+//! the pixels (the cube's projected centre lies on the rendered cube's centroid).
+#![allow(clippy::unwrap_used)]
+
+use std::sync::Arc;
+
+use h2r_sim::math::Iso;
+use h2r_sim::physics::{ObjectSpec, Shape, SimConfig, SimWorld, TableSpec};
+use h2r_sim::render::{Camera, Renderer};
+use h2r_sim::robot::{load_urdf, XARM7_HOME};
+use h2r_sim::scene_fill::{robot_scene, ID_FIRST_OBJECT, ID_ROBOT};
+use nalgebra::Point3;
+
+fn world_with_cube(x: f64, y: f64) -> SimWorld {
+    let model = Arc::new(load_urdf(&h2r_sim::xarm7_urdf()).unwrap());
+    let mut w = SimWorld::new(model, &SimConfig::default(), &TableSpec::default(), &XARM7_HOME).unwrap();
+    w.add_object(
+        &ObjectSpec { name: "cube".into(), shape: Shape::Box { size: [0.04; 3] }, mass: 0.04, friction: 0.6, rgba: [0.8, 0.08, 0.06, 1.0] },
+        &Iso::translation(x, y, 0.02),
+    );
+    w
+}
+
+#[test]
+fn cube_centroid_matches_projection_and_render_repeats() {
+    let mut r = Renderer::new().unwrap();
+    let cam = Camera::default_third_person();
+    for (x, y) in [(0.45, 0.1), (0.55, -0.15), (0.35, 0.2)] {
+        let w = world_with_cube(x, y);
+        let scene = robot_scene(&w);
+        let f = r.render(&scene, &cam).unwrap();
+        if let Ok(dir) = std::env::var("H2R_TEST_OUT") {
+            f.rgb.save_png(&std::path::Path::new(&dir).join(format!("cube_{x}_{y}.png"))).unwrap();
+        }
+        let (mut sx, mut sy, mut n) = (0.0, 0.0, 0.0);
+        for (i, id) in f.ids.iter().enumerate() {
+            if *id == ID_FIRST_OBJECT {
+                sx += (i % 424) as f64 + 0.5;
+                sy += (i / 424) as f64 + 0.5;
+                n += 1.0;
+            }
+        }
+        assert!(n > 50.0, "cube covers only {n} px");
+        let (u, v, _) = cam.project(&Point3::new(x, y, 0.02)).unwrap();
+        let d = ((sx / n - u).powi(2) + (sy / n - v).powi(2)).sqrt();
+        println!("cube at ({x}, {y}): centroid ({:.1}, {:.1}) vs projection ({u:.1}, {v:.1}): {d:.2} px", sx / n, sy / n);
+        assert!(d < 3.0, "centroid {d} px from the projection");
+        // The robot is in view, and the same scene renders identically.
+        assert!(f.ids.iter().filter(|i| **i == ID_ROBOT).count() > 1000);
+        let again = r.render(&scene, &cam).unwrap();
+        assert_eq!(f.rgb, again.rgb);
+    }
+}
