@@ -1,1 +1,12 @@
-//! placeholder
+//! h2r-eval: the episode runner, evaluation runs over workers, results files, benchmarks, and the
+//! `h2r` command line (in `main.rs`).
+
+pub mod bench;
+pub mod eval_run;
+pub mod metrics;
+pub mod results;
+pub mod runner;
+
+pub use eval_run::{run_eval, EvalOptions};
+pub use results::{Results, Row};
+pub use runner::{run_episode, EpisodeEnv, EpisodeResult};

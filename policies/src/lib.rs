@@ -1,1 +1,9 @@
-//! placeholder
+//! h2r-policies: the [`Policy`] trait with its observations and actions, and the reference policies.
+
+pub mod policy;
+pub mod registry;
+pub mod scripted;
+
+pub use policy::{Action, EpisodeContext, Observation, Policy, PolicyError, PolicyInputs, PrivilegedState, Proprio};
+pub use registry::{make_policy, UnknownPolicy, POLICY_NAMES};
+pub use scripted::{ScriptedConfig, ScriptedPickPlace};

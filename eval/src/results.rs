@@ -1,0 +1,143 @@
+//! `results.json` (schema `h2r.results.v1`, DESIGN.md §4) and atomic file writes.
+
+use std::io::Write;
+use std::path::Path;
+
+use serde::{Deserialize, Serialize};
+
+use crate::metrics::{round4, wilson95};
+use crate::runner::EpisodeResult;
+
+pub const SCHEMA: &str = "h2r.results.v1";
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Row {
+    pub task: String,
+    pub axis: String,
+    pub episodes: u32,
+    pub successes: u32,
+    pub success_rate: f64,
+    pub ci95: [f64; 2],
+}
+
+impl Row {
+    #[must_use]
+    pub fn new(task: &str, axis: &str, episodes: u32, successes: u32) -> Self {
+        let [lo, hi] = wilson95(successes, episodes);
+        Self {
+            task: task.into(),
+            axis: axis.into(),
+            episodes,
+            successes,
+            success_rate: if episodes == 0 { 0.0 } else { round4(f64::from(successes) / f64::from(episodes)) },
+            ci95: [round4(lo), round4(hi)],
+        }
+    }
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Overall {
+    pub episodes: u32,
+    pub successes: u32,
+    pub success_rate: f64,
+    pub ci95: [f64; 2],
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Results {
+    pub schema: String,
+    pub harness_version: String,
+    pub policy: String,
+    /// Whether the policy read privileged simulator state.
+    pub privileged: bool,
+    pub suite: String,
+    pub seed: u64,
+    pub rows: Vec<Row>,
+    pub overall: Overall,
+    /// Failure reasons and their counts, sorted by reason.
+    pub failures: Vec<(String, u32)>,
+}
+
+impl Results {
+    /// Aggregates episode results (any order) into rows by (task, axis), sorted.
+    #[must_use]
+    pub fn from_episodes(policy: &str, privileged: bool, suite: &str, seed: u64, episodes: &[EpisodeResult]) -> Self {
+        let mut keys: Vec<(String, String)> =
+            episodes.iter().map(|e| (e.spec.task.0.clone(), e.spec.axis.as_str().to_string())).collect();
+        keys.sort();
+        keys.dedup();
+        let rows: Vec<Row> = keys
+            .iter()
+            .map(|(t, a)| {
+                let sel: Vec<&EpisodeResult> =
+                    episodes.iter().filter(|e| e.spec.task.0 == *t && e.spec.axis.as_str() == a).collect();
+                Row::new(t, a, sel.len() as u32, sel.iter().filter(|e| e.success).count() as u32)
+            })
+            .collect();
+        let n = episodes.len() as u32;
+        let s = episodes.iter().filter(|e| e.success).count() as u32;
+        let r = Row::new("", "", n, s);
+        let mut reasons: Vec<String> = episodes
+            .iter()
+            .filter_map(|e| e.failure.as_ref().map(|f| f.split(':').next().unwrap_or(f).to_string()))
+            .collect();
+        reasons.sort();
+        let mut failures: Vec<(String, u32)> = Vec::new();
+        for r in reasons {
+            match failures.last_mut() {
+                Some((last, c)) if *last == r => *c += 1,
+                _ => failures.push((r, 1)),
+            }
+        }
+        Self {
+            schema: SCHEMA.into(),
+            harness_version: env!("CARGO_PKG_VERSION").into(),
+            policy: policy.into(),
+            privileged,
+            suite: suite.into(),
+            seed,
+            rows,
+            overall: Overall { episodes: n, successes: s, success_rate: r.success_rate, ci95: r.ci95 },
+            failures,
+        }
+    }
+
+    /// The success table printed on stdout.
+    #[must_use]
+    pub fn table(&self) -> String {
+        let pct = |x: f64| format!("{:5.1}%", x * 100.0);
+        let mut s = format!(
+            "{:<20} {:<10} {:>8} {:>9} {:>8}  {:<17}\n",
+            "task", "axis", "episodes", "successes", "success", "95% CI (Wilson)"
+        );
+        for r in &self.rows {
+            s += &format!(
+                "{:<20} {:<10} {:>8} {:>9} {:>8}  [{}, {}]\n",
+                r.task, r.axis, r.episodes, r.successes, pct(r.success_rate), pct(r.ci95[0]), pct(r.ci95[1])
+            );
+        }
+        let o = &self.overall;
+        s += &format!(
+            "{:<20} {:<10} {:>8} {:>9} {:>8}  [{}, {}]\n",
+            "overall", "", o.episodes, o.successes, pct(o.success_rate), pct(o.ci95[0]), pct(o.ci95[1])
+        );
+        if !self.failures.is_empty() {
+            let list: Vec<String> = self.failures.iter().map(|(r, c)| format!("{r} ×{c}")).collect();
+            s += &format!("failures: {}\n", list.join(", "));
+        }
+        s
+    }
+}
+
+/// Writes `bytes` to `path` through a temporary file in the same folder and a rename.
+pub fn write_atomic(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
+    let dir = path.parent().unwrap_or_else(|| Path::new("."));
+    let name = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+    let tmp = dir.join(format!(".{name}.tmp"));
+    {
+        let mut f = std::fs::File::create(&tmp)?;
+        f.write_all(bytes)?;
+        f.sync_all()?;
+    }
+    std::fs::rename(&tmp, path)
+}

@@ -1,0 +1,184 @@
+//! One episode: build the world from its spec, then at 30 Hz render → observe → act → step →
+//! evaluate, until the policy is done or the time limit passes. Everything else (workers, output)
+//! composes this function.
+
+use std::collections::VecDeque;
+use std::path::PathBuf;
+use std::sync::Arc;
+
+use h2r_policies::{EpisodeContext, Observation, Policy, PrivilegedState, Proprio};
+use h2r_scenes::{EpisodeSpec, TaskSpec};
+use h2r_sim::math::Pose;
+use h2r_sim::physics::{FrameCommand, SimConfig, SimWorld};
+use h2r_sim::render::{Camera, Renderer};
+use h2r_sim::robot::RobotModel;
+use h2r_sim::scene_fill::robot_scene;
+use serde::{Deserialize, Serialize};
+
+/// What an episode needs besides its spec and policy.
+pub struct EpisodeEnv {
+    pub model: Arc<RobotModel>,
+    pub sim: SimConfig,
+    pub camera: Camera,
+    /// Renders the robot camera every frame into the observation; `None` runs without images (only
+    /// for policies that do not read them).
+    pub renderer: Option<Renderer>,
+    /// Save every robot-camera frame as PNG under `DIR/episode_NNNN/`.
+    pub frames_dir: Option<PathBuf>,
+}
+
+/// One finished episode, as written to `episodes.jsonl`.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct EpisodeResult {
+    pub index: u32,
+    pub spec: EpisodeSpec,
+    pub success: bool,
+    /// Whether the goal held at any frame.
+    pub success_once: bool,
+    /// Each goal predicate's value at the end.
+    pub predicates: Vec<PredicateValue>,
+    pub frames: u32,
+    /// Simulated seconds.
+    pub duration_s: f64,
+    /// Why the episode failed; `None` on success.
+    pub failure: Option<String>,
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct PredicateValue {
+    pub name: String,
+    pub value: bool,
+}
+
+fn proprio(world: &SimWorld) -> Proprio {
+    let (open, closed) = world.arm.finger_range();
+    let span = (closed - open).max(1e-9);
+    Proprio {
+        joint_positions: world.arm.arm_positions(&world.physics),
+        joint_velocities: world.arm.arm_velocities(&world.physics),
+        tcp: Pose::from_iso(&(world.base.inverse() * world.tcp_pose())),
+        gripper: ((world.arm.finger_position(&world.physics) - open) / span).clamp(0.0, 1.0),
+    }
+}
+
+fn privileged(world: &SimWorld) -> PrivilegedState {
+    PrivilegedState {
+        objects: world
+            .objects
+            .iter()
+            .map(|o| (o.spec.name.clone(), Pose::from_iso(&(world.base.inverse() * o.pose(&world.physics)))))
+            .collect(),
+    }
+}
+
+/// Runs one episode to the end. Failures of any part are recorded in the result, not raised.
+pub fn run_episode(task: &TaskSpec, spec: &EpisodeSpec, policy: &mut dyn Policy, env: &mut EpisodeEnv) -> EpisodeResult {
+    let mut result = EpisodeResult {
+        index: spec.index,
+        spec: spec.clone(),
+        success: false,
+        success_once: false,
+        predicates: task.goal.iter().map(|p| PredicateValue { name: p.label(), value: false }).collect(),
+        frames: 0,
+        duration_s: 0.0,
+        failure: None,
+    };
+    let mut world = match spec.build_world(task, env.model.clone(), &env.sim) {
+        Ok(w) => w,
+        Err(e) => {
+            result.failure = Some(format!("setup: {e}"));
+            return result;
+        }
+    };
+    let ctx = EpisodeContext { task, spec, instruction: &task.instruction };
+    if let Err(e) = policy.reset(&ctx) {
+        result.failure = Some(format!("policy_error: {e}"));
+        return result;
+    }
+    let inputs = policy.inputs();
+    let max_frames = (task.time_limit_s * f64::from(env.sim.control_hz)).ceil() as u32;
+    let episode_dir = env.frames_dir.as_ref().map(|d| d.join(format!("episode_{:04}", spec.index)));
+    if let Some(d) = &episode_dir {
+        if let Err(e) = std::fs::create_dir_all(d) {
+            result.failure = Some(format!("frames: cannot create {}: {e}", d.display()));
+            return result;
+        }
+    }
+    let mut queue: VecDeque<h2r_policies::Action> = VecDeque::new();
+    let mut ended_by_policy = false;
+    for frame in 0..max_frames {
+        let want_image = env.renderer.is_some();
+        let image = match (&mut env.renderer, want_image) {
+            (Some(r), true) => match r.render(&robot_scene(&world), &env.camera) {
+                Ok(f) => Some(f.rgb),
+                Err(e) => {
+                    result.failure = Some(format!("render: {e}"));
+                    break;
+                }
+            },
+            _ => None,
+        };
+        if let (Some(d), Some(img)) = (&episode_dir, &image) {
+            if let Err(e) = img.save_png(&d.join(format!("frame_{frame:04}.png"))) {
+                result.failure = Some(format!("frames: {e}"));
+                break;
+            }
+        }
+        if inputs.robot_rgb && image.is_none() {
+            result.failure = Some("policy_error: the policy reads images but rendering is off".into());
+            break;
+        }
+        let prop = proprio(&world);
+        let priv_state = inputs.privileged_state.then(|| privileged(&world));
+        if queue.is_empty() {
+            let obs = Observation {
+                frame,
+                time_s: world.time(),
+                robot_rgb: image.as_ref(),
+                proprio: &prop,
+                privileged: priv_state.as_ref(),
+            };
+            match policy.act(&obs) {
+                Ok(actions) if !actions.is_empty() => queue.extend(actions),
+                Ok(_) => {
+                    result.failure = Some("policy_error: the policy returned no action".into());
+                    break;
+                }
+                Err(e) => {
+                    result.failure = Some(format!("policy_error: {e}"));
+                    break;
+                }
+            }
+        }
+        let Some(a) = queue.pop_front() else { break };
+        let tcp = world.base * a.tcp.to_iso();
+        if !tcp.translation.vector.iter().all(|v| v.is_finite()) || !a.gripper.is_finite() {
+            result.failure = Some("policy_error: non-finite action".into());
+            break;
+        }
+        world.step_frame(&FrameCommand { tcp, gripper: f64::from(a.gripper) });
+        result.frames = frame + 1;
+        if !world.is_healthy() {
+            result.failure = Some("physics_unstable: a body went non-finite or exploded".into());
+            break;
+        }
+        if task.goal.iter().all(|p| p.holds(&world)) {
+            result.success_once = true;
+        }
+        if policy.done() {
+            ended_by_policy = true;
+            break;
+        }
+    }
+    result.duration_s = world.time();
+    for (v, p) in result.predicates.iter_mut().zip(&task.goal) {
+        v.value = p.holds(&world);
+    }
+    if result.failure.is_none() {
+        result.success = result.predicates.iter().all(|p| p.value);
+        if !result.success {
+            result.failure = Some(if ended_by_policy { "goal_not_met".into() } else { "timeout".into() });
+        }
+    }
+    result
+}
