@@ -1,1 +1,1 @@
-//! placeholder
+//! h2r-tests: workspace-level integration tests (in `tests/`), exercising the crates together.

@@ -1,0 +1,126 @@
+//! The `h2r` command line: bad input gives one clear error line and a non-zero exit, never a panic
+//! or a half-written results.json.
+#![allow(clippy::unwrap_used, clippy::expect_used)]
+
+use std::path::Path;
+use std::process::{Command, Output};
+
+fn h2r(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_h2r")).args(args).output().expect("run h2r")
+}
+
+fn assert_clean_error(out: &Output, needle: &str) {
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success(), "expected failure, got success; stderr: {stderr}");
+    assert!(!stderr.contains("panicked"), "panic: {stderr}");
+    let err_lines: Vec<&str> = stderr.lines().filter(|l| l.starts_with("error")).collect();
+    assert_eq!(err_lines.len(), 1, "expected one error line, got: {stderr}");
+    assert!(err_lines[0].contains(needle), "error line {:?} does not mention {needle:?}", err_lines[0]);
+}
+
+fn no_results(dir: &Path) {
+    assert!(!dir.join("results.json").exists(), "results.json was written in {}", dir.display());
+}
+
+#[test]
+fn unknown_task_lists_known_tasks() {
+    let d = tempfile::tempdir().unwrap();
+    let out = h2r(&["eval", "--task", "juggle", "--out", d.path().to_str().unwrap()]);
+    assert_clean_error(&out, "unknown task `juggle`; known tasks: pick_place_cube");
+    no_results(d.path());
+}
+
+#[test]
+fn unknown_policy_lists_known_policies() {
+    let d = tempfile::tempdir().unwrap();
+    let out = h2r(&["eval", "--policy", "oracle", "--out", d.path().to_str().unwrap()]);
+    assert_clean_error(&out, "unknown policy `oracle`; known policies: scripted");
+    no_results(d.path());
+}
+
+#[test]
+fn missing_and_malformed_urdf() {
+    let d = tempfile::tempdir().unwrap();
+    let out = h2r(&["eval", "--urdf", "/nonexistent/robot.urdf", "--out", d.path().to_str().unwrap()]);
+    assert_clean_error(&out, "/nonexistent/robot.urdf");
+    no_results(d.path());
+
+    let bad = d.path().join("bad.urdf");
+    std::fs::write(&bad, "<robot name=\"x\"><link name=\"a\"></robot").unwrap();
+    let out = h2r(&["eval", "--urdf", bad.to_str().unwrap(), "--out", d.path().join("o").to_str().unwrap()]);
+    assert_clean_error(&out, "bad.urdf");
+    no_results(&d.path().join("o"));
+
+    // Well-formed XML, but the joint names a link that does not exist.
+    let text = std::fs::read_to_string(h2r_sim_urdf()).unwrap().replace("<child link=\"link3\"/>", "<child link=\"link33\"/>");
+    let broken = d.path().join("broken.urdf");
+    std::fs::write(&broken, text).unwrap();
+    let out = h2r(&["eval", "--urdf", broken.to_str().unwrap(), "--out", d.path().join("p").to_str().unwrap()]);
+    assert_clean_error(&out, "link33");
+}
+
+fn h2r_sim_urdf() -> std::path::PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../assets/robots/xarm7/xarm7.urdf")
+}
+
+#[test]
+fn flags_out_of_range() {
+    let d = tempfile::tempdir().unwrap();
+    let o = d.path().to_str().unwrap();
+    assert_clean_error(&h2r(&["eval", "--episodes", "0", "--out", o]), "--episodes 0 is out of range");
+    assert_clean_error(&h2r(&["eval", "--workers", "0", "--out", o]), "--workers 0 is out of range");
+    assert_clean_error(&h2r(&["eval", "--workers", "1000", "--out", o]), "--workers 1000 is out of range");
+    // clap rejects a non-number with its own one-line error.
+    assert_clean_error(&h2r(&["eval", "--episodes", "many", "--out", o]), "--episodes");
+    no_results(d.path());
+}
+
+#[test]
+fn unwritable_out() {
+    let d = tempfile::tempdir().unwrap();
+    let file = d.path().join("a-file");
+    std::fs::write(&file, "x").unwrap();
+    let out = h2r(&["eval", "--out", file.join("sub").to_str().unwrap(), "--episodes", "1"]);
+    assert_clean_error(&out, "--out");
+}
+
+#[test]
+fn eval_writes_results_and_is_repeatable_across_workers() {
+    let d = tempfile::tempdir().unwrap();
+    let run = |name: &str, workers: &str| {
+        let dir = d.path().join(name);
+        let out = h2r(&["eval", "--episodes", "4", "--seed", "3", "--workers", workers, "--no-render", "--out", dir.to_str().unwrap()]);
+        assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+        let stdout = String::from_utf8_lossy(&out.stdout).to_string();
+        assert!(stdout.contains("pick_place_cube") && stdout.contains("overall"), "{stdout}");
+        (std::fs::read(dir.join("results.json")).unwrap(), std::fs::read(dir.join("episodes.jsonl")).unwrap())
+    };
+    let (r1, e1) = run("a", "1");
+    let (r2, e2) = run("b", "1");
+    let (r3, e3) = run("c", "2");
+    assert_eq!(r1, r2, "same command, different results.json");
+    assert_eq!(r1, r3, "--workers 1 and 2 differ");
+    assert_eq!(e1, e2);
+    assert_eq!(e1, e3);
+    let v: serde_json::Value = serde_json::from_slice(&r1).unwrap();
+    assert_eq!(v["schema"], "h2r.results.v1");
+    assert_eq!(v["overall"]["episodes"], 4);
+    let lines = String::from_utf8(e1).unwrap();
+    assert_eq!(lines.lines().count(), 4);
+    for (i, l) in lines.lines().enumerate() {
+        let e: serde_json::Value = serde_json::from_str(l).unwrap();
+        assert_eq!(e["index"], i);
+        assert!(e["spec"]["objects"].as_array().unwrap().len() == 2);
+        assert!(e["duration_s"].as_f64().unwrap() > 0.0);
+        assert!(e.get("failure").is_some());
+    }
+}
+
+#[test]
+fn bench_json_has_the_keys() {
+    let out = h2r(&["bench", "--json", "--seconds", "0.5", "--render-frames", "5"]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert!(v["physics_steps_per_s"].as_f64().unwrap() > 0.0);
+    assert!(v["render_fps"].as_f64().unwrap() > 0.0);
+}
