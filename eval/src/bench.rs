@@ -41,7 +41,10 @@ pub fn run_bench(seconds: f64, render_frames: u32) -> Result<BenchReport> {
     let target = |f: u32| {
         let t = f64::from(f) / f64::from(cfg.control_hz);
         let a = t * 1.2;
-        Iso::from_parts(Translation3::new(0.42 + 0.08 * a.cos(), 0.12 * a.sin(), 0.16 + 0.04 * (2.0 * a).sin()), down_rotation(0.3 * a.sin()))
+        Iso::from_parts(
+            Translation3::new(0.42 + 0.08 * a.cos(), 0.12 * a.sin(), 0.16 + 0.04 * (2.0 * a).sin()),
+            down_rotation(0.3 * a.sin()),
+        )
     };
     for f in 0..10 {
         world.step_frame(&FrameCommand { tcp: target(f), gripper: 0.0 });

@@ -63,9 +63,8 @@ pub fn run_eval(opts: &EvalOptions) -> Result<Results> {
     if let Some(f) = &opts.frames {
         check_writable(f, "--frames")?;
     }
-    let specs: Vec<EpisodeSpec> = (0..opts.episodes)
-        .map(|i| EpisodeSpec::sample(&task, Axis::Seen, i, opts.seed))
-        .collect::<Result<_, _>>()?;
+    let specs: Vec<EpisodeSpec> =
+        (0..opts.episodes).map(|i| EpisodeSpec::sample(&task, Axis::Seen, i, opts.seed)).collect::<Result<_, _>>()?;
     let render = inputs.robot_rgb || opts.frames.is_some() || !opts.no_render;
 
     // Results arrive in any order; episodes.jsonl is written in index order, flushed per episode.
@@ -80,9 +79,11 @@ pub fn run_eval(opts: &EvalOptions) -> Result<Results> {
     let bar = if opts.progress {
         let b = indicatif::ProgressBar::new(u64::from(opts.episodes));
         b.set_style(
-            indicatif::ProgressStyle::with_template("{prefix} [{bar:30}] {pos}/{len} episodes, {msg} ({elapsed}, eta {eta})")
-                .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar())
-                .progress_chars("=> "),
+            indicatif::ProgressStyle::with_template(
+                "{prefix} [{bar:30}] {pos}/{len} episodes, {msg} ({elapsed}, eta {eta})",
+            )
+            .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar())
+            .progress_chars("=> "),
         );
         b.set_prefix(format!("{} · {}", opts.task, opts.policy));
         b

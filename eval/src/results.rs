@@ -113,13 +113,25 @@ impl Results {
         for r in &self.rows {
             s += &format!(
                 "{:<20} {:<10} {:>8} {:>9} {:>8}  [{}, {}]\n",
-                r.task, r.axis, r.episodes, r.successes, pct(r.success_rate), pct(r.ci95[0]), pct(r.ci95[1])
+                r.task,
+                r.axis,
+                r.episodes,
+                r.successes,
+                pct(r.success_rate),
+                pct(r.ci95[0]),
+                pct(r.ci95[1])
             );
         }
         let o = &self.overall;
         s += &format!(
             "{:<20} {:<10} {:>8} {:>9} {:>8}  [{}, {}]\n",
-            "overall", "", o.episodes, o.successes, pct(o.success_rate), pct(o.ci95[0]), pct(o.ci95[1])
+            "overall",
+            "",
+            o.episodes,
+            o.successes,
+            pct(o.success_rate),
+            pct(o.ci95[0]),
+            pct(o.ci95[1])
         );
         if !self.failures.is_empty() {
             let list: Vec<String> = self.failures.iter().map(|(r, c)| format!("{r} ×{c}")).collect();

@@ -72,7 +72,12 @@ fn privileged(world: &SimWorld) -> PrivilegedState {
 }
 
 /// Runs one episode to the end. Failures of any part are recorded in the result, not raised.
-pub fn run_episode(task: &TaskSpec, spec: &EpisodeSpec, policy: &mut dyn Policy, env: &mut EpisodeEnv) -> EpisodeResult {
+pub fn run_episode(
+    task: &TaskSpec,
+    spec: &EpisodeSpec,
+    policy: &mut dyn Policy,
+    env: &mut EpisodeEnv,
+) -> EpisodeResult {
     let mut result = EpisodeResult {
         index: spec.index,
         spec: spec.clone(),

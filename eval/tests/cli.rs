@@ -52,7 +52,8 @@ fn missing_and_malformed_urdf() {
     no_results(&d.path().join("o"));
 
     // Well-formed XML, but the joint names a link that does not exist.
-    let text = std::fs::read_to_string(h2r_sim_urdf()).unwrap().replace("<child link=\"link3\"/>", "<child link=\"link33\"/>");
+    let text =
+        std::fs::read_to_string(h2r_sim_urdf()).unwrap().replace("<child link=\"link3\"/>", "<child link=\"link33\"/>");
     let broken = d.path().join("broken.urdf");
     std::fs::write(&broken, text).unwrap();
     let out = h2r(&["eval", "--urdf", broken.to_str().unwrap(), "--out", d.path().join("p").to_str().unwrap()]);
@@ -89,7 +90,18 @@ fn eval_writes_results_and_is_repeatable_across_workers() {
     let d = tempfile::tempdir().unwrap();
     let run = |name: &str, workers: &str| {
         let dir = d.path().join(name);
-        let out = h2r(&["eval", "--episodes", "4", "--seed", "3", "--workers", workers, "--no-render", "--out", dir.to_str().unwrap()]);
+        let out = h2r(&[
+            "eval",
+            "--episodes",
+            "4",
+            "--seed",
+            "3",
+            "--workers",
+            workers,
+            "--no-render",
+            "--out",
+            dir.to_str().unwrap(),
+        ]);
         assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
         let stdout = String::from_utf8_lossy(&out.stdout).to_string();
         assert!(stdout.contains("pick_place_cube") && stdout.contains("overall"), "{stdout}");

@@ -126,6 +126,8 @@ impl Policy for ScriptedPickPlace {
     }
 
     fn reset(&mut self, ctx: &EpisodeContext<'_>) -> Result<(), PolicyError> {
+        // More predicate kinds come with the suites issue; the planner picks the first `on` goal.
+        #[allow(clippy::unnecessary_find_map)]
         let on = ctx.task.goal.iter().find_map(|p| match p {
             Predicate::On { object, support } => Some((object.clone(), support.clone())),
         });
@@ -151,7 +153,10 @@ impl Policy for ScriptedPickPlace {
             return Err(PolicyError::MissingInput { policy: "scripted".into(), input: "privileged_state" });
         };
         if self.from.is_none() {
-            let missing = |n: &str| PolicyError::Failed { policy: "scripted".into(), message: format!("no object `{n}` in the scene") };
+            let missing = |n: &str| PolicyError::Failed {
+                policy: "scripted".into(),
+                message: format!("no object `{n}` in the scene"),
+            };
             let obj = priv_state.object(&self.object).ok_or_else(|| missing(&self.object))?.to_iso();
             let sup = priv_state.object(&self.support).ok_or_else(|| missing(&self.support))?.to_iso();
             // Heights from the resting poses: centre height is the half height on the table.

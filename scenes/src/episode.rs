@@ -77,7 +77,9 @@ impl EpisodeSpec {
                 })
                 .collect();
             let apart = objects.iter().enumerate().all(|(i, a)| {
-                objects[i + 1..].iter().all(|b| ((a.x - b.x).powi(2) + (a.y - b.y).powi(2)).sqrt() >= task.min_separation)
+                objects[i + 1..]
+                    .iter()
+                    .all(|b| ((a.x - b.x).powi(2) + (a.y - b.y).powi(2)).sqrt() >= task.min_separation)
             });
             if apart {
                 return Ok(Self { task: task.name.clone(), axis, index, seed, objects });

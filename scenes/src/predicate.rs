@@ -59,7 +59,9 @@ pub fn on_top(obj: &Shape, obj_pose: &h2r_sim::math::Iso, sup: &Shape, sup_pose:
     let local = sup_pose.inverse_transform_point(&obj_pose.translation.vector.into());
     let inside = match sup {
         Shape::Cylinder { radius, .. } => (local.x * local.x + local.y * local.y).sqrt() < radius - ON_EDGE_MARGIN,
-        Shape::Box { size } => local.x.abs() < size[0] / 2.0 - ON_EDGE_MARGIN && local.y.abs() < size[1] / 2.0 - ON_EDGE_MARGIN,
+        Shape::Box { size } => {
+            local.x.abs() < size[0] / 2.0 - ON_EDGE_MARGIN && local.y.abs() < size[1] / 2.0 - ON_EDGE_MARGIN
+        }
         Shape::Sphere { .. } => false,
     };
     let support_top = sup.half_height();

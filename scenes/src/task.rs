@@ -111,7 +111,10 @@ impl TaskSpec {
             let r = &o.region;
             for (name, v) in [("x", r.x), ("y", r.y), ("yaw", r.yaw)] {
                 if !(v[0] <= v[1]) {
-                    return Err(bad(format!("objects[{i}].region.{name}"), format!("empty range [{}, {}]", v[0], v[1])));
+                    return Err(bad(
+                        format!("objects[{i}].region.{name}"),
+                        format!("empty range [{}, {}]", v[0], v[1]),
+                    ));
                 }
             }
             if !(o.mass > 0.0) {
@@ -124,7 +127,10 @@ impl TaskSpec {
         for (i, p) in self.goal.iter().enumerate() {
             for name in p.objects() {
                 if !self.objects.iter().any(|o| o.name == name) {
-                    return Err(bad(format!("goal[{i}]"), format!("refers to object `{name}`, which the task does not define")));
+                    return Err(bad(
+                        format!("goal[{i}]"),
+                        format!("refers to object `{name}`, which the task does not define"),
+                    ));
                 }
             }
         }
@@ -142,7 +148,8 @@ pub fn task_names(dir: &Path) -> Vec<String> {
             rd.filter_map(|e| e.ok())
                 .filter_map(|e| {
                     let p = e.path();
-                    (p.extension().is_some_and(|x| x == "toml")).then(|| p.file_stem().map(|s| s.to_string_lossy().into_owned()))?
+                    (p.extension().is_some_and(|x| x == "toml"))
+                        .then(|| p.file_stem().map(|s| s.to_string_lossy().into_owned()))?
                 })
                 .collect()
         })

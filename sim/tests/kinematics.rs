@@ -91,11 +91,8 @@ fn ik_reaches_random_reachable_workspace_poses() {
     let limits = kin.limits().to_vec();
     let mut targets = Vec::new();
     while targets.len() < 1000 {
-        let q: Vec<f64> = XARM7_HOME
-            .iter()
-            .zip(&limits)
-            .map(|(h, (lo, hi))| (h + rng.uniform(-1.2, 1.2)).clamp(*lo, *hi))
-            .collect();
+        let q: Vec<f64> =
+            XARM7_HOME.iter().zip(&limits).map(|(h, (lo, hi))| (h + rng.uniform(-1.2, 1.2)).clamp(*lo, *hi)).collect();
         let t = kin.fk(&q);
         let p = t.translation.vector;
         // Table workspace: in front of the robot, above the table, tool pointing at least partly down.

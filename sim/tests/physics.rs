@@ -14,7 +14,13 @@ fn world() -> SimWorld {
 }
 
 fn cube(size: f64, mass: f64) -> ObjectSpec {
-    ObjectSpec { name: "cube".into(), shape: Shape::Box { size: [size; 3] }, mass, friction: 0.6, rgba: [0.8, 0.1, 0.1, 1.0] }
+    ObjectSpec {
+        name: "cube".into(),
+        shape: Shape::Box { size: [size; 3] },
+        mass,
+        friction: 0.6,
+        rgba: [0.8, 0.1, 0.1, 1.0],
+    }
 }
 
 fn tcp_at(x: f64, y: f64, z: f64, yaw: f64) -> Iso {

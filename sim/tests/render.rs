@@ -15,7 +15,13 @@ fn world_with_cube(x: f64, y: f64) -> SimWorld {
     let model = Arc::new(load_urdf(&h2r_sim::xarm7_urdf()).unwrap());
     let mut w = SimWorld::new(model, &SimConfig::default(), &TableSpec::default(), &XARM7_HOME).unwrap();
     w.add_object(
-        &ObjectSpec { name: "cube".into(), shape: Shape::Box { size: [0.04; 3] }, mass: 0.04, friction: 0.6, rgba: [0.8, 0.08, 0.06, 1.0] },
+        &ObjectSpec {
+            name: "cube".into(),
+            shape: Shape::Box { size: [0.04; 3] },
+            mass: 0.04,
+            friction: 0.6,
+            rgba: [0.8, 0.08, 0.06, 1.0],
+        },
         &Iso::translation(x, y, 0.02),
     );
     w
@@ -43,7 +49,11 @@ fn cube_centroid_matches_projection_and_render_repeats() {
         assert!(n > 50.0, "cube covers only {n} px");
         let (u, v, _) = cam.project(&Point3::new(x, y, 0.02)).unwrap();
         let d = ((sx / n - u).powi(2) + (sy / n - v).powi(2)).sqrt();
-        println!("cube at ({x}, {y}): centroid ({:.1}, {:.1}) vs projection ({u:.1}, {v:.1}): {d:.2} px", sx / n, sy / n);
+        println!(
+            "cube at ({x}, {y}): centroid ({:.1}, {:.1}) vs projection ({u:.1}, {v:.1}): {d:.2} px",
+            sx / n,
+            sy / n
+        );
         assert!(d < 3.0, "centroid {d} px from the projection");
         // The robot is in view, and the same scene renders identically.
         assert!(f.ids.iter().filter(|i| **i == ID_ROBOT).count() > 1000);

@@ -44,7 +44,11 @@ fn worker_count_does_not_change_results_and_episodes_replay() {
     run_eval(&opts(11, 6, 1, &d.path().join("w1"))).unwrap();
     run_eval(&opts(11, 6, 2, &d.path().join("w2"))).unwrap();
     for f in ["results.json", "episodes.jsonl"] {
-        assert_eq!(std::fs::read(d.path().join("w1").join(f)).unwrap(), std::fs::read(d.path().join("w2").join(f)).unwrap(), "{f}");
+        assert_eq!(
+            std::fs::read(d.path().join("w1").join(f)).unwrap(),
+            std::fs::read(d.path().join("w2").join(f)).unwrap(),
+            "{f}"
+        );
     }
     // Replaying one spec from the jsonl reproduces its line.
     let line = std::fs::read_to_string(d.path().join("w1/episodes.jsonl")).unwrap().lines().nth(3).unwrap().to_string();

@@ -153,9 +153,15 @@ impl Arm {
                     let inertia_body = r.matrix() * inr.inertia * r.matrix().transpose();
                     let c = frame.translation.vector;
                     let i3 = rapier3d::math::Matrix::from_cols_array(&[
-                        inertia_body[(0, 0)] as f32, inertia_body[(1, 0)] as f32, inertia_body[(2, 0)] as f32,
-                        inertia_body[(0, 1)] as f32, inertia_body[(1, 1)] as f32, inertia_body[(2, 1)] as f32,
-                        inertia_body[(0, 2)] as f32, inertia_body[(1, 2)] as f32, inertia_body[(2, 2)] as f32,
+                        inertia_body[(0, 0)] as f32,
+                        inertia_body[(1, 0)] as f32,
+                        inertia_body[(2, 0)] as f32,
+                        inertia_body[(0, 1)] as f32,
+                        inertia_body[(1, 1)] as f32,
+                        inertia_body[(2, 1)] as f32,
+                        inertia_body[(0, 2)] as f32,
+                        inertia_body[(1, 2)] as f32,
+                        inertia_body[(2, 2)] as f32,
                     ]);
                     mprops += MassProperties::with_inertia_matrix(
                         Vector::new(c.x as f32, c.y as f32, c.z as f32),
@@ -165,11 +171,7 @@ impl Arm {
                 }
             }
             let builder = if l == model.root { RigidBodyBuilder::fixed() } else { RigidBodyBuilder::dynamic() };
-            let rb = builder
-                .pose(to_rapier(&pose))
-                .additional_mass_properties(mprops)
-                .can_sleep(false)
-                .build();
+            let rb = builder.pose(to_rapier(&pose)).additional_mass_properties(mprops).can_sleep(false).build();
             let h = world.bodies.insert(rb);
             body_of[l] = Some(h);
         }

@@ -28,10 +28,17 @@ pub struct ObjectSpec {
 #[serde(tag = "kind", rename_all = "snake_case", deny_unknown_fields)]
 pub enum Shape {
     /// Full side lengths, metres.
-    Box { size: [f64; 3] },
+    Box {
+        size: [f64; 3],
+    },
     /// Axis along z.
-    Cylinder { radius: f64, height: f64 },
-    Sphere { radius: f64 },
+    Cylinder {
+        radius: f64,
+        height: f64,
+    },
+    Sphere {
+        radius: f64,
+    },
 }
 
 impl Shape {
@@ -117,18 +124,9 @@ pub fn insert_table(world: &mut PhysicsWorld, table: &TableSpec) -> RigidBodyHan
 }
 
 pub fn insert_object(world: &mut PhysicsWorld, spec: &ObjectSpec, pose: &Iso) -> SimObject {
-    let body = world.bodies.insert(
-        RigidBodyBuilder::dynamic()
-            .pose(to_rapier(pose))
-            .ccd_enabled(false)
-            .build(),
-    );
+    let body = world.bodies.insert(RigidBodyBuilder::dynamic().pose(to_rapier(pose)).ccd_enabled(false).build());
     if let Some(b) = collider_for(&spec.shape.geometry(), &Iso::identity()) {
-        let col = b
-            .mass(spec.mass as f32)
-            .friction(spec.friction as f32)
-            .collision_groups(groups::object())
-            .build();
+        let col = b.mass(spec.mass as f32).friction(spec.friction as f32).collision_groups(groups::object()).build();
         world.colliders.insert_with_parent(col, body, &mut world.bodies);
     }
     SimObject { spec: spec.clone(), body }

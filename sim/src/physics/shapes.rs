@@ -16,10 +16,9 @@ pub fn collider_for(geometry: &Geometry, local: &Iso) -> Option<ColliderBuilder>
         UnitQuaternion::from_axis_angle(&Vector3::x_axis(), std::f64::consts::FRAC_PI_2),
     );
     let (builder, pose) = match geometry {
-        Geometry::Box { size } => (
-            ColliderBuilder::cuboid(size[0] as f32 / 2.0, size[1] as f32 / 2.0, size[2] as f32 / 2.0),
-            *local,
-        ),
+        Geometry::Box { size } => {
+            (ColliderBuilder::cuboid(size[0] as f32 / 2.0, size[1] as f32 / 2.0, size[2] as f32 / 2.0), *local)
+        }
         Geometry::Cylinder { radius, length } => {
             (ColliderBuilder::cylinder(*length as f32 / 2.0, *radius as f32), local * y_to_z)
         }

@@ -169,8 +169,9 @@ impl SimWorld {
     /// Whether every body is finite and no velocity is absurd (a physics blow-up check).
     #[must_use]
     pub fn is_healthy(&self) -> bool {
-        self.physics.bodies.iter().all(|(_, b)| {
-            b.translation().is_finite() && b.linvel().is_finite() && b.linvel().length() < 50.0
-        })
+        self.physics
+            .bodies
+            .iter()
+            .all(|(_, b)| b.translation().is_finite() && b.linvel().is_finite() && b.linvel().length() < 50.0)
     }
 }

@@ -45,7 +45,9 @@ impl RgbImage {
         let data = match info.color_type {
             png::ColorType::Rgb => buf[..(w * h * 3) as usize].to_vec(),
             png::ColorType::Rgba => buf[..(w * h * 4) as usize].chunks(4).flat_map(|p| [p[0], p[1], p[2]]).collect(),
-            other => return Err(std::io::Error::other(format!("{}: unsupported PNG colour type {other:?}", path.display()))),
+            other => {
+                return Err(std::io::Error::other(format!("{}: unsupported PNG colour type {other:?}", path.display())))
+            }
         };
         Ok(Self { width: w, height: h, data })
     }

@@ -91,7 +91,13 @@ impl IkSolver {
             let dr = rotation_error(&t.rotation, &target.rotation);
             let (pe, re) = (dp.norm(), dr.norm());
             if (pe <= self.cfg.pos_tol && re <= self.cfg.rot_tol) || it >= iters {
-                return IkSolution { q, pos_err: pe, rot_err: re, iterations: it, converged: pe <= self.cfg.pos_tol && re <= self.cfg.rot_tol };
+                return IkSolution {
+                    q,
+                    pos_err: pe,
+                    rot_err: re,
+                    iterations: it,
+                    converged: pe <= self.cfg.pos_tol && re <= self.cfg.rot_tol,
+                };
             }
             it += 1;
             // Weighted task: orientation rows scaled by rot_weight so metres and radians compare.
@@ -110,7 +116,8 @@ impl IkSolver {
             let mut dq: DVector<f64> = &jpinv * DVector::from_column_slice(e.as_slice());
             // Null-space pull toward home.
             let proj = DMatrix::<f64>::identity(n, n) - &jpinv * &jw;
-            let pull = DVector::from_iterator(n, q.iter().zip(&self.home).map(|(a, h)| (h - a) * self.cfg.nullspace_gain));
+            let pull =
+                DVector::from_iterator(n, q.iter().zip(&self.home).map(|(a, h)| (h - a) * self.cfg.nullspace_gain));
             dq += proj * pull;
             let m = dq.amax();
             if m > self.cfg.max_step {
@@ -130,9 +137,7 @@ impl IkSolver {
             return best;
         }
         let t = target.translation.vector;
-        let mut rng = Rng::new(
-            crate::rng::fnv1a(&[t.x.to_le_bytes(), t.y.to_le_bytes(), t.z.to_le_bytes()].concat()),
-        );
+        let mut rng = Rng::new(crate::rng::fnv1a(&[t.x.to_le_bytes(), t.y.to_le_bytes(), t.z.to_le_bytes()].concat()));
         for k in 0..self.cfg.restarts {
             let start: Vec<f64> = if k == 0 {
                 self.home.clone()

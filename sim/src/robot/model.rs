@@ -10,14 +10,27 @@ use crate::math::Iso;
 #[derive(Clone, Debug, PartialEq)]
 pub enum Geometry {
     /// Full side lengths.
-    Box { size: [f64; 3] },
+    Box {
+        size: [f64; 3],
+    },
     /// Axis along local z, `length` is the full length.
-    Cylinder { radius: f64, length: f64 },
+    Cylinder {
+        radius: f64,
+        length: f64,
+    },
     /// Axis along local z, `length` is the cylinder part between the two half-spheres.
-    Capsule { radius: f64, length: f64 },
-    Sphere { radius: f64 },
+    Capsule {
+        radius: f64,
+        length: f64,
+    },
+    Sphere {
+        radius: f64,
+    },
     /// A triangle mesh file (OBJ/STL), resolved relative to the URDF.
-    Mesh { path: std::path::PathBuf, scale: [f64; 3] },
+    Mesh {
+        path: std::path::PathBuf,
+        scale: [f64; 3],
+    },
 }
 
 #[derive(Clone, Debug, PartialEq)]
@@ -92,12 +105,8 @@ impl Joint {
     pub fn transform(&self, q: f64) -> Iso {
         match self.kind {
             JointKind::Fixed => self.origin,
-            JointKind::Revolute => {
-                self.origin * Iso::rotation(self.axis.into_inner() * q)
-            }
-            JointKind::Prismatic => {
-                self.origin * Iso::translation(self.axis.x * q, self.axis.y * q, self.axis.z * q)
-            }
+            JointKind::Revolute => self.origin * Iso::rotation(self.axis.into_inner() * q),
+            JointKind::Prismatic => self.origin * Iso::translation(self.axis.x * q, self.axis.y * q, self.axis.z * q),
         }
     }
 }

@@ -5,9 +5,7 @@ use std::path::{Path, PathBuf};
 
 use nalgebra::{Matrix3, Unit, Vector3};
 
-use super::model::{
-    Collision, Geometry, Gripper, Inertial, Joint, JointKind, Link, Mimic, RobotModel, Visual,
-};
+use super::model::{Collision, Geometry, Gripper, Inertial, Joint, JointKind, Link, Mimic, RobotModel, Visual};
 use crate::math::iso_from_xyz_rpy;
 
 /// Which links bound the arm's serial chain.
@@ -59,11 +57,8 @@ pub fn parse_urdf(text: &str, path: &Path, spec: &ChainSpec) -> Result<RobotMode
     let base_dir = path.parent().unwrap_or_else(|| Path::new("."));
 
     // Named materials at the robot level; a visual may refer to one by name only.
-    let materials: Vec<(String, [f32; 4])> = robot
-        .materials
-        .iter()
-        .filter_map(|m| m.color.as_ref().map(|c| (m.name.clone(), rgba_f32(c.rgba.0))))
-        .collect();
+    let materials: Vec<(String, [f32; 4])> =
+        robot.materials.iter().filter_map(|m| m.color.as_ref().map(|c| (m.name.clone(), rgba_f32(c.rgba.0)))).collect();
     let mut links = Vec::with_capacity(robot.links.len());
     for l in &robot.links {
         links.push(convert_link(l, path, base_dir, &materials)?);
@@ -134,18 +129,13 @@ pub fn parse_urdf(text: &str, path: &Path, spec: &ChainSpec) -> Result<RobotMode
     // Mimic references by name, resolved once all joints exist.
     for (i, j) in robot.joints.iter().enumerate() {
         if let Some(m) = &j.mimic {
-            let target = robot.joints.iter().position(|o| o.name == m.joint).ok_or_else(|| {
-                RobotError::BadJoint {
-                    path: path.to_owned(),
-                    joint: j.name.clone(),
-                    message: format!("mimics joint `{}`, which is not defined", m.joint),
-                }
+            let target = robot.joints.iter().position(|o| o.name == m.joint).ok_or_else(|| RobotError::BadJoint {
+                path: path.to_owned(),
+                joint: j.name.clone(),
+                message: format!("mimics joint `{}`, which is not defined", m.joint),
             })?;
-            joints[i].mimic = Some(Mimic {
-                joint: target,
-                multiplier: m.multiplier.unwrap_or(1.0),
-                offset: m.offset.unwrap_or(0.0),
-            });
+            joints[i].mimic =
+                Some(Mimic { joint: target, multiplier: m.multiplier.unwrap_or(1.0), offset: m.offset.unwrap_or(0.0) });
         }
     }
 
@@ -166,31 +156,23 @@ pub fn parse_urdf(text: &str, path: &Path, spec: &ChainSpec) -> Result<RobotMode
     let mut guard = 0;
     while cur != root {
         let Some(j) = joints.iter().position(|j| j.child == cur) else {
-            return Err(RobotError::NoChain {
-                path: path.to_owned(),
-                root: spec.root.clone(),
-                tcp: spec.tcp.clone(),
-            });
+            return Err(RobotError::NoChain { path: path.to_owned(), root: spec.root.clone(), tcp: spec.tcp.clone() });
         };
         chain.push(j);
         cur = joints[j].parent;
         guard += 1;
         if guard > joints.len() {
-            return Err(RobotError::NoChain {
-                path: path.to_owned(),
-                root: spec.root.clone(),
-                tcp: spec.tcp.clone(),
-            });
+            return Err(RobotError::NoChain { path: path.to_owned(), root: spec.root.clone(), tcp: spec.tcp.clone() });
         }
     }
     chain.reverse();
-    let arm_joints: Vec<usize> =
-        chain.iter().copied().filter(|&j| joints[j].kind != JointKind::Fixed).collect();
+    let arm_joints: Vec<usize> = chain.iter().copied().filter(|&j| joints[j].kind != JointKind::Fixed).collect();
 
     // The gripper: a prismatic joint off the chain that follows no one, and those mimicking it.
-    let driver = joints.iter().enumerate().position(|(i, j)| {
-        j.kind == JointKind::Prismatic && j.mimic.is_none() && !chain.contains(&i)
-    });
+    let driver = joints
+        .iter()
+        .enumerate()
+        .position(|(i, j)| j.kind == JointKind::Prismatic && j.mimic.is_none() && !chain.contains(&i));
     let gripper = driver.map(|d| Gripper {
         driver: d,
         followers: joints
@@ -254,9 +236,15 @@ fn convert_link(
             mass: i.mass.value,
             origin: iso_from_xyz_rpy(i.origin.xyz.0, i.origin.rpy.0),
             inertia: Matrix3::new(
-                i.inertia.ixx, i.inertia.ixy, i.inertia.ixz,
-                i.inertia.ixy, i.inertia.iyy, i.inertia.iyz,
-                i.inertia.ixz, i.inertia.iyz, i.inertia.izz,
+                i.inertia.ixx,
+                i.inertia.ixy,
+                i.inertia.ixz,
+                i.inertia.ixy,
+                i.inertia.iyy,
+                i.inertia.iyz,
+                i.inertia.ixz,
+                i.inertia.iyz,
+                i.inertia.izz,
             ),
         })
     } else {
@@ -268,9 +256,10 @@ fn convert_link(
             origin: iso_from_xyz_rpy(v.origin.xyz.0, v.origin.rpy.0),
             geometry: convert_geometry(&v.geometry, path, base_dir, &l.name)?,
             rgba: v.material.as_ref().and_then(|m| {
-                m.color.as_ref().map(|c| rgba_f32(c.rgba.0)).or_else(|| {
-                    materials.iter().find(|(n, _)| *n == m.name).map(|(_, c)| *c)
-                })
+                m.color
+                    .as_ref()
+                    .map(|c| rgba_f32(c.rgba.0))
+                    .or_else(|| materials.iter().find(|(n, _)| *n == m.name).map(|(_, c)| *c))
             }),
         });
     }
