@@ -18,7 +18,7 @@ use crate::robot::{IkConfig, IkSolver, Kinematics, RobotModel};
 pub struct SimConfig {
     /// Control (and camera) rate, Hz. Default 30.
     pub control_hz: u32,
-    /// Physics sub-steps per control frame. Default 12 (dt = 1/360 s).
+    /// Physics sub-steps per control frame. Default 8 (dt = 1/240 s).
     pub substeps: u32,
     /// Solver iterations per step. Default 4.
     pub solver_iterations: usize,
@@ -32,7 +32,7 @@ impl Default for SimConfig {
     fn default() -> Self {
         Self {
             control_hz: 30,
-            substeps: 12,
+            substeps: 8,
             solver_iterations: 4,
             gravity: 9.81,
             arm: ArmConfig::default(),
