@@ -61,3 +61,31 @@ fn cube_centroid_matches_projection_and_render_repeats() {
         assert_eq!(f.rgb, again.rgb);
     }
 }
+
+#[test]
+fn depth_of_cube_top_matches_geometry_and_mask_matches_colour() {
+    let mut r = Renderer::new().unwrap();
+    let cam = Camera::default_third_person();
+    for (x, y) in [(0.45, 0.1), (0.52, -0.12)] {
+        let w = world_with_cube(x, y);
+        let f = r.render(&robot_scene(&w), &cam).unwrap();
+        // Depth at the pixel holding the top face's centre vs that point's optical-axis distance.
+        let top = Point3::new(x, y, 0.04);
+        let (u, v, z) = cam.project(&top).unwrap();
+        let d = f.depth[v.floor() as usize * 424 + u.floor() as usize];
+        println!("top-face depth {d:.4} m vs geometric {z:.4} m");
+        assert!((f64::from(d) - z).abs() < 0.005, "depth {d} vs {z}");
+        // Mask region vs the red pixels of the RGB image.
+        let (mut inter, mut uni) = (0u32, 0u32);
+        for (i, id) in f.ids.iter().enumerate() {
+            let [rr, g, b] = [f.rgb.data[3 * i], f.rgb.data[3 * i + 1], f.rgb.data[3 * i + 2]];
+            let red = rr > 100 && u32::from(rr) > 2 * u32::from(g) && u32::from(rr) > 2 * u32::from(b);
+            let mask = *id == ID_FIRST_OBJECT;
+            inter += u32::from(red && mask);
+            uni += u32::from(red || mask);
+        }
+        let iou = f64::from(inter) / f64::from(uni.max(1));
+        println!("cube mask IoU vs colour {iou:.3}");
+        assert!(iou >= 0.95, "IoU {iou}");
+    }
+}

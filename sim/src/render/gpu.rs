@@ -1,5 +1,6 @@
 //! The headless wgpu renderer: no window, no display server. Draws a [`RenderScene`] from a
-//! [`Camera`] into an sRGB colour target and an instance-id target, and reads both back.
+//! [`Camera`] into an sRGB colour target, an instance-id target and a metric depth target, and reads
+//! them back.
 
 use std::collections::HashMap;
 
@@ -48,6 +49,8 @@ pub struct Frame {
     pub rgb: RgbImage,
     /// Instance id per pixel, row-major (0 = background).
     pub ids: Vec<u32>,
+    /// Depth along the optical axis per pixel, metres, row-major (`f32::INFINITY` = background).
+    pub depth: Vec<f32>,
 }
 
 #[repr(C)]
@@ -58,6 +61,7 @@ struct Globals {
     light_dir: [f32; 4],
     light_color: [f32; 4],
     ambient: [f32; 4],
+    camera_forward: [f32; 4],
 }
 
 #[repr(C)]
@@ -80,9 +84,11 @@ struct Targets {
     height: u32,
     color: wgpu::Texture,
     ids: wgpu::Texture,
+    metric_depth: wgpu::Texture,
     depth: wgpu::Texture,
     color_readback: wgpu::Buffer,
     ids_readback: wgpu::Buffer,
+    depth_readback: wgpu::Buffer,
     padded_row: u32,
 }
 
@@ -100,6 +106,7 @@ pub struct Renderer {
 
 const COLOR_FORMAT: wgpu::TextureFormat = wgpu::TextureFormat::Rgba8UnormSrgb;
 const ID_FORMAT: wgpu::TextureFormat = wgpu::TextureFormat::R32Uint;
+const METRIC_DEPTH_FORMAT: wgpu::TextureFormat = wgpu::TextureFormat::R32Float;
 const DEPTH_FORMAT: wgpu::TextureFormat = wgpu::TextureFormat::Depth32Float;
 
 fn backend_order() -> Result<Vec<wgpu::Backends>, RenderError> {
@@ -232,6 +239,11 @@ impl Renderer {
                         write_mask: wgpu::ColorWrites::ALL,
                     }),
                     Some(wgpu::ColorTargetState { format: ID_FORMAT, blend: None, write_mask: wgpu::ColorWrites::ALL }),
+                    Some(wgpu::ColorTargetState {
+                        format: METRIC_DEPTH_FORMAT,
+                        blend: None,
+                        write_mask: wgpu::ColorWrites::ALL,
+                    }),
                 ],
             }),
             multiview_mask: None,
@@ -275,6 +287,7 @@ impl Renderer {
         let rt = wgpu::TextureUsages::RENDER_ATTACHMENT | wgpu::TextureUsages::COPY_SRC;
         let color = tex("color", COLOR_FORMAT, rt);
         let ids = tex("ids", ID_FORMAT, rt);
+        let metric_depth = tex("metric depth", METRIC_DEPTH_FORMAT, rt);
         let depth = tex("depth", DEPTH_FORMAT, wgpu::TextureUsages::RENDER_ATTACHMENT);
         let padded_row = (width * 4).div_ceil(256) * 256;
         let rb = |label| {
@@ -287,7 +300,19 @@ impl Renderer {
         };
         let color_readback = rb("color readback");
         let ids_readback = rb("ids readback");
-        self.targets = Some(Targets { width, height, color, ids, depth, color_readback, ids_readback, padded_row });
+        let depth_readback = rb("depth readback");
+        self.targets = Some(Targets {
+            width,
+            height,
+            color,
+            ids,
+            metric_depth,
+            depth,
+            color_readback,
+            ids_readback,
+            depth_readback,
+            padded_row,
+        });
     }
 
     fn mesh_key(g: &crate::robot::Geometry) -> String {
@@ -376,6 +401,7 @@ impl Renderer {
             }
         }
         let cp = camera.pose.translation.vector;
+        let fwd = camera.pose.rotation * nalgebra::Vector3::z();
         let l = &scene.key_light;
         let globals = Globals {
             view_proj,
@@ -383,6 +409,7 @@ impl Renderer {
             light_dir: [l.direction[0], l.direction[1], l.direction[2], 0.0],
             light_color: [l.color[0], l.color[1], l.color[2], 1.0],
             ambient: [scene.ambient[0], scene.ambient[1], scene.ambient[2], 1.0],
+            camera_forward: [fwd.x as f32, fwd.y as f32, fwd.z as f32, 0.0],
         };
         self.queue.write_buffer(&self.globals, 0, bytemuck::bytes_of(&globals));
 
@@ -391,6 +418,7 @@ impl Renderer {
         };
         let color_view = t.color.create_view(&wgpu::TextureViewDescriptor::default());
         let ids_view = t.ids.create_view(&wgpu::TextureViewDescriptor::default());
+        let metric_view = t.metric_depth.create_view(&wgpu::TextureViewDescriptor::default());
         let depth_view = t.depth.create_view(&wgpu::TextureViewDescriptor::default());
         let mut enc = self.device.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some("frame") });
         {
@@ -421,6 +449,15 @@ impl Renderer {
                             store: wgpu::StoreOp::Store,
                         },
                     }),
+                    Some(wgpu::RenderPassColorAttachment {
+                        view: &metric_view,
+                        depth_slice: None,
+                        resolve_target: None,
+                        ops: wgpu::Operations {
+                            load: wgpu::LoadOp::Clear(wgpu::Color { r: f64::INFINITY, g: 0.0, b: 0.0, a: 0.0 }),
+                            store: wgpu::StoreOp::Store,
+                        },
+                    }),
                 ],
                 depth_stencil_attachment: Some(wgpu::RenderPassDepthStencilAttachment {
                     view: &depth_view,
@@ -440,7 +477,9 @@ impl Renderer {
             }
         }
         let size = wgpu::Extent3d { width: w, height: h, depth_or_array_layers: 1 };
-        for (tex, buf) in [(&t.color, &t.color_readback), (&t.ids, &t.ids_readback)] {
+        for (tex, buf) in
+            [(&t.color, &t.color_readback), (&t.ids, &t.ids_readback), (&t.metric_depth, &t.depth_readback)]
+        {
             enc.copy_texture_to_buffer(
                 wgpu::TexelCopyTextureInfo {
                     texture: tex,
@@ -463,9 +502,11 @@ impl Renderer {
 
         let color_bytes = self.read_buffer(&t.color_readback)?;
         let id_bytes = self.read_buffer(&t.ids_readback)?;
+        let depth_bytes = self.read_buffer(&t.depth_readback)?;
         let row = t.padded_row as usize;
         let mut rgb = Vec::with_capacity((w * h * 3) as usize);
         let mut ids = Vec::with_capacity((w * h) as usize);
+        let mut depth = Vec::with_capacity((w * h) as usize);
         for y in 0..h as usize {
             let src = &color_bytes[y * row..y * row + w as usize * 4];
             for p in src.chunks_exact(4) {
@@ -475,8 +516,12 @@ impl Renderer {
             for p in srci.chunks_exact(4) {
                 ids.push(u32::from_le_bytes([p[0], p[1], p[2], p[3]]));
             }
+            let srcd = &depth_bytes[y * row..y * row + w as usize * 4];
+            for p in srcd.chunks_exact(4) {
+                depth.push(f32::from_le_bytes([p[0], p[1], p[2], p[3]]));
+            }
         }
-        Ok(Frame { rgb: RgbImage { width: w, height: h, data: rgb }, ids })
+        Ok(Frame { rgb: RgbImage { width: w, height: h, data: rgb }, ids, depth })
     }
 
     fn read_buffer(&self, buf: &wgpu::Buffer) -> Result<Vec<u8>, RenderError> {

@@ -1,5 +1,6 @@
 // h2r forward renderer: Blinn–Phong with one directional key light and an ambient fill.
-// Outputs linear colour to an sRGB target, and the instance id to an integer target.
+// Outputs linear colour to an sRGB target, the instance id to an integer target and metric depth
+// along the optical axis to a float target.
 
 struct Globals {
     view_proj: mat4x4<f32>,
@@ -7,6 +8,7 @@ struct Globals {
     light_dir: vec4<f32>,    // direction the light travels
     light_color: vec4<f32>,
     ambient: vec4<f32>,
+    camera_forward: vec4<f32>, // optical axis (unit), for metric depth
 };
 
 @group(0) @binding(0) var<uniform> globals: Globals;
@@ -50,6 +52,8 @@ fn vs_main(v: VsIn) -> VsOut {
 struct FsOut {
     @location(0) color: vec4<f32>,
     @location(1) id: u32,
+    // Depth along the optical axis, metres (the z of the OpenCV camera frame).
+    @location(2) depth: f32,
 };
 
 @fragment
@@ -68,5 +72,6 @@ fn fs_main(in: VsOut) -> FsOut {
     var out: FsOut;
     out.color = vec4<f32>(rgb, 1.0);
     out.id = in.id;
+    out.depth = dot(in.world_pos - globals.camera_pos.xyz, globals.camera_forward.xyz);
     return out;
 }
