@@ -106,7 +106,8 @@ pub struct Renderer {
 
 const COLOR_FORMAT: wgpu::TextureFormat = wgpu::TextureFormat::Rgba8UnormSrgb;
 const ID_FORMAT: wgpu::TextureFormat = wgpu::TextureFormat::R32Uint;
-const METRIC_DEPTH_FORMAT: wgpu::TextureFormat = wgpu::TextureFormat::R32Float;
+/// Metric depth is stored as f32 bits in an integer target: R32Float is not renderable on GL downlevel.
+const METRIC_DEPTH_FORMAT: wgpu::TextureFormat = wgpu::TextureFormat::R32Uint;
 const DEPTH_FORMAT: wgpu::TextureFormat = wgpu::TextureFormat::Depth32Float;
 
 fn backend_order() -> Result<Vec<wgpu::Backends>, RenderError> {
@@ -454,7 +455,13 @@ impl Renderer {
                         depth_slice: None,
                         resolve_target: None,
                         ops: wgpu::Operations {
-                            load: wgpu::LoadOp::Clear(wgpu::Color { r: f64::INFINITY, g: 0.0, b: 0.0, a: 0.0 }),
+                            // Background: the bits of f32::INFINITY.
+                            load: wgpu::LoadOp::Clear(wgpu::Color {
+                                r: f64::from(f32::INFINITY.to_bits()),
+                                g: 0.0,
+                                b: 0.0,
+                                a: 0.0,
+                            }),
                             store: wgpu::StoreOp::Store,
                         },
                     }),
@@ -518,7 +525,7 @@ impl Renderer {
             }
             let srcd = &depth_bytes[y * row..y * row + w as usize * 4];
             for p in srcd.chunks_exact(4) {
-                depth.push(f32::from_le_bytes([p[0], p[1], p[2], p[3]]));
+                depth.push(f32::from_bits(u32::from_le_bytes([p[0], p[1], p[2], p[3]])));
             }
         }
         Ok(Frame { rgb: RgbImage { width: w, height: h, data: rgb }, ids, depth })

@@ -52,8 +52,9 @@ fn vs_main(v: VsIn) -> VsOut {
 struct FsOut {
     @location(0) color: vec4<f32>,
     @location(1) id: u32,
-    // Depth along the optical axis, metres (the z of the OpenCV camera frame).
-    @location(2) depth: f32,
+    // Depth along the optical axis, metres (the z of the OpenCV camera frame), as the bits of an f32
+    // in an integer target (float targets are not renderable on every GL driver).
+    @location(2) depth: u32,
 };
 
 @fragment
@@ -72,6 +73,6 @@ fn fs_main(in: VsOut) -> FsOut {
     var out: FsOut;
     out.color = vec4<f32>(rgb, 1.0);
     out.id = in.id;
-    out.depth = dot(in.world_pos - globals.camera_pos.xyz, globals.camera_forward.xyz);
+    out.depth = bitcast<u32>(dot(in.world_pos - globals.camera_pos.xyz, globals.camera_forward.xyz));
     return out;
 }
