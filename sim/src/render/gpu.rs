@@ -160,6 +160,9 @@ impl Renderer {
         }))
         .map_err(|e| RenderError::Device { adapter: summary.to_string(), message: e.to_string() })?;
 
+        // Capture validation errors of the pipeline set-up (e.g. a format the driver cannot render)
+        // as an error instead of wgpu's default handler, which panics.
+        let scope = device.push_error_scope(wgpu::ErrorFilter::Validation);
         let shader = device.create_shader_module(wgpu::ShaderModuleDescriptor {
             label: Some("h2r shader"),
             source: wgpu::ShaderSource::Wgsl(include_str!("shader.wgsl").into()),
@@ -250,6 +253,9 @@ impl Renderer {
             multiview_mask: None,
             cache: None,
         });
+        if let Some(e) = pollster::block_on(scope.pop()) {
+            return Err(RenderError::Device { adapter: summary.to_string(), message: e.to_string() });
+        }
         Ok(Self {
             device,
             queue,
