@@ -6,7 +6,7 @@ use std::sync::Arc;
 use h2r_sim::math::{down_rotation, Iso};
 use h2r_sim::physics::{FrameCommand, ObjectSpec, Shape, SimConfig, SimWorld, TableSpec};
 use h2r_sim::robot::{load_urdf, Kinematics, XARM7_HOME};
-use nalgebra::{Translation3, Vector3};
+use nalgebra::Translation3;
 
 fn world() -> SimWorld {
     let model = Arc::new(load_urdf(&h2r_sim::xarm7_urdf()).unwrap());
@@ -113,5 +113,4 @@ fn gripper_closes_to_its_limit_on_nothing() {
     }
     let f = w.arm.finger_position(&w.physics);
     assert!((f - 0.042).abs() < 2e-3, "finger at {f}");
-    let _ = Vector3::<f64>::zeros();
 }
