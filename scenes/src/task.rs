@@ -42,6 +42,9 @@ pub struct TaskObject {
     pub friction: f64,
     /// Linear RGBA.
     pub rgba: [f32; 4],
+    /// Material library name; overrides `rgba` when set (see `ObjectSpec::material`).
+    #[serde(default)]
+    pub material: Option<String>,
     pub region: Region,
 }
 
@@ -54,6 +57,7 @@ impl TaskObject {
             mass: self.mass,
             friction: self.friction,
             rgba: self.rgba,
+            material: self.material.clone(),
         }
     }
 }

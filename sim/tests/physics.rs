@@ -20,6 +20,7 @@ fn cube(size: f64, mass: f64) -> ObjectSpec {
         mass,
         friction: 0.6,
         rgba: [0.8, 0.1, 0.1, 1.0],
+        material: None,
     }
 }
 

@@ -21,6 +21,7 @@ fn world_with_cube(x: f64, y: f64) -> SimWorld {
             mass: 0.04,
             friction: 0.6,
             rgba: [0.8, 0.08, 0.06, 1.0],
+            material: None,
         },
         &Iso::translation(x, y, 0.02),
     );

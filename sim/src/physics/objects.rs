@@ -19,8 +19,12 @@ pub struct ObjectSpec {
     pub mass: f64,
     /// Coulomb friction coefficient.
     pub friction: f64,
-    /// Linear RGBA.
+    /// Linear RGBA: the colour used when `material` is not set.
     pub rgba: [f32; 4],
+    /// Name of a material in the material library (`assets/materials.toml`): colour, roughness,
+    /// texture. Appearance variants swap this name. `None` renders `rgba` as a matte surface.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub material: Option<String>,
 }
 
 /// Object shapes, in the object's frame (origin at the geometric centre).
