@@ -10,7 +10,7 @@ use h2r_sim::math::{down_rotation, Iso};
 use h2r_sim::physics::{FrameCommand, SimConfig};
 use h2r_sim::render::{Camera, Renderer};
 use h2r_sim::robot::load_urdf;
-use h2r_sim::scene_fill::robot_scene;
+use h2r_sim::scene_fill::{robot_scene, ResolvedLook};
 use nalgebra::Translation3;
 use serde::Serialize;
 
@@ -59,7 +59,7 @@ pub fn run_bench(seconds: f64, render_frames: u32) -> Result<BenchReport> {
 
     let mut renderer = Renderer::new()?;
     let cam = Camera::default_third_person();
-    let scene = robot_scene(&world);
+    let scene = robot_scene(&world, &ResolvedLook::default_for(&world)?);
     renderer.render(&scene, &cam)?;
     let t1 = Instant::now();
     for _ in 0..render_frames {

@@ -11,8 +11,9 @@ use anyhow::{bail, Context, Result};
 use h2r_policies::make_policy;
 use h2r_scenes::{load_task, tasks_dir, Axis, EpisodeSpec};
 use h2r_sim::physics::SimConfig;
-use h2r_sim::render::{Camera, Renderer};
+use h2r_sim::render::{Camera, MaterialLibrary, Renderer};
 use h2r_sim::robot::load_urdf;
+use h2r_sim::scene_fill::SceneLook;
 
 use crate::results::{write_atomic, Results};
 use crate::runner::{run_episode, EpisodeEnv, EpisodeResult};
@@ -66,6 +67,11 @@ pub fn run_eval(opts: &EvalOptions) -> Result<Results> {
     let specs: Vec<EpisodeSpec> =
         (0..opts.episodes).map(|i| EpisodeSpec::sample(&task, Axis::Seen, i, opts.seed)).collect::<Result<_, _>>()?;
     let render = inputs.robot_rgb || opts.frames.is_some() || !opts.no_render;
+    // Every material an episode names must exist before any work starts.
+    let materials = Arc::new(MaterialLibrary::load_default()?);
+    let look = SceneLook::default();
+    let objects: Vec<_> = task.objects.iter().map(|o| o.object_spec()).collect();
+    look.resolve(&materials, &objects).with_context(|| format!("task {}", task.name))?;
 
     // Results arrive in any order; episodes.jsonl is written in index order, flushed per episode.
     let jsonl_path = opts.out.join("episodes.jsonl");
@@ -101,6 +107,7 @@ pub fn run_eval(opts: &EvalOptions) -> Result<Results> {
             let (task, model, specs, next) = (task.clone(), model.clone(), &specs, &next);
             let policy_name = opts.policy.clone();
             let frames = opts.frames.clone();
+            let (materials, look) = (materials.clone(), look.clone());
             scope.spawn(move || {
                 let setup = || -> Result<(Box<dyn h2r_policies::Policy>, EpisodeEnv)> {
                     let policy = make_policy(&policy_name)?;
@@ -111,6 +118,8 @@ pub fn run_eval(opts: &EvalOptions) -> Result<Results> {
                         camera: Camera::default_third_person(),
                         renderer,
                         frames_dir: frames,
+                        materials: materials.clone(),
+                        look: look.clone(),
                     };
                     Ok((policy, env))
                 };

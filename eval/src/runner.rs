@@ -10,9 +10,10 @@ use h2r_policies::{EpisodeContext, Observation, Policy, PrivilegedState, Proprio
 use h2r_scenes::{EpisodeSpec, TaskSpec};
 use h2r_sim::math::Pose;
 use h2r_sim::physics::{FrameCommand, SimConfig, SimWorld};
-use h2r_sim::render::{Camera, Renderer};
+use h2r_sim::render::MaterialLibrary;
+use h2r_sim::render::{Camera, Outputs, Renderer};
 use h2r_sim::robot::RobotModel;
-use h2r_sim::scene_fill::robot_scene;
+use h2r_sim::scene_fill::{robot_scene, SceneLook};
 use serde::{Deserialize, Serialize};
 
 /// What an episode needs besides its spec and policy.
@@ -25,6 +26,10 @@ pub struct EpisodeEnv {
     pub renderer: Option<Renderer>,
     /// Save every robot-camera frame as PNG under `DIR/episode_NNNN/`.
     pub frames_dir: Option<PathBuf>,
+    /// Materials by name, for the scene's look and the objects' materials.
+    pub materials: Arc<MaterialLibrary>,
+    /// Table, backdrop and lights of the rendered scene.
+    pub look: SceneLook,
 }
 
 /// One finished episode, as written to `episodes.jsonl`.
@@ -95,6 +100,14 @@ pub fn run_episode(
             return result;
         }
     };
+    let object_specs: Vec<_> = world.objects.iter().map(|o| o.spec.clone()).collect();
+    let look = match env.look.resolve(&env.materials, &object_specs) {
+        Ok(l) => l,
+        Err(e) => {
+            result.failure = Some(format!("setup: {e}"));
+            return result;
+        }
+    };
     let ctx = EpisodeContext { task, spec, instruction: &task.instruction };
     if let Err(e) = policy.reset(&ctx) {
         result.failure = Some(format!("policy_error: {e}"));
@@ -114,13 +127,15 @@ pub fn run_episode(
     for frame in 0..max_frames {
         let want_image = env.renderer.is_some();
         let image = match (&mut env.renderer, want_image) {
-            (Some(r), true) => match r.render(&robot_scene(&world), &env.camera) {
-                Ok(f) => Some(f.rgb),
-                Err(e) => {
-                    result.failure = Some(format!("render: {e}"));
-                    break;
+            (Some(r), true) => {
+                match r.render_cameras(&robot_scene(&world, &look), std::slice::from_ref(&env.camera), Outputs::RGB) {
+                    Ok(mut f) => f.pop().map(|f| f.rgb),
+                    Err(e) => {
+                        result.failure = Some(format!("render: {e}"));
+                        break;
+                    }
                 }
-            },
+            }
             _ => None,
         };
         if let (Some(d), Some(img)) = (&episode_dir, &image) {

@@ -10,6 +10,7 @@
 
 pub mod controller;
 pub mod math;
+pub mod mesh_io;
 pub mod physics;
 pub mod render;
 pub mod rng;

@@ -6,9 +6,9 @@ use std::sync::Arc;
 
 use h2r_sim::math::Iso;
 use h2r_sim::physics::{ObjectSpec, Shape, SimConfig, SimWorld, TableSpec};
-use h2r_sim::render::{Camera, Renderer};
+use h2r_sim::render::{Camera, RenderSettings, Renderer};
 use h2r_sim::robot::{load_urdf, XARM7_HOME};
-use h2r_sim::scene_fill::{robot_scene, ID_FIRST_OBJECT, ID_ROBOT};
+use h2r_sim::scene_fill::{robot_scene, ResolvedLook, ID_FIRST_OBJECT, ID_ROBOT};
 use nalgebra::Point3;
 
 fn world_with_cube(x: f64, y: f64) -> SimWorld {
@@ -34,13 +34,14 @@ fn cube_centroid_matches_projection_and_render_repeats() {
     let cam = Camera::default_third_person();
     for (x, y) in [(0.45, 0.1), (0.55, -0.15), (0.35, 0.2)] {
         let w = world_with_cube(x, y);
-        let scene = robot_scene(&w);
+        let scene = robot_scene(&w, &ResolvedLook::default_for(&w).unwrap());
         let f = r.render(&scene, &cam).unwrap();
+        let ids = f.ids.as_ref().unwrap();
         if let Ok(dir) = std::env::var("H2R_TEST_OUT") {
             f.rgb.save_png(&std::path::Path::new(&dir).join(format!("cube_{x}_{y}.png"))).unwrap();
         }
         let (mut sx, mut sy, mut n) = (0.0, 0.0, 0.0);
-        for (i, id) in f.ids.iter().enumerate() {
+        for (i, id) in ids.iter().enumerate() {
             if *id == ID_FIRST_OBJECT {
                 sx += (i % 424) as f64 + 0.5;
                 sy += (i / 424) as f64 + 0.5;
@@ -57,7 +58,7 @@ fn cube_centroid_matches_projection_and_render_repeats() {
         );
         assert!(d < 3.0, "centroid {d} px from the projection");
         // The robot is in view, and the same scene renders identically.
-        assert!(f.ids.iter().filter(|i| **i == ID_ROBOT).count() > 1000);
+        assert!(ids.iter().filter(|i| **i == ID_ROBOT).count() > 1000);
         let again = r.render(&scene, &cam).unwrap();
         assert_eq!(f.rgb, again.rgb);
     }
@@ -65,20 +66,22 @@ fn cube_centroid_matches_projection_and_render_repeats() {
 
 #[test]
 fn depth_of_cube_top_matches_geometry_and_mask_matches_colour() {
-    let mut r = Renderer::new().unwrap();
+    // Single-sampled colour, so edge pixels are not blends of cube and table (the mask never is).
+    let mut r = Renderer::with_settings(RenderSettings { msaa: 1, ..RenderSettings::default() }).unwrap();
     let cam = Camera::default_third_person();
     for (x, y) in [(0.45, 0.1), (0.52, -0.12)] {
         let w = world_with_cube(x, y);
-        let f = r.render(&robot_scene(&w), &cam).unwrap();
+        let f = r.render(&robot_scene(&w, &ResolvedLook::default_for(&w).unwrap()), &cam).unwrap();
+        let (ids, depth) = (f.ids.as_ref().unwrap(), f.depth.as_ref().unwrap());
         // Depth at the pixel holding the top face's centre vs that point's optical-axis distance.
         let top = Point3::new(x, y, 0.04);
         let (u, v, z) = cam.project(&top).unwrap();
-        let d = f.depth[v.floor() as usize * 424 + u.floor() as usize];
+        let d = depth[v.floor() as usize * 424 + u.floor() as usize];
         println!("top-face depth {d:.4} m vs geometric {z:.4} m");
         assert!((f64::from(d) - z).abs() < 0.005, "depth {d} vs {z}");
         // Mask region vs the red pixels of the RGB image.
         let (mut inter, mut uni) = (0u32, 0u32);
-        for (i, id) in f.ids.iter().enumerate() {
+        for (i, id) in ids.iter().enumerate() {
             let [rr, g, b] = [f.rgb.data[3 * i], f.rgb.data[3 * i + 1], f.rgb.data[3 * i + 2]];
             let red = rr > 100 && u32::from(rr) > 2 * u32::from(g) && u32::from(rr) > 2 * u32::from(b);
             let mask = *id == ID_FIRST_OBJECT;

@@ -61,6 +61,8 @@ fn worker_count_does_not_change_results_and_episodes_replay() {
         camera: Camera::default_third_person(),
         renderer: None,
         frames_dir: None,
+        materials: Arc::new(h2r_sim::render::MaterialLibrary::load_default().unwrap()),
+        look: h2r_sim::scene_fill::SceneLook::default(),
     };
     let mut policy = make_policy("scripted").unwrap();
     let again = run_episode(&task, &rec.spec, policy.as_mut(), &mut env);

@@ -52,7 +52,7 @@ impl Camera {
     /// table and slightly to its left.
     #[must_use]
     pub fn default_third_person() -> Self {
-        Self::look_at(Intrinsics::d435_424x240(), [1.22, 0.5, 0.78], [0.3, -0.02, 0.13])
+        Self::look_at(Intrinsics::d435_424x240(), [1.30, 0.55, 0.86], [0.28, -0.03, 0.2])
     }
 
     /// Projects a world point to pixel coordinates and depth (z along the optical axis, metres).

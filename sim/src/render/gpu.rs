@@ -1,15 +1,21 @@
-//! The headless wgpu renderer: no window, no display server. Draws a [`RenderScene`] from a
-//! [`Camera`] into an sRGB colour target, an instance-id target and a metric depth target, and reads
-//! them back.
+//! The headless wgpu renderer: no window, no display server. Draws a [`RenderScene`] from one or more
+//! [`Camera`]s in one submission: a shadow map for the key light, then per camera an sRGB colour
+//! image (optionally 4× multisampled and resolved) and, on request, an instance-id mask and metric
+//! depth; all read back together.
 
 use std::collections::HashMap;
+use std::sync::Arc;
 
+use nalgebra::{Matrix4, Vector3};
+use serde::{Deserialize, Serialize};
 use wgpu::util::DeviceExt;
 
 use super::camera::Camera;
 use super::image::RgbImage;
-use super::mesh::{primitive_mesh, Vertex};
-use super::scene::RenderScene;
+use super::mesh::{mesh_for, MeshData, Vertex};
+use super::scene::{RenderScene, MAX_FILL_LIGHTS};
+use super::texture::{TextureImage, TEXTURE_SIZE};
+use crate::robot::Geometry;
 
 #[derive(Debug, thiserror::Error)]
 pub enum RenderError {
@@ -22,8 +28,14 @@ pub enum RenderError {
     BadBackend(String),
     #[error("cannot open the graphics device on {adapter}: {message}")]
     Device { adapter: String, message: String },
-    #[error("camera size {width}×{height} is invalid: both must be between 1 and 8192")]
-    BadSize { width: u32, height: u32 },
+    #[error("camera {index}: size {width}×{height} is invalid: both must be between 1 and 8192")]
+    BadSize { index: usize, width: u32, height: u32 },
+    #[error("render settings: {0}")]
+    BadSettings(String),
+    #[error("mesh {path}: {message}")]
+    Mesh { path: std::path::PathBuf, message: String },
+    #[error("the renderer rejected the frame on {adapter}: {message}")]
+    Validation { adapter: String, message: String },
     #[error("reading the rendered image back failed: {0}")]
     Readback(String),
 }
@@ -43,25 +55,77 @@ impl std::fmt::Display for AdapterSummary {
     }
 }
 
-/// What one render call returns.
+/// Image-quality settings of a renderer.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct RenderSettings {
+    /// Shadow map for the key light.
+    pub shadows: bool,
+    /// Samples per pixel of the colour image: 1 or 4.
+    pub msaa: u32,
+    /// Side of the square shadow map, texels.
+    pub shadow_map_size: u32,
+}
+
+impl Default for RenderSettings {
+    fn default() -> Self {
+        Self { shadows: true, msaa: 4, shadow_map_size: 1024 }
+    }
+}
+
+impl RenderSettings {
+    pub fn validate(&self) -> Result<(), RenderError> {
+        if !matches!(self.msaa, 1 | 4) {
+            return Err(RenderError::BadSettings(format!("msaa = {} (use 1 or 4)", self.msaa)));
+        }
+        if !(64..=4096).contains(&self.shadow_map_size) {
+            return Err(RenderError::BadSettings(format!(
+                "shadow_map_size = {} (use 64 to 4096)",
+                self.shadow_map_size
+            )));
+        }
+        Ok(())
+    }
+}
+
+/// Which images besides colour a render call returns.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct Outputs {
+    /// Metric depth along the optical axis.
+    pub depth: bool,
+    /// Instance-segmentation mask.
+    pub mask: bool,
+}
+
+impl Outputs {
+    pub const RGB: Outputs = Outputs { depth: false, mask: false };
+    pub const ALL: Outputs = Outputs { depth: true, mask: true };
+}
+
+/// What one camera of a render call returns.
 #[derive(Clone, Debug)]
 pub struct Frame {
     pub rgb: RgbImage,
-    /// Instance id per pixel, row-major (0 = background).
-    pub ids: Vec<u32>,
-    /// Depth along the optical axis per pixel, metres, row-major (`f32::INFINITY` = background).
-    pub depth: Vec<f32>,
+    /// Instance id per pixel, row-major (0 = background), when the mask was requested.
+    pub ids: Option<Vec<u32>>,
+    /// Depth along the optical axis per pixel, metres, row-major (`f32::INFINITY` = background),
+    /// when depth was requested.
+    pub depth: Option<Vec<f32>>,
 }
 
 #[repr(C)]
 #[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
 struct Globals {
     view_proj: [[f32; 4]; 4],
+    light_view_proj: [[f32; 4]; 4],
     camera_pos: [f32; 4],
-    light_dir: [f32; 4],
-    light_color: [f32; 4],
-    ambient: [f32; 4],
     camera_forward: [f32; 4],
+    key_dir: [f32; 4],
+    key_color: [f32; 4],
+    fill_dir: [[f32; 4]; MAX_FILL_LIGHTS],
+    fill_color: [[f32; 4]; MAX_FILL_LIGHTS],
+    ambient: [f32; 4],
+    shadow: [f32; 4],
 }
 
 #[repr(C)]
@@ -79,29 +143,80 @@ struct GpuMesh {
     count: u32,
 }
 
-struct Targets {
+/// Cache key of a mesh: the geometry with its floats as bits.
+#[derive(Clone, Debug, PartialEq, Eq, Hash)]
+enum MeshKey {
+    Box([u64; 3]),
+    Cylinder(u64, u64),
+    Capsule(u64, u64),
+    Sphere(u64),
+    File(std::path::PathBuf, [u64; 3]),
+}
+
+impl MeshKey {
+    fn of(g: &Geometry) -> Self {
+        match g {
+            Geometry::Box { size } => MeshKey::Box(size.map(f64::to_bits)),
+            Geometry::Cylinder { radius, length } => MeshKey::Cylinder(radius.to_bits(), length.to_bits()),
+            Geometry::Capsule { radius, length } => MeshKey::Capsule(radius.to_bits(), length.to_bits()),
+            Geometry::Sphere { radius } => MeshKey::Sphere(radius.to_bits()),
+            Geometry::Mesh { path, scale } => MeshKey::File(path.clone(), scale.map(f64::to_bits)),
+        }
+    }
+}
+
+/// Render targets and read-back buffers of one camera.
+struct CameraSlot {
     width: u32,
     height: u32,
+    samples: u32,
+    /// Multisampled colour (when samples > 1), resolved into `color`.
+    color_ms: Option<wgpu::Texture>,
     color: wgpu::Texture,
+    depth: wgpu::Texture,
+    /// Single-sample depth buffer for the id/depth pass of a multisampled frame.
+    aux_depth: Option<wgpu::Texture>,
     ids: wgpu::Texture,
     metric_depth: wgpu::Texture,
-    depth: wgpu::Texture,
     color_readback: wgpu::Buffer,
     ids_readback: wgpu::Buffer,
     depth_readback: wgpu::Buffer,
     padded_row: u32,
+    globals: wgpu::Buffer,
+    globals_bg: wgpu::BindGroup,
+}
+
+/// Every texture seen so far, as layers of one array (layer 0 is white, for untextured surfaces).
+struct TextureArray {
+    texture: wgpu::Texture,
+    capacity: u32,
+    layers: HashMap<u64, u32>,
+    images: Vec<Arc<TextureImage>>,
 }
 
 pub struct Renderer {
     device: wgpu::Device,
     queue: wgpu::Queue,
-    pipeline: wgpu::RenderPipeline,
-    globals: wgpu::Buffer,
-    bind_group: wgpu::BindGroup,
-    meshes: HashMap<String, GpuMesh>,
-    instance_buf: Option<(wgpu::Buffer, usize)>,
-    targets: Option<Targets>,
     adapter: AdapterSummary,
+    settings: RenderSettings,
+    shader: wgpu::ShaderModule,
+    globals_layout: wgpu::BindGroupLayout,
+    resources_layout: wgpu::BindGroupLayout,
+    main_layout: wgpu::PipelineLayout,
+    shadow_pipeline: wgpu::RenderPipeline,
+    color_pipelines: HashMap<u32, wgpu::RenderPipeline>,
+    all_pipeline: wgpu::RenderPipeline,
+    aux_pipeline: wgpu::RenderPipeline,
+    shadow_map: wgpu::Texture,
+    shadow_globals: wgpu::Buffer,
+    shadow_bg: wgpu::BindGroup,
+    shadow_sampler: wgpu::Sampler,
+    tex_sampler: wgpu::Sampler,
+    textures: TextureArray,
+    resources_bg: wgpu::BindGroup,
+    meshes: HashMap<MeshKey, GpuMesh>,
+    instance_buf: Option<(wgpu::Buffer, usize)>,
+    slots: Vec<CameraSlot>,
 }
 
 const COLOR_FORMAT: wgpu::TextureFormat = wgpu::TextureFormat::Rgba8UnormSrgb;
@@ -109,6 +224,11 @@ const ID_FORMAT: wgpu::TextureFormat = wgpu::TextureFormat::R32Uint;
 /// Metric depth is stored as f32 bits in an integer target: R32Float is not renderable on GL downlevel.
 const METRIC_DEPTH_FORMAT: wgpu::TextureFormat = wgpu::TextureFormat::R32Uint;
 const DEPTH_FORMAT: wgpu::TextureFormat = wgpu::TextureFormat::Depth32Float;
+const TEXTURE_FORMAT: wgpu::TextureFormat = wgpu::TextureFormat::Rgba8UnormSrgb;
+/// The shadow map covers a square of this half-width (metres) around the workspace centre.
+const SHADOW_HALF_EXTENT: f64 = 1.1;
+const SHADOW_CENTER: [f64; 3] = [0.3, 0.0, 0.2];
+const SHADOW_DISTANCE: f64 = 3.0;
 
 fn backend_order() -> Result<Vec<wgpu::Backends>, RenderError> {
     match std::env::var("WGPU_BACKEND") {
@@ -121,9 +241,49 @@ fn backend_order() -> Result<Vec<wgpu::Backends>, RenderError> {
     }
 }
 
+fn to_cols(m: &Matrix4<f64>) -> [[f32; 4]; 4] {
+    let mut out = [[0.0f32; 4]; 4];
+    for (c, col) in out.iter_mut().enumerate() {
+        for (r, v) in col.iter_mut().enumerate() {
+            *v = m[(r, c)] as f32;
+        }
+    }
+    out
+}
+
+/// Orthographic view-projection of the key light over the workspace (clip z in [0, 1]).
+fn light_view_proj(direction: [f32; 3]) -> Matrix4<f64> {
+    let d = Vector3::new(f64::from(direction[0]), f64::from(direction[1]), f64::from(direction[2]));
+    let f = if d.norm() > 1e-9 { d.normalize() } else { -Vector3::z() };
+    let up = if f.z.abs() > 0.99 { Vector3::x() } else { Vector3::z() };
+    let r = f.cross(&up).normalize();
+    let u = r.cross(&f);
+    let c = Vector3::from(SHADOW_CENTER);
+    let eye = c - f * SHADOW_DISTANCE;
+    let (s, near, far) = (SHADOW_HALF_EXTENT, 0.05, 2.0 * SHADOW_DISTANCE);
+    #[rustfmt::skip]
+    let m = Matrix4::new(
+        r.x / s, r.y / s, r.z / s, -r.dot(&eye) / s,
+        u.x / s, u.y / s, u.z / s, -u.dot(&eye) / s,
+        f.x / (far - near), f.y / (far - near), f.z / (far - near), (-f.dot(&eye) - near) / (far - near),
+        0.0, 0.0, 0.0, 1.0,
+    );
+    m
+}
+
+fn color_target(format: wgpu::TextureFormat) -> Option<wgpu::ColorTargetState> {
+    Some(wgpu::ColorTargetState { format, blend: None, write_mask: wgpu::ColorWrites::ALL })
+}
+
 impl Renderer {
-    /// Chooses an adapter (Vulkan, else GL through EGL; `WGPU_BACKEND` overrides) and builds the pipeline.
+    /// Chooses an adapter (Vulkan, else GL through EGL; `WGPU_BACKEND` overrides) and builds the
+    /// pipelines, with the default [`RenderSettings`] (shadows, 4× MSAA).
     pub fn new() -> Result<Self, RenderError> {
+        Self::with_settings(RenderSettings::default())
+    }
+
+    pub fn with_settings(settings: RenderSettings) -> Result<Self, RenderError> {
+        settings.validate()?;
         let mut tried = Vec::new();
         let mut found = None;
         for backends in backend_order()? {
@@ -160,14 +320,14 @@ impl Renderer {
         }))
         .map_err(|e| RenderError::Device { adapter: summary.to_string(), message: e.to_string() })?;
 
-        // Capture validation errors of the pipeline set-up (e.g. a format the driver cannot render)
-        // as an error instead of wgpu's default handler, which panics.
+        // Capture validation errors of the set-up (e.g. a format the driver cannot render) as an
+        // error instead of wgpu's default handler, which panics.
         let scope = device.push_error_scope(wgpu::ErrorFilter::Validation);
         let shader = device.create_shader_module(wgpu::ShaderModuleDescriptor {
             label: Some("h2r shader"),
             source: wgpu::ShaderSource::Wgsl(include_str!("shader.wgsl").into()),
         });
-        let bgl = device.create_bind_group_layout(&wgpu::BindGroupLayoutDescriptor {
+        let globals_layout = device.create_bind_group_layout(&wgpu::BindGroupLayoutDescriptor {
             label: Some("globals"),
             entries: &[wgpu::BindGroupLayoutEntry {
                 binding: 0,
@@ -180,43 +340,203 @@ impl Renderer {
                 count: None,
             }],
         });
-        let globals = device.create_buffer(&wgpu::BufferDescriptor {
-            label: Some("globals"),
+        let frag = wgpu::ShaderStages::FRAGMENT;
+        let resources_layout = device.create_bind_group_layout(&wgpu::BindGroupLayoutDescriptor {
+            label: Some("resources"),
+            entries: &[
+                wgpu::BindGroupLayoutEntry {
+                    binding: 0,
+                    visibility: frag,
+                    ty: wgpu::BindingType::Texture {
+                        sample_type: wgpu::TextureSampleType::Depth,
+                        view_dimension: wgpu::TextureViewDimension::D2,
+                        multisampled: false,
+                    },
+                    count: None,
+                },
+                wgpu::BindGroupLayoutEntry {
+                    binding: 1,
+                    visibility: frag,
+                    ty: wgpu::BindingType::Sampler(wgpu::SamplerBindingType::Comparison),
+                    count: None,
+                },
+                wgpu::BindGroupLayoutEntry {
+                    binding: 2,
+                    visibility: frag,
+                    ty: wgpu::BindingType::Texture {
+                        sample_type: wgpu::TextureSampleType::Float { filterable: true },
+                        view_dimension: wgpu::TextureViewDimension::D2Array,
+                        multisampled: false,
+                    },
+                    count: None,
+                },
+                wgpu::BindGroupLayoutEntry {
+                    binding: 3,
+                    visibility: frag,
+                    ty: wgpu::BindingType::Sampler(wgpu::SamplerBindingType::Filtering),
+                    count: None,
+                },
+            ],
+        });
+        let main_layout = device.create_pipeline_layout(&wgpu::PipelineLayoutDescriptor {
+            label: Some("main layout"),
+            bind_group_layouts: &[Some(&globals_layout), Some(&resources_layout)],
+            immediate_size: 0,
+        });
+        let shadow_layout = device.create_pipeline_layout(&wgpu::PipelineLayoutDescriptor {
+            label: Some("shadow layout"),
+            bind_group_layouts: &[Some(&globals_layout)],
+            immediate_size: 0,
+        });
+        let shadow_pipeline = device.create_render_pipeline(&wgpu::RenderPipelineDescriptor {
+            label: Some("shadow pipeline"),
+            layout: Some(&shadow_layout),
+            vertex: wgpu::VertexState {
+                module: &shader,
+                entry_point: Some("vs_shadow"),
+                compilation_options: Default::default(),
+                buffers: &Self::vertex_layouts(),
+            },
+            primitive: wgpu::PrimitiveState {
+                topology: wgpu::PrimitiveTopology::TriangleList,
+                front_face: wgpu::FrontFace::Ccw,
+                cull_mode: Some(wgpu::Face::Back),
+                ..Default::default()
+            },
+            depth_stencil: Some(wgpu::DepthStencilState {
+                format: DEPTH_FORMAT,
+                depth_write_enabled: Some(true),
+                depth_compare: Some(wgpu::CompareFunction::Less),
+                stencil: Default::default(),
+                bias: wgpu::DepthBiasState { constant: 2, slope_scale: 2.0, clamp: 0.0 },
+            }),
+            multisample: wgpu::MultisampleState::default(),
+            fragment: None,
+            multiview_mask: None,
+            cache: None,
+        });
+        let all_pipeline = Self::main_pipeline(
+            &device,
+            &main_layout,
+            &shader,
+            "fs_all",
+            &[color_target(COLOR_FORMAT), color_target(ID_FORMAT), color_target(METRIC_DEPTH_FORMAT)],
+            1,
+        );
+        let aux_pipeline = Self::main_pipeline(
+            &device,
+            &main_layout,
+            &shader,
+            "fs_aux",
+            &[color_target(ID_FORMAT), color_target(METRIC_DEPTH_FORMAT)],
+            1,
+        );
+        let shadow_globals = device.create_buffer(&wgpu::BufferDescriptor {
+            label: Some("shadow globals"),
             size: std::mem::size_of::<Globals>() as u64,
             usage: wgpu::BufferUsages::UNIFORM | wgpu::BufferUsages::COPY_DST,
             mapped_at_creation: false,
         });
-        let bind_group = device.create_bind_group(&wgpu::BindGroupDescriptor {
-            label: Some("globals"),
-            layout: &bgl,
-            entries: &[wgpu::BindGroupEntry { binding: 0, resource: globals.as_entire_binding() }],
+        let shadow_bg = device.create_bind_group(&wgpu::BindGroupDescriptor {
+            label: Some("shadow globals"),
+            layout: &globals_layout,
+            entries: &[wgpu::BindGroupEntry { binding: 0, resource: shadow_globals.as_entire_binding() }],
         });
-        let layout = device.create_pipeline_layout(&wgpu::PipelineLayoutDescriptor {
-            label: Some("h2r layout"),
-            bind_group_layouts: &[Some(&bgl)],
-            immediate_size: 0,
+        let shadow_map = Self::make_shadow_map(&device, settings.shadow_map_size);
+        let shadow_sampler = device.create_sampler(&wgpu::SamplerDescriptor {
+            label: Some("shadow sampler"),
+            mag_filter: wgpu::FilterMode::Linear,
+            min_filter: wgpu::FilterMode::Linear,
+            compare: Some(wgpu::CompareFunction::LessEqual),
+            ..Default::default()
         });
-        let vertex_layout = wgpu::VertexBufferLayout {
-            array_stride: std::mem::size_of::<Vertex>() as u64,
-            step_mode: wgpu::VertexStepMode::Vertex,
-            attributes: &wgpu::vertex_attr_array![0 => Float32x3, 1 => Float32x3],
+        let tex_sampler = device.create_sampler(&wgpu::SamplerDescriptor {
+            label: Some("texture sampler"),
+            address_mode_u: wgpu::AddressMode::Repeat,
+            address_mode_v: wgpu::AddressMode::Repeat,
+            mag_filter: wgpu::FilterMode::Linear,
+            min_filter: wgpu::FilterMode::Linear,
+            mipmap_filter: wgpu::MipmapFilterMode::Linear,
+            ..Default::default()
+        });
+        let white =
+            Arc::new(TextureImage::procedural("white", super::texture::Pattern::Checker, &[[1.0; 3], [1.0; 3]], 1, 0));
+        let textures = Self::make_texture_array(&device, &queue, vec![white], 4);
+        let resources_bg = Self::make_resources_bg(
+            &device,
+            &resources_layout,
+            &shadow_map,
+            &shadow_sampler,
+            &textures.texture,
+            &tex_sampler,
+        );
+        if let Some(e) = pollster::block_on(scope.pop()) {
+            return Err(RenderError::Device { adapter: summary.to_string(), message: e.to_string() });
+        }
+        let mut r = Self {
+            device,
+            queue,
+            adapter: summary,
+            settings,
+            shader,
+            globals_layout,
+            resources_layout,
+            main_layout,
+            shadow_pipeline,
+            color_pipelines: HashMap::new(),
+            all_pipeline,
+            aux_pipeline,
+            shadow_map,
+            shadow_globals,
+            shadow_bg,
+            shadow_sampler,
+            tex_sampler,
+            textures,
+            resources_bg,
+            meshes: HashMap::new(),
+            instance_buf: None,
+            slots: Vec::new(),
         };
-        let instance_layout = wgpu::VertexBufferLayout {
-            array_stride: std::mem::size_of::<InstanceRaw>() as u64,
-            step_mode: wgpu::VertexStepMode::Instance,
-            attributes: &wgpu::vertex_attr_array![
-                2 => Float32x4, 3 => Float32x4, 4 => Float32x4, 5 => Float32x4,
-                6 => Float32x4, 7 => Float32x4, 8 => Uint32
-            ],
-        };
-        let pipeline = device.create_render_pipeline(&wgpu::RenderPipelineDescriptor {
-            label: Some("h2r pipeline"),
-            layout: Some(&layout),
+        r.ensure_color_pipeline(settings.msaa)?;
+        Ok(r)
+    }
+
+    fn vertex_layouts() -> [wgpu::VertexBufferLayout<'static>; 2] {
+        const VERTEX: [wgpu::VertexAttribute; 2] = wgpu::vertex_attr_array![0 => Float32x3, 1 => Float32x3];
+        const INSTANCE: [wgpu::VertexAttribute; 7] = wgpu::vertex_attr_array![
+            2 => Float32x4, 3 => Float32x4, 4 => Float32x4, 5 => Float32x4,
+            6 => Float32x4, 7 => Float32x4, 8 => Uint32
+        ];
+        [
+            wgpu::VertexBufferLayout {
+                array_stride: std::mem::size_of::<Vertex>() as u64,
+                step_mode: wgpu::VertexStepMode::Vertex,
+                attributes: &VERTEX,
+            },
+            wgpu::VertexBufferLayout {
+                array_stride: std::mem::size_of::<InstanceRaw>() as u64,
+                step_mode: wgpu::VertexStepMode::Instance,
+                attributes: &INSTANCE,
+            },
+        ]
+    }
+
+    fn main_pipeline(
+        device: &wgpu::Device,
+        layout: &wgpu::PipelineLayout,
+        shader: &wgpu::ShaderModule,
+        fragment: &str,
+        targets: &[Option<wgpu::ColorTargetState>],
+        samples: u32,
+    ) -> wgpu::RenderPipeline {
+        device.create_render_pipeline(&wgpu::RenderPipelineDescriptor {
+            label: Some(fragment),
+            layout: Some(layout),
             vertex: wgpu::VertexState {
-                module: &shader,
+                module: shader,
                 entry_point: Some("vs_main"),
                 compilation_options: Default::default(),
-                buffers: &[vertex_layout, instance_layout],
+                buffers: &Self::vertex_layouts(),
             },
             primitive: wgpu::PrimitiveState {
                 topology: wgpu::PrimitiveTopology::TriangleList,
@@ -231,41 +551,115 @@ impl Renderer {
                 stencil: Default::default(),
                 bias: Default::default(),
             }),
-            multisample: wgpu::MultisampleState::default(),
+            multisample: wgpu::MultisampleState { count: samples, ..Default::default() },
             fragment: Some(wgpu::FragmentState {
-                module: &shader,
-                entry_point: Some("fs_main"),
+                module: shader,
+                entry_point: Some(fragment),
                 compilation_options: Default::default(),
-                targets: &[
-                    Some(wgpu::ColorTargetState {
-                        format: COLOR_FORMAT,
-                        blend: None,
-                        write_mask: wgpu::ColorWrites::ALL,
-                    }),
-                    Some(wgpu::ColorTargetState { format: ID_FORMAT, blend: None, write_mask: wgpu::ColorWrites::ALL }),
-                    Some(wgpu::ColorTargetState {
-                        format: METRIC_DEPTH_FORMAT,
-                        blend: None,
-                        write_mask: wgpu::ColorWrites::ALL,
-                    }),
-                ],
+                targets,
             }),
             multiview_mask: None,
             cache: None,
-        });
-        if let Some(e) = pollster::block_on(scope.pop()) {
-            return Err(RenderError::Device { adapter: summary.to_string(), message: e.to_string() });
+        })
+    }
+
+    fn ensure_color_pipeline(&mut self, samples: u32) -> Result<(), RenderError> {
+        if self.color_pipelines.contains_key(&samples) {
+            return Ok(());
         }
-        Ok(Self {
-            device,
-            queue,
-            pipeline,
-            globals,
-            bind_group,
-            meshes: HashMap::new(),
-            instance_buf: None,
-            targets: None,
-            adapter: summary,
+        let scope = self.device.push_error_scope(wgpu::ErrorFilter::Validation);
+        let p = Self::main_pipeline(
+            &self.device,
+            &self.main_layout,
+            &self.shader,
+            "fs_color",
+            &[color_target(COLOR_FORMAT)],
+            samples,
+        );
+        if let Some(e) = pollster::block_on(scope.pop()) {
+            return Err(RenderError::Device { adapter: self.adapter.to_string(), message: e.to_string() });
+        }
+        self.color_pipelines.insert(samples, p);
+        Ok(())
+    }
+
+    fn make_shadow_map(device: &wgpu::Device, size: u32) -> wgpu::Texture {
+        device.create_texture(&wgpu::TextureDescriptor {
+            label: Some("shadow map"),
+            size: wgpu::Extent3d { width: size, height: size, depth_or_array_layers: 1 },
+            mip_level_count: 1,
+            sample_count: 1,
+            dimension: wgpu::TextureDimension::D2,
+            format: DEPTH_FORMAT,
+            usage: wgpu::TextureUsages::RENDER_ATTACHMENT | wgpu::TextureUsages::TEXTURE_BINDING,
+            view_formats: &[],
+        })
+    }
+
+    fn make_texture_array(
+        device: &wgpu::Device,
+        queue: &wgpu::Queue,
+        images: Vec<Arc<TextureImage>>,
+        capacity: u32,
+    ) -> TextureArray {
+        let mips = TEXTURE_SIZE.ilog2() + 1;
+        let texture = device.create_texture(&wgpu::TextureDescriptor {
+            label: Some("textures"),
+            size: wgpu::Extent3d { width: TEXTURE_SIZE, height: TEXTURE_SIZE, depth_or_array_layers: capacity },
+            mip_level_count: mips,
+            sample_count: 1,
+            dimension: wgpu::TextureDimension::D2,
+            format: TEXTURE_FORMAT,
+            usage: wgpu::TextureUsages::TEXTURE_BINDING | wgpu::TextureUsages::COPY_DST,
+            view_formats: &[],
+        });
+        let mut layers = HashMap::new();
+        for (layer, img) in images.iter().enumerate() {
+            layers.insert(img.hash, layer as u32);
+            for (level, data) in img.mips.iter().enumerate() {
+                let side = (img.size >> level).max(1);
+                queue.write_texture(
+                    wgpu::TexelCopyTextureInfo {
+                        texture: &texture,
+                        mip_level: level as u32,
+                        origin: wgpu::Origin3d { x: 0, y: 0, z: layer as u32 },
+                        aspect: wgpu::TextureAspect::All,
+                    },
+                    data,
+                    wgpu::TexelCopyBufferLayout {
+                        offset: 0,
+                        bytes_per_row: Some(4 * side),
+                        rows_per_image: Some(side),
+                    },
+                    wgpu::Extent3d { width: side, height: side, depth_or_array_layers: 1 },
+                );
+            }
+        }
+        TextureArray { texture, capacity, layers, images }
+    }
+
+    fn make_resources_bg(
+        device: &wgpu::Device,
+        layout: &wgpu::BindGroupLayout,
+        shadow_map: &wgpu::Texture,
+        shadow_sampler: &wgpu::Sampler,
+        textures: &wgpu::Texture,
+        tex_sampler: &wgpu::Sampler,
+    ) -> wgpu::BindGroup {
+        let shadow_view = shadow_map.create_view(&wgpu::TextureViewDescriptor::default());
+        let tex_view = textures.create_view(&wgpu::TextureViewDescriptor {
+            dimension: Some(wgpu::TextureViewDimension::D2Array),
+            ..Default::default()
+        });
+        device.create_bind_group(&wgpu::BindGroupDescriptor {
+            label: Some("resources"),
+            layout,
+            entries: &[
+                wgpu::BindGroupEntry { binding: 0, resource: wgpu::BindingResource::TextureView(&shadow_view) },
+                wgpu::BindGroupEntry { binding: 1, resource: wgpu::BindingResource::Sampler(shadow_sampler) },
+                wgpu::BindGroupEntry { binding: 2, resource: wgpu::BindingResource::TextureView(&tex_view) },
+                wgpu::BindGroupEntry { binding: 3, resource: wgpu::BindingResource::Sampler(tex_sampler) },
+            ],
         })
     }
 
@@ -274,17 +668,110 @@ impl Renderer {
         &self.adapter
     }
 
-    fn ensure_targets(&mut self, width: u32, height: u32) {
-        if self.targets.as_ref().is_some_and(|t| t.width == width && t.height == height) {
-            return;
+    #[must_use]
+    pub fn settings(&self) -> RenderSettings {
+        self.settings
+    }
+
+    /// Changes shadows, MSAA or the shadow-map size; targets are rebuilt on the next frame.
+    pub fn set_settings(&mut self, settings: RenderSettings) -> Result<(), RenderError> {
+        settings.validate()?;
+        self.ensure_color_pipeline(settings.msaa)?;
+        if settings.shadow_map_size != self.settings.shadow_map_size {
+            self.shadow_map = Self::make_shadow_map(&self.device, settings.shadow_map_size);
+            self.rebuild_resources();
         }
+        self.settings = settings;
+        Ok(())
+    }
+
+    fn rebuild_resources(&mut self) {
+        self.resources_bg = Self::make_resources_bg(
+            &self.device,
+            &self.resources_layout,
+            &self.shadow_map,
+            &self.shadow_sampler,
+            &self.textures.texture,
+            &self.tex_sampler,
+        );
+    }
+
+    /// Layer of `img` in the texture array, uploading it (and growing the array) on first sight.
+    fn texture_layer(&mut self, img: &Arc<TextureImage>) -> u32 {
+        if let Some(l) = self.textures.layers.get(&img.hash) {
+            return *l;
+        }
+        let mut images = std::mem::take(&mut self.textures.images);
+        images.push(img.clone());
+        let capacity = if images.len() as u32 > self.textures.capacity {
+            (images.len() as u32).next_power_of_two().min(self.device.limits().max_texture_array_layers)
+        } else {
+            self.textures.capacity
+        };
+        if images.len() as u32 > capacity {
+            log::warn!("more than {capacity} textures in use; {} is drawn untextured", img.name);
+            images.pop();
+            self.textures.images = images;
+            return 0;
+        }
+        if capacity == self.textures.capacity {
+            // Room left: upload just the new layer.
+            let layer = (images.len() - 1) as u32;
+            for (level, data) in img.mips.iter().enumerate() {
+                let side = (img.size >> level).max(1);
+                self.queue.write_texture(
+                    wgpu::TexelCopyTextureInfo {
+                        texture: &self.textures.texture,
+                        mip_level: level as u32,
+                        origin: wgpu::Origin3d { x: 0, y: 0, z: layer },
+                        aspect: wgpu::TextureAspect::All,
+                    },
+                    data,
+                    wgpu::TexelCopyBufferLayout {
+                        offset: 0,
+                        bytes_per_row: Some(4 * side),
+                        rows_per_image: Some(side),
+                    },
+                    wgpu::Extent3d { width: side, height: side, depth_or_array_layers: 1 },
+                );
+            }
+            self.textures.layers.insert(img.hash, layer);
+            self.textures.images = images;
+            layer
+        } else {
+            self.textures = Self::make_texture_array(&self.device, &self.queue, images, capacity);
+            self.rebuild_resources();
+            self.textures.layers[&img.hash]
+        }
+    }
+
+    fn ensure_mesh(&mut self, g: &Geometry) -> Result<MeshKey, RenderError> {
+        let key = MeshKey::of(g);
+        if !self.meshes.contains_key(&key) {
+            let data: MeshData = mesh_for(g).map_err(|(path, message)| RenderError::Mesh { path, message })?;
+            let vertices = self.device.create_buffer_init(&wgpu::util::BufferInitDescriptor {
+                label: Some("vertices"),
+                contents: bytemuck::cast_slice(&data.vertices),
+                usage: wgpu::BufferUsages::VERTEX,
+            });
+            let indices = self.device.create_buffer_init(&wgpu::util::BufferInitDescriptor {
+                label: Some("indices"),
+                contents: bytemuck::cast_slice(&data.indices),
+                usage: wgpu::BufferUsages::INDEX,
+            });
+            self.meshes.insert(key.clone(), GpuMesh { vertices, indices, count: data.indices.len() as u32 });
+        }
+        Ok(key)
+    }
+
+    fn make_slot(&self, width: u32, height: u32, samples: u32) -> CameraSlot {
         let size = wgpu::Extent3d { width, height, depth_or_array_layers: 1 };
-        let tex = |label, format, usage| {
+        let tex = |label, format, usage, samples| {
             self.device.create_texture(&wgpu::TextureDescriptor {
                 label: Some(label),
                 size,
                 mip_level_count: 1,
-                sample_count: 1,
+                sample_count: samples,
                 dimension: wgpu::TextureDimension::D2,
                 format,
                 usage,
@@ -292,10 +779,7 @@ impl Renderer {
             })
         };
         let rt = wgpu::TextureUsages::RENDER_ATTACHMENT | wgpu::TextureUsages::COPY_SRC;
-        let color = tex("color", COLOR_FORMAT, rt);
-        let ids = tex("ids", ID_FORMAT, rt);
-        let metric_depth = tex("metric depth", METRIC_DEPTH_FORMAT, rt);
-        let depth = tex("depth", DEPTH_FORMAT, wgpu::TextureUsages::RENDER_ATTACHMENT);
+        let attach = wgpu::TextureUsages::RENDER_ATTACHMENT;
         let padded_row = (width * 4).div_ceil(256) * 256;
         let rb = |label| {
             self.device.create_buffer(&wgpu::BufferDescriptor {
@@ -305,68 +789,128 @@ impl Renderer {
                 mapped_at_creation: false,
             })
         };
-        let color_readback = rb("color readback");
-        let ids_readback = rb("ids readback");
-        let depth_readback = rb("depth readback");
-        self.targets = Some(Targets {
+        let globals = self.device.create_buffer(&wgpu::BufferDescriptor {
+            label: Some("globals"),
+            size: std::mem::size_of::<Globals>() as u64,
+            usage: wgpu::BufferUsages::UNIFORM | wgpu::BufferUsages::COPY_DST,
+            mapped_at_creation: false,
+        });
+        let globals_bg = self.device.create_bind_group(&wgpu::BindGroupDescriptor {
+            label: Some("globals"),
+            layout: &self.globals_layout,
+            entries: &[wgpu::BindGroupEntry { binding: 0, resource: globals.as_entire_binding() }],
+        });
+        CameraSlot {
             width,
             height,
-            color,
-            ids,
-            metric_depth,
-            depth,
-            color_readback,
-            ids_readback,
-            depth_readback,
+            samples,
+            color_ms: (samples > 1).then(|| tex("color msaa", COLOR_FORMAT, attach, samples)),
+            color: tex("color", COLOR_FORMAT, rt, 1),
+            depth: tex("depth", DEPTH_FORMAT, attach, samples),
+            aux_depth: (samples > 1).then(|| tex("aux depth", DEPTH_FORMAT, attach, 1)),
+            ids: tex("ids", ID_FORMAT, rt, 1),
+            metric_depth: tex("metric depth", METRIC_DEPTH_FORMAT, rt, 1),
+            color_readback: rb("color readback"),
+            ids_readback: rb("ids readback"),
+            depth_readback: rb("depth readback"),
             padded_row,
-        });
-    }
-
-    fn mesh_key(g: &crate::robot::Geometry) -> String {
-        format!("{g:?}")
-    }
-
-    /// Renders `scene` from `camera`; returns the RGB image and the instance-id image.
-    pub fn render(&mut self, scene: &RenderScene, camera: &Camera) -> Result<Frame, RenderError> {
-        let (w, h) = (camera.intrinsics.width, camera.intrinsics.height);
-        if w == 0 || h == 0 || w > 8192 || h > 8192 {
-            return Err(RenderError::BadSize { width: w, height: h });
+            globals,
+            globals_bg,
         }
-        self.ensure_targets(w, h);
+    }
 
-        // Meshes (cached by geometry) and per-instance data grouped by mesh, in scene order.
-        let mut order: Vec<String> = Vec::new();
-        let mut groups: HashMap<String, Vec<InstanceRaw>> = HashMap::new();
-        for inst in &scene.instances {
-            let key = Self::mesh_key(&inst.geometry);
-            if !self.meshes.contains_key(&key) {
-                let Some(data) = primitive_mesh(&inst.geometry) else {
-                    log::warn!("geometry {key} has no mesh and is not drawn");
-                    continue;
-                };
-                let vertices = self.device.create_buffer_init(&wgpu::util::BufferInitDescriptor {
-                    label: Some("vertices"),
-                    contents: bytemuck::cast_slice(&data.vertices),
-                    usage: wgpu::BufferUsages::VERTEX,
-                });
-                let indices = self.device.create_buffer_init(&wgpu::util::BufferInitDescriptor {
-                    label: Some("indices"),
-                    contents: bytemuck::cast_slice(&data.indices),
-                    usage: wgpu::BufferUsages::INDEX,
-                });
-                self.meshes.insert(key.clone(), GpuMesh { vertices, indices, count: data.indices.len() as u32 });
+    fn globals_for(&self, scene: &RenderScene, camera: Option<&Camera>, light_vp: &Matrix4<f64>) -> Globals {
+        let l = &scene.lighting;
+        let mut fill_dir = [[0.0f32; 4]; MAX_FILL_LIGHTS];
+        let mut fill_color = [[0.0f32; 4]; MAX_FILL_LIGHTS];
+        for (i, f) in l.fill.iter().take(MAX_FILL_LIGHTS).enumerate() {
+            fill_dir[i] = [f.direction[0], f.direction[1], f.direction[2], 0.0];
+            fill_color[i] = [f.color[0] * f.intensity, f.color[1] * f.intensity, f.color[2] * f.intensity, 1.0];
+        }
+        let (view_proj, cp, fwd) = match camera {
+            Some(c) => (c.view_proj(), c.pose.translation.vector, c.pose.rotation * Vector3::z()),
+            None => (*light_vp, Vector3::zeros(), Vector3::z()),
+        };
+        let texel_world = 2.0 * SHADOW_HALF_EXTENT / f64::from(self.settings.shadow_map_size);
+        let k = &l.key;
+        Globals {
+            view_proj: to_cols(&view_proj),
+            light_view_proj: to_cols(light_vp),
+            camera_pos: [cp.x as f32, cp.y as f32, cp.z as f32, 1.0],
+            camera_forward: [fwd.x as f32, fwd.y as f32, fwd.z as f32, 0.0],
+            key_dir: [k.direction[0], k.direction[1], k.direction[2], if self.settings.shadows { 1.0 } else { 0.0 }],
+            key_color: [k.color[0] * k.intensity, k.color[1] * k.intensity, k.color[2] * k.intensity, 1.0],
+            fill_dir,
+            fill_color,
+            ambient: [l.ambient[0], l.ambient[1], l.ambient[2], l.fill.len().min(MAX_FILL_LIGHTS) as f32],
+            shadow: [1.0 / self.settings.shadow_map_size as f32, texel_world as f32, 0.0, 0.0],
+        }
+    }
+
+    /// Renders `scene` from one camera with every output (colour, mask, depth).
+    pub fn render(&mut self, scene: &RenderScene, camera: &Camera) -> Result<Frame, RenderError> {
+        let mut frames = self.render_cameras(scene, std::slice::from_ref(camera), Outputs::ALL)?;
+        frames.pop().ok_or_else(|| RenderError::Readback("no frame".into()))
+    }
+
+    /// Renders `scene` from every camera in one submission; the shadow map is drawn once.
+    pub fn render_cameras(
+        &mut self,
+        scene: &RenderScene,
+        cameras: &[Camera],
+        outputs: Outputs,
+    ) -> Result<Vec<Frame>, RenderError> {
+        for (index, c) in cameras.iter().enumerate() {
+            let (w, h) = (c.intrinsics.width, c.intrinsics.height);
+            if w == 0 || h == 0 || w > 8192 || h > 8192 {
+                return Err(RenderError::BadSize { index, width: w, height: h });
             }
-            let m = inst.pose.to_homogeneous();
-            let mut model = [[0.0f32; 4]; 4];
-            for (c, col) in model.iter_mut().enumerate() {
-                for (r, v) in col.iter_mut().enumerate() {
-                    *v = m[(r, c)] as f32;
+        }
+        if scene.lighting.fill.len() > MAX_FILL_LIGHTS {
+            log::warn!("{} fill lights; only the first {MAX_FILL_LIGHTS} are drawn", scene.lighting.fill.len());
+        }
+        let scope = self.device.push_error_scope(wgpu::ErrorFilter::Validation);
+        let result = self.render_inner(scene, cameras, outputs);
+        if let Some(e) = pollster::block_on(scope.pop()) {
+            return Err(RenderError::Validation { adapter: self.adapter.to_string(), message: e.to_string() });
+        }
+        result
+    }
+
+    fn render_inner(
+        &mut self,
+        scene: &RenderScene,
+        cameras: &[Camera],
+        outputs: Outputs,
+    ) -> Result<Vec<Frame>, RenderError> {
+        let samples = self.settings.msaa;
+        for (i, c) in cameras.iter().enumerate() {
+            let (w, h) = (c.intrinsics.width, c.intrinsics.height);
+            let fits = self.slots.get(i).is_some_and(|s| s.width == w && s.height == h && s.samples == samples);
+            if !fits {
+                let slot = self.make_slot(w, h, samples);
+                if i < self.slots.len() {
+                    self.slots[i] = slot;
+                } else {
+                    self.slots.push(slot);
                 }
             }
+        }
+
+        // Meshes (cached by geometry) and per-instance data grouped by mesh, in scene order.
+        let mut order: Vec<MeshKey> = Vec::new();
+        let mut groups: HashMap<MeshKey, Vec<InstanceRaw>> = HashMap::new();
+        for inst in &scene.instances {
+            let key = self.ensure_mesh(&inst.geometry)?;
+            let layer = match &inst.material.texture {
+                Some(t) => self.texture_layer(t),
+                None => 0,
+            };
+            let m = &inst.material;
             let raw = InstanceRaw {
-                model,
-                color: inst.material.base_color,
-                params: [inst.material.specular, inst.material.roughness, 0.0, 0.0],
+                model: to_cols(&inst.pose.to_homogeneous()),
+                color: m.base_color,
+                params: [m.specular, m.roughness, m.tile_m, layer as f32],
                 id: inst.id,
             };
             if !groups.contains_key(&key) {
@@ -377,9 +921,8 @@ impl Renderer {
         let mut all: Vec<InstanceRaw> = Vec::with_capacity(scene.instances.len());
         let mut ranges = Vec::with_capacity(order.len());
         for key in &order {
-            let g = &groups[key];
             let start = all.len() as u32;
-            all.extend_from_slice(g);
+            all.extend_from_slice(&groups[key]);
             ranges.push((key.clone(), start..all.len() as u32));
         }
         let needed = all.len().max(1);
@@ -400,87 +943,14 @@ impl Renderer {
             self.queue.write_buffer(instance_buf, 0, bytemuck::cast_slice(&all));
         }
 
-        let vp = camera.view_proj();
-        let mut view_proj = [[0.0f32; 4]; 4];
-        for (c, col) in view_proj.iter_mut().enumerate() {
-            for (r, v) in col.iter_mut().enumerate() {
-                *v = vp[(r, c)] as f32;
-            }
+        let light_vp = light_view_proj(scene.lighting.key.direction);
+        self.queue.write_buffer(&self.shadow_globals, 0, bytemuck::bytes_of(&self.globals_for(scene, None, &light_vp)));
+        for (i, c) in cameras.iter().enumerate() {
+            let g = self.globals_for(scene, Some(c), &light_vp);
+            self.queue.write_buffer(&self.slots[i].globals, 0, bytemuck::bytes_of(&g));
         }
-        let cp = camera.pose.translation.vector;
-        let fwd = camera.pose.rotation * nalgebra::Vector3::z();
-        let l = &scene.key_light;
-        let globals = Globals {
-            view_proj,
-            camera_pos: [cp.x as f32, cp.y as f32, cp.z as f32, 1.0],
-            light_dir: [l.direction[0], l.direction[1], l.direction[2], 0.0],
-            light_color: [l.color[0], l.color[1], l.color[2], 1.0],
-            ambient: [scene.ambient[0], scene.ambient[1], scene.ambient[2], 1.0],
-            camera_forward: [fwd.x as f32, fwd.y as f32, fwd.z as f32, 0.0],
-        };
-        self.queue.write_buffer(&self.globals, 0, bytemuck::bytes_of(&globals));
 
-        let Some(t) = &self.targets else {
-            return Err(RenderError::Readback("render targets missing".into()));
-        };
-        let color_view = t.color.create_view(&wgpu::TextureViewDescriptor::default());
-        let ids_view = t.ids.create_view(&wgpu::TextureViewDescriptor::default());
-        let metric_view = t.metric_depth.create_view(&wgpu::TextureViewDescriptor::default());
-        let depth_view = t.depth.create_view(&wgpu::TextureViewDescriptor::default());
-        let mut enc = self.device.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some("frame") });
-        {
-            let bg = scene.background;
-            let mut pass = enc.begin_render_pass(&wgpu::RenderPassDescriptor {
-                label: Some("main"),
-                color_attachments: &[
-                    Some(wgpu::RenderPassColorAttachment {
-                        view: &color_view,
-                        depth_slice: None,
-                        resolve_target: None,
-                        ops: wgpu::Operations {
-                            load: wgpu::LoadOp::Clear(wgpu::Color {
-                                r: f64::from(bg[0]),
-                                g: f64::from(bg[1]),
-                                b: f64::from(bg[2]),
-                                a: 1.0,
-                            }),
-                            store: wgpu::StoreOp::Store,
-                        },
-                    }),
-                    Some(wgpu::RenderPassColorAttachment {
-                        view: &ids_view,
-                        depth_slice: None,
-                        resolve_target: None,
-                        ops: wgpu::Operations {
-                            load: wgpu::LoadOp::Clear(wgpu::Color::TRANSPARENT),
-                            store: wgpu::StoreOp::Store,
-                        },
-                    }),
-                    Some(wgpu::RenderPassColorAttachment {
-                        view: &metric_view,
-                        depth_slice: None,
-                        resolve_target: None,
-                        ops: wgpu::Operations {
-                            // Background: the bits of f32::INFINITY.
-                            load: wgpu::LoadOp::Clear(wgpu::Color {
-                                r: f64::from(f32::INFINITY.to_bits()),
-                                g: 0.0,
-                                b: 0.0,
-                                a: 0.0,
-                            }),
-                            store: wgpu::StoreOp::Store,
-                        },
-                    }),
-                ],
-                depth_stencil_attachment: Some(wgpu::RenderPassDepthStencilAttachment {
-                    view: &depth_view,
-                    depth_ops: Some(wgpu::Operations { load: wgpu::LoadOp::Clear(1.0), store: wgpu::StoreOp::Store }),
-                    stencil_ops: None,
-                }),
-                ..Default::default()
-            });
-            pass.set_pipeline(&self.pipeline);
-            pass.set_bind_group(0, &self.bind_group, &[]);
+        let draw = |pass: &mut wgpu::RenderPass<'_>| {
             pass.set_vertex_buffer(1, instance_buf.slice(..));
             for (key, range) in &ranges {
                 let mesh = &self.meshes[key];
@@ -488,69 +958,193 @@ impl Renderer {
                 pass.set_index_buffer(mesh.indices.slice(..), wgpu::IndexFormat::Uint32);
                 pass.draw_indexed(0..mesh.count, 0, range.clone());
             }
+        };
+        let mut enc = self.device.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some("frame") });
+        if self.settings.shadows {
+            let view = self.shadow_map.create_view(&wgpu::TextureViewDescriptor::default());
+            let mut pass = enc.begin_render_pass(&wgpu::RenderPassDescriptor {
+                label: Some("shadow"),
+                color_attachments: &[],
+                depth_stencil_attachment: Some(wgpu::RenderPassDepthStencilAttachment {
+                    view: &view,
+                    depth_ops: Some(wgpu::Operations { load: wgpu::LoadOp::Clear(1.0), store: wgpu::StoreOp::Store }),
+                    stencil_ops: None,
+                }),
+                ..Default::default()
+            });
+            pass.set_pipeline(&self.shadow_pipeline);
+            pass.set_bind_group(0, &self.shadow_bg, &[]);
+            draw(&mut pass);
         }
-        let size = wgpu::Extent3d { width: w, height: h, depth_or_array_layers: 1 };
-        for (tex, buf) in
-            [(&t.color, &t.color_readback), (&t.ids, &t.ids_readback), (&t.metric_depth, &t.depth_readback)]
-        {
-            enc.copy_texture_to_buffer(
-                wgpu::TexelCopyTextureInfo {
-                    texture: tex,
-                    mip_level: 0,
-                    origin: wgpu::Origin3d::ZERO,
-                    aspect: wgpu::TextureAspect::All,
-                },
-                wgpu::TexelCopyBufferInfo {
-                    buffer: buf,
-                    layout: wgpu::TexelCopyBufferLayout {
-                        offset: 0,
-                        bytes_per_row: Some(t.padded_row),
-                        rows_per_image: Some(h),
+        let bg = scene.background;
+        let clear_color = wgpu::Color { r: f64::from(bg[0]), g: f64::from(bg[1]), b: f64::from(bg[2]), a: 1.0 };
+        let clear_ids = wgpu::Color::TRANSPARENT;
+        // Background depth: the bits of f32::INFINITY.
+        let clear_depth = wgpu::Color { r: f64::from(f32::INFINITY.to_bits()), g: 0.0, b: 0.0, a: 0.0 };
+        let want_aux = outputs.depth || outputs.mask;
+        let color_pipeline = &self.color_pipelines[&samples];
+        for slot in self.slots.iter().take(cameras.len()) {
+            let color_view = slot.color.create_view(&wgpu::TextureViewDescriptor::default());
+            let ms_view = slot.color_ms.as_ref().map(|t| t.create_view(&wgpu::TextureViewDescriptor::default()));
+            let ids_view = slot.ids.create_view(&wgpu::TextureViewDescriptor::default());
+            let metric_view = slot.metric_depth.create_view(&wgpu::TextureViewDescriptor::default());
+            let depth_view = slot.depth.create_view(&wgpu::TextureViewDescriptor::default());
+            let attachment = |view, resolve, clear| {
+                Some(wgpu::RenderPassColorAttachment {
+                    view,
+                    depth_slice: None,
+                    resolve_target: resolve,
+                    ops: wgpu::Operations { load: wgpu::LoadOp::Clear(clear), store: wgpu::StoreOp::Store },
+                })
+            };
+            let depth_attachment = |view| {
+                Some(wgpu::RenderPassDepthStencilAttachment {
+                    view,
+                    depth_ops: Some(wgpu::Operations { load: wgpu::LoadOp::Clear(1.0), store: wgpu::StoreOp::Discard }),
+                    stencil_ops: None,
+                })
+            };
+            let single_pass_all = samples == 1 && want_aux;
+            {
+                let color_att = match &ms_view {
+                    Some(ms) => attachment(ms, Some(&color_view), clear_color),
+                    None => attachment(&color_view, None, clear_color),
+                };
+                let mut atts = vec![color_att];
+                if single_pass_all {
+                    atts.push(attachment(&ids_view, None, clear_ids));
+                    atts.push(attachment(&metric_view, None, clear_depth));
+                }
+                let mut pass = enc.begin_render_pass(&wgpu::RenderPassDescriptor {
+                    label: Some("main"),
+                    color_attachments: &atts,
+                    depth_stencil_attachment: depth_attachment(&depth_view),
+                    ..Default::default()
+                });
+                pass.set_pipeline(if single_pass_all { &self.all_pipeline } else { color_pipeline });
+                pass.set_bind_group(0, &slot.globals_bg, &[]);
+                pass.set_bind_group(1, &self.resources_bg, &[]);
+                draw(&mut pass);
+            }
+            if want_aux && !single_pass_all {
+                let Some(aux_depth) = &slot.aux_depth else {
+                    return Err(RenderError::Readback("aux depth target missing".into()));
+                };
+                let aux_view = aux_depth.create_view(&wgpu::TextureViewDescriptor::default());
+                let mut pass = enc.begin_render_pass(&wgpu::RenderPassDescriptor {
+                    label: Some("ids and depth"),
+                    color_attachments: &[
+                        attachment(&ids_view, None, clear_ids),
+                        attachment(&metric_view, None, clear_depth),
+                    ],
+                    depth_stencil_attachment: depth_attachment(&aux_view),
+                    ..Default::default()
+                });
+                pass.set_pipeline(&self.aux_pipeline);
+                pass.set_bind_group(0, &slot.globals_bg, &[]);
+                pass.set_bind_group(1, &self.resources_bg, &[]);
+                draw(&mut pass);
+            }
+            let size = wgpu::Extent3d { width: slot.width, height: slot.height, depth_or_array_layers: 1 };
+            let mut copies = vec![(&slot.color, &slot.color_readback)];
+            if outputs.mask {
+                copies.push((&slot.ids, &slot.ids_readback));
+            }
+            if outputs.depth {
+                copies.push((&slot.metric_depth, &slot.depth_readback));
+            }
+            for (tex, buf) in copies {
+                enc.copy_texture_to_buffer(
+                    wgpu::TexelCopyTextureInfo {
+                        texture: tex,
+                        mip_level: 0,
+                        origin: wgpu::Origin3d::ZERO,
+                        aspect: wgpu::TextureAspect::All,
                     },
-                },
-                size,
-            );
+                    wgpu::TexelCopyBufferInfo {
+                        buffer: buf,
+                        layout: wgpu::TexelCopyBufferLayout {
+                            offset: 0,
+                            bytes_per_row: Some(slot.padded_row),
+                            rows_per_image: Some(slot.height),
+                        },
+                    },
+                    size,
+                );
+            }
         }
         self.queue.submit([enc.finish()]);
 
-        let color_bytes = self.read_buffer(&t.color_readback)?;
-        let id_bytes = self.read_buffer(&t.ids_readback)?;
-        let depth_bytes = self.read_buffer(&t.depth_readback)?;
-        let row = t.padded_row as usize;
-        let mut rgb = Vec::with_capacity((w * h * 3) as usize);
-        let mut ids = Vec::with_capacity((w * h) as usize);
-        let mut depth = Vec::with_capacity((w * h) as usize);
-        for y in 0..h as usize {
-            let src = &color_bytes[y * row..y * row + w as usize * 4];
-            for p in src.chunks_exact(4) {
-                rgb.extend_from_slice(&p[..3]);
+        // Map every read-back buffer, wait once, then copy out.
+        let (tx, rx) = std::sync::mpsc::channel();
+        let mut mapped = Vec::new();
+        for (i, slot) in self.slots.iter().take(cameras.len()).enumerate() {
+            let mut bufs = vec![(i, 0usize, &slot.color_readback)];
+            if outputs.mask {
+                bufs.push((i, 1, &slot.ids_readback));
             }
-            let srci = &id_bytes[y * row..y * row + w as usize * 4];
-            for p in srci.chunks_exact(4) {
-                ids.push(u32::from_le_bytes([p[0], p[1], p[2], p[3]]));
+            if outputs.depth {
+                bufs.push((i, 2, &slot.depth_readback));
             }
-            let srcd = &depth_bytes[y * row..y * row + w as usize * 4];
-            for p in srcd.chunks_exact(4) {
-                depth.push(f32::from_bits(u32::from_le_bytes([p[0], p[1], p[2], p[3]])));
+            for (i, kind, buf) in bufs {
+                let tx = tx.clone();
+                buf.slice(..).map_async(wgpu::MapMode::Read, move |r| {
+                    let _ = tx.send(r);
+                });
+                mapped.push((i, kind, buf));
             }
         }
-        Ok(Frame { rgb: RgbImage { width: w, height: h, data: rgb }, ids, depth })
-    }
-
-    fn read_buffer(&self, buf: &wgpu::Buffer) -> Result<Vec<u8>, RenderError> {
-        let slice = buf.slice(..);
-        let (tx, rx) = std::sync::mpsc::channel();
-        slice.map_async(wgpu::MapMode::Read, move |r| {
-            let _ = tx.send(r);
-        });
+        drop(tx);
         self.device
             .poll(wgpu::PollType::Wait { submission_index: None, timeout: None })
             .map_err(|e| RenderError::Readback(e.to_string()))?;
-        rx.recv()
-            .map_err(|e| RenderError::Readback(e.to_string()))?
-            .map_err(|e| RenderError::Readback(e.to_string()))?;
-        let data = slice.get_mapped_range().to_vec();
-        buf.unmap();
-        Ok(data)
+        for r in rx.iter() {
+            r.map_err(|e| RenderError::Readback(e.to_string()))?;
+        }
+        let mut frames: Vec<Frame> = Vec::with_capacity(cameras.len());
+        for slot in self.slots.iter().take(cameras.len()) {
+            frames.push(Frame {
+                rgb: RgbImage { width: slot.width, height: slot.height, data: Vec::new() },
+                ids: None,
+                depth: None,
+            });
+        }
+        for (i, kind, buf) in mapped {
+            let slot = &self.slots[i];
+            let (w, h, row) = (slot.width as usize, slot.height as usize, slot.padded_row as usize);
+            {
+                let bytes = buf.slice(..).get_mapped_range();
+                let words = |out: &mut Vec<u32>| {
+                    for y in 0..h {
+                        for p in bytes[y * row..y * row + w * 4].chunks_exact(4) {
+                            out.push(u32::from_le_bytes([p[0], p[1], p[2], p[3]]));
+                        }
+                    }
+                };
+                match kind {
+                    0 => {
+                        let data = &mut frames[i].rgb.data;
+                        data.reserve(w * h * 3);
+                        for y in 0..h {
+                            for p in bytes[y * row..y * row + w * 4].chunks_exact(4) {
+                                data.extend_from_slice(&p[..3]);
+                            }
+                        }
+                    }
+                    1 => {
+                        let mut ids = Vec::with_capacity(w * h);
+                        words(&mut ids);
+                        frames[i].ids = Some(ids);
+                    }
+                    _ => {
+                        let mut bits = Vec::with_capacity(w * h);
+                        words(&mut bits);
+                        frames[i].depth = Some(bits.into_iter().map(f32::from_bits).collect());
+                    }
+                }
+            }
+            buf.unmap();
+        }
+        Ok(frames)
     }
 }

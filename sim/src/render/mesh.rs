@@ -29,7 +29,27 @@ impl MeshData {
 const SEGMENTS: usize = 32;
 const RINGS: usize = 16;
 
-/// Mesh for a primitive. Mesh files are loaded elsewhere; for them this returns `None`.
+/// Mesh for any geometry: primitives are generated, mesh files are read (OBJ/STL) with the file's
+/// normals or smooth ones. The error names the file.
+pub fn mesh_for(g: &Geometry) -> Result<MeshData, (std::path::PathBuf, String)> {
+    if let Geometry::Mesh { path, scale } = g {
+        let tri = crate::mesh_io::load_mesh(path, *scale).map_err(|e| (e.path, e.message))?;
+        let normals = match &tri.normals {
+            Some(n) => n.clone(),
+            None => tri.smooth_normals(),
+        };
+        let mut m = MeshData::default();
+        for (p, n) in tri.positions.iter().zip(&normals) {
+            let l = (n[0] * n[0] + n[1] * n[1] + n[2] * n[2]).sqrt().max(1e-12);
+            m.push(*p, [n[0] / l, n[1] / l, n[2] / l]);
+        }
+        m.indices = tri.triangles.iter().flatten().copied().collect();
+        return Ok(m);
+    }
+    primitive_mesh(g).ok_or_else(|| (std::path::PathBuf::new(), "no mesh for this geometry".to_string()))
+}
+
+/// Mesh for a primitive; `None` for mesh files (see [`mesh_for`]).
 #[must_use]
 pub fn primitive_mesh(g: &Geometry) -> Option<MeshData> {
     let mut m = MeshData::default();

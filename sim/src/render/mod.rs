@@ -5,11 +5,15 @@
 mod camera;
 mod gpu;
 mod image;
+mod material;
 mod mesh;
 mod scene;
+mod texture;
 
 pub use camera::{Camera, Intrinsics};
-pub use gpu::{AdapterSummary, Frame, RenderError, Renderer};
+pub use gpu::{AdapterSummary, Frame, Outputs, RenderError, RenderSettings, Renderer};
 pub use image::RgbImage;
-pub use mesh::{primitive_mesh, MeshData, Vertex};
-pub use scene::{DirectionalLight, Instance, InstanceId, Material, RenderScene};
+pub use material::{MaterialError, MaterialLibrary};
+pub use mesh::{mesh_for, primitive_mesh, MeshData, Vertex};
+pub use scene::{DirectionalLight, Instance, InstanceId, Lighting, Material, RenderScene, MAX_FILL_LIGHTS};
+pub use texture::{Pattern, TextureImage, TEXTURE_SIZE};

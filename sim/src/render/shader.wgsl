@@ -1,17 +1,27 @@
-// h2r forward renderer: Blinn–Phong with one directional key light and an ambient fill.
-// Outputs linear colour to an sRGB target, the instance id to an integer target and metric depth
-// along the optical axis to a float target.
+// h2r forward renderer: Blinn–Phong with a shadow-casting directional key light, up to three fill
+// lights and a hemispheric ambient term; box-mapped textures from a texture array.
+// Entry points: vs_main + fs_color (colour only, any sample count), fs_all (colour, instance id,
+// metric depth), fs_aux (id and metric depth only, for multisampled colour passes), vs_shadow (the
+// key light's depth map).
 
 struct Globals {
     view_proj: mat4x4<f32>,
+    light_view_proj: mat4x4<f32>,
     camera_pos: vec4<f32>,
-    light_dir: vec4<f32>,    // direction the light travels
-    light_color: vec4<f32>,
-    ambient: vec4<f32>,
     camera_forward: vec4<f32>, // optical axis (unit), for metric depth
+    key_dir: vec4<f32>,        // direction the light travels; w = 1 when shadows are on
+    key_color: vec4<f32>,      // colour × intensity
+    fill_dir: array<vec4<f32>, 3>,
+    fill_color: array<vec4<f32>, 3>,
+    ambient: vec4<f32>,        // w = number of fill lights
+    shadow: vec4<f32>,         // x = shadow-map texel size (uv), y = world size of a texel
 };
 
 @group(0) @binding(0) var<uniform> globals: Globals;
+@group(1) @binding(0) var shadow_map: texture_depth_2d;
+@group(1) @binding(1) var shadow_sampler: sampler_comparison;
+@group(1) @binding(2) var textures: texture_2d_array<f32>;
+@group(1) @binding(3) var tex_sampler: sampler;
 
 struct VsIn {
     @location(0) position: vec3<f32>,
@@ -21,7 +31,7 @@ struct VsIn {
     @location(4) m2: vec4<f32>,
     @location(5) m3: vec4<f32>,
     @location(6) color: vec4<f32>,
-    @location(7) params: vec4<f32>, // specular, roughness, unused, unused
+    @location(7) params: vec4<f32>, // specular, roughness, tile (m), texture layer (0 = none)
     @location(8) id: u32,
 };
 
@@ -31,7 +41,9 @@ struct VsOut {
     @location(1) normal: vec3<f32>,
     @location(2) color: vec4<f32>,
     @location(3) params: vec4<f32>,
-    @location(4) @interpolate(flat) id: u32,
+    @location(4) obj_pos: vec3<f32>,
+    @location(5) obj_normal: vec3<f32>,
+    @location(6) @interpolate(flat) id: u32,
 };
 
 @vertex
@@ -45,34 +57,120 @@ fn vs_main(v: VsIn) -> VsOut {
     out.normal = (model * vec4<f32>(v.normal, 0.0)).xyz;
     out.color = v.color;
     out.params = v.params;
+    out.obj_pos = v.position;
+    out.obj_normal = v.normal;
     out.id = v.id;
     return out;
 }
 
-struct FsOut {
-    @location(0) color: vec4<f32>,
-    @location(1) id: u32,
+@vertex
+fn vs_shadow(v: VsIn) -> @builtin(position) vec4<f32> {
+    let model = mat4x4<f32>(v.m0, v.m1, v.m2, v.m3);
+    return globals.view_proj * model * vec4<f32>(v.position, 1.0);
+}
+
+// Fraction of the key light reaching `world_pos` (1 = lit), 4-tap filtered comparison.
+fn key_visibility(world_pos: vec3<f32>, n: vec3<f32>) -> f32 {
+    if globals.key_dir.w < 0.5 {
+        return 1.0;
+    }
+    // Normal offset against acne on surfaces grazing the light.
+    let p = globals.light_view_proj * vec4<f32>(world_pos + n * globals.shadow.y * 1.5, 1.0);
+    let uv = vec2<f32>(p.x * 0.5 + 0.5, 0.5 - p.y * 0.5);
+    if uv.x < 0.0 || uv.x > 1.0 || uv.y < 0.0 || uv.y > 1.0 || p.z > 1.0 {
+        return 1.0;
+    }
+    let t = globals.shadow.x * 0.5;
+    var lit = 0.0;
+    lit += textureSampleCompareLevel(shadow_map, shadow_sampler, uv + vec2<f32>(-t, -t), p.z);
+    lit += textureSampleCompareLevel(shadow_map, shadow_sampler, uv + vec2<f32>(t, -t), p.z);
+    lit += textureSampleCompareLevel(shadow_map, shadow_sampler, uv + vec2<f32>(-t, t), p.z);
+    lit += textureSampleCompareLevel(shadow_map, shadow_sampler, uv + vec2<f32>(t, t), p.z);
+    return lit * 0.25;
+}
+
+// Albedo: base colour times the box-mapped texture (the object-frame plane facing the normal).
+fn albedo(in: VsOut) -> vec3<f32> {
+    // Derivatives first, in uniform control flow.
+    let p = in.obj_pos / max(in.params.z, 1e-4);
+    let dx = dpdx(p);
+    let dy = dpdy(p);
+    let layer = i32(in.params.w + 0.5);
+    if layer <= 0 {
+        return in.color.rgb;
+    }
+    let a = abs(in.obj_normal);
+    var uv: vec2<f32>;
+    var gx: vec2<f32>;
+    var gy: vec2<f32>;
+    if a.z >= a.x && a.z >= a.y {
+        uv = p.xy; gx = dx.xy; gy = dy.xy;
+    } else if a.x >= a.y {
+        uv = p.yz; gx = dx.yz; gy = dy.yz;
+    } else {
+        uv = p.xz; gx = dx.xz; gy = dy.xz;
+    }
+    return in.color.rgb * textureSampleGrad(textures, tex_sampler, uv, layer, gx, gy).rgb;
+}
+
+fn shade(in: VsOut) -> vec3<f32> {
+    let n = normalize(in.normal);
+    let v = normalize(globals.camera_pos.xyz - in.world_pos);
+    let base = albedo(in);
+    let shininess = mix(128.0, 8.0, clamp(in.params.y, 0.0, 1.0));
+    // Hemispheric ambient: a little brighter from above.
+    var rgb = base * globals.ambient.rgb * (0.75 + 0.25 * n.z);
+    let lk = normalize(-globals.key_dir.xyz);
+    let ndl = max(dot(n, lk), 0.0);
+    if ndl > 0.0 {
+        let vis = key_visibility(in.world_pos, n);
+        let h = normalize(lk + v);
+        let spec = in.params.x * pow(max(dot(n, h), 0.0), shininess);
+        rgb += vis * globals.key_color.rgb * (base * ndl + spec);
+    }
+    let fills = i32(globals.ambient.w + 0.5);
+    for (var i = 0; i < fills; i++) {
+        let l = normalize(-globals.fill_dir[i].xyz);
+        rgb += base * globals.fill_color[i].rgb * max(dot(n, l), 0.0);
+    }
+    return rgb;
+}
+
+fn metric_depth(in: VsOut) -> u32 {
     // Depth along the optical axis, metres (the z of the OpenCV camera frame), as the bits of an f32
     // in an integer target (float targets are not renderable on every GL driver).
+    return bitcast<u32>(dot(in.world_pos - globals.camera_pos.xyz, globals.camera_forward.xyz));
+}
+
+@fragment
+fn fs_color(in: VsOut) -> @location(0) vec4<f32> {
+    return vec4<f32>(shade(in), 1.0);
+}
+
+struct AllOut {
+    @location(0) color: vec4<f32>,
+    @location(1) id: u32,
     @location(2) depth: u32,
 };
 
 @fragment
-fn fs_main(in: VsOut) -> FsOut {
-    let n = normalize(in.normal);
-    let l = normalize(-globals.light_dir.xyz);
-    let v = normalize(globals.camera_pos.xyz - in.world_pos);
-    let h = normalize(l + v);
-    let ndl = max(dot(n, l), 0.0);
-    let shininess = mix(128.0, 8.0, clamp(in.params.y, 0.0, 1.0));
-    let spec = in.params.x * pow(max(dot(n, h), 0.0), shininess) * select(0.0, 1.0, ndl > 0.0);
-    let base = in.color.rgb;
-    // Hemispheric ambient: a little brighter from above.
-    let sky = 0.75 + 0.25 * n.z;
-    let rgb = base * (globals.ambient.rgb * sky + globals.light_color.rgb * ndl) + globals.light_color.rgb * spec;
-    var out: FsOut;
-    out.color = vec4<f32>(rgb, 1.0);
+fn fs_all(in: VsOut) -> AllOut {
+    var out: AllOut;
+    out.color = vec4<f32>(shade(in), 1.0);
     out.id = in.id;
-    out.depth = bitcast<u32>(dot(in.world_pos - globals.camera_pos.xyz, globals.camera_forward.xyz));
+    out.depth = metric_depth(in);
+    return out;
+}
+
+struct AuxOut {
+    @location(0) id: u32,
+    @location(1) depth: u32,
+};
+
+@fragment
+fn fs_aux(in: VsOut) -> AuxOut {
+    var out: AuxOut;
+    out.id = in.id;
+    out.depth = metric_depth(in);
     return out;
 }
