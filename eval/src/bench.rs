@@ -8,14 +8,14 @@ use anyhow::Result;
 use h2r_scenes::{load_task, tasks_dir, Axis, EpisodeSpec};
 use h2r_sim::math::{down_rotation, Iso};
 use h2r_sim::physics::{FrameCommand, SimConfig};
-use h2r_sim::render::{Camera, Renderer};
+use h2r_sim::render::{Camera, Intrinsics, Outputs, RenderSettings, Renderer};
 use h2r_sim::robot::load_urdf;
 use h2r_sim::scene_fill::{robot_scene, ResolvedLook};
 use nalgebra::Translation3;
 use serde::Serialize;
 
 #[derive(Debug, Serialize)]
-pub struct BenchReport {
+pub struct PhysicsBench {
     /// Physics steps per wall second (each step is `physics_dt_s` of simulated time).
     pub physics_steps_per_s: f64,
     pub physics_dt_s: f64,
@@ -24,56 +24,101 @@ pub struct BenchReport {
     pub physics_steps_per_s_2ms_equiv: f64,
     /// Simulated seconds per wall second, control and IK included.
     pub physics_realtime_factor: f64,
-    pub render_fps: f64,
-    pub render_width: u32,
-    pub render_height: u32,
+}
+
+/// One render setting's throughput: `fps` is control frames per second, each frame rendering
+/// `cameras` RGB images in one submission.
+#[derive(Debug, Serialize)]
+pub struct RenderRow {
+    pub shadows: bool,
+    pub msaa: u32,
+    pub cameras: u32,
+    pub width: u32,
+    pub height: u32,
+    pub fps: f64,
+}
+
+#[derive(Debug, Serialize)]
+pub struct RenderBench {
+    pub rows: Vec<RenderRow>,
+    pub shadow_map_size: u32,
     pub adapter: String,
 }
 
-pub fn run_bench(seconds: f64, render_frames: u32) -> Result<BenchReport> {
+/// The pick-place world after the arm has moved for a while, and the arm's sweep target.
+fn bench_world() -> Result<(h2r_sim::physics::SimWorld, SimConfig)> {
     let task = load_task(&tasks_dir(), "pick_place_cube")?;
     let model = Arc::new(load_urdf(&h2r_sim::xarm7_urdf())?);
     let cfg = SimConfig::default();
     let spec = EpisodeSpec::sample(&task, Axis::Seen, 0, 0)?;
-    let mut world = spec.build_world(&task, model, &cfg)?;
+    let world = spec.build_world(&task, model, &cfg)?;
+    Ok((world, cfg))
+}
+
+fn sweep_target(f: u32, control_hz: u32) -> Iso {
+    let t = f64::from(f) / f64::from(control_hz);
+    let a = t * 1.2;
+    Iso::from_parts(
+        Translation3::new(0.42 + 0.08 * a.cos(), 0.12 * a.sin(), 0.16 + 0.04 * (2.0 * a).sin()),
+        down_rotation(0.3 * a.sin()),
+    )
+}
+
+/// Physics: the arm sweeps a circle above the table for `seconds` of simulated time while the
+/// cube rests.
+pub fn run_physics_bench(seconds: f64) -> Result<PhysicsBench> {
+    let (mut world, cfg) = bench_world()?;
     let frames = (seconds * f64::from(cfg.control_hz)).ceil() as u32;
-    // The arm sweeps a circle above the table while the cube rests.
-    let target = |f: u32| {
-        let t = f64::from(f) / f64::from(cfg.control_hz);
-        let a = t * 1.2;
-        Iso::from_parts(
-            Translation3::new(0.42 + 0.08 * a.cos(), 0.12 * a.sin(), 0.16 + 0.04 * (2.0 * a).sin()),
-            down_rotation(0.3 * a.sin()),
-        )
-    };
     for f in 0..10 {
-        world.step_frame(&FrameCommand { tcp: target(f), gripper: 0.0 });
+        world.step_frame(&FrameCommand { tcp: sweep_target(f, cfg.control_hz), gripper: 0.0 });
     }
     let t0 = Instant::now();
     for f in 10..10 + frames {
-        world.step_frame(&FrameCommand { tcp: target(f), gripper: 0.0 });
+        world.step_frame(&FrameCommand { tcp: sweep_target(f, cfg.control_hz), gripper: 0.0 });
     }
     let wall = t0.elapsed().as_secs_f64();
     let steps = f64::from(frames * cfg.substeps);
     let sim_s = f64::from(frames) / f64::from(cfg.control_hz);
-
-    let mut renderer = Renderer::new()?;
-    let cam = Camera::default_third_person();
-    let scene = robot_scene(&world, &ResolvedLook::default_for(&world)?);
-    renderer.render(&scene, &cam)?;
-    let t1 = Instant::now();
-    for _ in 0..render_frames {
-        renderer.render(&scene, &cam)?;
-    }
-    let rwall = t1.elapsed().as_secs_f64();
-    Ok(BenchReport {
+    Ok(PhysicsBench {
         physics_steps_per_s: steps / wall,
         physics_dt_s: cfg.dt(),
         physics_steps_per_s_2ms_equiv: sim_s / wall * 500.0,
         physics_realtime_factor: sim_s / wall,
-        render_fps: f64::from(render_frames) / rwall,
-        render_width: cam.intrinsics.width,
-        render_height: cam.intrinsics.height,
-        adapter: renderer.adapter().to_string(),
     })
+}
+
+/// Render: the default scene at `width`×`height`, re-filled from the world every frame as in an
+/// episode, for each of shadows + 4× MSAA, 4× MSAA alone and
+/// neither, with one and two cameras per frame.
+pub fn run_render_bench(frames: u32, width: u32, height: u32, shadow_map_size: u32) -> Result<RenderBench> {
+    let (mut world, cfg) = bench_world()?;
+    for f in 0..20 {
+        world.step_frame(&FrameCommand { tcp: sweep_target(f, cfg.control_hz), gripper: 0.0 });
+    }
+    let look = ResolvedLook::default_for(&world)?;
+    let base = Camera::default_third_person();
+    let mut k = base.intrinsics;
+    let (sx, sy) = (f64::from(width) / f64::from(k.width), f64::from(height) / f64::from(k.height));
+    k = Intrinsics { width, height, fx: k.fx * sx, fy: k.fy * sy, cx: k.cx * sx, cy: k.cy * sy };
+    let front = Camera { intrinsics: k, ..base };
+    // The second camera: the same intrinsics from a little to the side (as a human/robot pair or a
+    // second viewpoint would be).
+    let side = Camera::look_at(k, [1.25, -0.45, 0.8], [0.3, 0.0, 0.18]);
+    let mut renderer = Renderer::with_settings(RenderSettings { shadows: true, msaa: 4, shadow_map_size })?;
+    let mut rows = Vec::new();
+    for (shadows, msaa) in [(true, 4), (false, 4), (false, 1)] {
+        renderer.set_settings(RenderSettings { shadows, msaa, shadow_map_size })?;
+        for cams in [vec![front], vec![front, side]] {
+            let scene = robot_scene(&world, &look);
+            renderer.render_cameras(&scene, &cams, Outputs::RGB)?; // warm-up: targets, pipelines
+            let t = Instant::now();
+            for _ in 0..frames {
+                let scene = robot_scene(&world, &look);
+                renderer.render_cameras(&scene, &cams, Outputs::RGB)?;
+            }
+            let fps = f64::from(frames) / t.elapsed().as_secs_f64();
+            rows.push(RenderRow { shadows, msaa, cameras: cams.len() as u32, width, height, fps });
+        }
+    }
+    Ok(RenderBench { rows, shadow_map_size, adapter: renderer.adapter().to_string() })
 }

@@ -4,7 +4,7 @@ use std::path::PathBuf;
 use std::process::ExitCode;
 
 use clap::{Parser, Subcommand};
-use h2r_eval::bench::run_bench;
+use h2r_eval::bench::{run_physics_bench, run_render_bench};
 use h2r_eval::{run_eval, EvalOptions};
 
 #[derive(Parser, Debug)]
@@ -49,17 +49,42 @@ enum Command {
         #[arg(long)]
         tasks_dir: Option<PathBuf>,
     },
-    /// Physics and rendering throughput on this machine.
+    /// Throughput on this machine: physics and rendering (wall-clock figures; compare them as
+    /// ratios against the MuJoCo reference measured in the same sitting).
     Bench {
+        #[command(subcommand)]
+        what: BenchWhat,
+    },
+}
+
+#[derive(Subcommand, Debug)]
+enum BenchWhat {
+    /// Physics steps per second of the pick-place scene with the arm sweeping (IK and control included).
+    Physics {
         /// Print one JSON object instead of text.
         #[arg(long)]
         json: bool,
         /// Simulated seconds of arm motion to time.
         #[arg(long, default_value_t = 10.0)]
         seconds: f64,
-        /// Frames to render.
-        #[arg(long, default_value_t = 300)]
-        render_frames: u32,
+    },
+    /// Render frames per second for shadows + 4x MSAA, 4x MSAA alone and neither, one and two
+    /// cameras per frame.
+    Render {
+        /// Print one JSON object `{"rows": [...]}` instead of a table.
+        #[arg(long)]
+        json: bool,
+        /// Frames timed per row.
+        #[arg(long, default_value_t = 200)]
+        frames: u32,
+        #[arg(long, default_value_t = 424)]
+        width: u32,
+        #[arg(long, default_value_t = 240)]
+        height: u32,
+        /// Shadow-map side in texels (the renderer's default; MuJoCo's reference scene uses 2048 over
+        /// a larger area).
+        #[arg(long, default_value_t = 1024)]
+        shadow_map: u32,
     },
 }
 
@@ -99,20 +124,47 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             eprintln!("wrote {}/results.json and episodes.jsonl", out.display());
             Ok(())
         }
-        Command::Bench { json, seconds, render_frames } => {
+        Command::Bench { what: BenchWhat::Physics { json, seconds } } => {
             if !(seconds > 0.0 && seconds <= 600.0) {
                 anyhow::bail!("--seconds {seconds} is out of range: use (0, 600]");
             }
-            if render_frames == 0 {
-                anyhow::bail!("--render-frames must be at least 1");
-            }
-            let r = run_bench(seconds, render_frames)?;
+            let r = run_physics_bench(seconds)?;
             if json {
                 println!("{}", serde_json::to_string(&r)?);
             } else {
-                println!("physics: {:.0} steps/s at dt = {:.3} ms ({:.0} steps/s in 2 ms equivalents, {:.1}× real time incl. IK)",
-                    r.physics_steps_per_s, r.physics_dt_s * 1e3, r.physics_steps_per_s_2ms_equiv, r.physics_realtime_factor);
-                println!("render:  {:.1} fps at {}×{} on {}", r.render_fps, r.render_width, r.render_height, r.adapter);
+                println!(
+                    "physics: {:.0} steps/s at dt = {:.3} ms ({:.0} steps/s in 2 ms equivalents, {:.1}x real time incl. IK)",
+                    r.physics_steps_per_s,
+                    r.physics_dt_s * 1e3,
+                    r.physics_steps_per_s_2ms_equiv,
+                    r.physics_realtime_factor
+                );
+            }
+            Ok(())
+        }
+        Command::Bench { what: BenchWhat::Render { json, frames, width, height, shadow_map } } => {
+            if frames == 0 || frames > 100_000 {
+                anyhow::bail!("--frames {frames} is out of range: use 1 to 100000");
+            }
+            if width == 0 || height == 0 || width > 8192 || height > 8192 {
+                anyhow::bail!("--width/--height {width}x{height} is invalid: both must be between 1 and 8192");
+            }
+            let r = run_render_bench(frames, width, height, shadow_map)?;
+            if json {
+                println!("{}", serde_json::to_string(&r)?);
+            } else {
+                println!("render on {} (shadow map {}²):", r.adapter, r.shadow_map_size);
+                println!("{:<8} {:>5} {:>8} {:>10} {:>9}", "shadows", "msaa", "cameras", "size", "fps");
+                for row in &r.rows {
+                    println!(
+                        "{:<8} {:>5} {:>8} {:>10} {:>9.1}",
+                        row.shadows,
+                        row.msaa,
+                        row.cameras,
+                        format!("{}x{}", row.width, row.height),
+                        row.fps
+                    );
+                }
             }
             Ok(())
         }

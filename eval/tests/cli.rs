@@ -130,9 +130,25 @@ fn eval_writes_results_and_is_repeatable_across_workers() {
 
 #[test]
 fn bench_json_has_the_keys() {
-    let out = h2r(&["bench", "--json", "--seconds", "0.5", "--render-frames", "5"]);
+    let out = h2r(&["bench", "physics", "--json", "--seconds", "0.5"]);
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
     assert!(v["physics_steps_per_s"].as_f64().unwrap() > 0.0);
-    assert!(v["render_fps"].as_f64().unwrap() > 0.0);
+
+    let out = h2r(&["bench", "render", "--json", "--frames", "2"]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let rows = v["rows"].as_array().unwrap();
+    let settings: Vec<(bool, u64, u64)> = rows
+        .iter()
+        .map(|r| (r["shadows"].as_bool().unwrap(), r["msaa"].as_u64().unwrap(), r["cameras"].as_u64().unwrap()))
+        .collect();
+    assert_eq!(settings, vec![(true, 4, 1), (true, 4, 2), (false, 4, 1), (false, 4, 2), (false, 1, 1), (false, 1, 2)]);
+    for r in rows {
+        assert_eq!((r["width"].as_u64(), r["height"].as_u64()), (Some(424), Some(240)));
+        assert!(r["fps"].as_f64().unwrap() > 0.0);
+    }
+    let bad = h2r(&["bench", "render", "--width", "0"]);
+    assert!(!bad.status.success());
+    assert!(String::from_utf8_lossy(&bad.stderr).contains("--width"));
 }

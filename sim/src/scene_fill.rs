@@ -93,7 +93,13 @@ impl ResolvedLook {
 pub fn robot_scene(world: &SimWorld, look: &ResolvedLook) -> RenderScene {
     let mut scene = RenderScene { lighting: look.lighting.clone(), ..RenderScene::default() };
     let (geom, pose) = world.table.geometry();
-    scene.instances.push(Instance { geometry: geom, pose, material: look.table.clone(), id: ID_TABLE });
+    scene.instances.push(Instance {
+        geometry: geom,
+        pose,
+        material: look.table.clone(),
+        id: ID_TABLE,
+        casts_shadow: false,
+    });
     push_table_legs(&mut scene, world, look);
     if look.backdrop {
         push_backdrop(&mut scene, look);
@@ -110,6 +116,7 @@ pub fn robot_scene(world: &SimWorld, look: &ResolvedLook) -> RenderScene {
                 pose: pose * v.origin,
                 material: Material { base_color: rgba, specular: 0.35, roughness: 0.4, texture: None, tile_m: 0.1 },
                 id: ID_ROBOT,
+                casts_shadow: true,
             });
         }
     }
@@ -120,6 +127,7 @@ pub fn robot_scene(world: &SimWorld, look: &ResolvedLook) -> RenderScene {
             pose: o.pose(&world.physics),
             material,
             id: ID_FIRST_OBJECT + i as u32,
+            casts_shadow: true,
         });
     }
     scene
@@ -140,6 +148,7 @@ fn push_table_legs(scene: &mut RenderScene, world: &SimWorld, look: &ResolvedLoo
             pose: Iso::translation(x, y, -t.thickness - h / 2.0),
             material: material.clone(),
             id: ID_TABLE,
+            casts_shadow: false,
         });
     }
 }
@@ -160,6 +169,7 @@ fn push_backdrop(scene: &mut RenderScene, look: &ResolvedLook) {
             pose: Iso::translation(c[0], c[1], c[2]),
             material: m.clone(),
             id: ID_BACKDROP,
+            casts_shadow: false,
         });
     }
 }

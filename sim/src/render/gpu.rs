@@ -165,6 +165,25 @@ impl MeshKey {
     }
 }
 
+/// Which fragment outputs a main pass writes.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+enum PassKind {
+    /// Colour only (any sample count).
+    Color,
+    /// Colour, ids and metric depth (single-sampled).
+    All,
+    /// Ids and metric depth only (after a multisampled colour pass).
+    Aux,
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+struct PipeKey {
+    kind: PassKind,
+    samples: u32,
+    shadows: bool,
+    textured: bool,
+}
+
 /// Render targets and read-back buffers of one camera.
 struct CameraSlot {
     width: u32,
@@ -204,9 +223,9 @@ pub struct Renderer {
     resources_layout: wgpu::BindGroupLayout,
     main_layout: wgpu::PipelineLayout,
     shadow_pipeline: wgpu::RenderPipeline,
-    color_pipelines: HashMap<u32, wgpu::RenderPipeline>,
-    all_pipeline: wgpu::RenderPipeline,
-    aux_pipeline: wgpu::RenderPipeline,
+    /// Main-pass pipelines, built on first use: shadows and texturing are pipeline constants so the
+    /// software rasteriser never runs code a pixel does not need.
+    pipelines: HashMap<PipeKey, wgpu::RenderPipeline>,
     shadow_map: wgpu::Texture,
     shadow_globals: wgpu::Buffer,
     shadow_bg: wgpu::BindGroup,
@@ -415,22 +434,6 @@ impl Renderer {
             multiview_mask: None,
             cache: None,
         });
-        let all_pipeline = Self::main_pipeline(
-            &device,
-            &main_layout,
-            &shader,
-            "fs_all",
-            &[color_target(COLOR_FORMAT), color_target(ID_FORMAT), color_target(METRIC_DEPTH_FORMAT)],
-            1,
-        );
-        let aux_pipeline = Self::main_pipeline(
-            &device,
-            &main_layout,
-            &shader,
-            "fs_aux",
-            &[color_target(ID_FORMAT), color_target(METRIC_DEPTH_FORMAT)],
-            1,
-        );
         let shadow_globals = device.create_buffer(&wgpu::BufferDescriptor {
             label: Some("shadow globals"),
             size: std::mem::size_of::<Globals>() as u64,
@@ -483,9 +486,7 @@ impl Renderer {
             resources_layout,
             main_layout,
             shadow_pipeline,
-            color_pipelines: HashMap::new(),
-            all_pipeline,
-            aux_pipeline,
+            pipelines: HashMap::new(),
             shadow_map,
             shadow_globals,
             shadow_bg,
@@ -497,7 +498,14 @@ impl Renderer {
             instance_buf: None,
             slots: Vec::new(),
         };
-        r.ensure_color_pipeline(settings.msaa)?;
+        for textured in [false, true] {
+            r.ensure_pipeline(PipeKey {
+                kind: PassKind::Color,
+                samples: settings.msaa,
+                shadows: settings.shadows,
+                textured,
+            })?;
+        }
         Ok(r)
     }
 
@@ -528,6 +536,7 @@ impl Renderer {
         fragment: &str,
         targets: &[Option<wgpu::ColorTargetState>],
         samples: u32,
+        constants: &[(&str, f64)],
     ) -> wgpu::RenderPipeline {
         device.create_render_pipeline(&wgpu::RenderPipelineDescriptor {
             label: Some(fragment),
@@ -555,7 +564,7 @@ impl Renderer {
             fragment: Some(wgpu::FragmentState {
                 module: shader,
                 entry_point: Some(fragment),
-                compilation_options: Default::default(),
+                compilation_options: wgpu::PipelineCompilationOptions { constants, ..Default::default() },
                 targets,
             }),
             multiview_mask: None,
@@ -563,23 +572,38 @@ impl Renderer {
         })
     }
 
-    fn ensure_color_pipeline(&mut self, samples: u32) -> Result<(), RenderError> {
-        if self.color_pipelines.contains_key(&samples) {
+    fn ensure_pipeline(&mut self, key: PipeKey) -> Result<(), RenderError> {
+        if self.pipelines.contains_key(&key) {
             return Ok(());
         }
+        let (fragment, targets): (&str, Vec<Option<wgpu::ColorTargetState>>) = match key.kind {
+            PassKind::Color => ("fs_color", vec![color_target(COLOR_FORMAT)]),
+            PassKind::All => {
+                ("fs_all", vec![color_target(COLOR_FORMAT), color_target(ID_FORMAT), color_target(METRIC_DEPTH_FORMAT)])
+            }
+            PassKind::Aux => ("fs_aux", vec![color_target(ID_FORMAT), color_target(METRIC_DEPTH_FORMAT)]),
+        };
+        let constants: Vec<(&str, f64)> = match key.kind {
+            PassKind::Aux => Vec::new(),
+            _ => vec![
+                ("SHADOWS", if key.shadows { 1.0 } else { 0.0 }),
+                ("TEXTURED", if key.textured { 1.0 } else { 0.0 }),
+            ],
+        };
         let scope = self.device.push_error_scope(wgpu::ErrorFilter::Validation);
         let p = Self::main_pipeline(
             &self.device,
             &self.main_layout,
             &self.shader,
-            "fs_color",
-            &[color_target(COLOR_FORMAT)],
-            samples,
+            fragment,
+            &targets,
+            key.samples,
+            &constants,
         );
         if let Some(e) = pollster::block_on(scope.pop()) {
             return Err(RenderError::Device { adapter: self.adapter.to_string(), message: e.to_string() });
         }
-        self.color_pipelines.insert(samples, p);
+        self.pipelines.insert(key, p);
         Ok(())
     }
 
@@ -676,7 +700,6 @@ impl Renderer {
     /// Changes shadows, MSAA or the shadow-map size; targets are rebuilt on the next frame.
     pub fn set_settings(&mut self, settings: RenderSettings) -> Result<(), RenderError> {
         settings.validate()?;
-        self.ensure_color_pipeline(settings.msaa)?;
         if settings.shadow_map_size != self.settings.shadow_map_size {
             self.shadow_map = Self::make_shadow_map(&self.device, settings.shadow_map_size);
             self.rebuild_resources();
@@ -823,8 +846,13 @@ impl Renderer {
         let l = &scene.lighting;
         let mut fill_dir = [[0.0f32; 4]; MAX_FILL_LIGHTS];
         let mut fill_color = [[0.0f32; 4]; MAX_FILL_LIGHTS];
+        let towards = |d: [f32; 3]| {
+            let n = (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt().max(1e-9);
+            [-d[0] / n, -d[1] / n, -d[2] / n]
+        };
         for (i, f) in l.fill.iter().take(MAX_FILL_LIGHTS).enumerate() {
-            fill_dir[i] = [f.direction[0], f.direction[1], f.direction[2], 0.0];
+            let t = towards(f.direction);
+            fill_dir[i] = [t[0], t[1], t[2], 0.0];
             fill_color[i] = [f.color[0] * f.intensity, f.color[1] * f.intensity, f.color[2] * f.intensity, 1.0];
         }
         let (view_proj, cp, fwd) = match camera {
@@ -838,11 +866,14 @@ impl Renderer {
             light_view_proj: to_cols(light_vp),
             camera_pos: [cp.x as f32, cp.y as f32, cp.z as f32, 1.0],
             camera_forward: [fwd.x as f32, fwd.y as f32, fwd.z as f32, 0.0],
-            key_dir: [k.direction[0], k.direction[1], k.direction[2], if self.settings.shadows { 1.0 } else { 0.0 }],
+            key_dir: {
+                let t = towards(k.direction);
+                [t[0], t[1], t[2], if self.settings.shadows { 1.0 } else { 0.0 }]
+            },
             key_color: [k.color[0] * k.intensity, k.color[1] * k.intensity, k.color[2] * k.intensity, 1.0],
             fill_dir,
             fill_color,
-            ambient: [l.ambient[0], l.ambient[1], l.ambient[2], l.fill.len().min(MAX_FILL_LIGHTS) as f32],
+            ambient: [l.ambient[0], l.ambient[1], l.ambient[2], 0.0],
             shadow: [1.0 / self.settings.shadow_map_size as f32, texel_world as f32, 0.0, 0.0],
         }
     }
@@ -898,8 +929,10 @@ impl Renderer {
         }
 
         // Meshes (cached by geometry) and per-instance data grouped by mesh, in scene order.
-        let mut order: Vec<MeshKey> = Vec::new();
-        let mut groups: HashMap<MeshKey, Vec<InstanceRaw>> = HashMap::new();
+        // Grouped by (textured, mesh, casts shadow); untextured groups first, so each pass switches
+        // pipeline once.
+        let mut order: Vec<(bool, MeshKey, bool)> = Vec::new();
+        let mut groups: HashMap<(bool, MeshKey, bool), Vec<InstanceRaw>> = HashMap::new();
         for inst in &scene.instances {
             let key = self.ensure_mesh(&inst.geometry)?;
             let layer = match &inst.material.texture {
@@ -913,11 +946,13 @@ impl Renderer {
                 params: [m.specular, m.roughness, m.tile_m, layer as f32],
                 id: inst.id,
             };
+            let key = (layer > 0, key, inst.casts_shadow);
             if !groups.contains_key(&key) {
                 order.push(key.clone());
             }
             groups.entry(key).or_default().push(raw);
         }
+        order.sort_by_key(|k| k.0);
         let mut all: Vec<InstanceRaw> = Vec::with_capacity(scene.instances.len());
         let mut ranges = Vec::with_capacity(order.len());
         for key in &order {
@@ -950,9 +985,36 @@ impl Renderer {
             self.queue.write_buffer(&self.slots[i].globals, 0, bytemuck::bytes_of(&g));
         }
 
-        let draw = |pass: &mut wgpu::RenderPass<'_>| {
+        let want_aux = outputs.depth || outputs.mask;
+        let single_pass_all = samples == 1 && want_aux;
+        let main_kind = if single_pass_all { PassKind::All } else { PassKind::Color };
+        let shadows = self.settings.shadows;
+        for textured in [false, true] {
+            self.ensure_pipeline(PipeKey { kind: main_kind, samples, shadows, textured })?;
+            if want_aux && !single_pass_all {
+                self.ensure_pipeline(PipeKey { kind: PassKind::Aux, samples: 1, shadows: false, textured: false })?;
+            }
+        }
+        let Some((instance_buf, _)) = &self.instance_buf else {
+            return Err(RenderError::Readback("instance buffer missing".into()));
+        };
+        // `kind` None: the shadow pass (its pipeline is set by the caller, casters only).
+        let draw = |pass: &mut wgpu::RenderPass<'_>, kind: Option<PassKind>| {
             pass.set_vertex_buffer(1, instance_buf.slice(..));
-            for (key, range) in &ranges {
+            let mut current: Option<bool> = None;
+            for ((textured, key, casts), range) in &ranges {
+                match kind {
+                    None if !casts => continue,
+                    None => {}
+                    Some(k) => {
+                        let textured = *textured && k != PassKind::Aux;
+                        if current != Some(textured) {
+                            let (samples, shadows) = if k == PassKind::Aux { (1, false) } else { (samples, shadows) };
+                            pass.set_pipeline(&self.pipelines[&PipeKey { kind: k, samples, shadows, textured }]);
+                            current = Some(textured);
+                        }
+                    }
+                }
                 let mesh = &self.meshes[key];
                 pass.set_vertex_buffer(0, mesh.vertices.slice(..));
                 pass.set_index_buffer(mesh.indices.slice(..), wgpu::IndexFormat::Uint32);
@@ -974,15 +1036,13 @@ impl Renderer {
             });
             pass.set_pipeline(&self.shadow_pipeline);
             pass.set_bind_group(0, &self.shadow_bg, &[]);
-            draw(&mut pass);
+            draw(&mut pass, None);
         }
         let bg = scene.background;
         let clear_color = wgpu::Color { r: f64::from(bg[0]), g: f64::from(bg[1]), b: f64::from(bg[2]), a: 1.0 };
         let clear_ids = wgpu::Color::TRANSPARENT;
         // Background depth: the bits of f32::INFINITY.
         let clear_depth = wgpu::Color { r: f64::from(f32::INFINITY.to_bits()), g: 0.0, b: 0.0, a: 0.0 };
-        let want_aux = outputs.depth || outputs.mask;
-        let color_pipeline = &self.color_pipelines[&samples];
         for slot in self.slots.iter().take(cameras.len()) {
             let color_view = slot.color.create_view(&wgpu::TextureViewDescriptor::default());
             let ms_view = slot.color_ms.as_ref().map(|t| t.create_view(&wgpu::TextureViewDescriptor::default()));
@@ -1004,7 +1064,6 @@ impl Renderer {
                     stencil_ops: None,
                 })
             };
-            let single_pass_all = samples == 1 && want_aux;
             {
                 let color_att = match &ms_view {
                     Some(ms) => attachment(ms, Some(&color_view), clear_color),
@@ -1021,10 +1080,9 @@ impl Renderer {
                     depth_stencil_attachment: depth_attachment(&depth_view),
                     ..Default::default()
                 });
-                pass.set_pipeline(if single_pass_all { &self.all_pipeline } else { color_pipeline });
                 pass.set_bind_group(0, &slot.globals_bg, &[]);
                 pass.set_bind_group(1, &self.resources_bg, &[]);
-                draw(&mut pass);
+                draw(&mut pass, Some(main_kind));
             }
             if want_aux && !single_pass_all {
                 let Some(aux_depth) = &slot.aux_depth else {
@@ -1040,10 +1098,9 @@ impl Renderer {
                     depth_stencil_attachment: depth_attachment(&aux_view),
                     ..Default::default()
                 });
-                pass.set_pipeline(&self.aux_pipeline);
                 pass.set_bind_group(0, &slot.globals_bg, &[]);
                 pass.set_bind_group(1, &self.resources_bg, &[]);
-                draw(&mut pass);
+                draw(&mut pass, Some(PassKind::Aux));
             }
             let size = wgpu::Extent3d { width: slot.width, height: slot.height, depth_or_array_layers: 1 };
             let mut copies = vec![(&slot.color, &slot.color_readback)];

@@ -40,6 +40,9 @@ pub struct Instance {
     pub pose: Iso,
     pub material: Material,
     pub id: InstanceId,
+    /// Drawn into the key light's shadow map. Large receivers that can shadow nothing of interest
+    /// (floor, walls, the table top) leave it off: the shadow pass is then nearly free.
+    pub casts_shadow: bool,
 }
 
 /// A directional light.

@@ -1,5 +1,6 @@
 // h2r forward renderer: Blinn–Phong with a shadow-casting directional key light, up to three fill
-// lights and a hemispheric ambient term; box-mapped textures from a texture array.
+// lights and a hemispheric ambient term; box-mapped textures from a texture array. Written for
+// software rasterisers (llvmpipe/lavapipe): few branches, one texture and one shadow tap per pixel.
 // Entry points: vs_main + fs_color (colour only, any sample count), fs_all (colour, instance id,
 // metric depth), fs_aux (id and metric depth only, for multisampled colour passes), vs_shadow (the
 // key light's depth map).
@@ -9,13 +10,17 @@ struct Globals {
     light_view_proj: mat4x4<f32>,
     camera_pos: vec4<f32>,
     camera_forward: vec4<f32>, // optical axis (unit), for metric depth
-    key_dir: vec4<f32>,        // direction the light travels; w = 1 when shadows are on
+    key_dir: vec4<f32>,        // unit direction towards the light; w = 1 when shadows are on
     key_color: vec4<f32>,      // colour × intensity
-    fill_dir: array<vec4<f32>, 3>,
-    fill_color: array<vec4<f32>, 3>,
-    ambient: vec4<f32>,        // w = number of fill lights
+    fill_dir: array<vec4<f32>, 3>,   // unit directions towards the lights
+    fill_color: array<vec4<f32>, 3>, // zero for absent lights
+    ambient: vec4<f32>,
     shadow: vec4<f32>,         // x = shadow-map texel size (uv), y = world size of a texel
 };
+
+// Pipeline constants: compiled out when off, so the software rasteriser does not run them.
+override SHADOWS: bool = true;
+override TEXTURED: bool = true;
 
 @group(0) @binding(0) var<uniform> globals: Globals;
 @group(1) @binding(0) var shadow_map: texture_depth_2d;
@@ -41,9 +46,10 @@ struct VsOut {
     @location(1) normal: vec3<f32>,
     @location(2) color: vec4<f32>,
     @location(3) params: vec4<f32>,
-    @location(4) obj_pos: vec3<f32>,
-    @location(5) obj_normal: vec3<f32>,
-    @location(6) @interpolate(flat) id: u32,
+    // Texture coordinates: the object-frame position projected onto the plane facing the vertex
+    // normal, in tiles.
+    @location(4) uv: vec2<f32>,
+    @location(5) @interpolate(flat) id: u32,
 };
 
 @vertex
@@ -57,8 +63,14 @@ fn vs_main(v: VsIn) -> VsOut {
     out.normal = (model * vec4<f32>(v.normal, 0.0)).xyz;
     out.color = v.color;
     out.params = v.params;
-    out.obj_pos = v.position;
-    out.obj_normal = v.normal;
+    let a = abs(v.normal);
+    var uv = v.position.xz;
+    if a.z >= a.x && a.z >= a.y {
+        uv = v.position.xy;
+    } else if a.x >= a.y {
+        uv = v.position.yz;
+    }
+    out.uv = uv / max(v.params.z, 1e-4);
     out.id = v.id;
     return out;
 }
@@ -71,7 +83,7 @@ fn vs_shadow(v: VsIn) -> @builtin(position) vec4<f32> {
 
 // Fraction of the key light reaching `world_pos` (1 = lit), 4-tap filtered comparison.
 fn key_visibility(world_pos: vec3<f32>, n: vec3<f32>) -> f32 {
-    if globals.key_dir.w < 0.5 {
+    if !SHADOWS {
         return 1.0;
     }
     // Normal offset against acne on surfaces grazing the light.
@@ -80,58 +92,36 @@ fn key_visibility(world_pos: vec3<f32>, n: vec3<f32>) -> f32 {
     if uv.x < 0.0 || uv.x > 1.0 || uv.y < 0.0 || uv.y > 1.0 || p.z > 1.0 {
         return 1.0;
     }
-    let t = globals.shadow.x * 0.5;
-    var lit = 0.0;
-    lit += textureSampleCompareLevel(shadow_map, shadow_sampler, uv + vec2<f32>(-t, -t), p.z);
-    lit += textureSampleCompareLevel(shadow_map, shadow_sampler, uv + vec2<f32>(t, -t), p.z);
-    lit += textureSampleCompareLevel(shadow_map, shadow_sampler, uv + vec2<f32>(-t, t), p.z);
-    lit += textureSampleCompareLevel(shadow_map, shadow_sampler, uv + vec2<f32>(t, t), p.z);
-    return lit * 0.25;
+    // One comparison tap; linear comparison filtering blends the 2×2 nearest texels.
+    return textureSampleCompareLevel(shadow_map, shadow_sampler, uv, p.z);
 }
 
-// Albedo: base colour times the box-mapped texture (the object-frame plane facing the normal).
+// Albedo: base colour times the texture layer (`TEXTURED` is a pipeline constant, so the implicit
+// derivatives stay in uniform control flow).
 fn albedo(in: VsOut) -> vec3<f32> {
-    // Derivatives first, in uniform control flow.
-    let p = in.obj_pos / max(in.params.z, 1e-4);
-    let dx = dpdx(p);
-    let dy = dpdy(p);
-    let layer = i32(in.params.w + 0.5);
-    if layer <= 0 {
+    if !TEXTURED {
         return in.color.rgb;
     }
-    let a = abs(in.obj_normal);
-    var uv: vec2<f32>;
-    var gx: vec2<f32>;
-    var gy: vec2<f32>;
-    if a.z >= a.x && a.z >= a.y {
-        uv = p.xy; gx = dx.xy; gy = dy.xy;
-    } else if a.x >= a.y {
-        uv = p.yz; gx = dx.yz; gy = dy.yz;
-    } else {
-        uv = p.xz; gx = dx.xz; gy = dy.xz;
-    }
-    return in.color.rgb * textureSampleGrad(textures, tex_sampler, uv, layer, gx, gy).rgb;
+    let layer = i32(in.params.w + 0.5);
+    return in.color.rgb * textureSample(textures, tex_sampler, in.uv, layer).rgb;
 }
 
 fn shade(in: VsOut) -> vec3<f32> {
-    let n = normalize(in.normal);
-    let v = normalize(globals.camera_pos.xyz - in.world_pos);
     let base = albedo(in);
-    let shininess = mix(128.0, 8.0, clamp(in.params.y, 0.0, 1.0));
-    // Hemispheric ambient: a little brighter from above.
-    var rgb = base * globals.ambient.rgb * (0.75 + 0.25 * n.z);
-    let lk = normalize(-globals.key_dir.xyz);
-    let ndl = max(dot(n, lk), 0.0);
+    let n = normalize(in.normal);
+    // Hemispheric ambient (a little brighter from above) and two fill lights, no branches.
+    var rgb = base * (globals.ambient.rgb * (0.75 + 0.25 * n.z)
+        + globals.fill_color[0].rgb * max(dot(n, globals.fill_dir[0].xyz), 0.0)
+        + globals.fill_color[1].rgb * max(dot(n, globals.fill_dir[1].xyz), 0.0)
+        + globals.fill_color[2].rgb * max(dot(n, globals.fill_dir[2].xyz), 0.0));
+    // Key light (direction towards the light, unit, precomputed).
+    let ndl = dot(n, globals.key_dir.xyz);
     if ndl > 0.0 {
-        let vis = key_visibility(in.world_pos, n);
-        let h = normalize(lk + v);
+        let v = normalize(globals.camera_pos.xyz - in.world_pos);
+        let h = normalize(globals.key_dir.xyz + v);
+        let shininess = mix(128.0, 8.0, clamp(in.params.y, 0.0, 1.0));
         let spec = in.params.x * pow(max(dot(n, h), 0.0), shininess);
-        rgb += vis * globals.key_color.rgb * (base * ndl + spec);
-    }
-    let fills = i32(globals.ambient.w + 0.5);
-    for (var i = 0; i < fills; i++) {
-        let l = normalize(-globals.fill_dir[i].xyz);
-        rgb += base * globals.fill_color[i].rgb * max(dot(n, l), 0.0);
+        rgb += key_visibility(in.world_pos, n) * globals.key_color.rgb * (base * ndl + spec);
     }
     return rgb;
 }
