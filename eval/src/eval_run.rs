@@ -27,6 +27,8 @@ pub struct EvalOptions {
     pub out: PathBuf,
     pub workers: usize,
     pub frames: Option<PathBuf>,
+    /// Write one MP4 per camera per episode into this folder.
+    pub video: Option<PathBuf>,
     pub urdf: PathBuf,
     pub tasks_dir: Option<PathBuf>,
     pub progress: bool,
@@ -64,9 +66,12 @@ pub fn run_eval(opts: &EvalOptions) -> Result<Results> {
     if let Some(f) = &opts.frames {
         check_writable(f, "--frames")?;
     }
+    if let Some(v) = &opts.video {
+        check_writable(v, "--video")?;
+    }
     let specs: Vec<EpisodeSpec> =
         (0..opts.episodes).map(|i| EpisodeSpec::sample(&task, Axis::Seen, i, opts.seed)).collect::<Result<_, _>>()?;
-    let render = inputs.robot_rgb || opts.frames.is_some() || !opts.no_render;
+    let render = inputs.robot_rgb || opts.frames.is_some() || opts.video.is_some() || !opts.no_render;
     // Every material an episode names must exist before any work starts.
     let materials = Arc::new(MaterialLibrary::load_default()?);
     let look = SceneLook::default();
@@ -107,6 +112,7 @@ pub fn run_eval(opts: &EvalOptions) -> Result<Results> {
             let (task, model, specs, next) = (task.clone(), model.clone(), &specs, &next);
             let policy_name = opts.policy.clone();
             let frames = opts.frames.clone();
+            let video = opts.video.clone();
             let (materials, look) = (materials.clone(), look.clone());
             scope.spawn(move || {
                 let setup = || -> Result<(Box<dyn h2r_policies::Policy>, EpisodeEnv)> {
@@ -118,6 +124,7 @@ pub fn run_eval(opts: &EvalOptions) -> Result<Results> {
                         camera: Camera::default_third_person(),
                         renderer,
                         frames_dir: frames,
+                        video_dir: video,
                         materials: materials.clone(),
                         look: look.clone(),
                     };

@@ -5,7 +5,9 @@ use std::process::ExitCode;
 
 use clap::{Parser, Subcommand};
 use h2r_eval::bench::{run_physics_bench, run_render_bench};
+use h2r_eval::render_cmd::{run_render, RenderOptions};
 use h2r_eval::{run_eval, EvalOptions};
+use h2r_sim::render::RenderSettings;
 
 #[derive(Parser, Debug)]
 #[command(name = "h2r", version, about = "Simulation-backed evaluation harness for Human2Robot policies")]
@@ -39,6 +41,9 @@ enum Command {
         /// Save every robot-camera frame as PNG under this folder.
         #[arg(long)]
         frames: Option<PathBuf>,
+        /// Write one MP4 (H.264, yuv420p, 30 fps) per camera per episode into this folder.
+        #[arg(long)]
+        video: Option<PathBuf>,
         /// Do not render camera frames when the policy does not read them (faster).
         #[arg(long)]
         no_render: bool,
@@ -48,6 +53,50 @@ enum Command {
         /// Folder of task files [default: the bundled assets/tasks].
         #[arg(long)]
         tasks_dir: Option<PathBuf>,
+    },
+    /// Render the first frame of an episode to PNG, in any look (table, wall, floor, object
+    /// materials by name from assets/materials.toml), optionally with depth, mask and distractors.
+    Render {
+        #[arg(long, default_value = "pick_place_cube")]
+        task: String,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// Episode index within the seed's set.
+        #[arg(long, default_value_t = 0)]
+        index: u32,
+        /// TOML file with a scene look: table, wall, floor, backdrop, lighting, [objects].
+        #[arg(long)]
+        look: Option<PathBuf>,
+        /// Table material name.
+        #[arg(long)]
+        table: Option<String>,
+        /// Wall material name.
+        #[arg(long)]
+        wall: Option<String>,
+        /// Floor material name.
+        #[arg(long)]
+        floor: Option<String>,
+        /// Object material override OBJECT=MATERIAL (repeatable).
+        #[arg(long = "material")]
+        materials: Vec<String>,
+        /// Number of seeded distractor objects (0–40).
+        #[arg(long, default_value_t = 0)]
+        distractors: u32,
+        /// Output PNG.
+        #[arg(long, default_value = "frame.png")]
+        out: PathBuf,
+        /// Also write metric depth as a 16-bit PNG in millimetres.
+        #[arg(long)]
+        depth: Option<PathBuf>,
+        /// Also write the instance mask (one colour per object).
+        #[arg(long)]
+        mask: Option<PathBuf>,
+        /// Turn the key light's shadow map off.
+        #[arg(long)]
+        no_shadows: bool,
+        /// Samples per pixel: 1 or 4.
+        #[arg(long, default_value_t = 4)]
+        msaa: u32,
     },
     /// Throughput on this machine: physics and rendering (wall-clock figures; compare them as
     /// ratios against the MuJoCo reference measured in the same sitting).
@@ -104,7 +153,7 @@ fn main() -> ExitCode {
 
 fn run(cli: Cli) -> anyhow::Result<()> {
     match cli.command {
-        Command::Eval { task, policy, episodes, seed, out, workers, frames, no_render, urdf, tasks_dir } => {
+        Command::Eval { task, policy, episodes, seed, out, workers, frames, video, no_render, urdf, tasks_dir } => {
             let out = out.unwrap_or_else(|| PathBuf::from(format!("results/{task}-{policy}-seed{seed}")));
             let opts = EvalOptions {
                 task,
@@ -114,6 +163,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 out: out.clone(),
                 workers,
                 frames,
+                video,
                 urdf: urdf.unwrap_or_else(h2r_sim::xarm7_urdf),
                 tasks_dir,
                 progress: true,
@@ -122,6 +172,42 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             let results = run_eval(&opts)?;
             print!("{}", results.table());
             eprintln!("wrote {}/results.json and episodes.jsonl", out.display());
+            Ok(())
+        }
+        Command::Render {
+            task,
+            seed,
+            index,
+            look,
+            table,
+            wall,
+            floor,
+            materials,
+            distractors,
+            out,
+            depth,
+            mask,
+            no_shadows,
+            msaa,
+        } => {
+            let settings = RenderSettings { shadows: !no_shadows, msaa, ..RenderSettings::default() };
+            let opts = RenderOptions {
+                task,
+                seed,
+                index,
+                look,
+                table,
+                wall,
+                floor,
+                materials,
+                distractors,
+                out: out.clone(),
+                depth,
+                mask,
+                settings,
+            };
+            run_render(&opts)?;
+            eprintln!("wrote {}", out.display());
             Ok(())
         }
         Command::Bench { what: BenchWhat::Physics { json, seconds } } => {

@@ -14,6 +14,7 @@ use h2r_sim::render::MaterialLibrary;
 use h2r_sim::render::{Camera, Outputs, Renderer};
 use h2r_sim::robot::RobotModel;
 use h2r_sim::scene_fill::{robot_scene, SceneLook};
+use h2r_sim::video::Mp4Writer;
 use serde::{Deserialize, Serialize};
 
 /// What an episode needs besides its spec and policy.
@@ -26,6 +27,8 @@ pub struct EpisodeEnv {
     pub renderer: Option<Renderer>,
     /// Save every robot-camera frame as PNG under `DIR/episode_NNNN/`.
     pub frames_dir: Option<PathBuf>,
+    /// Write the robot camera of every episode as `DIR/episode_NNNN_robot.mp4` (H.264, 30 fps).
+    pub video_dir: Option<PathBuf>,
     /// Materials by name, for the scene's look and the objects' materials.
     pub materials: Arc<MaterialLibrary>,
     /// Table, backdrop and lights of the rendered scene.
@@ -122,6 +125,18 @@ pub fn run_episode(
             return result;
         }
     }
+    let mut video = None;
+    if let (Some(d), Some(_)) = (&env.video_dir, &env.renderer) {
+        let k = env.camera.intrinsics;
+        let path = d.join(format!("episode_{:04}_robot.mp4", spec.index));
+        match Mp4Writer::create(&path, k.width, k.height, f64::from(env.sim.control_hz)) {
+            Ok(w) => video = Some(w),
+            Err(e) => {
+                result.failure = Some(format!("video: {e}"));
+                return result;
+            }
+        }
+    }
     let mut queue: VecDeque<h2r_policies::Action> = VecDeque::new();
     let mut ended_by_policy = false;
     for frame in 0..max_frames {
@@ -141,6 +156,12 @@ pub fn run_episode(
         if let (Some(d), Some(img)) = (&episode_dir, &image) {
             if let Err(e) = img.save_png(&d.join(format!("frame_{frame:04}.png"))) {
                 result.failure = Some(format!("frames: {e}"));
+                break;
+            }
+        }
+        if let (Some(v), Some(img)) = (&mut video, &image) {
+            if let Err(e) = v.push(img) {
+                result.failure = Some(format!("video: {e}"));
                 break;
             }
         }
@@ -188,6 +209,11 @@ pub fn run_episode(
         if policy.done() {
             ended_by_policy = true;
             break;
+        }
+    }
+    if let Some(v) = video {
+        if let Err(e) = v.finish() {
+            result.failure.get_or_insert(format!("video: {e}"));
         }
     }
     result.duration_s = world.time();

@@ -3,6 +3,8 @@
 //! segmentation id. How it looks is data ([`SceneLook`]): material names from the material library
 //! and the lights, so an appearance variant changes names, not code.
 
+use std::collections::BTreeMap;
+
 use serde::{Deserialize, Serialize};
 
 use crate::math::Iso;
@@ -32,6 +34,8 @@ pub struct SceneLook {
     /// Draw the floor and walls (off: the background colour).
     pub backdrop: bool,
     pub lighting: Lighting,
+    /// Material overrides by object name (e.g. `cube = "checker_red_white"`), over the objects' own.
+    pub objects: BTreeMap<String, String>,
 }
 
 impl Default for SceneLook {
@@ -42,6 +46,7 @@ impl Default for SceneLook {
             floor: "floor_concrete".into(),
             backdrop: true,
             lighting: Lighting::default(),
+            objects: BTreeMap::new(),
         }
     }
 }
@@ -64,7 +69,7 @@ impl SceneLook {
     pub fn resolve(&self, library: &MaterialLibrary, objects: &[ObjectSpec]) -> Result<ResolvedLook, MaterialError> {
         let objects = objects
             .iter()
-            .map(|o| match &o.material {
+            .map(|o| match self.objects.get(&o.name).or(o.material.as_ref()) {
                 Some(name) => library.get(name).cloned(),
                 None => Ok(Material::matte(o.rgba)),
             })

@@ -93,3 +93,75 @@ fn depth_of_cube_top_matches_geometry_and_mask_matches_colour() {
         assert!(iou >= 0.95, "IoU {iou}");
     }
 }
+
+/// A unit cube as OBJ text (quads, no normals: the loader computes smooth ones).
+const CUBE_OBJ: &str = "v -0.5 -0.5 -0.5\nv 0.5 -0.5 -0.5\nv 0.5 0.5 -0.5\nv -0.5 0.5 -0.5\n\
+v -0.5 -0.5 0.5\nv 0.5 -0.5 0.5\nv 0.5 0.5 0.5\nv -0.5 0.5 0.5\n\
+f 1 4 3 2\nf 5 6 7 8\nf 1 2 6 5\nf 2 3 7 6\nf 3 4 8 7\nf 4 1 5 8\n";
+
+#[test]
+fn mesh_files_render_like_the_primitive_and_bad_ones_are_errors() {
+    use h2r_sim::render::{Instance, Material, Outputs, RenderError, RenderScene};
+    use h2r_sim::robot::Geometry;
+    let dir = tempfile::tempdir().unwrap();
+    let obj = dir.path().join("cube.obj");
+    std::fs::write(&obj, CUBE_OBJ).unwrap();
+    let mut r = Renderer::with_settings(RenderSettings { msaa: 1, ..RenderSettings::default() }).unwrap();
+    let cam = Camera::default_third_person();
+    let scene_with = |g: Geometry| RenderScene {
+        instances: vec![Instance {
+            geometry: g,
+            pose: Iso::translation(0.45, 0.0, 0.05),
+            material: Material::matte([0.8, 0.1, 0.1, 1.0]),
+            id: 7,
+            casts_shadow: true,
+        }],
+        ..RenderScene::default()
+    };
+    let mask = |f: &h2r_sim::render::Frame| -> Vec<bool> { f.ids.as_ref().unwrap().iter().map(|i| *i == 7).collect() };
+    let prim = r.render(&scene_with(Geometry::Box { size: [0.1; 3] }), &cam).unwrap();
+    let mesh = r.render(&scene_with(Geometry::Mesh { path: obj.clone(), scale: [0.1; 3] }), &cam).unwrap();
+    let (a, b) = (mask(&prim), mask(&mesh));
+    let inter = a.iter().zip(&b).filter(|(x, y)| **x && **y).count();
+    let uni = a.iter().zip(&b).filter(|(x, y)| **x || **y).count();
+    let iou = inter as f64 / uni as f64;
+    println!("OBJ cube vs box primitive mask IoU {iou:.4} ({uni} px)");
+    assert!(uni > 300 && iou > 0.99, "IoU {iou}");
+
+    // A missing and a corrupt mesh file: an error naming the file, no panic.
+    for (name, content) in
+        [("missing.obj", None), ("broken.obj", Some("v 1 2\nf 1 2 3\n")), ("bad.stl", Some("nonsense"))]
+    {
+        let p = dir.path().join(name);
+        if let Some(c) = content {
+            std::fs::write(&p, c).unwrap();
+        }
+        let e = r.render(&scene_with(Geometry::Mesh { path: p.clone(), scale: [1.0; 3] }), &cam).unwrap_err();
+        assert!(matches!(e, RenderError::Mesh { .. }), "{e}");
+        assert!(e.to_string().contains(name), "{e}");
+    }
+    // A camera of zero size is an error naming it.
+    let mut bad = cam;
+    bad.intrinsics.width = 0;
+    let e = r.render_cameras(&scene_with(Geometry::Box { size: [0.1; 3] }), &[cam, bad], Outputs::RGB).unwrap_err();
+    assert!(e.to_string().contains("camera 1") && e.to_string().contains("0×240"), "{e}");
+}
+
+#[test]
+fn two_cameras_in_one_submission_match_single_renders() {
+    use h2r_sim::render::Outputs;
+    let mut r = Renderer::new().unwrap();
+    let w = world_with_cube(0.45, 0.05);
+    let scene = robot_scene(&w, &ResolvedLook::default_for(&w).unwrap());
+    let a = Camera::default_third_person();
+    let b = Camera::look_at(a.intrinsics, [1.2, -0.5, 0.8], [0.3, 0.0, 0.15]);
+    let both = r.render_cameras(&scene, &[a, b], Outputs::ALL).unwrap();
+    let only_b = r.render_cameras(&scene, &[b], Outputs::ALL).unwrap();
+    assert_eq!(both[1].rgb, only_b[0].rgb);
+    assert_eq!(both[1].ids, only_b[0].ids);
+    assert_ne!(both[0].rgb, both[1].rgb);
+    // Outputs on request: colour only leaves the others out.
+    let rgb_only = r.render_cameras(&scene, &[a], Outputs::RGB).unwrap();
+    assert!(rgb_only[0].ids.is_none() && rgb_only[0].depth.is_none());
+    assert_eq!(rgb_only[0].rgb, both[0].rgb);
+}

@@ -20,6 +20,7 @@ fn opts(seed: u64, episodes: u32, workers: usize, out: &std::path::Path) -> Eval
         out: out.to_owned(),
         workers,
         frames: None,
+        video: None,
         urdf: h2r_sim::xarm7_urdf(),
         tasks_dir: None,
         progress: false,
@@ -61,6 +62,7 @@ fn worker_count_does_not_change_results_and_episodes_replay() {
         camera: Camera::default_third_person(),
         renderer: None,
         frames_dir: None,
+        video_dir: None,
         materials: Arc::new(h2r_sim::render::MaterialLibrary::load_default().unwrap()),
         look: h2r_sim::scene_fill::SceneLook::default(),
     };
