@@ -11,7 +11,7 @@ use anyhow::{bail, Context, Result};
 use h2r_policies::make_policy;
 use h2r_scenes::{load_task, tasks_dir, Axis, EpisodeSpec};
 use h2r_sim::physics::SimConfig;
-use h2r_sim::render::{Camera, MaterialLibrary, Renderer};
+use h2r_sim::render::{CameraSpec, MaterialLibrary, Renderer};
 use h2r_sim::robot::load_urdf;
 use h2r_sim::scene_fill::SceneLook;
 
@@ -29,6 +29,8 @@ pub struct EvalOptions {
     pub frames: Option<PathBuf>,
     /// Write one MP4 per camera per episode into this folder.
     pub video: Option<PathBuf>,
+    /// The robot camera (intrinsics, pose, seeded jitter).
+    pub camera: CameraSpec,
     pub urdf: PathBuf,
     pub tasks_dir: Option<PathBuf>,
     pub progress: bool,
@@ -62,6 +64,7 @@ pub fn run_eval(opts: &EvalOptions) -> Result<Results> {
     if model.dof() != 7 {
         bail!("URDF {}: expected a 7-DoF arm, found {} movable joints on the chain", opts.urdf.display(), model.dof());
     }
+    opts.camera.validate().map_err(|e| anyhow::anyhow!("camera: {e}"))?;
     check_writable(&opts.out, "--out")?;
     if let Some(f) = &opts.frames {
         check_writable(f, "--frames")?;
@@ -113,7 +116,7 @@ pub fn run_eval(opts: &EvalOptions) -> Result<Results> {
             let policy_name = opts.policy.clone();
             let frames = opts.frames.clone();
             let video = opts.video.clone();
-            let (materials, look) = (materials.clone(), look.clone());
+            let (materials, look, camera) = (materials.clone(), look.clone(), opts.camera.clone());
             scope.spawn(move || {
                 let setup = || -> Result<(Box<dyn h2r_policies::Policy>, EpisodeEnv)> {
                     let policy = make_policy(&policy_name)?;
@@ -121,7 +124,7 @@ pub fn run_eval(opts: &EvalOptions) -> Result<Results> {
                     let env = EpisodeEnv {
                         model,
                         sim: SimConfig::default(),
-                        camera: Camera::default_third_person(),
+                        camera: camera.clone(),
                         renderer,
                         frames_dir: frames,
                         video_dir: video,

@@ -7,7 +7,7 @@ use clap::{Parser, Subcommand};
 use h2r_eval::bench::{run_physics_bench, run_render_bench};
 use h2r_eval::render_cmd::{run_render, RenderOptions};
 use h2r_eval::{run_eval, EvalOptions};
-use h2r_sim::render::RenderSettings;
+use h2r_sim::render::{CameraSpec, RenderSettings};
 
 #[derive(Parser, Debug)]
 #[command(name = "h2r", version, about = "Simulation-backed evaluation harness for Human2Robot policies")]
@@ -44,6 +44,9 @@ enum Command {
         /// Write one MP4 (H.264, yuv420p, 30 fps) per camera per episode into this folder.
         #[arg(long)]
         video: Option<PathBuf>,
+        /// TOML file with the robot camera: intrinsics, eye, target, jitter_position_m, jitter_target_m.
+        #[arg(long)]
+        camera: Option<PathBuf>,
         /// Do not render camera frames when the policy does not read them (faster).
         #[arg(long)]
         no_render: bool,
@@ -137,6 +140,15 @@ enum BenchWhat {
     },
 }
 
+fn load_camera(path: &std::path::Path) -> anyhow::Result<CameraSpec> {
+    let text =
+        std::fs::read_to_string(path).map_err(|e| anyhow::anyhow!("cannot read --camera {}: {e}", path.display()))?;
+    let spec: CameraSpec = toml::from_str(&text)
+        .map_err(|e| anyhow::anyhow!("--camera {}: {}", path.display(), h2r_sim::toml_message(&text, &e)))?;
+    spec.validate().map_err(|e| anyhow::anyhow!("--camera {}: {e}", path.display()))?;
+    Ok(spec)
+}
+
 fn main() -> ExitCode {
     env_logger::Builder::from_env(env_logger::Env::default().default_filter_or("warn,h2r_sim=info,h2r_eval=info"))
         .format_timestamp(None)
@@ -153,7 +165,24 @@ fn main() -> ExitCode {
 
 fn run(cli: Cli) -> anyhow::Result<()> {
     match cli.command {
-        Command::Eval { task, policy, episodes, seed, out, workers, frames, video, no_render, urdf, tasks_dir } => {
+        Command::Eval {
+            task,
+            policy,
+            episodes,
+            seed,
+            out,
+            workers,
+            frames,
+            video,
+            camera,
+            no_render,
+            urdf,
+            tasks_dir,
+        } => {
+            let camera = match camera {
+                Some(p) => load_camera(&p)?,
+                None => CameraSpec::default(),
+            };
             let out = out.unwrap_or_else(|| PathBuf::from(format!("results/{task}-{policy}-seed{seed}")));
             let opts = EvalOptions {
                 task,
@@ -164,6 +193,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 workers,
                 frames,
                 video,
+                camera,
                 urdf: urdf.unwrap_or_else(h2r_sim::xarm7_urdf),
                 tasks_dir,
                 progress: true,

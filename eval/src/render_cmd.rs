@@ -142,7 +142,8 @@ pub fn run_render(opts: &RenderOptions) -> Result<()> {
     let mut look = match &opts.look {
         Some(p) => {
             let text = std::fs::read_to_string(p).with_context(|| format!("cannot read --look {}", p.display()))?;
-            toml::from_str::<SceneLook>(&text).map_err(|e| anyhow::anyhow!("--look {}: {e}", p.display()))?
+            toml::from_str::<SceneLook>(&text)
+                .map_err(|e| anyhow::anyhow!("--look {}: {}", p.display(), h2r_sim::toml_message(&text, &e)))?
         }
         None => SceneLook::default(),
     };

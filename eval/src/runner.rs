@@ -11,7 +11,8 @@ use h2r_scenes::{EpisodeSpec, TaskSpec};
 use h2r_sim::math::Pose;
 use h2r_sim::physics::{FrameCommand, SimConfig, SimWorld};
 use h2r_sim::render::MaterialLibrary;
-use h2r_sim::render::{Camera, Outputs, Renderer};
+use h2r_sim::render::{CameraSpec, Outputs, Renderer};
+use h2r_sim::rng::Rng;
 use h2r_sim::robot::RobotModel;
 use h2r_sim::scene_fill::{robot_scene, SceneLook};
 use h2r_sim::video::Mp4Writer;
@@ -21,7 +22,8 @@ use serde::{Deserialize, Serialize};
 pub struct EpisodeEnv {
     pub model: Arc<RobotModel>,
     pub sim: SimConfig,
-    pub camera: Camera,
+    /// The robot camera; its jitter (if any) is drawn per episode from (seed, task, axis, index).
+    pub camera: CameraSpec,
     /// Renders the robot camera every frame into the observation; `None` runs without images (only
     /// for policies that do not read them).
     pub renderer: Option<Renderer>,
@@ -125,9 +127,12 @@ pub fn run_episode(
             return result;
         }
     }
+    let camera = env
+        .camera
+        .camera(&mut Rng::derive(spec.seed, &["camera", &spec.task.0, spec.axis.as_str(), &spec.index.to_string()]));
     let mut video = None;
     if let (Some(d), Some(_)) = (&env.video_dir, &env.renderer) {
-        let k = env.camera.intrinsics;
+        let k = camera.intrinsics;
         let path = d.join(format!("episode_{:04}_robot.mp4", spec.index));
         match Mp4Writer::create(&path, k.width, k.height, f64::from(env.sim.control_hz)) {
             Ok(w) => video = Some(w),
@@ -143,7 +148,7 @@ pub fn run_episode(
         let want_image = env.renderer.is_some();
         let image = match (&mut env.renderer, want_image) {
             (Some(r), true) => {
-                match r.render_cameras(&robot_scene(&world, &look), std::slice::from_ref(&env.camera), Outputs::RGB) {
+                match r.render_cameras(&robot_scene(&world, &look), std::slice::from_ref(&camera), Outputs::RGB) {
                     Ok(mut f) => f.pop().map(|f| f.rgb),
                     Err(e) => {
                         result.failure = Some(format!("render: {e}"));

@@ -153,3 +153,40 @@ fn eval_video_writes_one_mp4_per_episode_with_every_frame() {
     let leftovers: Vec<_> = walk(&video).into_iter().filter(|p| p.extension().is_some_and(|e| e == "tmp")).collect();
     assert!(leftovers.is_empty(), "{leftovers:?}");
 }
+
+#[test]
+fn camera_files_are_validated_and_jitter_is_seeded() {
+    let d = tempfile::tempdir().unwrap();
+    let cam = d.path().join("cam.toml");
+    let out = d.path().join("out");
+    let run = |extra: &[&str]| {
+        let mut a = vec!["eval", "--episodes", "1", "--no-render", "--out", out.to_str().unwrap()];
+        a.extend_from_slice(extra);
+        h2r(&a)
+    };
+    std::fs::write(&cam, "[intrinsics]\nwidth = 0\nheight = 240\nfx = 300.0\nfy = 300.0\ncx = 0.0\ncy = 0.0\n")
+        .unwrap();
+    one_error_line(&run(&["--camera", cam.to_str().unwrap()]), "0×240");
+    std::fs::write(&cam, "eye = [1.0, 0.0, 1.0]\nzoom = 2\n").unwrap();
+    one_error_line(&run(&["--camera", cam.to_str().unwrap()]), "zoom");
+    one_error_line(&run(&["--camera", "/no/such/cam.toml"]), "/no/such/cam.toml");
+    assert!(!out.join("results.json").exists());
+    // A jittered camera renders a different first frame per episode, the same one on every run.
+    std::fs::write(&cam, "jitter_position_m = 0.03\njitter_target_m = 0.02\n").unwrap();
+    let frames = d.path().join("frames");
+    let r = h2r(&[
+        "eval",
+        "--episodes",
+        "2",
+        "--out",
+        out.to_str().unwrap(),
+        "--camera",
+        cam.to_str().unwrap(),
+        "--frames",
+        frames.to_str().unwrap(),
+    ]);
+    assert!(r.status.success(), "{}", String::from_utf8_lossy(&r.stderr));
+    let first = |e: u32| std::fs::read(frames.join(format!("episode_{e:04}/frame_0000.png"))).unwrap();
+    let (a, b) = (first(0), first(1));
+    assert_ne!(a, b);
+}

@@ -32,3 +32,16 @@ pub fn assets_dir() -> std::path::PathBuf {
 pub fn xarm7_urdf() -> std::path::PathBuf {
     assets_dir().join("robots").join("xarm7").join("xarm7.urdf")
 }
+
+/// A TOML parse error as one line: `line N: message` (toml's own text spans several lines).
+#[must_use]
+pub fn toml_message(text: &str, e: &toml::de::Error) -> String {
+    let msg = e.message().trim().replace('\n', " ");
+    match e.span() {
+        Some(span) => {
+            let line = text[..span.start.min(text.len())].matches('\n').count() + 1;
+            format!("line {line}: {msg}")
+        }
+        None => msg,
+    }
+}

@@ -8,7 +8,6 @@ use h2r_eval::{run_episode, run_eval, EpisodeEnv, EvalOptions};
 use h2r_policies::make_policy;
 use h2r_scenes::{load_task, tasks_dir, Axis, EpisodeSpec};
 use h2r_sim::physics::SimConfig;
-use h2r_sim::render::Camera;
 use h2r_sim::robot::load_urdf;
 
 fn opts(seed: u64, episodes: u32, workers: usize, out: &std::path::Path) -> EvalOptions {
@@ -21,6 +20,7 @@ fn opts(seed: u64, episodes: u32, workers: usize, out: &std::path::Path) -> Eval
         workers,
         frames: None,
         video: None,
+        camera: h2r_sim::render::CameraSpec::default(),
         urdf: h2r_sim::xarm7_urdf(),
         tasks_dir: None,
         progress: false,
@@ -59,7 +59,7 @@ fn worker_count_does_not_change_results_and_episodes_replay() {
     let mut env = EpisodeEnv {
         model: Arc::new(load_urdf(&h2r_sim::xarm7_urdf()).unwrap()),
         sim: SimConfig::default(),
-        camera: Camera::default_third_person(),
+        camera: h2r_sim::render::CameraSpec::default(),
         renderer: None,
         frames_dir: None,
         video_dir: None,

@@ -117,8 +117,8 @@ impl MaterialLibrary {
 
     /// Parses library text; `path` names it in errors and anchors relative texture files.
     pub fn parse(text: &str, path: &Path) -> Result<Self, MaterialError> {
-        let file: LibraryFile =
-            toml::from_str(text).map_err(|e| MaterialError::Parse { path: path.into(), message: e.to_string() })?;
+        let file: LibraryFile = toml::from_str(text)
+            .map_err(|e| MaterialError::Parse { path: path.into(), message: crate::toml_message(text, &e) })?;
         let base = path.parent().unwrap_or(Path::new("."));
         let mut textures: BTreeMap<String, Arc<TextureImage>> = BTreeMap::new();
         for (name, def) in &file.textures {

@@ -10,7 +10,7 @@ mod mesh;
 mod scene;
 mod texture;
 
-pub use camera::{Camera, Intrinsics};
+pub use camera::{Camera, CameraSpec, Intrinsics};
 pub use gpu::{AdapterSummary, Frame, Outputs, RenderError, RenderSettings, Renderer};
 pub use image::RgbImage;
 pub use material::{MaterialError, MaterialLibrary};
