@@ -97,18 +97,7 @@ impl ResolvedLook {
 #[must_use]
 pub fn robot_scene(world: &SimWorld, look: &ResolvedLook) -> RenderScene {
     let mut scene = RenderScene { lighting: look.lighting.clone(), ..RenderScene::default() };
-    let (geom, pose) = world.table.geometry();
-    scene.instances.push(Instance {
-        geometry: geom,
-        pose,
-        material: look.table.clone(),
-        id: ID_TABLE,
-        casts_shadow: false,
-    });
-    push_table_legs(&mut scene, world, look);
-    if look.backdrop {
-        push_backdrop(&mut scene, look);
-    }
+    // Near and small first, large background last (the renderer draws in this order).
     for (li, link) in world.model.links.iter().enumerate() {
         if link.visuals.is_empty() {
             continue;
@@ -134,6 +123,18 @@ pub fn robot_scene(world: &SimWorld, look: &ResolvedLook) -> RenderScene {
             id: ID_FIRST_OBJECT + i as u32,
             casts_shadow: true,
         });
+    }
+    let (geom, pose) = world.table.geometry();
+    scene.instances.push(Instance {
+        geometry: geom,
+        pose,
+        material: look.table.clone(),
+        id: ID_TABLE,
+        casts_shadow: false,
+    });
+    push_table_legs(&mut scene, world, look);
+    if look.backdrop {
+        push_backdrop(&mut scene, look);
     }
     scene
 }

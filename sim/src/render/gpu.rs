@@ -929,8 +929,9 @@ impl Renderer {
         }
 
         // Meshes (cached by geometry) and per-instance data grouped by mesh, in scene order.
-        // Grouped by (textured, mesh, casts shadow); untextured groups first, so each pass switches
-        // pipeline once.
+        // Grouped by (textured, mesh, casts shadow) in order of first appearance: scenes list near,
+        // small things first (robot, objects) and the large backdrop last, so early depth testing
+        // rejects hidden background pixels before they are shaded.
         let mut order: Vec<(bool, MeshKey, bool)> = Vec::new();
         let mut groups: HashMap<(bool, MeshKey, bool), Vec<InstanceRaw>> = HashMap::new();
         for inst in &scene.instances {
@@ -952,7 +953,6 @@ impl Renderer {
             }
             groups.entry(key).or_default().push(raw);
         }
-        order.sort_by_key(|k| k.0);
         let mut all: Vec<InstanceRaw> = Vec::with_capacity(scene.instances.len());
         let mut ranges = Vec::with_capacity(order.len());
         for key in &order {
