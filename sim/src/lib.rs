@@ -16,6 +16,7 @@ pub mod render;
 pub mod rng;
 pub mod robot;
 pub mod scene_fill;
+pub mod teleop;
 pub mod video;
 
 /// Path of the asset folder: `H2R_ASSETS` if set, else `assets/` at the workspace root.
