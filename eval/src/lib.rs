@@ -4,6 +4,7 @@
 pub mod bench;
 pub mod eval_run;
 pub mod metrics;
+pub mod paired;
 pub mod render_cmd;
 pub mod results;
 pub mod runner;

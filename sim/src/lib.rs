@@ -9,6 +9,8 @@
 //! Conventions (DESIGN.md §4): SI units, z up, table top at z = 0, robot base at the origin.
 
 pub mod controller;
+pub mod hand;
+pub mod human;
 pub mod math;
 pub mod mesh_io;
 pub mod physics;

@@ -36,6 +36,9 @@ pub struct SceneLook {
     pub lighting: Lighting,
     /// Material overrides by object name (e.g. `cube = "checker_red_white"`), over the objects' own.
     pub objects: BTreeMap<String, String>,
+    /// The human hand's skin and sleeve (human scene only).
+    pub skin: String,
+    pub sleeve: String,
 }
 
 impl Default for SceneLook {
@@ -47,6 +50,8 @@ impl Default for SceneLook {
             backdrop: true,
             lighting: Lighting::default(),
             objects: BTreeMap::new(),
+            skin: "skin_medium".into(),
+            sleeve: "sleeve_denim".into(),
         }
     }
 }
@@ -61,6 +66,8 @@ pub struct ResolvedLook {
     pub lighting: Lighting,
     /// One per object, in the world's object order.
     pub objects: Vec<Material>,
+    pub skin: Material,
+    pub sleeve: Material,
 }
 
 impl SceneLook {
@@ -81,6 +88,8 @@ impl SceneLook {
             backdrop: self.backdrop,
             lighting: self.lighting.clone(),
             objects,
+            skin: library.get(&self.skin)?.clone(),
+            sleeve: library.get(&self.sleeve)?.clone(),
         })
     }
 }
@@ -114,17 +123,63 @@ pub fn robot_scene(world: &SimWorld, look: &ResolvedLook) -> RenderScene {
             });
         }
     }
-    for (i, o) in world.objects.iter().enumerate() {
-        let material = look.objects.get(i).cloned().unwrap_or_else(|| Material::matte(o.spec.rgba));
+    let objects: Vec<(Geometry, Iso)> =
+        world.objects.iter().map(|o| (o.spec.shape.geometry(), o.pose(&world.physics))).collect();
+    push_workspace(&mut scene, &world.table, &objects, look);
+    scene
+}
+
+/// Segmentation id of the human hand, forearm and sleeve.
+pub const ID_HAND: u32 = 4;
+
+/// The human workspace as it is now: the same table, objects and backdrop as the robot's, and the
+/// hand (skin) with forearm and sleeve instead of the robot.
+#[must_use]
+pub fn human_scene(world: &crate::human::HumanWorld, look: &ResolvedLook) -> RenderScene {
+    let mut scene = RenderScene { lighting: look.lighting.clone(), ..RenderScene::default() };
+    for c in world.hand_model.capsules(&world.hand) {
+        let (pose, len) = c.pose_and_length();
+        let material = if c.part == crate::hand::HandPart::Sleeve { &look.sleeve } else { &look.skin };
         scene.instances.push(Instance {
-            geometry: o.spec.shape.geometry(),
-            pose: o.pose(&world.physics),
+            geometry: Geometry::Capsule { radius: c.radius, length: len },
+            pose,
+            material: material.clone(),
+            id: ID_HAND,
+            casts_shadow: true,
+        });
+    }
+    let (palm, size) = world.hand_model.palm_box(&world.hand);
+    scene.instances.push(Instance {
+        geometry: Geometry::Box { size },
+        pose: palm,
+        material: look.skin.clone(),
+        id: ID_HAND,
+        casts_shadow: true,
+    });
+    let objects: Vec<(Geometry, Iso)> =
+        (0..world.objects.len()).map(|i| (world.objects[i].spec.shape.geometry(), world.object_pose(i))).collect();
+    push_workspace(&mut scene, &world.table, &objects, look);
+    scene
+}
+
+/// Objects (in world order, with the look's materials), the table with its legs, and the backdrop.
+fn push_workspace(
+    scene: &mut RenderScene,
+    table: &crate::physics::TableSpec,
+    objects: &[(Geometry, Iso)],
+    look: &ResolvedLook,
+) {
+    for (i, (geometry, pose)) in objects.iter().enumerate() {
+        let material = look.objects.get(i).cloned().unwrap_or_else(|| Material::matte([0.6, 0.6, 0.6, 1.0]));
+        scene.instances.push(Instance {
+            geometry: geometry.clone(),
+            pose: *pose,
             material,
             id: ID_FIRST_OBJECT + i as u32,
             casts_shadow: true,
         });
     }
-    let (geom, pose) = world.table.geometry();
+    let (geom, pose) = table.geometry();
     scene.instances.push(Instance {
         geometry: geom,
         pose,
@@ -132,15 +187,13 @@ pub fn robot_scene(world: &SimWorld, look: &ResolvedLook) -> RenderScene {
         id: ID_TABLE,
         casts_shadow: false,
     });
-    push_table_legs(&mut scene, world, look);
+    push_table_legs(scene, table, look);
     if look.backdrop {
-        push_backdrop(&mut scene, look);
+        push_backdrop(scene, look);
     }
-    scene
 }
 
-fn push_table_legs(scene: &mut RenderScene, world: &SimWorld, look: &ResolvedLook) {
-    let t = &world.table;
+fn push_table_legs(scene: &mut RenderScene, t: &crate::physics::TableSpec, look: &ResolvedLook) {
     let leg = 0.05;
     let h = TABLE_HEIGHT - t.thickness;
     let mut material = look.table.clone();

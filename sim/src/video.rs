@@ -162,7 +162,7 @@ mod tests {
         let mut data = Vec::with_capacity((w * h * 3) as usize);
         for y in 0..h {
             for x in 0..w {
-                let on = ((x + 2 * t) / 16 + y / 16) % 2 == 0;
+                let on = ((x + 2 * t) / 16 + y / 16).is_multiple_of(2);
                 data.extend_from_slice(if on { &[200, 40, 30] } else { &[30, 60, 180] });
             }
         }

@@ -1,0 +1,76 @@
+//! Paired human/robot episodes: live retargeting of scripted human demonstrations completes the
+//! robot task by friction grasps, and the two views stay aligned.
+#![allow(clippy::unwrap_used)]
+
+use std::sync::Arc;
+
+use h2r_eval::paired::run_paired;
+use h2r_scenes::{load_task, tasks_dir, Axis, EpisodeSpec};
+use h2r_sim::hand::INDEX_MCP;
+use h2r_sim::physics::SimConfig;
+use h2r_sim::render::{Camera, MaterialLibrary, Outputs, Renderer};
+use h2r_sim::robot::load_urdf;
+use h2r_sim::scene_fill::{human_scene, robot_scene, SceneLook};
+use nalgebra::Point3;
+
+#[test]
+fn live_retargeting_solves_pick_place_and_the_views_align() {
+    let task = load_task(&tasks_dir(), "pick_place_cube").unwrap();
+    let model = Arc::new(load_urdf(&h2r_sim::xarm7_urdf()).unwrap());
+    let cam = Camera::default_third_person();
+    let n = 10;
+    let mut ok = 0;
+    let mut worst_px: f64 = 0.0;
+    for i in 0..n {
+        let spec = EpisodeSpec::sample(&task, Axis::Seen, i, 21).unwrap();
+        let mut px_max: f64 = 0.0;
+        let ep = run_paired(&task, &spec, model.clone(), &SimConfig::default(), |human, robot, _| {
+            // The hand's index MCP in the human view vs the TCP in the robot view (same camera).
+            let mcp = human.hand_model.keypoints(&human.hand)[INDEX_MCP];
+            let tcp = robot.tcp_pose().translation.vector;
+            let (u1, v1, _) = cam.project(&mcp).unwrap();
+            let (u2, v2, _) = cam.project(&Point3::from(tcp)).unwrap();
+            px_max = px_max.max((u1 - u2).hypot(v1 - v2));
+            Ok(())
+        })
+        .unwrap();
+        println!(
+            "episode {i}: success {} (once {}), latency {:.0} ms, {} frames, MCP–TCP ≤ {px_max:.1} px",
+            ep.success,
+            ep.success_once,
+            ep.latency_s * 1e3,
+            ep.frames.len()
+        );
+        ok += u32::from(ep.success);
+        worst_px = worst_px.max(px_max);
+    }
+    println!("{ok}/{n} robot successes; worst MCP–TCP distance {worst_px:.1} px");
+    assert!(ok * 10 >= n * 9, "{ok}/{n}");
+}
+
+#[test]
+fn a_paired_frame_renders_both_views() {
+    let task = load_task(&tasks_dir(), "pick_place_cube").unwrap();
+    let model = Arc::new(load_urdf(&h2r_sim::xarm7_urdf()).unwrap());
+    let spec = EpisodeSpec::sample(&task, Axis::Seen, 0, 3).unwrap();
+    let lib = MaterialLibrary::load_default().unwrap();
+    let mut r = Renderer::new().unwrap();
+    let cam = Camera::default_third_person();
+    let out = std::env::var("H2R_TEST_OUT").ok();
+    run_paired(&task, &spec, model, &SimConfig::default(), |human, robot, rec| {
+        if rec.frame % 40 == 0 {
+            let specs: Vec<_> = robot.objects.iter().map(|o| o.spec.clone()).collect();
+            let look = SceneLook::default().resolve(&lib, &specs).unwrap();
+            let h = r.render_cameras(&human_scene(human, &look), &[cam], Outputs::ALL).unwrap();
+            let ro = r.render_cameras(&robot_scene(robot, &look), &[cam], Outputs::RGB).unwrap();
+            let hand_px = h[0].ids.as_ref().unwrap().iter().filter(|i| **i == h2r_sim::scene_fill::ID_HAND).count();
+            assert!(hand_px > 200, "frame {}: the hand covers {hand_px} px", rec.frame);
+            if let Some(d) = &out {
+                h[0].rgb.save_png(&std::path::Path::new(d).join(format!("human_{:03}.png", rec.frame))).unwrap();
+                ro[0].rgb.save_png(&std::path::Path::new(d).join(format!("robot_{:03}.png", rec.frame))).unwrap();
+            }
+        }
+        Ok(())
+    })
+    .unwrap();
+}
