@@ -3,6 +3,7 @@
 
 pub mod bench;
 pub mod eval_run;
+pub mod generate;
 pub mod metrics;
 pub mod paired;
 pub mod render_cmd;

@@ -57,6 +57,38 @@ enum Command {
         #[arg(long)]
         tasks_dir: Option<PathBuf>,
     },
+    /// Generate a paired human/robot dataset (LeRobot v3.0 layout): scripted human demonstrations,
+    /// live retargeting, both cameras at 30 Hz. An interrupted run resumes with the same command.
+    Generate {
+        /// Comma-separated task names.
+        #[arg(long, default_value = "pick_place_cube", value_delimiter = ',')]
+        tasks: Vec<String>,
+        /// Episodes per task.
+        #[arg(long, default_value_t = 20)]
+        episodes: u32,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// Dataset folder (new, empty, or an interrupted dataset of the same command).
+        #[arg(long)]
+        out: PathBuf,
+    },
+    /// Live teleoperation in simulation: scripted human demonstrations retargeted through the
+    /// paper's 3-anchor alignment drive the robot; prints the robot's success rate.
+    Teleop {
+        #[arg(long, default_value = "pick_place_cube")]
+        task: String,
+        /// Number of episodes (1–10000).
+        #[arg(long, default_value_t = 50)]
+        episodes: u32,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// Write episode_NNNN_human.mp4 and episode_NNNN_robot.mp4 per episode into this folder.
+        #[arg(long)]
+        video: Option<PathBuf>,
+        /// Print one JSON object instead of text.
+        #[arg(long)]
+        json: bool,
+    },
     /// Render the first frame of an episode to PNG, in any look (table, wall, floor, object
     /// materials by name from assets/materials.toml), optionally with depth, mask and distractors.
     Render {
@@ -202,6 +234,46 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             let results = run_eval(&opts)?;
             print!("{}", results.table());
             eprintln!("wrote {}/results.json and episodes.jsonl", out.display());
+            Ok(())
+        }
+        Command::Generate { tasks, episodes, seed, out } => {
+            let opts = h2r_eval::generate::GenerateOptions { tasks, episodes, seed, out: out.clone(), progress: true };
+            let s = h2r_eval::generate::run_generate(&opts)?;
+            println!(
+                "{} paired episodes in {} ({} resumed from an earlier run), {} frames; robot succeeded in {} of the {} generated now; {:.1} episodes/min",
+                s.episodes,
+                out.display(),
+                s.resumed,
+                s.frames,
+                s.robot_successes,
+                s.episodes - s.resumed,
+                f64::from(s.episodes - s.resumed) / (s.wall_s / 60.0).max(1e-9)
+            );
+            Ok(())
+        }
+        Command::Teleop { task, episodes, seed, video, json } => {
+            if episodes == 0 || episodes > 10_000 {
+                anyhow::bail!("--episodes {episodes} is out of range: use 1 to 10000");
+            }
+            let spec = h2r_scenes::load_task(&h2r_scenes::tasks_dir(), &task)?;
+            let s = h2r_eval::paired::run_teleop(&spec, episodes, seed, video.as_deref(), !json)?;
+            if json {
+                println!("{}", serde_json::to_string(&s)?);
+            } else {
+                println!(
+                    "{}: robot succeeded in {}/{} live-retargeted episodes ({:.1}%, 95% CI [{:.1}%, {:.1}%]); \
+                     mean serial latency {:.0} ms; hand MCP vs TCP in the paired views: median {:.1} px, worst {:.1} px",
+                    s.task,
+                    s.successes,
+                    s.episodes,
+                    100.0 * s.success_rate,
+                    100.0 * s.ci95[0],
+                    100.0 * s.ci95[1],
+                    s.latency_ms_mean,
+                    s.mcp_tcp_px_median,
+                    s.mcp_tcp_px_max
+                );
+            }
             Ok(())
         }
         Command::Render {

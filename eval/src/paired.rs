@@ -355,3 +355,97 @@ pub fn run_paired(
     let success = task.goal.iter().all(|p| p.holds(&robot));
     Ok(PairedEpisode { spec: spec.clone(), latency_s, frames, success, success_once })
 }
+
+/// Summary of a `h2r teleop` run.
+#[derive(Clone, Debug, Serialize)]
+pub struct TeleopSummary {
+    pub task: String,
+    pub seed: u64,
+    pub episodes: u32,
+    pub successes: u32,
+    pub success_rate: f64,
+    pub ci95: [f64; 2],
+    /// Largest distance, per episode, between the hand's index MCP projected in the human view and
+    /// the TCP projected in the robot view (same camera); median and worst over episodes.
+    pub mcp_tcp_px_median: f64,
+    pub mcp_tcp_px_max: f64,
+    pub latency_ms_mean: f64,
+}
+
+/// Runs `episodes` paired episodes of `task` and reports the robot's success; with `video`, writes
+/// `episode_NNNN_human.mp4` and `episode_NNNN_robot.mp4` per episode.
+pub fn run_teleop(
+    task: &TaskSpec,
+    episodes: u32,
+    seed: u64,
+    video: Option<&std::path::Path>,
+    progress: bool,
+) -> Result<TeleopSummary> {
+    use h2r_sim::render::{CameraSpec, MaterialLibrary, Outputs, Renderer};
+    use h2r_sim::scene_fill::{human_scene, robot_scene, SceneLook};
+    use h2r_sim::video::Mp4Writer;
+    let model = Arc::new(h2r_sim::robot::load_urdf(&h2r_sim::xarm7_urdf())?);
+    let sim = SimConfig::default();
+    let cam = CameraSpec::default().camera(&mut Rng::new(seed));
+    let materials = MaterialLibrary::load_default()?;
+    let mut renderer = match video {
+        Some(d) => {
+            std::fs::create_dir_all(d).map_err(|e| anyhow::anyhow!("--video {}: {e}", d.display()))?;
+            Some(Renderer::new()?)
+        }
+        None => None,
+    };
+    let bar = if progress { indicatif::ProgressBar::new(u64::from(episodes)) } else { indicatif::ProgressBar::hidden() };
+    let (mut ok, mut px, mut lat) = (0u32, Vec::new(), 0.0);
+    for i in 0..episodes {
+        let spec = EpisodeSpec::sample(task, h2r_scenes::Axis::Seen, i, seed)?;
+        let mut writers = match video {
+            Some(d) => {
+                let k = cam.intrinsics;
+                let w = |side: &str| Mp4Writer::create(&d.join(format!("episode_{i:04}_{side}.mp4")), k.width, k.height, 30.0);
+                Some((w("human")?, w("robot")?))
+            }
+            None => None,
+        };
+        let specs: Vec<_> = task.objects.iter().map(|o| o.object_spec()).collect();
+        let look = SceneLook::default().resolve(&materials, &specs)?;
+        let mut worst: f64 = 0.0;
+        let ep = run_paired(task, &spec, model.clone(), &sim, |human, robot, _| {
+            let mcp = human.hand_model.keypoints(&human.hand)[INDEX_MCP];
+            let tcp = Point3::from(robot.tcp_pose().translation.vector);
+            if let (Some((u1, v1, _)), Some((u2, v2, _))) = (cam.project(&mcp), cam.project(&tcp)) {
+                worst = worst.max((u1 - u2).hypot(v1 - v2));
+            }
+            if let (Some(r), Some((wh, wr))) = (renderer.as_mut(), writers.as_mut()) {
+                let h = r.render_cameras(&human_scene(human, &look), &[cam], Outputs::RGB)?;
+                wh.push(&h[0].rgb)?;
+                let ro = r.render_cameras(&robot_scene(robot, &look), &[cam], Outputs::RGB)?;
+                wr.push(&ro[0].rgb)?;
+            }
+            Ok(())
+        })?;
+        if let Some((wh, wr)) = writers {
+            wh.finish()?;
+            wr.finish()?;
+        }
+        ok += u32::from(ep.success);
+        px.push(worst);
+        lat += ep.latency_s;
+        bar.inc(1);
+        bar.set_message(format!("{ok}/{} succeeded", i + 1));
+    }
+    bar.finish_and_clear();
+    px.sort_by(f64::total_cmp);
+    let ci = crate::metrics::wilson95(ok, episodes);
+    Ok(TeleopSummary {
+        task: task.name.to_string(),
+        seed,
+        episodes,
+        successes: ok,
+        success_rate: f64::from(ok) / f64::from(episodes.max(1)),
+        ci95: ci,
+        mcp_tcp_px_median: px.get(px.len() / 2).copied().unwrap_or(0.0),
+        mcp_tcp_px_max: px.last().copied().unwrap_or(0.0),
+        latency_ms_mean: lat / f64::from(episodes.max(1)) * 1e3,
+    })
+}

@@ -1,5 +1,6 @@
 //! h2r-policies: the [`Policy`] trait with its observations and actions, and the reference policies.
 
+pub mod dataset;
 pub mod policy;
 pub mod registry;
 pub mod scripted;

@@ -1,0 +1,606 @@
+//! Paired human/robot datasets in the LeRobot v3.0 layout, written one episode at a time and read
+//! back fast for training:
+//!
+//! ```text
+//! DIR/meta/info.json                         features, fps, path templates, totals
+//! DIR/meta/stats.json                        per-feature min/max/mean/std/count
+//! DIR/meta/tasks.parquet                     task string (index "task") → task_index
+//! DIR/meta/episodes/chunk-000/file-NNN.parquet   one row per episode (lengths, offsets, video spans)
+//! DIR/data/chunk-000/file-NNN.parquet        one row per frame
+//! DIR/videos/observation.images.{human,robot}/chunk-000/file-NNN.mp4
+//! DIR/h2r/episode_NNNNNN.json                our extras: the episode spec, success, latency
+//! DIR/h2r/generation.json                    the command's parameters (a resume must match them)
+//! ```
+//!
+//! One episode per file index (valid v3.0: files just hold one episode each). An episode is
+//! committed when its `meta/episodes` file appears (written last, atomically); anything else of an
+//! uncommitted episode is rewritten on resume.
+
+use std::collections::BTreeMap;
+use std::fs::File;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+use arrow_array::{Array, ArrayRef, FixedSizeListArray, Float32Array, Float64Array, Int64Array, RecordBatch, StringArray};
+use arrow_schema::{DataType, Field, Schema};
+use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
+use parquet::arrow::ArrowWriter;
+use parquet::basic::Compression;
+use parquet::file::properties::WriterProperties;
+use serde_json::{json, Value};
+
+/// Episodes per chunk folder (LeRobot's default `chunks_size`).
+pub const CHUNK_SIZE: u32 = 1000;
+pub const CODEBASE_VERSION: &str = "v3.0";
+/// Marks a dataset folder as written by h2r (in `meta/info.json`).
+pub const H2R_MARKER: &str = "h2r_paired_v1";
+pub const VIDEO_KEYS: [&str; 2] = ["observation.images.human", "observation.images.robot"];
+
+#[derive(Debug, thiserror::Error)]
+pub enum DatasetError {
+    #[error("{path}: {message}")]
+    Io { path: PathBuf, message: String },
+    #[error("{path} is not an h2r dataset ({why}); choose an empty or new folder")]
+    Foreign { path: PathBuf, why: String },
+    #[error("{path}: {message}")]
+    Corrupt { path: PathBuf, message: String },
+    #[error("{0}")]
+    Mismatch(String),
+}
+
+fn io(path: &Path) -> impl Fn(std::io::Error) -> DatasetError + '_ {
+    move |e| DatasetError::Io { path: path.into(), message: e.to_string() }
+}
+
+/// A float vector feature of every frame.
+#[derive(Clone, Debug, PartialEq)]
+pub struct VectorFeature {
+    pub key: &'static str,
+    pub names: Vec<String>,
+}
+
+/// The frame features of a paired episode besides the videos and the default columns.
+#[must_use]
+pub fn vector_features() -> Vec<VectorFeature> {
+    let s = |v: &[&str]| v.iter().map(|x| (*x).to_string()).collect::<Vec<_>>();
+    let pose = ["x", "y", "z", "qw", "qx", "qy", "qz"];
+    let mut kp = Vec::new();
+    for n in h2r_sim::hand::KEYPOINT_NAMES {
+        for a in ["x", "y", "z"] {
+            kp.push(format!("{n}.{a}"));
+        }
+    }
+    vec![
+        VectorFeature { key: "observation.state", names: s(&["x", "y", "z", "qw", "qx", "qy", "qz", "gripper"]) },
+        VectorFeature { key: "action", names: s(&["x", "y", "z", "qw", "qx", "qy", "qz", "gripper"]) },
+        VectorFeature { key: "observation.joint_positions", names: (1..=7).map(|i| format!("joint{i}")).collect() },
+        VectorFeature { key: "observation.joint_velocities", names: (1..=7).map(|i| format!("joint{i}")).collect() },
+        VectorFeature { key: "observation.hand.transform", names: s(&pose) },
+        VectorFeature { key: "observation.hand.keypoints", names: kp },
+        VectorFeature { key: "observation.hand.pinch", names: s(&["pinch_m"]) },
+    ]
+}
+
+/// One frame's values, in the order of [`vector_features`].
+#[derive(Clone, Debug, PartialEq)]
+pub struct FrameRow {
+    pub timestamp: f32,
+    pub vectors: Vec<Vec<f32>>,
+}
+
+/// An episode to commit.
+#[derive(Clone, Debug)]
+pub struct EpisodeRecord {
+    pub episode_index: u32,
+    pub task: String,
+    pub frames: Vec<FrameRow>,
+    /// Our extras (spec, success, …), stored under `h2r/`.
+    pub extras: Value,
+}
+
+/// Where an episode's files live.
+#[must_use]
+pub fn episode_paths(root: &Path, episode: u32) -> (PathBuf, PathBuf, [PathBuf; 2]) {
+    let (chunk, file) = (episode / CHUNK_SIZE, episode % CHUNK_SIZE);
+    let name = format!("chunk-{chunk:03}/file-{file:03}");
+    (
+        root.join("meta/episodes").join(format!("{name}.parquet")),
+        root.join("data").join(format!("{name}.parquet")),
+        VIDEO_KEYS.map(|k| root.join("videos").join(k).join(format!("{name}.mp4"))),
+    )
+}
+
+fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), DatasetError> {
+    if let Some(p) = path.parent() {
+        std::fs::create_dir_all(p).map_err(io(p))?;
+    }
+    let tmp = tmp_path(path);
+    std::fs::write(&tmp, bytes).map_err(io(&tmp))?;
+    std::fs::rename(&tmp, path).map_err(io(path))
+}
+
+/// `NAME.tmp` beside `path`.
+#[must_use]
+pub fn tmp_path(path: &Path) -> PathBuf {
+    let mut s = path.as_os_str().to_owned();
+    s.push(".tmp");
+    PathBuf::from(s)
+}
+
+fn write_parquet(path: &Path, batch: &RecordBatch) -> Result<(), DatasetError> {
+    if let Some(p) = path.parent() {
+        std::fs::create_dir_all(p).map_err(io(p))?;
+    }
+    let tmp = tmp_path(path);
+    let file = File::create(&tmp).map_err(io(&tmp))?;
+    let props = WriterProperties::builder().set_compression(Compression::SNAPPY).build();
+    let err = |e: parquet::errors::ParquetError| DatasetError::Io { path: tmp.clone(), message: e.to_string() };
+    let mut w = ArrowWriter::try_new(file, batch.schema(), Some(props)).map_err(err)?;
+    w.write(batch).map_err(err)?;
+    w.close().map_err(err)?;
+    std::fs::rename(&tmp, path).map_err(io(path))
+}
+
+fn read_parquet(path: &Path) -> Result<Vec<RecordBatch>, DatasetError> {
+    let corrupt = |m: String| DatasetError::Corrupt { path: path.into(), message: m };
+    let file = File::open(path).map_err(io(path))?;
+    let reader = ParquetRecordBatchReaderBuilder::try_new(file)
+        .map_err(|e| corrupt(format!("not a readable parquet file ({e})")))?
+        .build()
+        .map_err(|e| corrupt(e.to_string()))?;
+    reader.collect::<Result<Vec<_>, _>>().map_err(|e| corrupt(e.to_string()))
+}
+
+fn fixed_list(values: Vec<f32>, n: usize) -> Result<FixedSizeListArray, DatasetError> {
+    let field = Arc::new(Field::new("item", DataType::Float32, true));
+    FixedSizeListArray::try_new(field, n as i32, Arc::new(Float32Array::from(values)), None)
+        .map_err(|e| DatasetError::Mismatch(e.to_string()))
+}
+
+fn list_type(n: usize) -> DataType {
+    DataType::FixedSizeList(Arc::new(Field::new("item", DataType::Float32, true)), n as i32)
+}
+
+/// The dataset writer: create a new folder or resume one of ours.
+#[derive(Debug)]
+pub struct DatasetWriter {
+    root: PathBuf,
+    fps: u32,
+    width: u32,
+    height: u32,
+    features: Vec<VectorFeature>,
+    /// Committed episodes: index → (length, task).
+    committed: BTreeMap<u32, (u32, String)>,
+}
+
+impl DatasetWriter {
+    /// Opens `root`: a missing or empty folder starts a dataset; a folder with our `info.json`
+    /// resumes it (its generation parameters must equal `generation`); anything else is refused.
+    pub fn open(root: &Path, fps: u32, width: u32, height: u32, generation: &Value) -> Result<Self, DatasetError> {
+        let info_path = root.join("meta/info.json");
+        let gen_path = root.join("h2r/generation.json");
+        let fresh = !root.exists() || std::fs::read_dir(root).map_err(io(root))?.next().is_none();
+        let mut w = Self { root: root.into(), fps, width, height, features: vector_features(), committed: BTreeMap::new() };
+        if fresh {
+            std::fs::create_dir_all(root).map_err(io(root))?;
+            write_atomic(&gen_path, serde_json::to_string_pretty(generation).unwrap_or_default().as_bytes())?;
+            w.write_info()?;
+            return Ok(w);
+        }
+        let text = std::fs::read_to_string(&info_path).map_err(|_| DatasetError::Foreign {
+            path: root.into(),
+            why: "it is not empty and has no meta/info.json".into(),
+        })?;
+        let info: Value = serde_json::from_str(&text).map_err(|e| DatasetError::Foreign {
+            path: root.into(),
+            why: format!("meta/info.json is not JSON ({e})"),
+        })?;
+        if info.get("h2r").and_then(Value::as_str) != Some(H2R_MARKER) {
+            return Err(DatasetError::Foreign { path: root.into(), why: "meta/info.json lacks the h2r marker".into() });
+        }
+        let previous: Value = std::fs::read_to_string(&gen_path)
+            .ok()
+            .and_then(|t| serde_json::from_str(&t).ok())
+            .ok_or_else(|| DatasetError::Corrupt { path: gen_path.clone(), message: "missing or unreadable".into() })?;
+        if &previous != generation {
+            return Err(DatasetError::Mismatch(format!(
+                "{} was generated with {previous}; this command asks for {generation}: use another --out, or the same options to resume",
+                root.display()
+            )));
+        }
+        // Committed episodes, checked: their data parquet reads back with the right length and
+        // their videos exist.
+        let meta_dir = root.join("meta/episodes");
+        let mut files = Vec::new();
+        if meta_dir.exists() {
+            for chunk in std::fs::read_dir(&meta_dir).map_err(io(&meta_dir))? {
+                let chunk = chunk.map_err(io(&meta_dir))?.path();
+                for f in std::fs::read_dir(&chunk).map_err(io(&chunk))? {
+                    let f = f.map_err(io(&chunk))?.path();
+                    if f.extension().is_some_and(|e| e == "parquet") {
+                        files.push(f);
+                    }
+                }
+            }
+        }
+        for f in files {
+            let batches = read_parquet(&f)?;
+            let b = batches.first().ok_or_else(|| DatasetError::Corrupt { path: f.clone(), message: "empty".into() })?;
+            let ep = int_col(b, "episode_index", &f)?[0] as u32;
+            let len = int_col(b, "length", &f)?[0] as u32;
+            let task = b
+                .column_by_name("h2r/task")
+                .and_then(|c| c.as_any().downcast_ref::<StringArray>().map(|s| s.value(0).to_string()))
+                .unwrap_or_default();
+            let (_, data, videos) = episode_paths(root, ep);
+            let rows: usize = read_parquet(&data)?.iter().map(RecordBatch::num_rows).sum();
+            if rows != len as usize {
+                return Err(DatasetError::Corrupt {
+                    path: data,
+                    message: format!("{rows} frames, its episode record says {len}"),
+                });
+            }
+            for v in &videos {
+                check_mp4(v)?;
+            }
+            w.committed.insert(ep, (len, task));
+        }
+        Ok(w)
+    }
+
+    #[must_use]
+    pub fn root(&self) -> &Path {
+        &self.root
+    }
+
+    /// Whether episode `i` is already committed.
+    #[must_use]
+    pub fn has(&self, i: u32) -> bool {
+        self.committed.contains_key(&i)
+    }
+
+    #[must_use]
+    pub fn committed(&self) -> usize {
+        self.committed.len()
+    }
+
+    /// Temporary video paths for episode `i` (the caller writes MP4s there; `commit` moves them).
+    #[must_use]
+    pub fn video_tmp_paths(&self, i: u32) -> [PathBuf; 2] {
+        let (_, _, v) = episode_paths(&self.root, i);
+        v.map(|p| tmp_path(&p))
+    }
+
+    /// Commits episode `rec` whose videos were written to [`Self::video_tmp_paths`]. Episodes are
+    /// committed in index order, so every earlier one must be committed.
+    pub fn commit(&mut self, rec: &EpisodeRecord, task_index: u32) -> Result<(), DatasetError> {
+        let i = rec.episode_index;
+        if let Some(missing) = (0..i).find(|e| !self.committed.contains_key(e)) {
+            return Err(DatasetError::Mismatch(format!("episode {i} committed before episode {missing}")));
+        }
+        let offset: u64 = self.committed.range(..i).map(|(_, (l, _))| u64::from(*l)).sum();
+        let n = rec.frames.len();
+        let (meta_path, data_path, videos) = episode_paths(&self.root, i);
+
+        // Frames.
+        let mut fields = Vec::new();
+        let mut cols: Vec<ArrayRef> = Vec::new();
+        for (k, f) in self.features.iter().enumerate() {
+            let dim = f.names.len();
+            let mut values = Vec::with_capacity(n * dim);
+            for r in &rec.frames {
+                if r.vectors[k].len() != dim {
+                    return Err(DatasetError::Mismatch(format!("{}: {} values, expected {dim}", f.key, r.vectors[k].len())));
+                }
+                values.extend_from_slice(&r.vectors[k]);
+            }
+            // Shape [1] is a scalar column in LeRobot (HF `Value`), longer ones fixed-size lists.
+            if dim == 1 {
+                fields.push(Field::new(f.key, DataType::Float32, true));
+                cols.push(Arc::new(Float32Array::from(values)));
+            } else {
+                fields.push(Field::new(f.key, list_type(dim), true));
+                cols.push(Arc::new(fixed_list(values, dim)?));
+            }
+        }
+        let ts: Vec<f32> = rec.frames.iter().map(|r| r.timestamp).collect();
+        fields.push(Field::new("timestamp", DataType::Float32, true));
+        cols.push(Arc::new(Float32Array::from(ts)));
+        for (name, vals) in [
+            ("frame_index", (0..n as i64).collect::<Vec<_>>()),
+            ("episode_index", vec![i64::from(i); n]),
+            ("index", (0..n as i64).map(|f| offset as i64 + f).collect()),
+            ("task_index", vec![i64::from(task_index); n]),
+        ] {
+            fields.push(Field::new(name, DataType::Int64, true));
+            cols.push(Arc::new(Int64Array::from(vals)));
+        }
+        let schema = Arc::new(Schema::new(fields));
+        let batch = RecordBatch::try_new(schema, cols).map_err(|e| DatasetError::Mismatch(e.to_string()))?;
+        write_parquet(&data_path, &batch)?;
+
+        // Videos into place.
+        for (tmp, dst) in self.video_tmp_paths(i).iter().zip(&videos) {
+            check_mp4(tmp)?;
+            std::fs::rename(tmp, dst).map_err(io(dst))?;
+        }
+        let extras = self.root.join("h2r").join(format!("episode_{i:06}.json"));
+        write_atomic(&extras, serde_json::to_string(&rec.extras).unwrap_or_default().as_bytes())?;
+
+        // The episode record last: it commits the episode.
+        let duration = n as f64 / f64::from(self.fps);
+        let (chunk, file) = (i64::from(i / CHUNK_SIZE), i64::from(i % CHUNK_SIZE));
+        let mut fields = vec![
+            Field::new("episode_index", DataType::Int64, true),
+            Field::new("length", DataType::Int64, true),
+            Field::new("data/chunk_index", DataType::Int64, true),
+            Field::new("data/file_index", DataType::Int64, true),
+            Field::new("dataset_from_index", DataType::Int64, true),
+            Field::new("dataset_to_index", DataType::Int64, true),
+            Field::new("meta/episodes/chunk_index", DataType::Int64, true),
+            Field::new("meta/episodes/file_index", DataType::Int64, true),
+            Field::new("tasks", DataType::List(Arc::new(Field::new("item", DataType::Utf8, true))), true),
+            Field::new("h2r/task", DataType::Utf8, true),
+        ];
+        let int = |v: i64| -> ArrayRef { Arc::new(Int64Array::from(vec![v])) };
+        let mut cols: Vec<ArrayRef> = vec![
+            int(i64::from(i)),
+            int(n as i64),
+            int(chunk),
+            int(file),
+            int(offset as i64),
+            int(offset as i64 + n as i64),
+            int(chunk),
+            int(file),
+            Arc::new(arrow_array::ListArray::new(
+                Arc::new(Field::new("item", DataType::Utf8, true)),
+                arrow_buffer_offsets(1),
+                Arc::new(StringArray::from(vec![rec.task.clone()])),
+                None,
+            )),
+            Arc::new(StringArray::from(vec![rec.task.clone()])),
+        ];
+        for k in VIDEO_KEYS {
+            for (suffix, dt) in [("chunk_index", 0), ("file_index", 1), ("from_timestamp", 2), ("to_timestamp", 3)] {
+                let name = format!("videos/{k}/{suffix}");
+                match dt {
+                    0 => {
+                        fields.push(Field::new(name, DataType::Int64, true));
+                        cols.push(int(chunk));
+                    }
+                    1 => {
+                        fields.push(Field::new(name, DataType::Int64, true));
+                        cols.push(int(file));
+                    }
+                    2 => {
+                        fields.push(Field::new(name, DataType::Float64, true));
+                        cols.push(Arc::new(Float64Array::from(vec![0.0])));
+                    }
+                    _ => {
+                        fields.push(Field::new(name, DataType::Float64, true));
+                        cols.push(Arc::new(Float64Array::from(vec![duration])));
+                    }
+                }
+            }
+        }
+        let schema = Arc::new(Schema::new(fields));
+        let batch = RecordBatch::try_new(schema, cols).map_err(|e| DatasetError::Mismatch(e.to_string()))?;
+        write_parquet(&meta_path, &batch)?;
+        self.committed.insert(i, (n as u32, rec.task.clone()));
+        self.write_info()?;
+        Ok(())
+    }
+
+    /// `meta/info.json` with the current totals.
+    fn write_info(&self) -> Result<(), DatasetError> {
+        let mut features = serde_json::Map::new();
+        for k in VIDEO_KEYS {
+            features.insert(
+                k.into(),
+                json!({
+                    "dtype": "video",
+                    "shape": [self.height, self.width, 3],
+                    "names": ["height", "width", "channels"],
+                    "info": {
+                        "video.height": self.height, "video.width": self.width, "video.codec": "h264",
+                        "video.pix_fmt": "yuv420p", "video.is_depth_map": false, "video.fps": self.fps,
+                        "video.channels": 3, "has_audio": false
+                    }
+                }),
+            );
+        }
+        for f in &self.features {
+            features.insert(f.key.into(), json!({"dtype": "float32", "shape": [f.names.len()], "names": f.names}));
+        }
+        features.insert("timestamp".into(), json!({"dtype": "float32", "shape": [1], "names": null}));
+        for k in ["frame_index", "episode_index", "index", "task_index"] {
+            features.insert(k.into(), json!({"dtype": "int64", "shape": [1], "names": null}));
+        }
+        let frames: u64 = self.committed.values().map(|(l, _)| u64::from(*l)).sum();
+        let tasks: std::collections::BTreeSet<&String> = self.committed.values().map(|(_, t)| t).collect();
+        let info = json!({
+            "codebase_version": CODEBASE_VERSION,
+            "robot_type": "xarm7",
+            "total_episodes": self.committed.len(),
+            "total_frames": frames,
+            "total_tasks": tasks.len(),
+            "chunks_size": CHUNK_SIZE,
+            "data_files_size_in_mb": 100,
+            "video_files_size_in_mb": 500,
+            "fps": self.fps,
+            "splits": {"train": format!("0:{}", self.committed.len())},
+            "data_path": "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet",
+            "video_path": "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4",
+            "features": features,
+            "h2r": H2R_MARKER,
+        });
+        write_atomic(&self.root.join("meta/info.json"), serde_json::to_string_pretty(&info).unwrap_or_default().as_bytes())
+    }
+
+    /// Writes `meta/tasks.parquet` and `meta/stats.json` from the committed episodes.
+    pub fn finish(&self, tasks: &[String]) -> Result<(), DatasetError> {
+        // pandas reads the task string back as the index named "task" (LeRobot looks tasks up by it).
+        let pandas = json!({
+            "index_columns": ["task"],
+            "column_indexes": [{"name": null, "field_name": null, "pandas_type": "unicode", "numpy_type": "object", "metadata": {"encoding": "UTF-8"}}],
+            "columns": [
+                {"name": "task_index", "field_name": "task_index", "pandas_type": "int64", "numpy_type": "int64", "metadata": null},
+                {"name": "task", "field_name": "task", "pandas_type": "unicode", "numpy_type": "object", "metadata": null}
+            ],
+            "creator": {"library": "h2r", "version": env!("CARGO_PKG_VERSION")},
+            "pandas_version": "2.2.3"
+        });
+        let metadata: std::collections::HashMap<String, String> = [("pandas".to_string(), pandas.to_string())].into_iter().collect();
+        let schema = Arc::new(Schema::new_with_metadata(
+            vec![Field::new("task_index", DataType::Int64, true), Field::new("task", DataType::Utf8, true)],
+            metadata,
+        ));
+        let batch = RecordBatch::try_new(
+            schema,
+            vec![
+                Arc::new(Int64Array::from((0..tasks.len() as i64).collect::<Vec<_>>())),
+                Arc::new(StringArray::from(tasks.to_vec())),
+            ],
+        )
+        .map_err(|e| DatasetError::Mismatch(e.to_string()))?;
+        write_parquet(&self.root.join("meta/tasks.parquet"), &batch)?;
+        // Stats over every committed frame.
+        let reader = DatasetReader::open(&self.root)?;
+        let mut stats = serde_json::Map::new();
+        for (k, f) in self.features.iter().enumerate() {
+            let dim = f.names.len();
+            let (mut min, mut max, mut sum, mut sq) = (vec![f64::INFINITY; dim], vec![f64::NEG_INFINITY; dim], vec![0.0; dim], vec![0.0; dim]);
+            let mut count = 0u64;
+            for e in reader.episodes() {
+                for r in &reader.episode(e)?.frames {
+                    for (d, v) in r.vectors[k].iter().enumerate() {
+                        let v = f64::from(*v);
+                        min[d] = min[d].min(v);
+                        max[d] = max[d].max(v);
+                        sum[d] += v;
+                        sq[d] += v * v;
+                    }
+                    count += 1;
+                }
+            }
+            let c = count.max(1) as f64;
+            let mean: Vec<f64> = sum.iter().map(|s| s / c).collect();
+            let std: Vec<f64> = sq.iter().zip(&mean).map(|(s, m)| (s / c - m * m).max(0.0).sqrt()).collect();
+            stats.insert(f.key.into(), json!({"min": min, "max": max, "mean": mean, "std": std, "count": [count]}));
+        }
+        write_atomic(&self.root.join("meta/stats.json"), serde_json::to_string_pretty(&Value::Object(stats)).unwrap_or_default().as_bytes())
+    }
+}
+
+/// Offsets of a list array with `n` single-item rows.
+fn arrow_buffer_offsets(n: i32) -> arrow_buffer::OffsetBuffer<i32> {
+    arrow_buffer::OffsetBuffer::from_lengths(std::iter::repeat_n(1usize, n as usize))
+}
+
+fn int_col(b: &RecordBatch, name: &str, path: &Path) -> Result<Vec<i64>, DatasetError> {
+    b.column_by_name(name)
+        .and_then(|c| c.as_any().downcast_ref::<Int64Array>().map(|a| a.values().to_vec()))
+        .ok_or_else(|| DatasetError::Corrupt { path: path.into(), message: format!("no int64 column {name:?}") })
+}
+
+/// A video file must exist and be a complete MP4 (ftyp first, with moov and mdat boxes).
+fn check_mp4(path: &Path) -> Result<(), DatasetError> {
+    let bytes = std::fs::read(path).map_err(io(path))?;
+    let has = |tag: &[u8]| bytes.windows(4).any(|w| w == tag);
+    if bytes.len() < 8 || &bytes[4..8] != b"ftyp" || !has(b"moov") || !has(b"mdat") {
+        return Err(DatasetError::Corrupt { path: path.into(), message: "not a complete MP4 (truncated?)".into() });
+    }
+    Ok(())
+}
+
+/// Frames of one episode, read back.
+#[derive(Clone, Debug)]
+pub struct EpisodeData {
+    pub episode_index: u32,
+    pub task_index: u32,
+    pub frames: Vec<FrameRow>,
+    pub videos: [PathBuf; 2],
+}
+
+/// Reads a dataset written by [`DatasetWriter`]: episode by episode, frames as float vectors.
+#[derive(Debug)]
+pub struct DatasetReader {
+    root: PathBuf,
+    episodes: Vec<u32>,
+    features: Vec<VectorFeature>,
+}
+
+impl DatasetReader {
+    pub fn open(root: &Path) -> Result<Self, DatasetError> {
+        let info_path = root.join("meta/info.json");
+        let text = std::fs::read_to_string(&info_path).map_err(io(&info_path))?;
+        let info: Value = serde_json::from_str(&text)
+            .map_err(|e| DatasetError::Corrupt { path: info_path.clone(), message: e.to_string() })?;
+        if info.get("codebase_version").and_then(Value::as_str) != Some(CODEBASE_VERSION) {
+            return Err(DatasetError::Corrupt { path: info_path, message: format!("codebase_version is not {CODEBASE_VERSION}") });
+        }
+        let total = info.get("total_episodes").and_then(Value::as_u64).unwrap_or(0) as u32;
+        Ok(Self { root: root.into(), episodes: (0..total).collect(), features: vector_features() })
+    }
+
+    #[must_use]
+    pub fn episodes(&self) -> Vec<u32> {
+        self.episodes.clone()
+    }
+
+    #[must_use]
+    pub fn features(&self) -> &[VectorFeature] {
+        &self.features
+    }
+
+    pub fn episode(&self, i: u32) -> Result<EpisodeData, DatasetError> {
+        let (_, data, videos) = episode_paths(&self.root, i);
+        let mut frames = Vec::new();
+        let mut task_index = 0;
+        for b in read_parquet(&data)? {
+            let n = b.num_rows();
+            let mut cols = Vec::new();
+            for f in &self.features {
+                let missing = || DatasetError::Corrupt { path: data.clone(), message: format!("no float32 column {:?}", f.key) };
+                let c = b.column_by_name(f.key).ok_or_else(missing)?;
+                let vals = if f.names.len() == 1 {
+                    c.as_any().downcast_ref::<Float32Array>().ok_or_else(missing)?.values().to_vec()
+                } else {
+                    let l = c.as_any().downcast_ref::<FixedSizeListArray>().ok_or_else(missing)?;
+                    l.values().as_any().downcast_ref::<Float32Array>().ok_or_else(missing)?.values().to_vec()
+                };
+                if vals.len() != n * f.names.len() {
+                    return Err(missing());
+                }
+                cols.push((vals, f.names.len()));
+            }
+            let ts = b
+                .column_by_name("timestamp")
+                .and_then(|c| c.as_any().downcast_ref::<Float32Array>().map(|a| a.values().to_vec()))
+                .ok_or_else(|| DatasetError::Corrupt { path: data.clone(), message: "no timestamp column".into() })?;
+            task_index = int_col(&b, "task_index", &data)?.first().copied().unwrap_or(0) as u32;
+            for r in 0..n {
+                frames.push(FrameRow {
+                    timestamp: ts[r],
+                    vectors: cols.iter().map(|(v, d)| v[r * d..(r + 1) * d].to_vec()).collect(),
+                });
+            }
+        }
+        Ok(EpisodeData { episode_index: i, task_index, frames, videos })
+    }
+}
+
+#[cfg(test)]
+#[allow(clippy::unwrap_used)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn foreign_folders_are_refused() {
+        let d = tempfile::tempdir().unwrap();
+        std::fs::write(d.path().join("notes.txt"), "mine").unwrap();
+        let e = DatasetWriter::open(d.path(), 30, 424, 240, &json!({})).unwrap_err();
+        assert!(matches!(e, DatasetError::Foreign { .. }), "{e}");
+        assert!(d.path().join("notes.txt").exists());
+    }
+}
