@@ -68,7 +68,8 @@ impl Mp4Writer {
             .skip_frames(false)
             .num_threads(1)
             .intra_frame_period(IntraFramePeriod::from_num_frames(fps.round() as u32))
-            .vui(VuiConfig::bt601());
+            .vui(VuiConfig::bt601())
+            .debug(false);
         let encoder = Encoder::with_api_config(OpenH264API::from_source(), config).map_err(enc_err)?;
         let mut tmp = path.clone().into_os_string();
         tmp.push(".tmp");
