@@ -7,7 +7,7 @@ use std::path::PathBuf;
 use std::sync::Arc;
 
 use h2r_policies::{EpisodeContext, Observation, Policy, PrivilegedState, Proprio};
-use h2r_scenes::{EpisodeSpec, TaskSpec};
+use h2r_scenes::{EpisodeSpec, GlyphSet, GoalMonitor, TaskSpec};
 use h2r_sim::math::Pose;
 use h2r_sim::physics::{FrameCommand, SimConfig, SimWorld};
 use h2r_sim::render::{Camera, Renderer};
@@ -35,7 +35,8 @@ pub struct EpisodeResult {
     pub success: bool,
     /// Whether the goal held at any frame.
     pub success_once: bool,
-    /// Each goal predicate's value at the end.
+    /// Every predicate of the goal (inner ones of `and`/`then`/`not` too): its value at the end and
+    /// whether it ever held. Success is the top-level ones (paths without a dot) all true at the end.
     pub predicates: Vec<PredicateValue>,
     pub frames: u32,
     /// Simulated seconds.
@@ -44,11 +45,7 @@ pub struct EpisodeResult {
     pub failure: Option<String>,
 }
 
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-pub struct PredicateValue {
-    pub name: String,
-    pub value: bool,
-}
+pub use h2r_scenes::PredicateValue;
 
 fn proprio(world: &SimWorld) -> Proprio {
     let (open, closed) = world.arm.finger_range();
@@ -83,7 +80,7 @@ pub fn run_episode(
         spec: spec.clone(),
         success: false,
         success_once: false,
-        predicates: task.goal.iter().map(|p| PredicateValue { name: p.label(), value: false }).collect(),
+        predicates: Vec::new(),
         frames: 0,
         duration_s: 0.0,
         failure: None,
@@ -95,6 +92,24 @@ pub fn run_episode(
             return result;
         }
     };
+    let glyph = match &spec.glyph {
+        None => None,
+        Some(g) => match GlyphSet::bundled() {
+            Ok(set) => match set.get(g) {
+                Some(strokes) => Some(strokes.clone()),
+                None => {
+                    result.failure = Some(format!("setup: no glyph `{g}` in {}", set.path.display()));
+                    return result;
+                }
+            },
+            Err(e) => {
+                result.failure = Some(format!("setup: {e}"));
+                return result;
+            }
+        },
+    };
+    let mut monitor = GoalMonitor::new(&task.goal, &world, glyph);
+    result.predicates = monitor.values();
     let ctx = EpisodeContext { task, spec, instruction: &task.instruction };
     if let Err(e) = policy.reset(&ctx) {
         result.failure = Some(format!("policy_error: {e}"));
@@ -167,20 +182,17 @@ pub fn run_episode(
             result.failure = Some("physics_unstable: a body went non-finite or exploded".into());
             break;
         }
-        if task.goal.iter().all(|p| p.holds(&world)) {
-            result.success_once = true;
-        }
+        monitor.update(&world);
         if policy.done() {
             ended_by_policy = true;
             break;
         }
     }
     result.duration_s = world.time();
-    for (v, p) in result.predicates.iter_mut().zip(&task.goal) {
-        v.value = p.holds(&world);
-    }
+    result.success_once = monitor.success_once();
+    result.predicates = monitor.values();
     if result.failure.is_none() {
-        result.success = result.predicates.iter().all(|p| p.value);
+        result.success = result.predicates.iter().filter(|p| !p.path.contains('.')).all(|p| p.value);
         if !result.success {
             result.failure = Some(if ended_by_policy { "goal_not_met".into() } else { "timeout".into() });
         }

@@ -1,7 +1,7 @@
 //! Policies by name, for the command line.
 
 use crate::policy::Policy;
-use crate::scripted::{ScriptedConfig, ScriptedPickPlace};
+use crate::scripted::{ScriptedConfig, ScriptedPolicy};
 
 /// Names `make_policy` knows, sorted.
 pub const POLICY_NAMES: &[&str] = &["scripted"];
@@ -16,7 +16,7 @@ pub struct UnknownPolicy {
 /// A fresh policy instance by name.
 pub fn make_policy(name: &str) -> Result<Box<dyn Policy>, UnknownPolicy> {
     match name {
-        "scripted" => Ok(Box::new(ScriptedPickPlace::new(ScriptedConfig::default()))),
+        "scripted" => Ok(Box::new(ScriptedPolicy::new(ScriptedConfig::default()))),
         _ => Err(UnknownPolicy { name: name.into(), known: POLICY_NAMES.join(", ") }),
     }
 }

@@ -1,12 +1,19 @@
-//! `scripted`: a privileged pick-and-place planner. It reads the object poses from the simulator at
-//! the first frame, plans TCP waypoints (above, descend, close, lift, carry, lower, open, retreat) and
-//! follows them with minimum-jerk timing. It shows that an episode is solvable.
+//! `scripted`: a privileged planner that performs a task's demonstration script on the simulator
+//! state. Each script step becomes one or more skills (pick and place, carry, push, hold upright,
+//! grasp a pen, draw strokes, return home); a skill plans its TCP waypoints from the object poses at
+//! the moment it starts, so later steps see what earlier ones did (the plate's new position). The
+//! waypoints are followed with minimum-jerk timing. Grasps are friction grasps: the gripper closes on
+//! the object and physics holds it. It shows that every episode is solvable.
 
-use h2r_scenes::Predicate;
+use std::collections::VecDeque;
+
+use h2r_scenes::{EpisodeSpec, GlyphSet, Predicate, Step, TaskSpec};
 use h2r_sim::math::{down_rotation, Iso, Pose};
+use h2r_sim::physics::{ObjectSpec, Shape};
+use h2r_sim::rng::Rng;
 use nalgebra::{Translation3, UnitQuaternion, Vector3};
 
-use crate::policy::{Action, EpisodeContext, Observation, Policy, PolicyError, PolicyInputs};
+use crate::policy::{Action, EpisodeContext, Observation, Policy, PolicyError, PolicyInputs, PrivilegedState};
 
 /// Planner settings. Every default is documented.
 #[derive(Clone, Debug)]
@@ -15,19 +22,56 @@ pub struct ScriptedConfig {
     pub cruise_z: f64,
     /// TCP speed for moves, m/s. Default 0.3.
     pub speed: f64,
+    /// TCP speed while pushing, m/s. Default 0.12.
+    pub push_speed: f64,
+    /// TCP speed while the pen touches the desk, m/s. Default 0.04.
+    pub write_speed: f64,
     /// Shortest move, seconds. Default 0.5.
     pub min_move_s: f64,
     /// Time to close or open the gripper, seconds. Default 0.5.
     pub gripper_s: f64,
     /// How far below the object's centre the fingertips go, metres. Default 0.012.
     pub grasp_depth: f64,
+    /// Lowest fingertip height, metres. Default 0.002.
+    pub min_tcp_z: f64,
+    /// How far below the rim the fingertips grip a cup or a standing pen, metres. Default 0.03.
+    pub rim_grasp: f64,
     /// Release height of the object's bottom above the support's top, metres. Default 0.01.
     pub release_gap: f64,
+    /// Fingertip height while pushing, metres. Default 0.004.
+    pub push_z: f64,
+    /// Gap between the pusher and the object before a push, metres. Default 0.03.
+    pub push_gap: f64,
+    /// Extra push distance beyond the script's, metres. Default 0.025.
+    pub push_margin: f64,
+    /// How far the pen is pressed below the desk surface while writing, metres. Default 0.003.
+    pub pen_press: f64,
+    /// Pen-tip height when moving between strokes, metres. Default 0.015.
+    pub pen_lift: f64,
+    /// Hold time at the end of `hold_upright`, seconds. Default 1.0.
+    pub hold_s: f64,
 }
 
 impl Default for ScriptedConfig {
     fn default() -> Self {
-        Self { cruise_z: 0.15, speed: 0.3, min_move_s: 0.5, gripper_s: 0.5, grasp_depth: 0.012, release_gap: 0.01 }
+        Self {
+            cruise_z: 0.15,
+            speed: 0.3,
+            push_speed: 0.12,
+            write_speed: 0.04,
+            min_move_s: 0.5,
+            gripper_s: 0.5,
+            grasp_depth: 0.012,
+            min_tcp_z: 0.002,
+            rim_grasp: 0.03,
+            release_gap: 0.01,
+            push_z: 0.004,
+            push_gap: 0.03,
+            push_margin: 0.025,
+            pen_press: 0.003,
+            pen_lift: 0.015,
+            hold_s: 1.0,
+        }
     }
 }
 
@@ -38,77 +82,51 @@ struct Segment {
     duration_s: f64,
 }
 
+/// A unit of the plan, expanded into segments when it starts.
+#[derive(Clone, Debug)]
+enum Skill {
+    /// Pick `object`, place it with its centre over `target` (x, y) on a surface at the height of
+    /// `support`'s top (`None`: the table). `offset` is added to the support's current centre.
+    PickPlace { object: String, support: Option<String>, offset: [f64; 2], target: Option<[f64; 2]> },
+    Push { object: String, direction: [f64; 2], distance: f64 },
+    HoldUpright { object: String, height: f64 },
+    PenGrasp { object: String },
+    /// Polylines on the desk (metres) drawn with the pen's tip.
+    Strokes { object: String, strokes: Vec<Vec<[f64; 2]>> },
+    Home,
+}
+
 #[derive(Debug)]
-pub struct ScriptedPickPlace {
+pub struct ScriptedPolicy {
     cfg: ScriptedConfig,
-    object: String,
-    support: String,
-    plan: Vec<Segment>,
-    /// Start pose of the current segment.
-    from: Option<Iso>,
-    from_gripper: f32,
-    seg: usize,
+    glyphs: Option<GlyphSet>,
+    /// Object specs of the episode by name (instances and materials applied).
+    objects: Vec<ObjectSpec>,
+    skills: VecDeque<Skill>,
+    plan: VecDeque<Segment>,
+    /// Pose and gripper at the start of the current segment.
+    from: Option<(Iso, f32)>,
+    home: Option<Iso>,
     seg_t: f64,
     frame_dt: f64,
     finished: bool,
+    /// Carried object's centre minus the TCP height at grasp (for releasing at the right height).
+    carry_offset: f64,
 }
 
-impl ScriptedPickPlace {
-    #[must_use]
-    pub fn new(cfg: ScriptedConfig) -> Self {
-        Self {
-            cfg,
-            object: String::new(),
-            support: String::new(),
-            plan: Vec::new(),
-            from: None,
-            from_gripper: 0.0,
-            seg: 0,
-            seg_t: 0.0,
-            frame_dt: 1.0 / 30.0,
-            finished: false,
-        }
-    }
+/// The old name of the pick-and-place planner.
+pub type ScriptedPickPlace = ScriptedPolicy;
 
-    fn make_plan(&mut self, start: &Iso, obj: &Iso, obj_half: f64, sup: &Iso, sup_top: f64) -> Vec<Segment> {
-        let c = &self.cfg;
-        // Gripper yaw: the object's yaw folded into (−π/4, π/4] so the jaws close on two faces.
-        let (_, _, obj_yaw) = obj.rotation.euler_angles();
-        let q = std::f64::consts::FRAC_PI_2;
-        let yaw = obj_yaw - q * (obj_yaw / q).round();
-        let at = |x: f64, y: f64, z: f64, yaw: f64| Iso::from_parts(Translation3::new(x, y, z), down_rotation(yaw));
-        let o = obj.translation.vector;
-        let s = sup.translation.vector;
-        let grasp_z = (o.z - c.grasp_depth).max(0.004);
-        // Fingertips at the same offset from the object's centre when releasing.
-        let place_center_z = sup_top + obj_half + c.release_gap;
-        let place_z = (place_center_z - c.grasp_depth).max(0.004);
-        let moves = [
-            (at(o.x, o.y, c.cruise_z, yaw), 0.0),
-            (at(o.x, o.y, grasp_z, yaw), 0.0),
-            (at(o.x, o.y, grasp_z, yaw), 1.0),
-            (at(o.x, o.y, c.cruise_z, yaw), 1.0),
-            (at(s.x, s.y, c.cruise_z, yaw), 1.0),
-            (at(s.x, s.y, place_z, yaw), 1.0),
-            (at(s.x, s.y, place_z, yaw), 0.0),
-            (at(s.x, s.y, c.cruise_z + 0.03, yaw), 0.0),
-        ];
-        let mut plan = Vec::with_capacity(moves.len());
-        let mut prev = *start;
-        let mut prev_g = 0.0f32;
-        for (to, g) in moves {
-            let dist = (to.translation.vector - prev.translation.vector).norm();
-            let ang = prev.rotation.angle_to(&to.rotation);
-            let mut d = (dist / c.speed).max(ang / 1.5).max(c.min_move_s);
-            if (g - prev_g).abs() > 0.5 {
-                d = d.max(c.gripper_s);
-            }
-            plan.push(Segment { to, gripper: g, duration_s: d });
-            prev = to;
-            prev_g = g;
-        }
-        plan
-    }
+fn fail(message: String) -> PolicyError {
+    PolicyError::Failed { policy: "scripted".into(), message }
+}
+
+fn at(x: f64, y: f64, z: f64, yaw: f64) -> Iso {
+    Iso::from_parts(Translation3::new(x, y, z), down_rotation(yaw))
+}
+
+fn wrap(a: f64, period: f64) -> f64 {
+    a - period * (a / period).round()
 }
 
 fn min_jerk(s: f64) -> f64 {
@@ -116,7 +134,298 @@ fn min_jerk(s: f64) -> f64 {
     s * s * s * (10.0 - 15.0 * s + 6.0 * s * s)
 }
 
-impl Policy for ScriptedPickPlace {
+fn norm2(d: [f64; 2]) -> [f64; 2] {
+    let n = d[0].hypot(d[1]).max(1e-12);
+    [d[0] / n, d[1] / n]
+}
+
+impl ScriptedPolicy {
+    #[must_use]
+    pub fn new(cfg: ScriptedConfig) -> Self {
+        Self {
+            cfg,
+            glyphs: None,
+            objects: Vec::new(),
+            skills: VecDeque::new(),
+            plan: VecDeque::new(),
+            from: None,
+            home: None,
+            seg_t: 0.0,
+            frame_dt: 1.0 / 30.0,
+            finished: false,
+            carry_offset: 0.0,
+        }
+    }
+
+    fn shape(&self, name: &str) -> Result<&Shape, PolicyError> {
+        self.objects.iter().find(|o| o.name == name).map(|o| &o.shape).ok_or_else(|| fail(format!("no object `{name}`")))
+    }
+
+    fn pose(state: &PrivilegedState, name: &str) -> Result<Iso, PolicyError> {
+        state.object(name).map(Pose::to_iso).ok_or_else(|| fail(format!("no object `{name}` in the scene")))
+    }
+
+    /// Skills for the task's script.
+    fn skills_for(&mut self, task: &TaskSpec, spec: &EpisodeSpec) -> Result<VecDeque<Skill>, PolicyError> {
+        let mut out = VecDeque::new();
+        for st in &task.script {
+            match st {
+                Step::PickPlace { object, support, offset } => out.push_back(Skill::PickPlace {
+                    object: object.clone(),
+                    support: Some(support.clone()),
+                    offset: *offset,
+                    target: None,
+                }),
+                Step::Carry { object, direction, distance } => {
+                    let p = spec.objects.iter().find(|p| p.name == *object).ok_or_else(|| fail(format!("no `{object}`")))?;
+                    let d = norm2(*direction);
+                    out.push_back(Skill::PickPlace {
+                        object: object.clone(),
+                        support: None,
+                        offset: [0.0, 0.0],
+                        target: Some([p.x + d[0] * distance, p.y + d[1] * distance]),
+                    });
+                }
+                Step::Push { object, direction, distance } => {
+                    out.push_back(Skill::Push { object: object.clone(), direction: norm2(*direction), distance: *distance });
+                }
+                Step::HoldUpright { object, height } => {
+                    out.push_back(Skill::HoldUpright { object: object.clone(), height: *height });
+                }
+                Step::Write { object } => {
+                    let glyph = spec.glyph.as_deref().ok_or_else(|| fail("the episode names no glyph".into()))?;
+                    if self.glyphs.is_none() {
+                        self.glyphs = Some(GlyphSet::bundled().map_err(|e| fail(e.to_string()))?);
+                    }
+                    let strokes = self
+                        .glyphs
+                        .as_ref()
+                        .and_then(|g| g.get(glyph))
+                        .ok_or_else(|| fail(format!("no glyph `{glyph}`")))?;
+                    let (center, size) = find_trace_area(&task.goal).ok_or_else(|| fail("no trace_matches goal".into()))?;
+                    let desk = h2r_scenes::predicate::glyph_on_desk(strokes, center, size);
+                    out.push_back(Skill::PenGrasp { object: object.clone() });
+                    out.push_back(Skill::Strokes { object: object.clone(), strokes: desk });
+                }
+                Step::Scribble { object, center, size, strokes } => {
+                    let mut rng = Rng::derive(spec.seed, &[task.name.0.as_str(), "scribble", &spec.index.to_string()]);
+                    let lines: Vec<Vec<[f64; 2]>> = (0..*strokes)
+                        .map(|_| {
+                            (0..3)
+                                .map(|_| {
+                                    [
+                                        center[0] + rng.uniform(-0.5, 0.5) * size,
+                                        center[1] + rng.uniform(-0.5, 0.5) * size,
+                                    ]
+                                })
+                                .collect()
+                        })
+                        .collect();
+                    out.push_back(Skill::PenGrasp { object: object.clone() });
+                    out.push_back(Skill::Strokes { object: object.clone(), strokes: lines });
+                }
+                Step::Home {} => out.push_back(Skill::Home),
+            }
+        }
+        Ok(out)
+    }
+
+    /// Adds a move to `to` with `gripper`, timed by distance, rotation and gripper change.
+    fn push_move(&mut self, prev: &mut (Iso, f32), to: Iso, gripper: f32, speed: f64) {
+        let c = &self.cfg;
+        let dist = (to.translation.vector - prev.0.translation.vector).norm();
+        let ang = prev.0.rotation.angle_to(&to.rotation);
+        let mut d = (dist / speed).max(ang / 1.5).max(c.min_move_s);
+        if (gripper - prev.1).abs() > 0.25 {
+            d = d.max(c.gripper_s);
+        }
+        self.plan.push_back(Segment { to, gripper, duration_s: d });
+        *prev = (to, gripper);
+    }
+
+    fn wait(&mut self, prev: &(Iso, f32), seconds: f64) {
+        self.plan.push_back(Segment { to: prev.0, gripper: prev.1, duration_s: seconds });
+    }
+
+    /// Jaw yaw and fingertip height for a top-down grasp of `shape` at `pose`.
+    fn grasp(&self, shape: &Shape, pose: &Iso) -> (f64, f64) {
+        let c = &self.cfg;
+        let z = pose.translation.vector.z;
+        let (_, _, obj_yaw) = pose.rotation.euler_angles();
+        let q = std::f64::consts::FRAC_PI_2;
+        match shape {
+            // Jaws across the rod: tool x along its axis.
+            Shape::Capsule { .. } | Shape::Chain { .. } => {
+                let a = pose.rotation * Vector3::x();
+                (wrap(a.y.atan2(a.x), std::f64::consts::PI), (z - c.grasp_depth).max(c.min_tcp_z))
+            }
+            Shape::Cup { height, segments, .. } => {
+                let seg = std::f64::consts::TAU / f64::from((*segments).max(6));
+                (wrap(obj_yaw, seg), (z + height / 2.0 - c.rim_grasp).max(c.min_tcp_z))
+            }
+            // A standing cylinder (pen) is gripped below its top; a lying one would be taller than wide.
+            Shape::Cylinder { height, radius } if *height > 2.0 * radius => {
+                (0.0, (z + height / 2.0 - c.rim_grasp).max(c.min_tcp_z))
+            }
+            _ => (wrap(obj_yaw, q), (z - c.grasp_depth).max(c.min_tcp_z)),
+        }
+    }
+
+    /// Expands the next skill into segments, from the last commanded pose.
+    fn plan_skill(&mut self, skill: Skill, state: &PrivilegedState) -> Result<(), PolicyError> {
+        let Some(mut prev) = self.from else { return Err(fail("no start pose".into())) };
+        let c = self.cfg.clone();
+        match skill {
+            Skill::PickPlace { object, support, offset, target } => {
+                let shape = self.shape(&object)?.clone();
+                let obj = Self::pose(state, &object)?;
+                let (yaw, grasp_z) = self.grasp(&shape, &obj);
+                let o = obj.translation.vector;
+                self.carry_offset = o.z - grasp_z;
+                let (tx, ty, top) = match (&support, target) {
+                    (Some(s), _) => {
+                        let sp = Self::pose(state, s)?;
+                        let top = sp.translation.vector.z + self.shape(s)?.half_height();
+                        (sp.translation.vector.x + offset[0], sp.translation.vector.y + offset[1], top)
+                    }
+                    (None, Some(t)) => (t[0], t[1], 0.0),
+                    (None, None) => return Err(fail("pick_place without a target".into())),
+                };
+                let place_center_z = top + shape.half_height() + c.release_gap;
+                let place_z = (place_center_z - self.carry_offset).max(c.min_tcp_z);
+                let cruise = c.cruise_z.max(grasp_z + 0.1);
+                self.push_move(&mut prev, at(o.x, o.y, cruise, yaw), 0.0, c.speed);
+                self.push_move(&mut prev, at(o.x, o.y, grasp_z, yaw), 0.0, c.speed);
+                self.push_move(&mut prev, at(o.x, o.y, grasp_z, yaw), 1.0, c.speed);
+                self.push_move(&mut prev, at(o.x, o.y, cruise, yaw), 1.0, c.speed);
+                self.push_move(&mut prev, at(tx, ty, cruise, yaw), 1.0, c.speed);
+                self.push_move(&mut prev, at(tx, ty, place_z, yaw), 1.0, c.speed);
+                self.push_move(&mut prev, at(tx, ty, place_z, yaw), 0.0, c.speed);
+                self.push_move(&mut prev, at(tx, ty, cruise + 0.03, yaw), 0.0, c.speed);
+            }
+            Skill::Push { object, direction: d, distance } => {
+                let shape = self.shape(&object)?.clone();
+                let obj = Self::pose(state, &object)?;
+                let o = obj.translation.vector;
+                // Tool x along the push; the two pads, spread across it, touch the object's face.
+                let yaw = d[1].atan2(d[0]);
+                let (extent, half_width) = push_extent(&shape, &obj, d);
+                let spread = (0.6 * half_width).min(0.047);
+                let grip = ((0.047 - spread) / 0.042).clamp(0.0, 1.0) as f32;
+                // Where the pads meet the face: a round face is met off its centre line.
+                let contact = match shape {
+                    Shape::Cylinder { radius, .. } | Shape::Cup { radius, .. } if spread < radius => {
+                        (radius * radius - spread * spread).sqrt()
+                    }
+                    _ => extent,
+                };
+                let pad_front = 0.01;
+                let back = contact + pad_front + c.push_gap;
+                let start = [o.x - d[0] * back, o.y - d[1] * back];
+                let travel = distance + c.push_margin + c.push_gap;
+                let end = [start[0] + d[0] * travel, start[1] + d[1] * travel];
+                self.push_move(&mut prev, at(start[0], start[1], c.cruise_z, yaw), grip, c.speed);
+                self.push_move(&mut prev, at(start[0], start[1], c.push_z, yaw), grip, c.speed);
+                self.push_move(&mut prev, at(end[0], end[1], c.push_z, yaw), grip, c.push_speed);
+                self.push_move(&mut prev, at(end[0], end[1], c.cruise_z, yaw), grip, c.speed);
+            }
+            Skill::HoldUpright { object, height } => {
+                let shape = self.shape(&object)?.clone();
+                let obj = Self::pose(state, &object)?;
+                let (yaw, grasp_z) = self.grasp(&shape, &obj);
+                let o = obj.translation.vector;
+                let lift = height.max(shape.half_length() + 0.05) - (o.z - grasp_z);
+                self.push_move(&mut prev, at(o.x, o.y, c.cruise_z, yaw), 0.0, c.speed);
+                self.push_move(&mut prev, at(o.x, o.y, grasp_z, yaw), 0.0, c.speed);
+                self.push_move(&mut prev, at(o.x, o.y, grasp_z, yaw), 1.0, c.speed);
+                self.push_move(&mut prev, at(o.x, o.y, lift, yaw), 1.0, c.speed);
+                // Turn about the jaw axis by a quarter: the rod stands up, the tool points away from
+                // the robot.
+                let axis = Vector3::new(yaw.cos(), yaw.sin(), 0.0);
+                let radial = Vector3::new(o.x, o.y, 0.0).normalize();
+                let sign = if axis.dot(&radial) >= 0.0 { 1.0 } else { -1.0 };
+                let turn = UnitQuaternion::from_axis_angle(&Vector3::y_axis(), sign * std::f64::consts::FRAC_PI_2);
+                let up = Iso::from_parts(Translation3::new(o.x, o.y, lift), down_rotation(yaw) * turn);
+                self.push_move(&mut prev, up, 1.0, c.speed);
+                self.plan.back_mut().iter_mut().for_each(|s| s.duration_s = s.duration_s.max(1.5));
+                self.wait(&prev, c.hold_s);
+            }
+            Skill::PenGrasp { object } => {
+                let shape = self.shape(&object)?.clone();
+                let obj = Self::pose(state, &object)?;
+                let (yaw, grasp_z) = self.grasp(&shape, &obj);
+                let o = obj.translation.vector;
+                let above = grasp_z + shape.half_length() + 0.06;
+                self.push_move(&mut prev, at(o.x, o.y, above, yaw), 0.0, c.speed);
+                self.push_move(&mut prev, at(o.x, o.y, grasp_z, yaw), 0.0, c.speed);
+                self.push_move(&mut prev, at(o.x, o.y, grasp_z, yaw), 1.0, c.speed);
+                self.wait(&prev, 0.3);
+                self.push_move(&mut prev, at(o.x, o.y, grasp_z + 0.04, yaw), 1.0, c.speed);
+            }
+            Skill::Strokes { object, strokes } => {
+                let shape = self.shape(&object)?.clone();
+                let pen = Self::pose(state, &object)?;
+                let tip = h2r_scenes::predicate::lower_tip(&shape, &pen);
+                let tcp = prev.0.translation.vector;
+                // The tip's offset from the commanded TCP, measured now that the pen is held.
+                let off = Vector3::new(tip.x - tcp.x, tip.y - tcp.y, tip.z - tcp.z);
+                let rot = prev.0.rotation;
+                let tcp_at = |x: f64, y: f64, tip_z: f64| {
+                    Iso::from_parts(Translation3::new(x - off.x, y - off.y, tip_z - off.z), rot)
+                };
+                for s in &strokes {
+                    let Some(first) = s.first() else { continue };
+                    self.push_move(&mut prev, tcp_at(first[0], first[1], c.pen_lift), 1.0, c.speed);
+                    self.push_move(&mut prev, tcp_at(first[0], first[1], -c.pen_press), 1.0, c.write_speed);
+                    for p in &s[1..] {
+                        let to = tcp_at(p[0], p[1], -c.pen_press);
+                        let dist = (to.translation.vector - prev.0.translation.vector).norm();
+                        self.plan.push_back(Segment { to, gripper: 1.0, duration_s: (dist / c.write_speed).max(0.2) });
+                        prev = (to, 1.0);
+                    }
+                    self.push_move(&mut prev, tcp_at(s[s.len() - 1][0], s[s.len() - 1][1], c.pen_lift), 1.0, c.write_speed);
+                }
+            }
+            Skill::Home => {
+                let home = self.home.ok_or_else(|| fail("no home pose".into()))?;
+                let g = prev.1;
+                let mut lifted = prev.0;
+                lifted.translation.vector.z = lifted.translation.vector.z.max(c.cruise_z);
+                self.push_move(&mut prev, lifted, g, c.speed);
+                self.push_move(&mut prev, home, 0.0, c.speed);
+                self.wait(&prev, 0.3);
+            }
+        }
+        Ok(())
+    }
+}
+
+/// The object's extent from its centre along `d` and its half width across `d`, on the table.
+fn push_extent(shape: &Shape, pose: &Iso, d: [f64; 2]) -> (f64, f64) {
+    match shape {
+        Shape::Box { size } => {
+            let ax = pose.rotation * Vector3::x();
+            let ay = pose.rotation * Vector3::y();
+            let along = |v: &Vector3<f64>| (v.x * d[0] + v.y * d[1]).abs();
+            let across = |v: &Vector3<f64>| (-v.x * d[1] + v.y * d[0]).abs();
+            (
+                along(&ax) * size[0] / 2.0 + along(&ay) * size[1] / 2.0,
+                across(&ax) * size[0] / 2.0 + across(&ay) * size[1] / 2.0,
+            )
+        }
+        other => (other.footprint_radius(), other.footprint_radius()),
+    }
+}
+
+/// Centre and size of the first `trace_matches` goal.
+fn find_trace_area(goal: &[Predicate]) -> Option<([f64; 2], f64)> {
+    goal.iter().find_map(|p| match p {
+        Predicate::TraceMatches { center, size, .. } => Some((*center, *size)),
+        other => find_trace_area(other.children()),
+    })
+}
+
+impl Policy for ScriptedPolicy {
     fn name(&self) -> &str {
         "scripted"
     }
@@ -126,69 +435,59 @@ impl Policy for ScriptedPickPlace {
     }
 
     fn reset(&mut self, ctx: &EpisodeContext<'_>) -> Result<(), PolicyError> {
-        // More predicate kinds come with the suites issue; the planner picks the first `on` goal.
-        #[allow(clippy::unnecessary_find_map)]
-        let on = ctx.task.goal.iter().find_map(|p| match p {
-            Predicate::On { object, support } => Some((object.clone(), support.clone())),
-        });
-        let Some((object, support)) = on else {
-            return Err(PolicyError::Unsupported {
-                policy: "scripted".into(),
-                task: ctx.task.name.0.clone(),
-                message: "the planner handles `on(object, support)` goals".into(),
-            });
-        };
-        self.object = object;
-        self.support = support;
+        self.objects = ctx.spec.objects.iter().filter_map(|p| ctx.spec.object_spec(ctx.task, p)).collect();
+        self.skills = self.skills_for(ctx.task, ctx.spec).map_err(|e| match e {
+            PolicyError::Failed { message, .. } => {
+                PolicyError::Unsupported { policy: "scripted".into(), task: ctx.task.name.0.clone(), message }
+            }
+            other => other,
+        })?;
         self.plan.clear();
         self.from = None;
-        self.seg = 0;
+        self.home = None;
         self.seg_t = 0.0;
         self.finished = false;
         Ok(())
     }
 
     fn act(&mut self, obs: &Observation<'_>) -> Result<Vec<Action>, PolicyError> {
-        let Some(priv_state) = obs.privileged else {
+        let Some(state) = obs.privileged else {
             return Err(PolicyError::MissingInput { policy: "scripted".into(), input: "privileged_state" });
         };
         if self.from.is_none() {
-            let missing = |n: &str| PolicyError::Failed {
-                policy: "scripted".into(),
-                message: format!("no object `{n}` in the scene"),
-            };
-            let obj = priv_state.object(&self.object).ok_or_else(|| missing(&self.object))?.to_iso();
-            let sup = priv_state.object(&self.support).ok_or_else(|| missing(&self.support))?.to_iso();
-            // Heights from the resting poses: centre height is the half height on the table.
-            let obj_half = obj.translation.vector.z;
-            let sup_top = sup.translation.vector.z * 2.0;
             let start = obs.proprio.tcp.to_iso();
-            self.plan = self.make_plan(&start, &obj, obj_half, &sup, sup_top);
-            self.from = Some(start);
-            self.from_gripper = 0.0;
+            self.from = Some((start, 0.0));
+            self.home = Some(start);
         }
-        let Some(mut from) = self.from else {
-            return Err(PolicyError::Failed { policy: "scripted".into(), message: "no plan".into() });
-        };
-        // Advance along the plan by one frame.
+        // Advance by one frame; start the next skill when the plan runs out.
         self.seg_t += self.frame_dt;
-        while self.seg < self.plan.len() && self.seg_t >= self.plan[self.seg].duration_s {
-            self.seg_t -= self.plan[self.seg].duration_s;
-            from = self.plan[self.seg].to;
-            self.from_gripper = self.plan[self.seg].gripper;
-            self.seg += 1;
+        loop {
+            if let Some(seg) = self.plan.front() {
+                if self.seg_t < seg.duration_s {
+                    break;
+                }
+                self.seg_t -= seg.duration_s;
+                self.from = Some((seg.to, seg.gripper));
+                self.plan.pop_front();
+                continue;
+            }
+            match self.skills.pop_front() {
+                Some(skill) => self.plan_skill(skill, state)?,
+                None => break,
+            }
         }
-        self.from = Some(from);
-        let (tcp, gripper) = if self.seg >= self.plan.len() {
-            self.finished = true;
-            self.plan.last().map_or((from, 0.0), |s| (s.to, s.gripper))
-        } else {
-            let seg = &self.plan[self.seg];
-            let a = min_jerk(self.seg_t / seg.duration_s);
-            let p: Vector3<f64> = from.translation.vector.lerp(&seg.to.translation.vector, a);
-            let r: UnitQuaternion<f64> = from.rotation.slerp(&seg.to.rotation, a);
-            let g = self.from_gripper + (seg.gripper - self.from_gripper) * a as f32;
-            (Iso::from_parts(p.into(), r), g)
+        let Some((from, from_g)) = self.from else { return Err(fail("no plan".into())) };
+        let (tcp, gripper) = match self.plan.front() {
+            None => {
+                self.finished = true;
+                (from, from_g)
+            }
+            Some(seg) => {
+                let a = min_jerk(self.seg_t / seg.duration_s);
+                let p: Vector3<f64> = from.translation.vector.lerp(&seg.to.translation.vector, a);
+                let r: UnitQuaternion<f64> = from.rotation.slerp(&seg.to.rotation, a);
+                (Iso::from_parts(p.into(), r), from_g + (seg.gripper - from_g) * a as f32)
+            }
         };
         Ok(vec![Action { tcp: Pose::from_iso(&tcp), gripper }])
     }

@@ -46,6 +46,14 @@ pub struct TaskObject {
     #[serde(default)]
     pub material: Option<String>,
     pub region: Region,
+    /// Placement region for the `position` axis: must not overlap `region` (placements outside the
+    /// seen ones). Default: none (the object keeps `region` on that axis).
+    #[serde(default)]
+    pub position_region: Option<Region>,
+    /// Place the object standing on its end (a pen in the writing tasks): its long axis vertical.
+    /// Only for shapes whose long axis is not already vertical. Default false.
+    #[serde(default)]
+    pub standing: bool,
 }
 
 impl TaskObject {
@@ -75,6 +83,75 @@ pub struct TaskSpec {
     pub objects: Vec<TaskObject>,
     /// All of these must hold for success.
     pub goal: Vec<Predicate>,
+    /// The demonstration script: the steps a human (and the privileged scripted policy) performs.
+    pub script: Vec<Step>,
+    /// Objects the `instance` axis replaces with new instances (keeping their name in the goal).
+    /// Default: none.
+    #[serde(default)]
+    pub instance_objects: Vec<String>,
+}
+
+/// One step of a task's demonstration script. In task files: `[[script]]` tables such as
+/// `pick_place = { object = "cube", support = "plate" }`.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case", deny_unknown_fields)]
+pub enum Step {
+    /// Pick `object` up and set it on `support`, `offset` metres (x, y) from the support's centre
+    /// (default [0, 0]).
+    PickPlace {
+        object: String,
+        support: String,
+        #[serde(default)]
+        offset: [f64; 2],
+    },
+    /// Pick `object` up and set it back on the table `distance` metres along `direction` (x, y).
+    Carry { object: String, direction: [f64; 2], distance: f64 },
+    /// Push `object` along the table `distance` metres along `direction` (towards the robot: a pull).
+    Push { object: String, direction: [f64; 2], distance: f64 },
+    /// Pick a lying rod up and hold it upright, its centre `height` metres above the table
+    /// (default 0.25).
+    HoldUpright {
+        object: String,
+        #[serde(default = "default_hold_height")]
+        height: f64,
+    },
+    /// Pick a standing pen up and write the episode's glyph where the goal's `trace_matches` says.
+    Write { object: String },
+    /// Pick a standing pen up and draw `strokes` random strokes (default 4) in the square of side
+    /// `size` centred at `center` (play writing).
+    Scribble {
+        object: String,
+        center: [f64; 2],
+        size: f64,
+        #[serde(default = "default_strokes")]
+        strokes: u32,
+    },
+    /// Return the TCP to its pose at the episode's start.
+    Home {},
+}
+
+fn default_hold_height() -> f64 {
+    0.25
+}
+
+fn default_strokes() -> u32 {
+    4
+}
+
+impl Step {
+    /// Objects the step refers to.
+    #[must_use]
+    pub fn objects(&self) -> Vec<&str> {
+        match self {
+            Step::PickPlace { object, support, .. } => vec![object, support],
+            Step::Carry { object, .. }
+            | Step::Push { object, .. }
+            | Step::HoldUpright { object, .. }
+            | Step::Write { object }
+            | Step::Scribble { object, .. } => vec![object],
+            Step::Home {} => vec![],
+        }
+    }
 }
 
 fn default_separation() -> f64 {
@@ -112,14 +189,31 @@ impl TaskSpec {
             return Err(bad("time_limit_s".into(), format!("must be positive, got {}", self.time_limit_s)));
         }
         for (i, o) in self.objects.iter().enumerate() {
-            let r = &o.region;
-            for (name, v) in [("x", r.x), ("y", r.y), ("yaw", r.yaw)] {
-                if !(v[0] <= v[1]) {
+            let regions = std::iter::once(("region", &o.region)).chain(o.position_region.iter().map(|r| ("position_region", r)));
+            for (rname, r) in regions {
+                for (name, v) in [("x", r.x), ("y", r.y), ("yaw", r.yaw)] {
+                    if !(v[0] <= v[1]) {
+                        return Err(bad(
+                            format!("objects[{i}].{rname}.{name}"),
+                            format!("empty range [{}, {}]", v[0], v[1]),
+                        ));
+                    }
+                }
+            }
+            if let Some(p) = &o.position_region {
+                let overlap = p.x[0] < o.region.x[1] && o.region.x[0] < p.x[1] && p.y[0] < o.region.y[1] && o.region.y[0] < p.y[1];
+                if overlap {
                     return Err(bad(
-                        format!("objects[{i}].region.{name}"),
-                        format!("empty range [{}, {}]", v[0], v[1]),
+                        format!("objects[{i}].position_region"),
+                        "overlaps the seen `region`; the position axis places objects outside it".into(),
                     ));
                 }
+            }
+            if let Some((field, message)) = o.shape.problems().into_iter().next() {
+                return Err(bad(format!("objects[{i}].shape.{field}"), message));
+            }
+            if !(o.friction >= 0.0) {
+                return Err(bad(format!("objects[{i}].friction"), "must not be negative".into()));
             }
             if !(o.mass > 0.0) {
                 return Err(bad(format!("objects[{i}].mass"), "must be positive".into()));
@@ -129,19 +223,96 @@ impl TaskSpec {
             }
         }
         for (i, p) in self.goal.iter().enumerate() {
-            for name in p.objects() {
-                if !self.objects.iter().any(|o| o.name == name) {
+            self.check_predicate(p, &format!("goal[{i}]"), path)?;
+        }
+        if self.goal.is_empty() {
+            return Err(bad("goal".into(), "at least one predicate is needed".into()));
+        }
+        for (i, st) in self.script.iter().enumerate() {
+            for name in st.objects() {
+                if !self.has_object(name) {
                     return Err(bad(
-                        format!("goal[{i}]"),
+                        format!("script[{i}]"),
+                        format!("refers to object `{name}`, which the task does not define"),
+                    ));
+                }
+            }
+            let dir_ok = |d: &[f64; 2]| d[0].hypot(d[1]) > 1e-9;
+            match st {
+                Step::Carry { direction, distance, .. } | Step::Push { direction, distance, .. } => {
+                    if !dir_ok(direction) {
+                        return Err(bad(format!("script[{i}].direction"), "must not be zero".into()));
+                    }
+                    if !(*distance > 0.0) {
+                        return Err(bad(format!("script[{i}].distance"), "must be positive".into()));
+                    }
+                }
+                Step::Scribble { size, strokes, .. } => {
+                    if !(*size > 0.0) || *strokes == 0 {
+                        return Err(bad(format!("script[{i}]"), "size and strokes must be positive".into()));
+                    }
+                }
+                Step::Write { .. } if !self.writes_glyph() => {
+                    return Err(bad(format!("script[{i}]"), "`write` needs a `trace_matches` goal".into()));
+                }
+                _ => {}
+            }
+        }
+        if self.script.is_empty() {
+            return Err(bad("script".into(), "at least one step is needed".into()));
+        }
+        for (i, name) in self.instance_objects.iter().enumerate() {
+            if !self.has_object(name) {
+                return Err(bad(format!("instance_objects[{i}]"), format!("`{name}` is not an object of the task")));
+            }
+        }
+        Ok(())
+    }
+
+    fn has_object(&self, name: &str) -> bool {
+        self.objects.iter().any(|o| o.name == name)
+    }
+
+    fn check_predicate(&self, p: &Predicate, field: &str, path: &Path) -> Result<(), TaskError> {
+        let bad = |field: String, message: String| TaskError::Invalid { path: path.to_owned(), field, message };
+        if let Some((f, message)) = p.problem() {
+            let field = if f.is_empty() { field.to_string() } else { format!("{field}.{f}") };
+            return Err(bad(field, message));
+        }
+        if p.children().is_empty() {
+            for name in p.objects() {
+                if !self.has_object(name) {
+                    return Err(bad(
+                        field.to_string(),
                         format!("refers to object `{name}`, which the task does not define"),
                     ));
                 }
             }
         }
-        if self.goal.is_empty() {
-            return Err(bad("goal".into(), "at least one predicate is needed".into()));
+        let kind = match p {
+            Predicate::Not(_) => "not",
+            Predicate::And(_) => "and",
+            _ => "then",
+        };
+        for (k, c) in p.children().iter().enumerate() {
+            self.check_predicate(c, &format!("{field}.{kind}[{k}]"), path)?;
         }
         Ok(())
+    }
+
+    /// Whether the goal asks for a glyph (`trace_matches`): episodes then carry one.
+    #[must_use]
+    pub fn writes_glyph(&self) -> bool {
+        fn any(p: &Predicate) -> bool {
+            matches!(p, Predicate::TraceMatches { .. }) || p.children().iter().any(any)
+        }
+        self.goal.iter().any(any)
+    }
+
+    /// The object named `name`.
+    #[must_use]
+    pub fn object(&self, name: &str) -> Option<&TaskObject> {
+        self.objects.iter().find(|o| o.name == name)
     }
 }
 

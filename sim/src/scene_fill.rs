@@ -33,12 +33,16 @@ pub fn robot_scene(world: &SimWorld) -> RenderScene {
         }
     }
     for (i, o) in world.objects.iter().enumerate() {
-        scene.instances.push(Instance {
-            geometry: o.spec.shape.geometry(),
-            pose: o.pose(&world.physics),
-            material: Material::matte(o.spec.rgba),
-            id: ID_FIRST_OBJECT + i as u32,
-        });
+        // One instance per part of the shape (a cup's walls, a banana's segments), one id per object.
+        let pose = o.pose(&world.physics);
+        for (geometry, local) in o.spec.shape.parts() {
+            scene.instances.push(Instance {
+                geometry,
+                pose: pose * local,
+                material: Material::matte(o.spec.rgba),
+                id: ID_FIRST_OBJECT + i as u32,
+            });
+        }
     }
     scene
 }

@@ -5,6 +5,8 @@ use serde::{Deserialize, Serialize};
 
 use super::groups;
 use super::shapes::collider_for;
+use nalgebra::{Translation3, UnitQuaternion, Vector3};
+
 use crate::math::{from_rapier, to_rapier, Iso};
 use crate::robot::Geometry;
 
@@ -27,7 +29,8 @@ pub struct ObjectSpec {
     pub material: Option<String>,
 }
 
-/// Object shapes, in the object's frame (origin at the geometric centre).
+/// Object shapes, in the object's frame (origin at the geometric centre of the footprint; the
+/// bottom lies `half_height()` below it).
 #[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
 #[serde(tag = "kind", rename_all = "snake_case", deny_unknown_fields)]
 pub enum Shape {
@@ -43,26 +46,207 @@ pub enum Shape {
     Sphere {
         radius: f64,
     },
+    /// A rod with rounded ends (pencil, brush), axis along the object's x so it lies on the table.
+    /// `length` is the full length, caps included.
+    Capsule {
+        radius: f64,
+        length: f64,
+    },
+    /// An open cup (axis z): a base disc and `segments` flat wall panels around it.
+    Cup {
+        /// Outer radius, metres.
+        radius: f64,
+        height: f64,
+        /// Wall and base thickness. Default 0.005 m.
+        #[serde(default = "default_wall")]
+        wall: f64,
+        /// Wall panels around the circumference. Default 16.
+        #[serde(default = "default_segments")]
+        segments: u32,
+    },
+    /// Capsules of one radius along a polyline (a banana), points in the object frame.
+    Chain {
+        radius: f64,
+        points: Vec<[f64; 3]>,
+    },
+}
+
+fn default_wall() -> f64 {
+    0.005
+}
+
+fn default_segments() -> u32 {
+    16
+}
+
+fn y_to_x() -> UnitQuaternion<f64> {
+    UnitQuaternion::from_axis_angle(&Vector3::y_axis(), std::f64::consts::FRAC_PI_2)
 }
 
 impl Shape {
-    /// Half of the object's height along its z axis (for placing it on a support).
+    /// Depth of the object's bottom below its origin when it rests upright (for placing it on a
+    /// support); for the symmetric shapes this is half the height.
     #[must_use]
     pub fn half_height(&self) -> f64 {
         match self {
             Shape::Box { size } => size[2] / 2.0,
-            Shape::Cylinder { height, .. } => height / 2.0,
-            Shape::Sphere { radius } => *radius,
+            Shape::Cylinder { height, .. } | Shape::Cup { height, .. } => height / 2.0,
+            Shape::Sphere { radius } | Shape::Capsule { radius, .. } => *radius,
+            Shape::Chain { radius, points } => points.iter().map(|p| -p[2]).fold(0.0, f64::max) + radius,
         }
     }
 
+    /// The long axis in the object frame (the axis `upright` measures and the pen's writing axis).
+    #[must_use]
+    pub fn axis(&self) -> Vector3<f64> {
+        match self {
+            Shape::Box { size } => {
+                if size[0] >= size[1] && size[0] >= size[2] {
+                    Vector3::x()
+                } else if size[1] >= size[2] {
+                    Vector3::y()
+                } else {
+                    Vector3::z()
+                }
+            }
+            Shape::Capsule { .. } | Shape::Chain { .. } => Vector3::x(),
+            Shape::Cylinder { .. } | Shape::Cup { .. } | Shape::Sphere { .. } => Vector3::z(),
+        }
+    }
+
+    /// Half of the extent along [`Shape::axis`], caps included.
+    #[must_use]
+    pub fn half_length(&self) -> f64 {
+        match self {
+            Shape::Box { size } => size.iter().copied().fold(0.0, f64::max) / 2.0,
+            Shape::Cylinder { height, .. } | Shape::Cup { height, .. } => height / 2.0,
+            Shape::Sphere { radius } => *radius,
+            Shape::Capsule { length, .. } => length / 2.0,
+            Shape::Chain { radius, points } => points.iter().map(|p| p[0].abs()).fold(0.0, f64::max) + radius,
+        }
+    }
+
+    /// Radius of the footprint's bounding circle in the object's xy plane (for pushing and spacing).
+    #[must_use]
+    pub fn footprint_radius(&self) -> f64 {
+        match self {
+            Shape::Box { size } => (size[0] * size[0] + size[1] * size[1]).sqrt() / 2.0,
+            Shape::Cylinder { radius, .. } | Shape::Cup { radius, .. } | Shape::Sphere { radius } => *radius,
+            Shape::Capsule { length, .. } => length / 2.0,
+            Shape::Chain { radius, points } => {
+                points.iter().map(|p| (p[0] * p[0] + p[1] * p[1]).sqrt()).fold(0.0, f64::max) + radius
+            }
+        }
+    }
+
+    /// Problems with the numbers, as (field, message); empty when the shape is valid.
+    #[must_use]
+    pub fn problems(&self) -> Vec<(&'static str, String)> {
+        let mut out = Vec::new();
+        let mut pos = |field: &'static str, v: f64| {
+            if !(v > 0.0 && v.is_finite()) {
+                out.push((field, format!("must be positive, got {v}")));
+            }
+        };
+        match self {
+            Shape::Box { size } => size.iter().for_each(|v| pos("size", *v)),
+            Shape::Cylinder { radius, height } => {
+                pos("radius", *radius);
+                pos("height", *height);
+            }
+            Shape::Sphere { radius } => pos("radius", *radius),
+            Shape::Capsule { radius, length } => {
+                pos("radius", *radius);
+                pos("length", length - 2.0 * radius);
+            }
+            Shape::Cup { radius, height, wall, segments } => {
+                pos("radius", *radius);
+                pos("height", *height);
+                pos("wall", *wall);
+                pos("radius - wall", radius - wall);
+                pos("height - wall", height - wall);
+                if *segments < 6 {
+                    out.push(("segments", format!("at least 6 are needed, got {segments}")));
+                }
+            }
+            Shape::Chain { radius, points } => {
+                pos("radius", *radius);
+                if points.len() < 2 {
+                    out.push(("points", format!("at least 2 are needed, got {}", points.len())));
+                }
+            }
+        }
+        out
+    }
+
+    /// The shape as primitive parts placed in the object frame: one for the simple shapes, several
+    /// for the cup and the chain. Colliders and render instances are built from these.
+    #[must_use]
+    pub fn parts(&self) -> Vec<(Geometry, Iso)> {
+        match self {
+            Shape::Box { size } => vec![(Geometry::Box { size: *size }, Iso::identity())],
+            Shape::Cylinder { radius, height } => {
+                vec![(Geometry::Cylinder { radius: *radius, length: *height }, Iso::identity())]
+            }
+            Shape::Sphere { radius } => vec![(Geometry::Sphere { radius: *radius }, Iso::identity())],
+            Shape::Capsule { radius, length } => vec![(
+                Geometry::Capsule { radius: *radius, length: length - 2.0 * radius },
+                Iso::from_parts(Translation3::identity(), y_to_x()),
+            )],
+            Shape::Cup { radius, height, wall, segments } => {
+                let n = (*segments).max(6);
+                let mut parts = vec![(
+                    Geometry::Cylinder { radius: radius - wall, length: *wall },
+                    Iso::translation(0.0, 0.0, -height / 2.0 + wall / 2.0),
+                )];
+                // Panels tangent to the circle, wide enough to close the polygon.
+                let r_mid = radius - wall / 2.0;
+                let width = 2.0 * radius * (std::f64::consts::PI / f64::from(n)).tan();
+                for k in 0..n {
+                    let a = std::f64::consts::TAU * f64::from(k) / f64::from(n);
+                    let pose = Iso::from_parts(
+                        Translation3::new(r_mid * a.cos(), r_mid * a.sin(), 0.0),
+                        UnitQuaternion::from_axis_angle(&Vector3::z_axis(), a),
+                    );
+                    parts.push((Geometry::Box { size: [*wall, width, *height] }, pose));
+                }
+                parts
+            }
+            Shape::Chain { radius, points } => points
+                .windows(2)
+                .filter_map(|w| {
+                    let (a, b) = (Vector3::from(w[0]), Vector3::from(w[1]));
+                    let d = b - a;
+                    let len = d.norm();
+                    (len > 1e-9).then(|| {
+                        let rot = UnitQuaternion::rotation_between(&Vector3::z(), &d)
+                            .unwrap_or_else(|| UnitQuaternion::from_axis_angle(&Vector3::x_axis(), std::f64::consts::PI));
+                        let mid = (a + b) / 2.0;
+                        (Geometry::Capsule { radius: *radius, length: len }, Iso::from_parts(mid.into(), rot))
+                    })
+                })
+                .collect(),
+        }
+    }
+
+    /// The first part's geometry (the whole shape for the simple kinds). Compound shapes render and
+    /// collide through [`Shape::parts`].
     #[must_use]
     pub fn geometry(&self) -> Geometry {
-        match self {
-            Shape::Box { size } => Geometry::Box { size: *size },
-            Shape::Cylinder { radius, height } => Geometry::Cylinder { radius: *radius, length: *height },
-            Shape::Sphere { radius } => Geometry::Sphere { radius: *radius },
-        }
+        self.parts().into_iter().next().map_or(Geometry::Sphere { radius: 0.01 }, |(g, _)| g)
+    }
+}
+
+/// Volume of a primitive, m³ (mass is split between the parts of a compound by volume).
+#[must_use]
+pub fn geometry_volume(g: &Geometry) -> f64 {
+    use std::f64::consts::PI;
+    match g {
+        Geometry::Box { size } => size[0] * size[1] * size[2],
+        Geometry::Cylinder { radius, length } => PI * radius * radius * length,
+        Geometry::Capsule { radius, length } => PI * radius * radius * length + 4.0 / 3.0 * PI * radius.powi(3),
+        Geometry::Sphere { radius } => 4.0 / 3.0 * PI * radius.powi(3),
+        Geometry::Mesh { .. } => 0.0,
     }
 }
 
@@ -127,11 +311,17 @@ pub fn insert_table(world: &mut PhysicsWorld, table: &TableSpec) -> RigidBodyHan
     body
 }
 
+/// Inserts a free object: one collider per part of its shape, the mass split between them by volume.
 pub fn insert_object(world: &mut PhysicsWorld, spec: &ObjectSpec, pose: &Iso) -> SimObject {
     let body = world.bodies.insert(RigidBodyBuilder::dynamic().pose(to_rapier(pose)).ccd_enabled(false).build());
-    if let Some(b) = collider_for(&spec.shape.geometry(), &Iso::identity()) {
-        let col = b.mass(spec.mass as f32).friction(spec.friction as f32).collision_groups(groups::object()).build();
-        world.colliders.insert_with_parent(col, body, &mut world.bodies);
+    let parts = spec.shape.parts();
+    let total: f64 = parts.iter().map(|(g, _)| geometry_volume(g)).sum::<f64>().max(1e-12);
+    for (g, local) in &parts {
+        if let Some(b) = collider_for(g, local) {
+            let mass = spec.mass * geometry_volume(g) / total;
+            let col = b.mass(mass as f32).friction(spec.friction as f32).collision_groups(groups::object()).build();
+            world.colliders.insert_with_parent(col, body, &mut world.bodies);
+        }
     }
     SimObject { spec: spec.clone(), body }
 }

@@ -166,6 +166,19 @@ impl SimWorld {
         self.arm.tcp_pose(&self.physics)
     }
 
+    /// Whether any collider of body `a` has an active contact with a collider of body `b` (after the
+    /// last step).
+    #[must_use]
+    pub fn bodies_touch(&self, a: RigidBodyHandle, b: RigidBodyHandle) -> bool {
+        let Some(body) = self.physics.bodies.get(a) else { return false };
+        body.colliders().iter().any(|&c| {
+            self.physics.contact_pairs_with(c).any(|pair| {
+                let other = if pair.collider1 == c { pair.collider2 } else { pair.collider1 };
+                pair.has_any_active_contact() && self.physics.colliders.get(other).and_then(|o| o.parent()) == Some(b)
+            })
+        })
+    }
+
     /// Whether every body is finite and no velocity is absurd (a physics blow-up check).
     #[must_use]
     pub fn is_healthy(&self) -> bool {
