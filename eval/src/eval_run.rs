@@ -1,5 +1,6 @@
-//! `h2r eval`: validate everything up front, sample the episode specs, run them on N workers, write
-//! `episodes.jsonl` in episode order as results arrive and `results.json` at the end.
+//! `h2r eval`: validate everything up front, gather the episode specs (one task on one axis, or a
+//! suite's fixed episode set), run them on N workers, write `episodes.jsonl` in episode order as
+//! results arrive and `results.json` at the end.
 
 use std::collections::BTreeMap;
 use std::io::Write;
@@ -9,7 +10,8 @@ use std::sync::{mpsc, Arc};
 
 use anyhow::{bail, Context, Result};
 use h2r_policies::make_policy;
-use h2r_scenes::{load_task, tasks_dir, Axis, EpisodeSpec};
+use h2r_scenes::suite::episode_set_file;
+use h2r_scenes::{load_suite, load_task, sample_episode, suites_dir, tasks_dir, Axis, EpisodeSpec, GlyphSet, TaskSpec, Variants};
 use h2r_sim::physics::SimConfig;
 use h2r_sim::render::{Camera, Renderer};
 use h2r_sim::robot::load_urdf;
@@ -19,15 +21,25 @@ use crate::runner::{run_episode, EpisodeEnv, EpisodeResult};
 
 #[derive(Clone, Debug)]
 pub struct EvalOptions {
+    /// The task to run when `suite` is `None`.
     pub task: String,
+    /// Run a suite's rows instead of one task.
+    pub suite: Option<String>,
+    /// The axis of `task` (suites name their own).
+    pub axis: Axis,
+    /// Glyphs for tasks that write one; empty: the suite's (or H and R).
+    pub glyphs: Vec<String>,
     pub policy: String,
-    pub episodes: u32,
+    /// Episodes per row; `None`: 50 for a task, the suite's count (20) for a suite.
+    pub episodes: Option<u32>,
     pub seed: u64,
     pub out: PathBuf,
     pub workers: usize,
     pub frames: Option<PathBuf>,
     pub urdf: PathBuf,
     pub tasks_dir: Option<PathBuf>,
+    /// Folder of suite files [default: the bundled assets/suites].
+    pub suites_dir: Option<PathBuf>,
     pub progress: bool,
     /// Skip rendering when the policy does not read images (faster; the default renders every frame).
     pub no_render: bool,
@@ -42,15 +54,73 @@ pub fn check_writable(dir: &Path, what: &str) -> Result<()> {
     Ok(())
 }
 
+/// One episode to run: its task, its spec, and the row it reports under.
+struct Job {
+    task: Arc<TaskSpec>,
+    spec: EpisodeSpec,
+    group: Option<String>,
+}
+
+/// The episodes of a suite: its committed set when the run asks for the committed one (the suite's
+/// count, seed 0, the suite's glyphs), else sampled the same way.
+fn suite_jobs(opts: &EvalOptions, tasks_dir: &Path, variants: &Variants, glyph_set: &GlyphSet) -> Result<Vec<Job>> {
+    let sdir = opts.suites_dir.clone().unwrap_or_else(suites_dir);
+    let name = opts.suite.as_deref().unwrap_or_default();
+    let suite = load_suite(&sdir, name, tasks_dir)?;
+    let tasks: Vec<Arc<TaskSpec>> = suite.tasks(tasks_dir)?.into_iter().map(Arc::new).collect();
+    let specs: Vec<TaskSpec> = tasks.iter().map(|t| (**t).clone()).collect();
+    let glyphs = if opts.glyphs.is_empty() { suite.glyphs.clone() } else { opts.glyphs.clone() };
+    for g in &glyphs {
+        glyph_set.parse_list(g)?;
+    }
+    let episodes = opts.episodes.unwrap_or(suite.episodes);
+    let committed = episode_set_file(name);
+    let eps = if opts.suites_dir.is_none()
+        && episodes == suite.episodes
+        && opts.seed == 0
+        && glyphs == suite.glyphs
+        && committed.exists()
+    {
+        suite.read_episode_set(&committed)?
+    } else {
+        suite.sample(&specs, variants, episodes, opts.seed, &glyphs)?
+    };
+    Ok(eps
+        .into_iter()
+        .map(|e| Job { task: tasks[e.row].clone(), spec: e.spec, group: Some(suite.rows[e.row].group.clone()) })
+        .collect())
+}
+
 pub fn run_eval(opts: &EvalOptions) -> Result<Results> {
-    if opts.episodes == 0 || opts.episodes > 100_000 {
-        bail!("--episodes {} is out of range: use 1 to 100000", opts.episodes);
+    let episodes = opts.episodes.unwrap_or(if opts.suite.is_some() { 20 } else { 50 });
+    if episodes == 0 || episodes > 100_000 {
+        bail!("--episodes {episodes} is out of range: use 1 to 100000");
     }
     if opts.workers == 0 || opts.workers > 64 {
         bail!("--workers {} is out of range: use 1 to 64", opts.workers);
     }
     let dir = opts.tasks_dir.clone().unwrap_or_else(tasks_dir);
-    let task = Arc::new(load_task(&dir, &opts.task)?);
+    let variants = Variants::bundled()?;
+    let glyph_set = GlyphSet::bundled()?;
+    let jobs: Vec<Job> = if opts.suite.is_some() {
+        suite_jobs(opts, &dir, &variants, &glyph_set)?
+    } else {
+        let task = Arc::new(load_task(&dir, &opts.task)?);
+        let glyphs: Vec<Option<String>> = if task.writes_glyph() {
+            let list = if opts.glyphs.is_empty() { vec!["H".to_string(), "R".to_string()] } else { opts.glyphs.clone() };
+            glyph_set.parse_list(&list.join(","))?.into_iter().map(Some).collect()
+        } else {
+            vec![None]
+        };
+        let mut jobs = Vec::new();
+        for g in &glyphs {
+            for i in 0..episodes {
+                let spec = sample_episode(&task, opts.axis, i, opts.seed, &variants, g.as_deref())?;
+                jobs.push(Job { task: task.clone(), spec, group: None });
+            }
+        }
+        jobs
+    };
     // The policy name is checked before any work starts.
     let probe_policy = make_policy(&opts.policy)?;
     let inputs = probe_policy.inputs();
@@ -63,8 +133,6 @@ pub fn run_eval(opts: &EvalOptions) -> Result<Results> {
     if let Some(f) = &opts.frames {
         check_writable(f, "--frames")?;
     }
-    let specs: Vec<EpisodeSpec> =
-        (0..opts.episodes).map(|i| EpisodeSpec::sample(&task, Axis::Seen, i, opts.seed)).collect::<Result<_, _>>()?;
     let render = inputs.robot_rgb || opts.frames.is_some() || !opts.no_render;
 
     // Results arrive in any order; episodes.jsonl is written in index order, flushed per episode.
@@ -77,7 +145,7 @@ pub fn run_eval(opts: &EvalOptions) -> Result<Results> {
     );
 
     let bar = if opts.progress {
-        let b = indicatif::ProgressBar::new(u64::from(opts.episodes));
+        let b = indicatif::ProgressBar::new(jobs.len() as u64);
         b.set_style(
             indicatif::ProgressStyle::with_template(
                 "{prefix} [{bar:30}] {pos}/{len} episodes, {msg} ({elapsed}, eta {eta})",
@@ -85,20 +153,20 @@ pub fn run_eval(opts: &EvalOptions) -> Result<Results> {
             .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar())
             .progress_chars("=> "),
         );
-        b.set_prefix(format!("{} · {}", opts.task, opts.policy));
+        b.set_prefix(format!("{} · {}", opts.suite.as_deref().unwrap_or(&opts.task), opts.policy));
         b
     } else {
         indicatif::ProgressBar::hidden()
     };
 
     let next = AtomicUsize::new(0);
-    let (tx, rx) = mpsc::channel::<Result<EpisodeResult>>();
-    let workers = opts.workers.min(specs.len());
-    let mut done: Vec<EpisodeResult> = Vec::with_capacity(specs.len());
+    let (tx, rx) = mpsc::channel::<Result<(usize, EpisodeResult)>>();
+    let workers = opts.workers.min(jobs.len());
+    let mut done: Vec<EpisodeResult> = Vec::with_capacity(jobs.len());
     std::thread::scope(|scope| -> Result<()> {
         for _ in 0..workers {
             let tx = tx.clone();
-            let (task, model, specs, next) = (task.clone(), model.clone(), &specs, &next);
+            let (model, jobs, next) = (model.clone(), &jobs, &next);
             let policy_name = opts.policy.clone();
             let frames = opts.frames.clone();
             scope.spawn(move || {
@@ -123,21 +191,21 @@ pub fn run_eval(opts: &EvalOptions) -> Result<Results> {
                 };
                 loop {
                     let i = next.fetch_add(1, Ordering::SeqCst);
-                    let Some(spec) = specs.get(i) else { break };
-                    let r = run_episode(&task, spec, policy.as_mut(), &mut env);
-                    if tx.send(Ok(r)).is_err() {
+                    let Some(job) = jobs.get(i) else { break };
+                    let r = run_episode(&job.task, &job.spec, policy.as_mut(), &mut env);
+                    if tx.send(Ok((i, r))).is_err() {
                         break;
                     }
                 }
             });
         }
         drop(tx);
-        let mut pending: BTreeMap<u32, EpisodeResult> = BTreeMap::new();
-        let mut next_to_write = 0u32;
+        let mut pending: BTreeMap<usize, EpisodeResult> = BTreeMap::new();
+        let mut next_to_write = 0usize;
         let mut successes = 0u32;
         for msg in rx.iter() {
-            let r = match msg {
-                Ok(r) => r,
+            let (i, r) = match msg {
+                Ok(x) => x,
                 Err(e) => {
                     // Stop handing out work; the other workers finish their current episode.
                     next.store(usize::MAX / 2, Ordering::SeqCst);
@@ -146,7 +214,7 @@ pub fn run_eval(opts: &EvalOptions) -> Result<Results> {
                 }
             };
             successes += u32::from(r.success);
-            pending.insert(r.index, r);
+            pending.insert(i, r);
             while let Some(r) = pending.remove(&next_to_write) {
                 serde_json::to_writer(&mut jsonl, &r)?;
                 jsonl.write_all(b"\n")?;
@@ -160,10 +228,12 @@ pub fn run_eval(opts: &EvalOptions) -> Result<Results> {
         Ok(())
     })?;
     bar.finish_and_clear();
-    if done.len() != specs.len() {
-        bail!("only {} of {} episodes finished", done.len(), specs.len());
+    if done.len() != jobs.len() {
+        bail!("only {} of {} episodes finished", done.len(), jobs.len());
     }
-    let results = Results::from_episodes(&opts.policy, inputs.is_privileged(), "single_task", opts.seed, &done);
+    let groups: Vec<Option<String>> = jobs.iter().map(|j| j.group.clone()).collect();
+    let suite = opts.suite.as_deref().unwrap_or("single_task");
+    let results = Results::from_episodes_grouped(&opts.policy, inputs.is_privileged(), suite, opts.seed, &done, &groups);
     let mut bytes = serde_json::to_vec_pretty(&results)?;
     bytes.push(b'\n');
     write_atomic(&results_path, &bytes).with_context(|| format!("cannot write {}", results_path.display()))?;

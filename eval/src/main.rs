@@ -16,17 +16,29 @@ struct Cli {
 
 #[derive(Subcommand, Debug)]
 enum Command {
-    /// Run seeded episodes of a task with a policy and report the success rate.
+    /// Run seeded episodes of a task (or a suite's fixed episode set) with a policy and report the
+    /// success rate per task row.
     Eval {
         /// Task name (a file in assets/tasks/).
         #[arg(long, default_value = "pick_place_cube")]
         task: String,
+        /// Run a suite (a file in assets/suites/: basic, generalization, long_horizon, writing) instead
+        /// of --task.
+        #[arg(long)]
+        suite: Option<String>,
+        /// Generalisation axis for --task: seen, appearance, position, instance, background,
+        /// combination, brand_new.
+        #[arg(long, default_value = "seen")]
+        axis: h2r_scenes::Axis,
+        /// Glyphs for writing tasks, e.g. H,R [default: the suite's, else H,R].
+        #[arg(long, value_delimiter = ',')]
+        glyphs: Vec<String>,
         /// Policy name.
         #[arg(long, default_value = "scripted")]
         policy: String,
-        /// Number of episodes (1–100000).
-        #[arg(long, default_value_t = 50)]
-        episodes: u32,
+        /// Episodes per task row (1–100000) [default: 50 for --task, the suite's (20) for --suite].
+        #[arg(long)]
+        episodes: Option<u32>,
         /// Seed of the episode set.
         #[arg(long, default_value_t = 0)]
         seed: u64,
@@ -48,6 +60,9 @@ enum Command {
         /// Folder of task files [default: the bundled assets/tasks].
         #[arg(long)]
         tasks_dir: Option<PathBuf>,
+        /// Folder of suite files [default: the bundled assets/suites].
+        #[arg(long)]
+        suites_dir: Option<PathBuf>,
     },
     /// Physics and rendering throughput on this machine.
     Bench {
@@ -79,10 +94,30 @@ fn main() -> ExitCode {
 
 fn run(cli: Cli) -> anyhow::Result<()> {
     match cli.command {
-        Command::Eval { task, policy, episodes, seed, out, workers, frames, no_render, urdf, tasks_dir } => {
-            let out = out.unwrap_or_else(|| PathBuf::from(format!("results/{task}-{policy}-seed{seed}")));
+        Command::Eval {
+            task,
+            suite,
+            axis,
+            glyphs,
+            policy,
+            episodes,
+            seed,
+            out,
+            workers,
+            frames,
+            no_render,
+            urdf,
+            tasks_dir,
+            suites_dir,
+        } => {
+            let what = suite.clone().unwrap_or_else(|| task.clone());
+            let out = out.unwrap_or_else(|| PathBuf::from(format!("results/{what}-{policy}-seed{seed}")));
             let opts = EvalOptions {
                 task,
+                suite,
+                axis,
+                glyphs,
+                suites_dir,
                 policy,
                 episodes,
                 seed,

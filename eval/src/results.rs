@@ -14,6 +14,25 @@ pub const SCHEMA: &str = "h2r.results.v1";
 pub struct Row {
     pub task: String,
     pub axis: String,
+    /// The glyph of a writing row.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub glyph: Option<String>,
+    /// The paper's table group the row counts towards (suites only).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub group: Option<String>,
+    pub episodes: u32,
+    pub successes: u32,
+    pub success_rate: f64,
+    pub ci95: [f64; 2],
+    /// Episodes whose goal held at some frame (not necessarily at the end).
+    #[serde(default)]
+    pub successes_once: u32,
+}
+
+/// A group of rows pooled (Table 1's columns, Table 2's rows).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct GroupRow {
+    pub group: String,
     pub episodes: u32,
     pub successes: u32,
     pub success_rate: f64,
@@ -27,10 +46,13 @@ impl Row {
         Self {
             task: task.into(),
             axis: axis.into(),
+            glyph: None,
+            group: None,
             episodes,
             successes,
             success_rate: if episodes == 0 { 0.0 } else { round4(f64::from(successes) / f64::from(episodes)) },
             ci95: [round4(lo), round4(hi)],
+            successes_once: 0,
         }
     }
 }
@@ -53,27 +75,78 @@ pub struct Results {
     pub suite: String,
     pub seed: u64,
     pub rows: Vec<Row>,
+    /// Rows pooled by group, in the order groups first appear (suites only).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub groups: Vec<GroupRow>,
     pub overall: Overall,
     /// Failure reasons and their counts, sorted by reason.
     pub failures: Vec<(String, u32)>,
 }
 
 impl Results {
-    /// Aggregates episode results (any order) into rows by (task, axis), sorted.
+    /// Aggregates episode results (any order) into rows by (task, axis, glyph), sorted.
     #[must_use]
     pub fn from_episodes(policy: &str, privileged: bool, suite: &str, seed: u64, episodes: &[EpisodeResult]) -> Self {
-        let mut keys: Vec<(String, String)> =
-            episodes.iter().map(|e| (e.spec.task.0.clone(), e.spec.axis.as_str().to_string())).collect();
-        keys.sort();
-        keys.dedup();
+        Self::from_episodes_grouped(policy, privileged, suite, seed, episodes, &vec![None; episodes.len()])
+    }
+
+    /// As [`Results::from_episodes`], with each episode's group (`groups[i]` for `episodes[i]`):
+    /// rows are then in the order they first appear and groups are pooled.
+    #[must_use]
+    pub fn from_episodes_grouped(
+        policy: &str,
+        privileged: bool,
+        suite: &str,
+        seed: u64,
+        episodes: &[EpisodeResult],
+        groups: &[Option<String>],
+    ) -> Self {
+        type Key = (String, String, Option<String>);
+        let key = |e: &EpisodeResult| -> Key { (e.spec.task.0.clone(), e.spec.axis.as_str().to_string(), e.spec.glyph.clone()) };
+        let grouped = groups.iter().any(Option::is_some);
+        let mut keys: Vec<(Key, Option<String>)> = Vec::new();
+        for (e, g) in episodes.iter().zip(groups) {
+            let k = key(e);
+            if !keys.iter().any(|(q, _)| *q == k) {
+                keys.push((k, g.clone()));
+            }
+        }
+        if !grouped {
+            keys.sort();
+        }
         let rows: Vec<Row> = keys
             .iter()
-            .map(|(t, a)| {
-                let sel: Vec<&EpisodeResult> =
-                    episodes.iter().filter(|e| e.spec.task.0 == *t && e.spec.axis.as_str() == a).collect();
-                Row::new(t, a, sel.len() as u32, sel.iter().filter(|e| e.success).count() as u32)
+            .map(|((t, a, gl), g)| {
+                let sel: Vec<&EpisodeResult> = episodes.iter().filter(|e| key(e) == (t.clone(), a.clone(), gl.clone())).collect();
+                let mut r = Row::new(t, a, sel.len() as u32, sel.iter().filter(|e| e.success).count() as u32);
+                r.glyph = gl.clone();
+                r.group = g.clone();
+                r.successes_once = sel.iter().filter(|e| e.success_once).count() as u32;
+                r
             })
             .collect();
+        let mut group_rows: Vec<GroupRow> = Vec::new();
+        for r in &rows {
+            let Some(g) = &r.group else { continue };
+            match group_rows.iter_mut().find(|x| x.group == *g) {
+                Some(x) => {
+                    x.episodes += r.episodes;
+                    x.successes += r.successes;
+                }
+                None => group_rows.push(GroupRow {
+                    group: g.clone(),
+                    episodes: r.episodes,
+                    successes: r.successes,
+                    success_rate: 0.0,
+                    ci95: [0.0, 1.0],
+                }),
+            }
+        }
+        for x in &mut group_rows {
+            let r = Row::new("", "", x.episodes, x.successes);
+            x.success_rate = r.success_rate;
+            x.ci95 = r.ci95;
+        }
         let n = episodes.len() as u32;
         let s = episodes.iter().filter(|e| e.success).count() as u32;
         let r = Row::new("", "", n, s);
@@ -97,6 +170,7 @@ impl Results {
             suite: suite.into(),
             seed,
             rows,
+            groups: group_rows,
             overall: Overall { episodes: n, successes: s, success_rate: r.success_rate, ci95: r.ci95 },
             failures,
         }
@@ -107,13 +181,17 @@ impl Results {
     pub fn table(&self) -> String {
         let pct = |x: f64| format!("{:5.1}%", x * 100.0);
         let mut s = format!(
-            "{:<20} {:<10} {:>8} {:>9} {:>8}  {:<17}\n",
+            "{:<26} {:<11} {:>8} {:>9} {:>8}  {:<17}\n",
             "task", "axis", "episodes", "successes", "success", "95% CI (Wilson)"
         );
         for r in &self.rows {
+            let name = match &r.glyph {
+                Some(g) => format!("{} [{g}]", r.task),
+                None => r.task.clone(),
+            };
             s += &format!(
-                "{:<20} {:<10} {:>8} {:>9} {:>8}  [{}, {}]\n",
-                r.task,
+                "{:<26} {:<11} {:>8} {:>9} {:>8}  [{}, {}]\n",
+                name,
                 r.axis,
                 r.episodes,
                 r.successes,
@@ -122,9 +200,21 @@ impl Results {
                 pct(r.ci95[1])
             );
         }
+        for g in &self.groups {
+            s += &format!(
+                "{:<26} {:<11} {:>8} {:>9} {:>8}  [{}, {}]\n",
+                format!("group {}", g.group),
+                "",
+                g.episodes,
+                g.successes,
+                pct(g.success_rate),
+                pct(g.ci95[0]),
+                pct(g.ci95[1])
+            );
+        }
         let o = &self.overall;
         s += &format!(
-            "{:<20} {:<10} {:>8} {:>9} {:>8}  [{}, {}]\n",
+            "{:<26} {:<11} {:>8} {:>9} {:>8}  [{}, {}]\n",
             "overall",
             "",
             o.episodes,

@@ -34,7 +34,8 @@ pub struct ScriptedConfig {
     pub grasp_depth: f64,
     /// Lowest fingertip height, metres. Default 0.002.
     pub min_tcp_z: f64,
-    /// How far below the rim the fingertips grip a cup or a standing pen, metres. Default 0.03.
+    /// How far below the rim the fingertips grip a cup or a standing pen, metres: the pads (4.5 cm)
+    /// stay below the rim, whose edge near a pad blocked the fingers in rapier. Default 0.055.
     pub rim_grasp: f64,
     /// Release height of the object's bottom above the support's top, metres. Default 0.01.
     pub release_gap: f64,
@@ -63,7 +64,7 @@ impl Default for ScriptedConfig {
             gripper_s: 0.5,
             grasp_depth: 0.012,
             min_tcp_z: 0.002,
-            rim_grasp: 0.03,
+            rim_grasp: 0.055,
             release_gap: 0.01,
             push_z: 0.004,
             push_gap: 0.03,
@@ -339,13 +340,19 @@ impl ScriptedPolicy {
                 self.push_move(&mut prev, at(o.x, o.y, grasp_z, yaw), 0.0, c.speed);
                 self.push_move(&mut prev, at(o.x, o.y, grasp_z, yaw), 1.0, c.speed);
                 self.push_move(&mut prev, at(o.x, o.y, lift, yaw), 1.0, c.speed);
-                // Turn about the jaw axis by a quarter: the rod stands up, the tool points away from
-                // the robot.
-                let axis = Vector3::new(yaw.cos(), yaw.sin(), 0.0);
+                // First turn the rod about the vertical until it lies across the radial direction,
+                // then a quarter turn about the jaw axis: the rod stands up and the tool points
+                // sideways, where the arm has room (pointing along the radial crosses singularities).
                 let radial = Vector3::new(o.x, o.y, 0.0).normalize();
-                let sign = if axis.dot(&radial) >= 0.0 { 1.0 } else { -1.0 };
-                let turn = UnitQuaternion::from_axis_angle(&Vector3::y_axis(), sign * std::f64::consts::FRAC_PI_2);
-                let up = Iso::from_parts(Translation3::new(o.x, o.y, lift), down_rotation(yaw) * turn);
+                let side = radial.y.atan2(radial.x) + std::f64::consts::FRAC_PI_2;
+                let yaw2 = [side, side + std::f64::consts::PI]
+                    .into_iter()
+                    .map(|y| yaw + wrap(y - yaw, std::f64::consts::TAU))
+                    .min_by(|a, b| (a - yaw).abs().total_cmp(&(b - yaw).abs()))
+                    .unwrap_or(yaw);
+                self.push_move(&mut prev, at(o.x, o.y, lift, yaw2), 1.0, c.speed);
+                let turn = UnitQuaternion::from_axis_angle(&Vector3::y_axis(), std::f64::consts::FRAC_PI_2);
+                let up = Iso::from_parts(Translation3::new(o.x, o.y, lift), down_rotation(yaw2) * turn);
                 self.push_move(&mut prev, up, 1.0, c.speed);
                 self.plan.back_mut().iter_mut().for_each(|s| s.duration_s = s.duration_s.max(1.5));
                 self.wait(&prev, c.hold_s);

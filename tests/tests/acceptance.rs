@@ -14,14 +14,18 @@ use h2r_sim::robot::load_urdf;
 fn opts(seed: u64, episodes: u32, workers: usize, out: &std::path::Path) -> EvalOptions {
     EvalOptions {
         task: "pick_place_cube".into(),
+        suite: None,
+        axis: Axis::Seen,
+        glyphs: Vec::new(),
         policy: "scripted".into(),
-        episodes,
+        episodes: Some(episodes),
         seed,
         out: out.to_owned(),
         workers,
         frames: None,
         urdf: h2r_sim::xarm7_urdf(),
         tasks_dir: None,
+        suites_dir: None,
         progress: false,
         no_render: true,
     }
