@@ -5,7 +5,7 @@
 use std::sync::Arc;
 
 use h2r_policies::{make_policy, EpisodeContext, Observation, PrivilegedState, Proprio};
-use h2r_scenes::{load_task, sample_episode, tasks_dir, Axis, GoalMonitor, GlyphSet, Variants};
+use h2r_scenes::{load_task, sample_episode, tasks_dir, Axis, GlyphSet, GoalMonitor, Variants};
 use h2r_sim::math::Pose;
 use h2r_sim::physics::{FrameCommand, SimConfig};
 use h2r_sim::robot::load_urdf;
@@ -22,7 +22,11 @@ fn main() {
     let spec = sample_episode(&task, axis, index, seed, &variants, glyph.as_deref()).unwrap();
     println!("{}", serde_json::to_string(&spec).unwrap());
     let model = Arc::new(load_urdf(&h2r_sim::xarm7_urdf()).unwrap());
-    let cfg = SimConfig::default();
+    let mut cfg = SimConfig::default();
+    if let Ok(k) = std::env::var("FINGER_K") {
+        cfg.arm.finger_stiffness = k.parse().unwrap();
+        cfg.arm.finger_damping = 2.0 * cfg.arm.finger_stiffness.sqrt();
+    }
     let mut world = spec.build_world(&task, model, &cfg).unwrap();
     let strokes = spec.glyph.as_ref().map(|g| GlyphSet::bundled().unwrap().get(g).unwrap().clone());
     let mut mon = GoalMonitor::new(&task.goal, &world, strokes);
@@ -38,7 +42,11 @@ fn main() {
             gripper: (world.arm.finger_position(&world.physics) - open) / (closed - open),
         };
         let ps = PrivilegedState {
-            objects: world.objects.iter().map(|o| (o.spec.name.clone(), Pose::from_iso(&o.pose(&world.physics)))).collect(),
+            objects: world
+                .objects
+                .iter()
+                .map(|o| (o.spec.name.clone(), Pose::from_iso(&o.pose(&world.physics))))
+                .collect(),
         };
         let obs = Observation { frame, time_s: world.time(), robot_rgb: None, proprio: &prop, privileged: Some(&ps) };
         let act = policy.act(&obs).unwrap()[0];
@@ -55,9 +63,13 @@ fn main() {
                 let p = o.pose(&world.physics);
                 let (r, pi, y) = p.rotation.euler_angles();
                 let v = p.translation.vector;
-                line += &format!(" | {} [{:.3} {:.3} {:.3}] rpy [{:.2} {:.2} {:.2}]", o.spec.name, v.x, v.y, v.z, r, pi, y);
+                line +=
+                    &format!(" | {} [{:.3} {:.3} {:.3}] rpy [{:.2} {:.2} {:.2}]", o.spec.name, v.x, v.y, v.z, r, pi, y);
             }
             for o in &world.objects {
+                if world.bodies_touch(o.body, world.table_body) {
+                    line += &format!(" <{}~table>", o.spec.name);
+                }
                 for (li, l) in world.model.links.iter().enumerate() {
                     if world.bodies_touch(o.body, world.arm.link_body(li)) {
                         line += &format!(" <{}~{}>", o.spec.name, l.name);
@@ -70,11 +82,28 @@ fn main() {
                         for pair in world.physics.contact_pairs_with(c) {
                             for m in pair.manifolds() {
                                 for p in &m.points {
-                                    if p.dist < 0.001 && (world.physics.colliders[if pair.collider1 == c { pair.collider2 } else { pair.collider1 }].parent() != Some(world.table_body)) {
+                                    if p.dist < 0.001
+                                        && (world.physics.colliders
+                                            [if pair.collider1 == c { pair.collider2 } else { pair.collider1 }]
+                                        .parent()
+                                            != Some(world.table_body))
+                                    {
                                         let col = &world.physics.colliders[c];
-                                        let w = col.position().transform_point(if pair.collider1 == c { p.local_p1 } else { p.local_p2 });
-                                        let other = world.physics.colliders[if pair.collider1 == c { pair.collider2 } else { pair.collider1 }].parent();
-                                        let who = world.model.links.iter().enumerate().find(|(li, _)| Some(world.arm.link_body(*li)) == other).map_or("?".to_string(), |(_, l)| l.name.clone());
+                                        let w = col.position().transform_point(if pair.collider1 == c {
+                                            p.local_p1
+                                        } else {
+                                            p.local_p2
+                                        });
+                                        let other = world.physics.colliders
+                                            [if pair.collider1 == c { pair.collider2 } else { pair.collider1 }]
+                                        .parent();
+                                        let who = world
+                                            .model
+                                            .links
+                                            .iter()
+                                            .enumerate()
+                                            .find(|(li, _)| Some(world.arm.link_body(*li)) == other)
+                                            .map_or("?".to_string(), |(_, l)| l.name.clone());
                                         line += &format!(" @{who}({:.3},{:.3},{:.3} d{:.4})", w.x, w.y, w.z, p.dist);
                                     }
                                 }
@@ -90,8 +119,20 @@ fn main() {
                         for pair in world.physics.contact_pairs_with(c) {
                             let oc = if pair.collider1 == c { pair.collider2 } else { pair.collider1 };
                             let other = world.physics.colliders[oc].parent();
-                            let what = if other == Some(world.table_body) { "table".to_string() } else { world.objects.iter().find(|o| Some(o.body) == other).map_or("?".into(), |o| o.spec.name.clone()) };
-                            let dmin = pair.manifolds().iter().flat_map(|m| m.points.iter().map(|p| p.dist)).fold(f32::INFINITY, f32::min);
+                            let what = if other == Some(world.table_body) {
+                                "table".to_string()
+                            } else {
+                                world
+                                    .objects
+                                    .iter()
+                                    .find(|o| Some(o.body) == other)
+                                    .map_or("?".into(), |o| o.spec.name.clone())
+                            };
+                            let dmin = pair
+                                .manifolds()
+                                .iter()
+                                .flat_map(|m| m.points.iter().map(|p| p.dist))
+                                .fold(f32::INFINITY, f32::min);
                             if dmin < 0.003 {
                                 line += &format!(" #{}-{} d{:.4}", world.model.links[li].name, what, dmin);
                             }
@@ -102,18 +143,28 @@ fn main() {
             if std::env::var("JOINTS").is_ok() {
                 let q = world.arm.arm_positions(&world.physics);
                 let qc = world.controller.command();
-                line += &format!(" q {:?} qc {:?}", q.iter().map(|v| (v * 1000.0).round() / 1000.0).collect::<Vec<_>>(), qc.iter().map(|v| (v * 1000.0).round() / 1000.0).collect::<Vec<_>>());
+                line += &format!(
+                    " q {:?} qc {:?}",
+                    q.iter().map(|v| (v * 1000.0).round() / 1000.0).collect::<Vec<_>>(),
+                    qc.iter().map(|v| (v * 1000.0).round() / 1000.0).collect::<Vec<_>>()
+                );
             }
             if std::env::var("PADS").is_ok() {
                 for b in world.arm.finger_bodies() {
                     for &c in world.physics.bodies[b].colliders() {
                         let aabb = world.physics.colliders[c].compute_aabb();
-                        line += &format!(" pad[{:.3} {:.3} {:.3}]-[{:.3} {:.3} {:.3}]", aabb.mins.x, aabb.mins.y, aabb.mins.z, aabb.maxs.x, aabb.maxs.y, aabb.maxs.z);
+                        line += &format!(
+                            " pad[{:.3} {:.3} {:.3}]-[{:.3} {:.3} {:.3}]",
+                            aabb.mins.x, aabb.mins.y, aabb.mins.z, aabb.maxs.x, aabb.maxs.y, aabb.maxs.z
+                        );
                     }
                 }
                 for &c in world.physics.bodies[world.objects[0].body].colliders() {
                     let aabb = world.physics.colliders[c].compute_aabb();
-                    line += &format!(" obj[{:.3} {:.3} {:.3}]-[{:.3} {:.3} {:.3}]", aabb.mins.x, aabb.mins.y, aabb.mins.z, aabb.maxs.x, aabb.maxs.y, aabb.maxs.z);
+                    line += &format!(
+                        " obj[{:.3} {:.3} {:.3}]-[{:.3} {:.3} {:.3}]",
+                        aabb.mins.x, aabb.mins.y, aabb.mins.z, aabb.maxs.x, aabb.maxs.y, aabb.maxs.z
+                    );
                 }
             }
             if std::env::var("ALLC").is_ok() {
@@ -122,8 +173,19 @@ fn main() {
                         let oc = if pair.collider1 == c { pair.collider2 } else { pair.collider1 };
                         let other = world.physics.colliders[oc].parent();
                         let aabb = world.physics.colliders[oc].compute_aabb();
-                        let dmin = pair.manifolds().iter().flat_map(|m| m.points.iter().map(|p| p.dist)).fold(f32::INFINITY, f32::min);
-                        line += &format!(" ALL({:?} act {} d{:.4} aabb z {:.3}-{:.3})", other.map(|h| h.into_raw_parts()), pair.has_any_active_contact(), dmin, aabb.mins.z, aabb.maxs.z);
+                        let dmin = pair
+                            .manifolds()
+                            .iter()
+                            .flat_map(|m| m.points.iter().map(|p| p.dist))
+                            .fold(f32::INFINITY, f32::min);
+                        line += &format!(
+                            " ALL({:?} act {} d{:.4} aabb z {:.3}-{:.3})",
+                            other.map(|h| h.into_raw_parts()),
+                            pair.has_any_active_contact(),
+                            dmin,
+                            aabb.mins.z,
+                            aabb.maxs.z
+                        );
                     }
                 }
             }
@@ -132,6 +194,24 @@ fn main() {
         }
         if policy.done() {
             break;
+        }
+    }
+    for o in &task.objects {
+        let t = mon.trace(&o.name);
+        if !t.is_empty() {
+            println!(
+                "trace {}: {} points, length {:.3}",
+                o.name,
+                t.len(),
+                h2r_scenes::predicate::trace_length(t, 0.02)
+            );
+            for p in &task.goal {
+                if let h2r_scenes::Predicate::TraceMatches { center, size, .. } = p {
+                    let g = spec.glyph.as_ref().map(|g| GlyphSet::bundled().unwrap().get(g).unwrap().clone()).unwrap();
+                    let desk = h2r_scenes::predicate::glyph_on_desk(&g, *center, *size);
+                    println!("score {:?}", h2r_scenes::predicate::score_trace(t, &desk, *size));
+                }
+            }
         }
     }
     for v in mon.values() {

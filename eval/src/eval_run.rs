@@ -11,7 +11,9 @@ use std::sync::{mpsc, Arc};
 use anyhow::{bail, Context, Result};
 use h2r_policies::make_policy;
 use h2r_scenes::suite::episode_set_file;
-use h2r_scenes::{load_suite, load_task, sample_episode, suites_dir, tasks_dir, Axis, EpisodeSpec, GlyphSet, TaskSpec, Variants};
+use h2r_scenes::{
+    load_suite, load_task, sample_episode, suites_dir, tasks_dir, Axis, EpisodeSpec, GlyphSet, TaskSpec, Variants,
+};
 use h2r_sim::physics::SimConfig;
 use h2r_sim::render::{Camera, Renderer};
 use h2r_sim::robot::load_urdf;
@@ -107,7 +109,8 @@ pub fn run_eval(opts: &EvalOptions) -> Result<Results> {
     } else {
         let task = Arc::new(load_task(&dir, &opts.task)?);
         let glyphs: Vec<Option<String>> = if task.writes_glyph() {
-            let list = if opts.glyphs.is_empty() { vec!["H".to_string(), "R".to_string()] } else { opts.glyphs.clone() };
+            let list =
+                if opts.glyphs.is_empty() { vec!["H".to_string(), "R".to_string()] } else { opts.glyphs.clone() };
             glyph_set.parse_list(&list.join(","))?.into_iter().map(Some).collect()
         } else {
             vec![None]
@@ -233,7 +236,8 @@ pub fn run_eval(opts: &EvalOptions) -> Result<Results> {
     }
     let groups: Vec<Option<String>> = jobs.iter().map(|j| j.group.clone()).collect();
     let suite = opts.suite.as_deref().unwrap_or("single_task");
-    let results = Results::from_episodes_grouped(&opts.policy, inputs.is_privileged(), suite, opts.seed, &done, &groups);
+    let results =
+        Results::from_episodes_grouped(&opts.policy, inputs.is_privileged(), suite, opts.seed, &done, &groups);
     let mut bytes = serde_json::to_vec_pretty(&results)?;
     bytes.push(b'\n');
     write_atomic(&results_path, &bytes).with_context(|| format!("cannot write {}", results_path.display()))?;

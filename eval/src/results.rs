@@ -102,7 +102,9 @@ impl Results {
         groups: &[Option<String>],
     ) -> Self {
         type Key = (String, String, Option<String>);
-        let key = |e: &EpisodeResult| -> Key { (e.spec.task.0.clone(), e.spec.axis.as_str().to_string(), e.spec.glyph.clone()) };
+        let key = |e: &EpisodeResult| -> Key {
+            (e.spec.task.0.clone(), e.spec.axis.as_str().to_string(), e.spec.glyph.clone())
+        };
         let grouped = groups.iter().any(Option::is_some);
         let mut keys: Vec<(Key, Option<String>)> = Vec::new();
         for (e, g) in episodes.iter().zip(groups) {
@@ -117,7 +119,8 @@ impl Results {
         let rows: Vec<Row> = keys
             .iter()
             .map(|((t, a, gl), g)| {
-                let sel: Vec<&EpisodeResult> = episodes.iter().filter(|e| key(e) == (t.clone(), a.clone(), gl.clone())).collect();
+                let sel: Vec<&EpisodeResult> =
+                    episodes.iter().filter(|e| key(e) == (t.clone(), a.clone(), gl.clone())).collect();
                 let mut r = Row::new(t, a, sel.len() as u32, sel.iter().filter(|e| e.success).count() as u32);
                 r.glyph = gl.clone();
                 r.group = g.clone();

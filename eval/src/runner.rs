@@ -118,9 +118,10 @@ pub fn run_episode(
     let inputs = policy.inputs();
     let max_frames = (task.time_limit_s * f64::from(env.sim.control_hz)).ceil() as u32;
     let glyph_part = spec.glyph.as_ref().map(|g| format!("-{g}")).unwrap_or_default();
-    let episode_dir = env.frames_dir.as_ref().map(|d| {
-        d.join(format!("{}-{}{glyph_part}-{:04}", spec.task, spec.axis.as_str(), spec.index))
-    });
+    let episode_dir = env
+        .frames_dir
+        .as_ref()
+        .map(|d| d.join(format!("{}-{}{glyph_part}-{:04}", spec.task, spec.axis.as_str(), spec.index)));
     if let Some(d) = &episode_dir {
         if let Err(e) = std::fs::create_dir_all(d) {
             result.failure = Some(format!("frames: cannot create {}: {e}", d.display()));

@@ -26,7 +26,7 @@ fn no_results(dir: &Path) {
 fn unknown_task_lists_known_tasks() {
     let d = tempfile::tempdir().unwrap();
     let out = h2r(&["eval", "--task", "juggle", "--out", d.path().to_str().unwrap()]);
-    assert_clean_error(&out, "unknown task `juggle`; known tasks: pick_place_cube");
+    assert_clean_error(&out, "unknown task `juggle`; known tasks: handwriting_play, hold_brush_upright");
     no_results(d.path());
 }
 
@@ -135,4 +135,59 @@ fn bench_json_has_the_keys() {
     let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
     assert!(v["physics_steps_per_s"].as_f64().unwrap() > 0.0);
     assert!(v["render_fps"].as_f64().unwrap() > 0.0);
+}
+
+#[test]
+fn unknown_suite_lists_known_suites_and_unknown_glyph_lists_glyphs() {
+    let d = tempfile::tempdir().unwrap();
+    let out = h2r(&["eval", "--suite", "everything", "--out", d.path().to_str().unwrap()]);
+    assert_clean_error(&out, "unknown suite `everything`; known suites: basic, generalization, long_horizon, writing");
+    no_results(d.path());
+    let out = h2r(&["eval", "--suite", "writing", "--glyphs", "H,%", "--out", d.path().to_str().unwrap()]);
+    assert_clean_error(&out, "no glyph `%`");
+    let out = h2r(&["eval", "--task", "pick_place_cube", "--axis", "sideways", "--out", d.path().to_str().unwrap()]);
+    assert_clean_error(&out, "unknown axis `sideways`");
+    // A task without a position region on the position axis.
+    let out = h2r(&[
+        "eval",
+        "--task",
+        "pull_plate_then_pick_cube",
+        "--axis",
+        "position",
+        "--out",
+        d.path().to_str().unwrap(),
+    ]);
+    assert_clean_error(&out, "position_region");
+    no_results(d.path());
+}
+
+#[test]
+fn suite_rows_carry_groups_and_glyphs() {
+    let d = tempfile::tempdir().unwrap();
+    let out = h2r(&[
+        "eval",
+        "--suite",
+        "writing",
+        "--glyphs",
+        "L",
+        "--episodes",
+        "1",
+        "--workers",
+        "2",
+        "--no-render",
+        "--out",
+        d.path().to_str().unwrap(),
+    ]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let v: serde_json::Value = serde_json::from_slice(&std::fs::read(d.path().join("results.json")).unwrap()).unwrap();
+    assert_eq!(v["suite"], "writing");
+    let rows = v["rows"].as_array().unwrap();
+    assert_eq!(rows.len(), 2, "{rows:?}");
+    assert_eq!(rows[0]["task"], "handwriting_play");
+    assert_eq!(rows[0]["group"], "play");
+    assert_eq!(rows[1]["task"], "write_glyph");
+    assert_eq!(rows[1]["glyph"], "L");
+    assert_eq!(v["groups"].as_array().unwrap().len(), 2);
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(stdout.contains("write_glyph [L]") && stdout.contains("group brand_new"), "{stdout}");
 }

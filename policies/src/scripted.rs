@@ -37,6 +37,9 @@ pub struct ScriptedConfig {
     /// How far below the rim the fingertips grip a cup or a standing pen, metres: the pads (4.5 cm)
     /// stay below the rim, whose edge near a pad blocked the fingers in rapier. Default 0.055.
     pub rim_grasp: f64,
+    /// How far below a standing pen's top the fingertips grip it: the palm (the gripper base, 6.2 cm
+    /// above the fingertips) then rests on the pen's top. Default 0.0615.
+    pub palm_grasp: f64,
     /// Release height of the object's bottom above the support's top, metres. Default 0.01.
     pub release_gap: f64,
     /// Fingertip height while pushing, metres. Default 0.004.
@@ -45,10 +48,19 @@ pub struct ScriptedConfig {
     pub push_gap: f64,
     /// Extra push distance beyond the script's, metres. Default 0.025.
     pub push_margin: f64,
-    /// How far the pen is pressed below the desk surface while writing, metres. Default 0.003.
+    /// How far the pen is pressed below the desk surface while writing, metres. Default 0.002.
     pub pen_press: f64,
+    /// Most the TCP follows a pen that slipped up in the grasp while drawing, metres (pressing is
+    /// what makes it slip: following without a limit pushes it through the grasp). Default 0.004.
+    pub max_slip_follow: f64,
     /// Pen-tip height when moving between strokes, metres. Default 0.015.
     pub pen_lift: f64,
+    /// Grip the pen again when its tip is this far off the jaws' axis, metres. Default 0.005.
+    pub pen_regrip_offset: f64,
+    /// Grip the pen again when it tilts more than this, degrees. Default 5.
+    pub pen_regrip_tilt_deg: f64,
+    /// Height of the pen's tip above the desk when setting it down, metres. Default 0.002.
+    pub pen_set_gap: f64,
     /// Hold time at the end of `hold_upright`, seconds. Default 1.0.
     pub hold_s: f64,
 }
@@ -65,13 +77,18 @@ impl Default for ScriptedConfig {
             grasp_depth: 0.012,
             min_tcp_z: 0.002,
             rim_grasp: 0.055,
+            palm_grasp: 0.0615,
             release_gap: 0.01,
             push_z: 0.004,
             push_gap: 0.03,
             push_margin: 0.025,
-            pen_press: 0.003,
+            pen_press: 0.002,
+            max_slip_follow: 0.002,
             pen_lift: 0.015,
             hold_s: 1.0,
+            pen_regrip_offset: 0.005,
+            pen_regrip_tilt_deg: 5.0,
+            pen_set_gap: 0.002,
         }
     }
 }
@@ -81,6 +98,9 @@ struct Segment {
     to: Iso,
     gripper: f32,
     duration_s: f64,
+    /// While drawing: the pen and its tip's height below the TCP when planned. The executor moves
+    /// the TCP by however much the pen has slipped in the grasp since.
+    pen: Option<(String, f64)>,
 }
 
 /// A unit of the plan, expanded into segments when it starts.
@@ -88,12 +108,33 @@ struct Segment {
 enum Skill {
     /// Pick `object`, place it with its centre over `target` (x, y) on a surface at the height of
     /// `support`'s top (`None`: the table). `offset` is added to the support's current centre.
-    PickPlace { object: String, support: Option<String>, offset: [f64; 2], target: Option<[f64; 2]> },
-    Push { object: String, direction: [f64; 2], distance: f64 },
-    HoldUpright { object: String, height: f64 },
-    PenGrasp { object: String },
+    PickPlace {
+        object: String,
+        support: Option<String>,
+        offset: [f64; 2],
+        target: Option<[f64; 2]>,
+    },
+    Push {
+        object: String,
+        direction: [f64; 2],
+        distance: f64,
+    },
+    HoldUpright {
+        object: String,
+        height: f64,
+    },
+    PenGrasp {
+        object: String,
+    },
+    /// Stand a held pen on the desk and let go (before gripping it again, centred).
+    SetDown {
+        object: String,
+    },
     /// Polylines on the desk (metres) drawn with the pen's tip.
-    Strokes { object: String, strokes: Vec<Vec<[f64; 2]>> },
+    Strokes {
+        object: String,
+        strokes: Vec<Vec<[f64; 2]>>,
+    },
     Home,
 }
 
@@ -113,6 +154,8 @@ pub struct ScriptedPolicy {
     finished: bool,
     /// Carried object's centre minus the TCP height at grasp (for releasing at the right height).
     carry_offset: f64,
+    /// The measured TCP at the current frame.
+    tcp_actual: Iso,
 }
 
 /// The old name of the pick-and-place planner.
@@ -155,11 +198,16 @@ impl ScriptedPolicy {
             frame_dt: 1.0 / 30.0,
             finished: false,
             carry_offset: 0.0,
+            tcp_actual: Iso::identity(),
         }
     }
 
     fn shape(&self, name: &str) -> Result<&Shape, PolicyError> {
-        self.objects.iter().find(|o| o.name == name).map(|o| &o.shape).ok_or_else(|| fail(format!("no object `{name}`")))
+        self.objects
+            .iter()
+            .find(|o| o.name == name)
+            .map(|o| &o.shape)
+            .ok_or_else(|| fail(format!("no object `{name}`")))
     }
 
     fn pose(state: &PrivilegedState, name: &str) -> Result<Iso, PolicyError> {
@@ -178,7 +226,11 @@ impl ScriptedPolicy {
                     target: None,
                 }),
                 Step::Carry { object, direction, distance } => {
-                    let p = spec.objects.iter().find(|p| p.name == *object).ok_or_else(|| fail(format!("no `{object}`")))?;
+                    let p = spec
+                        .objects
+                        .iter()
+                        .find(|p| p.name == *object)
+                        .ok_or_else(|| fail(format!("no `{object}`")))?;
                     let d = norm2(*direction);
                     out.push_back(Skill::PickPlace {
                         object: object.clone(),
@@ -188,7 +240,11 @@ impl ScriptedPolicy {
                     });
                 }
                 Step::Push { object, direction, distance } => {
-                    out.push_back(Skill::Push { object: object.clone(), direction: norm2(*direction), distance: *distance });
+                    out.push_back(Skill::Push {
+                        object: object.clone(),
+                        direction: norm2(*direction),
+                        distance: *distance,
+                    });
                 }
                 Step::HoldUpright { object, height } => {
                     out.push_back(Skill::HoldUpright { object: object.clone(), height: *height });
@@ -203,10 +259,14 @@ impl ScriptedPolicy {
                         .as_ref()
                         .and_then(|g| g.get(glyph))
                         .ok_or_else(|| fail(format!("no glyph `{glyph}`")))?;
-                    let (center, size) = find_trace_area(&task.goal).ok_or_else(|| fail("no trace_matches goal".into()))?;
+                    let (center, size) =
+                        find_trace_area(&task.goal).ok_or_else(|| fail("no trace_matches goal".into()))?;
                     let desk = h2r_scenes::predicate::glyph_on_desk(strokes, center, size);
                     out.push_back(Skill::PenGrasp { object: object.clone() });
-                    out.push_back(Skill::Strokes { object: object.clone(), strokes: desk });
+                    // One skill per stroke: each measures the pen's tip again (it may slip in the grasp).
+                    for run in desk.iter().flat_map(|st| split_runs(st)) {
+                        out.push_back(Skill::Strokes { object: object.clone(), strokes: vec![run] });
+                    }
                 }
                 Step::Scribble { object, center, size, strokes } => {
                     let mut rng = Rng::derive(spec.seed, &[task.name.0.as_str(), "scribble", &spec.index.to_string()]);
@@ -223,7 +283,9 @@ impl ScriptedPolicy {
                         })
                         .collect();
                     out.push_back(Skill::PenGrasp { object: object.clone() });
-                    out.push_back(Skill::Strokes { object: object.clone(), strokes: lines });
+                    for run in lines.iter().flat_map(|st| split_runs(st)) {
+                        out.push_back(Skill::Strokes { object: object.clone(), strokes: vec![run] });
+                    }
                 }
                 Step::Home {} => out.push_back(Skill::Home),
             }
@@ -240,12 +302,12 @@ impl ScriptedPolicy {
         if (gripper - prev.1).abs() > 0.25 {
             d = d.max(c.gripper_s);
         }
-        self.plan.push_back(Segment { to, gripper, duration_s: d });
+        self.plan.push_back(Segment { to, gripper, duration_s: d, pen: None });
         *prev = (to, gripper);
     }
 
     fn wait(&mut self, prev: &(Iso, f32), seconds: f64) {
-        self.plan.push_back(Segment { to: prev.0, gripper: prev.1, duration_s: seconds });
+        self.plan.push_back(Segment { to: prev.0, gripper: prev.1, duration_s: seconds, pen: None });
     }
 
     /// Jaw yaw and fingertip height for a top-down grasp of `shape` at `pose`.
@@ -264,9 +326,14 @@ impl ScriptedPolicy {
                 let seg = std::f64::consts::TAU / f64::from((*segments).max(6));
                 (wrap(obj_yaw, seg), (z + height / 2.0 - c.rim_grasp).max(c.min_tcp_z))
             }
-            // A standing cylinder (pen) is gripped below its top; a lying one would be taller than wide.
+            // A standing cylinder or tall box (a pen) is gripped below its top.
             Shape::Cylinder { height, radius } if *height > 2.0 * radius => {
                 (0.0, (z + height / 2.0 - c.rim_grasp).max(c.min_tcp_z))
+            }
+            // A standing pen: gripped with its top against the gripper's palm, so pressing on the
+            // desk cannot push it up through the fingers.
+            Shape::Box { size } if size[2] > 2.0 * size[0].max(size[1]) => {
+                (wrap(obj_yaw, q), (z + size[2] / 2.0 - c.palm_grasp).max(c.min_tcp_z))
             }
             _ => (wrap(obj_yaw, q), (z - c.grasp_depth).max(c.min_tcp_z)),
         }
@@ -369,28 +436,73 @@ impl ScriptedPolicy {
                 self.wait(&prev, 0.3);
                 self.push_move(&mut prev, at(o.x, o.y, grasp_z + 0.04, yaw), 1.0, c.speed);
             }
+            Skill::SetDown { object } => {
+                let shape = self.shape(&object)?.clone();
+                let pen = Self::pose(state, &object)?;
+                let tip = h2r_scenes::predicate::lower_tip(&shape, &pen);
+                let tcp = self.tcp_actual.translation.vector;
+                let mut down = prev.0;
+                down.translation.vector.z = tcp.z - tip.z + c.pen_set_gap;
+                self.push_move(&mut prev, down, 1.0, c.write_speed);
+                self.push_move(&mut prev, down, 0.0, c.speed);
+                let mut up = down;
+                up.translation.vector.z += 0.03;
+                self.push_move(&mut prev, up, 0.0, c.speed);
+            }
             Skill::Strokes { object, strokes } => {
                 let shape = self.shape(&object)?.clone();
                 let pen = Self::pose(state, &object)?;
                 let tip = h2r_scenes::predicate::lower_tip(&shape, &pen);
-                let tcp = prev.0.translation.vector;
-                // The tip's offset from the commanded TCP, measured now that the pen is held.
-                let off = Vector3::new(tip.x - tcp.x, tip.y - tcp.y, tip.z - tcp.z);
-                let rot = prev.0.rotation;
-                let tcp_at = |x: f64, y: f64, tip_z: f64| {
+                // The tip's offset from the TCP in the tool frame, measured now that the pen is held.
+                let tcp = self.tcp_actual;
+                let off_tool = tcp.rotation.inverse() * (tip.coords - tcp.translation.vector);
+                // A pen that slid off the jaws' centre or tilted is set down and gripped again.
+                let tilt = h2r_scenes::predicate::tilt_deg(&shape, &pen);
+                if off_tool.x.hypot(off_tool.y) > c.pen_regrip_offset || tilt > c.pen_regrip_tilt_deg {
+                    self.skills.push_front(Skill::Strokes { object: object.clone(), strokes });
+                    self.skills.push_front(Skill::PenGrasp { object: object.clone() });
+                    return self.plan_skill(Skill::SetDown { object }, state);
+                }
+                let base_yaw = prev.0.rotation.euler_angles().2;
+                let tcp_at = |x: f64, y: f64, tip_z: f64, yaw: f64| {
+                    let rot = down_rotation(yaw);
+                    let off = rot * off_tool;
                     Iso::from_parts(Translation3::new(x - off.x, y - off.y, tip_z - off.z), rot)
                 };
+                let first_seg = self.plan.len();
                 for s in &strokes {
-                    let Some(first) = s.first() else { continue };
-                    self.push_move(&mut prev, tcp_at(first[0], first[1], c.pen_lift), 1.0, c.speed);
-                    self.push_move(&mut prev, tcp_at(first[0], first[1], -c.pen_press), 1.0, c.write_speed);
-                    for p in &s[1..] {
-                        let to = tcp_at(p[0], p[1], -c.pen_press);
+                    let (Some(first), Some(last)) = (s.first(), s.last()) else { continue };
+                    // Jaws along each segment: the desk's drag then pushes the pen into a pad instead
+                    // of pivoting it between the pads.
+                    let mut yaws = Vec::new();
+                    let mut y_prev = wrap(base_yaw, std::f64::consts::TAU);
+                    for w in s.windows(2) {
+                        let (dx, dy) = (w[1][0] - w[0][0], w[1][1] - w[0][1]);
+                        let y = dx.atan2(-dy);
+                        let y = y_prev + wrap(y - y_prev, std::f64::consts::PI);
+                        yaws.push(y);
+                        y_prev = y;
+                    }
+                    let y0 = yaws.first().copied().unwrap_or(y_prev);
+                    self.push_move(&mut prev, tcp_at(first[0], first[1], c.pen_lift, y0), 1.0, c.speed);
+                    self.push_move(&mut prev, tcp_at(first[0], first[1], -c.pen_press, y0), 1.0, c.write_speed);
+                    for (p, y) in s[1..].iter().zip(&yaws) {
+                        let to = tcp_at(p[0], p[1], -c.pen_press, *y);
                         let dist = (to.translation.vector - prev.0.translation.vector).norm();
-                        self.plan.push_back(Segment { to, gripper: 1.0, duration_s: (dist / c.write_speed).max(0.2) });
+                        self.plan.push_back(Segment {
+                            to,
+                            gripper: 1.0,
+                            duration_s: (dist / c.write_speed).max(0.2),
+                            pen: None,
+                        });
                         prev = (to, 1.0);
                     }
-                    self.push_move(&mut prev, tcp_at(s[s.len() - 1][0], s[s.len() - 1][1], c.pen_lift), 1.0, c.write_speed);
+                    let y_last = yaws.last().copied().unwrap_or(y0);
+                    self.push_move(&mut prev, tcp_at(last[0], last[1], c.pen_lift, y_last), 1.0, c.write_speed);
+                }
+                let off_z = (tcp.rotation * off_tool).z;
+                for seg in self.plan.iter_mut().skip(first_seg) {
+                    seg.pen = Some((object.clone(), off_z));
                 }
             }
             Skill::Home => {
@@ -422,6 +534,33 @@ fn push_extent(shape: &Shape, pose: &Iso, d: [f64; 2]) -> (f64, f64) {
         }
         other => (other.footprint_radius(), other.footprint_radius()),
     }
+}
+
+/// Splits a polyline where it turns by more than 35°: the pen lifts there and the jaws turn in the
+/// air to follow the next run.
+fn split_runs(stroke: &[[f64; 2]]) -> Vec<Vec<[f64; 2]>> {
+    let mut runs = vec![Vec::new()];
+    let mut prev_dir: Option<f64> = None;
+    for w in stroke.windows(2) {
+        let dir = (w[1][1] - w[0][1]).atan2(w[1][0] - w[0][0]);
+        if let Some(pd) = prev_dir {
+            if wrap(dir - pd, std::f64::consts::TAU).abs() > 35f64.to_radians() {
+                runs.push(Vec::new());
+            }
+        }
+        let run = runs.last_mut().map(|r| {
+            if r.is_empty() {
+                r.push(w[0]);
+            }
+            r
+        });
+        if let Some(r) = run {
+            r.push(w[1]);
+        }
+        prev_dir = Some(dir);
+    }
+    runs.retain(|r| r.len() >= 2);
+    runs
 }
 
 /// Centre and size of the first `trace_matches` goal.
@@ -461,6 +600,7 @@ impl Policy for ScriptedPolicy {
         let Some(state) = obs.privileged else {
             return Err(PolicyError::MissingInput { policy: "scripted".into(), input: "privileged_state" });
         };
+        self.tcp_actual = obs.proprio.tcp.to_iso();
         if self.from.is_none() {
             let start = obs.proprio.tcp.to_iso();
             self.from = Some((start, 0.0));
@@ -491,7 +631,15 @@ impl Policy for ScriptedPolicy {
             }
             Some(seg) => {
                 let a = min_jerk(self.seg_t / seg.duration_s);
-                let p: Vector3<f64> = from.translation.vector.lerp(&seg.to.translation.vector, a);
+                let mut p: Vector3<f64> = from.translation.vector.lerp(&seg.to.translation.vector, a);
+                if let Some((pen, off_z)) = &seg.pen {
+                    // Follow the pen's slip in the grasp: keep the tip where the plan wants it.
+                    if let (Ok(shape), Some(pose)) = (self.shape(pen), state.object(pen)) {
+                        let tip = h2r_scenes::predicate::lower_tip(shape, &pose.to_iso());
+                        let slip = (tip.z - self.tcp_actual.translation.vector.z) - off_z;
+                        p.z -= slip.clamp(0.0, self.cfg.max_slip_follow);
+                    }
+                }
                 let r: UnitQuaternion<f64> = from.rotation.slerp(&seg.to.rotation, a);
                 (Iso::from_parts(p.into(), r), from_g + (seg.gripper - from_g) * a as f32)
             }

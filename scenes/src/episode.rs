@@ -82,7 +82,17 @@ pub struct ObjectPlacement {
 impl ObjectPlacement {
     #[must_use]
     pub fn at(name: &str, x: f64, y: f64, yaw: f64) -> Self {
-        Self { name: name.into(), x, y, yaw, material: None, rgba: None, object: None, instance: None, distractor: false }
+        Self {
+            name: name.into(),
+            x,
+            y,
+            yaw,
+            material: None,
+            rgba: None,
+            object: None,
+            instance: None,
+            distractor: false,
+        }
     }
 }
 

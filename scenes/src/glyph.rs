@@ -39,7 +39,10 @@ impl GlyphSet {
             }
             for (i, s) in strokes.iter().enumerate() {
                 if s.len() < 2 {
-                    return Err(bad(format!("glyphs.{name}[{i}]"), format!("a stroke needs 2 points, got {}", s.len())));
+                    return Err(bad(
+                        format!("glyphs.{name}[{i}]"),
+                        format!("a stroke needs 2 points, got {}", s.len()),
+                    ));
                 }
                 if let Some(p) = s.iter().find(|p| !p.iter().all(|v| (0.0..=1.0).contains(v))) {
                     return Err(bad(format!("glyphs.{name}[{i}]"), format!("point {p:?} lies outside the unit box")));

@@ -36,6 +36,8 @@ pub struct GoalMonitor {
     home_tcp: Iso,
     glyph: Option<Vec<Vec<[f64; 2]>>>,
     traces: BTreeMap<String, Vec<[f64; 2]>>,
+    /// Pens that have been held off the desk.
+    lifted: std::collections::BTreeSet<String>,
     /// Per node, in pre-order: `then` progress (steps completed), value now, ever held.
     stage: Vec<usize>,
     now: Vec<bool>,
@@ -68,6 +70,7 @@ impl GoalMonitor {
             home_tcp: world.tcp_pose(),
             glyph,
             traces: names.into_iter().map(|n| (n.to_string(), Vec::new())).collect(),
+            lifted: std::collections::BTreeSet::new(),
             stage: vec![0; n],
             now: vec![false; n],
             once: vec![false; n],
@@ -80,7 +83,14 @@ impl GoalMonitor {
     pub fn update(&mut self, world: &SimWorld) -> bool {
         for (name, trace) in &mut self.traces {
             if let Some(o) = world.object(name) {
-                if world.bodies_touch(o.body, world.table_body) {
+                // The tip counts while the pen is held (a finger on it) and touches the desk, once it
+                // has been lifted (not where it stood when the gripper closed on it).
+                let held = world.arm.finger_bodies().iter().any(|f| world.bodies_touch(o.body, *f));
+                let on_desk = world.bodies_touch(o.body, world.table_body);
+                if held && !on_desk {
+                    self.lifted.insert(name.clone());
+                }
+                if held && on_desk && self.lifted.contains(name) {
                     let tip = lower_tip(&o.spec.shape, &o.pose(&world.physics));
                     trace.push([tip.x, tip.y]);
                 }
@@ -172,7 +182,8 @@ impl GoalMonitor {
                 world.object(object).is_some_and(|o| tilt_deg(&o.spec.shape, &o.pose(&world.physics)) <= *max_tilt_deg)
             }
             Predicate::Grasped { object } => world.object(object).is_some_and(|o| {
-                world.arm.finger_bodies().iter().all(|f| world.bodies_touch(o.body, *f))
+                world.gripper_command() >= 0.5
+                    && world.arm.finger_bodies().iter().any(|f| world.bodies_touch(o.body, *f))
                     && !world.bodies_touch(o.body, world.table_body)
             }),
             Predicate::AtPose { tolerance, max_angle_deg, .. } => {

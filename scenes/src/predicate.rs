@@ -37,7 +37,9 @@ pub enum Predicate {
     /// `object`'s long axis (the shape's axis: a capsule's length, a cylinder's or cup's z) is
     /// within `max_tilt_deg` of vertical.
     Upright { object: String, max_tilt_deg: f64 },
-    /// `object` touches both gripper fingers and not the table: it is held in the air.
+    /// The gripper is closing (command ≥ 0.5), `object` touches a finger pad (a contact force) and not the
+    /// table: it is held in the air. (One pad suffices: the coupled fingers of the simulated gripper
+    /// often leave one pad a few millimetres off a held rod.)
     Grasped { object: String },
     /// The robot's TCP is within `tolerance` metres and `max_angle_deg` of the named pose. The only
     /// pose is `home`, the TCP pose at the episode's start.
@@ -51,7 +53,8 @@ pub enum Predicate {
         #[serde(default = "default_pose_angle")]
         max_angle_deg: f64,
     },
-    /// The pen-tip trace of `object` (points where it touched the table) matches the episode's
+    /// The pen-tip trace of `object` (its lower tip at every frame where it touched a finger pad and
+    /// the table) matches the episode's
     /// glyph drawn in the square of side `size` centred at `center`: the symmetric Chamfer distance
     /// between trace and glyph strokes, divided by `size`, is at most `tolerance`, and at least
     /// `min_coverage` of the glyph's stroke samples lie within `0.1 · size` of the trace.
@@ -155,7 +158,9 @@ impl Predicate {
     /// A problem with the predicate's own numbers, as (field, message).
     #[must_use]
     pub fn problem(&self) -> Option<(String, String)> {
-        let pos = |field: &str, v: f64| (!(v > 0.0 && v.is_finite())).then(|| (field.to_string(), format!("must be positive, got {v}")));
+        let pos = |field: &str, v: f64| {
+            (!(v > 0.0 && v.is_finite())).then(|| (field.to_string(), format!("must be positive, got {v}")))
+        };
         match self {
             Predicate::Displaced { direction, distance, .. } => {
                 if !(direction[0].hypot(direction[1]) > 1e-9) {
@@ -173,9 +178,11 @@ impl Predicate {
                 }
                 pos("tolerance", *tolerance).or_else(|| pos("max_angle_deg", *max_angle_deg))
             }
-            Predicate::TraceMatches { size, tolerance, min_coverage, .. } => pos("size", *size)
-                .or_else(|| pos("tolerance", *tolerance))
-                .or_else(|| (!(0.0..=1.0).contains(min_coverage)).then(|| ("min_coverage".into(), "must be in [0, 1]".into()))),
+            Predicate::TraceMatches { size, tolerance, min_coverage, .. } => {
+                pos("size", *size).or_else(|| pos("tolerance", *tolerance)).or_else(|| {
+                    (!(0.0..=1.0).contains(min_coverage)).then(|| ("min_coverage".into(), "must be in [0, 1]".into()))
+                })
+            }
             Predicate::Traced { min_length, .. } => pos("min_length", *min_length),
             Predicate::And(ps) | Predicate::Then(ps) if ps.is_empty() => {
                 Some(("".into(), "needs at least one inner predicate".into()))
@@ -246,9 +253,7 @@ pub fn lower_tip(shape: &Shape, pose: &Iso) -> Point3<f64> {
 pub fn glyph_on_desk(strokes: &[Vec<[f64; 2]>], center: [f64; 2], size: f64) -> Vec<Vec<[f64; 2]>> {
     strokes
         .iter()
-        .map(|s| {
-            s.iter().map(|p| [center[0] - (p[1] - 0.5) * size, center[1] + (p[0] - 0.5) * size]).collect()
-        })
+        .map(|s| s.iter().map(|p| [center[0] - (p[1] - 0.5) * size, center[1] + (p[0] - 0.5) * size]).collect())
         .collect()
 }
 
@@ -277,9 +282,7 @@ fn mean_nearest(from: &[[f64; 2]], to: &[[f64; 2]]) -> f64 {
     if from.is_empty() {
         return 0.0;
     }
-    from.iter()
-        .map(|p| to.iter().map(|q| (p[0] - q[0]).hypot(p[1] - q[1])).fold(f64::INFINITY, f64::min))
-        .sum::<f64>()
+    from.iter().map(|p| to.iter().map(|q| (p[0] - q[0]).hypot(p[1] - q[1])).fold(f64::INFINITY, f64::min)).sum::<f64>()
         / from.len() as f64
 }
 
@@ -302,21 +305,14 @@ pub fn score_trace(trace: &[[f64; 2]], glyph: &[Vec<[f64; 2]>], size: f64) -> Tr
     }
     let chamfer = (mean_nearest(trace, &g) + mean_nearest(&g, trace)) / 2.0 / size;
     let r = COVER_RADIUS * size;
-    let covered = g
-        .iter()
-        .filter(|p| trace.iter().any(|q| (p[0] - q[0]).hypot(p[1] - q[1]) <= r))
-        .count();
+    let covered = g.iter().filter(|p| trace.iter().any(|q| (p[0] - q[0]).hypot(p[1] - q[1]) <= r)).count();
     TraceScore { chamfer, coverage: covered as f64 / g.len() as f64 }
 }
 
 /// Length of a trace, skipping jumps longer than `max_jump` (the pen lifted and set down).
 #[must_use]
 pub fn trace_length(trace: &[[f64; 2]], max_jump: f64) -> f64 {
-    trace
-        .windows(2)
-        .map(|w| (w[1][0] - w[0][0]).hypot(w[1][1] - w[0][1]))
-        .filter(|d| *d <= max_jump)
-        .sum()
+    trace.windows(2).map(|w| (w[1][0] - w[0][0]).hypot(w[1][1] - w[0][1])).filter(|d| *d <= max_jump).sum()
 }
 
 #[cfg(test)]

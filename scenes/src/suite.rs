@@ -81,8 +81,7 @@ impl Suite {
             return Err(bad("episodes".into(), "must be at least 1".into()));
         }
         for (i, r) in s.rows.iter().enumerate() {
-            load_task(tasks_dir, &r.task)
-                .map_err(|e| bad(format!("rows[{i}].task"), e.to_string()))?;
+            load_task(tasks_dir, &r.task).map_err(|e| bad(format!("rows[{i}].task"), e.to_string()))?;
             if s.rows[..i].iter().any(|q| q.task == r.task && q.axis == r.axis) {
                 return Err(bad(format!("rows[{i}]"), format!("({}, {}) is listed twice", r.task, r.axis.as_str())));
             }

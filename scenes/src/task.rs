@@ -189,7 +189,8 @@ impl TaskSpec {
             return Err(bad("time_limit_s".into(), format!("must be positive, got {}", self.time_limit_s)));
         }
         for (i, o) in self.objects.iter().enumerate() {
-            let regions = std::iter::once(("region", &o.region)).chain(o.position_region.iter().map(|r| ("position_region", r)));
+            let regions =
+                std::iter::once(("region", &o.region)).chain(o.position_region.iter().map(|r| ("position_region", r)));
             for (rname, r) in regions {
                 for (name, v) in [("x", r.x), ("y", r.y), ("yaw", r.yaw)] {
                     if !(v[0] <= v[1]) {
@@ -201,7 +202,10 @@ impl TaskSpec {
                 }
             }
             if let Some(p) = &o.position_region {
-                let overlap = p.x[0] < o.region.x[1] && o.region.x[0] < p.x[1] && p.y[0] < o.region.y[1] && o.region.y[0] < p.y[1];
+                let overlap = p.x[0] < o.region.x[1]
+                    && o.region.x[0] < p.x[1]
+                    && p.y[0] < o.region.y[1]
+                    && o.region.y[0] < p.y[1];
                 if overlap {
                     return Err(bad(
                         format!("objects[{i}].position_region"),

@@ -117,7 +117,9 @@ impl Variants {
         if !(r.x[0] <= r.x[1] && r.y[0] <= r.y[1] && r.yaw[0] <= r.yaw[1]) {
             return Err(bad("background.distractor_region".into(), "empty range".into()));
         }
-        for (field, names) in [("instance.objects", &v.instance.objects), ("background.distractors", &v.background.distractors)] {
+        for (field, names) in
+            [("instance.objects", &v.instance.objects), ("background.distractors", &v.background.distractors)]
+        {
             for (i, n) in names.iter().enumerate() {
                 if library.get(n).is_none() {
                     return Err(bad(format!("{field}[{i}]"), format!("`{n}` is not in the object library")));
@@ -238,7 +240,8 @@ pub fn sample_episode(
             let b = &variants.background;
             spec.table_material = Some(pick(&mut vrng, &b.tables).clone());
             spec.wall_material = Some(pick(&mut vrng, &b.walls).clone());
-            let n = b.distractor_count[0] + vrng.below(u64::from(b.distractor_count[1] - b.distractor_count[0] + 1)) as u32;
+            let n =
+                b.distractor_count[0] + vrng.below(u64::from(b.distractor_count[1] - b.distractor_count[0] + 1)) as u32;
             for k in 0..n {
                 let lib_name = pick(&mut vrng, &b.distractors).clone();
                 let role = format!("distractor_{k}");

@@ -9,4 +9,4 @@ mod world;
 pub use arm::{Arm, ArmConfig, ArmError};
 pub use objects::{insert_object, insert_table, ObjectSpec, Shape, SimObject, TableSpec};
 pub use shapes::collider_for;
-pub use world::{FrameCommand, SimConfig, SimWorld};
+pub use world::{FrameCommand, SimConfig, SimWorld, TOUCH_IMPULSE};

@@ -219,8 +219,9 @@ impl Shape {
                     let d = b - a;
                     let len = d.norm();
                     (len > 1e-9).then(|| {
-                        let rot = UnitQuaternion::rotation_between(&Vector3::z(), &d)
-                            .unwrap_or_else(|| UnitQuaternion::from_axis_angle(&Vector3::x_axis(), std::f64::consts::PI));
+                        let rot = UnitQuaternion::rotation_between(&Vector3::z(), &d).unwrap_or_else(|| {
+                            UnitQuaternion::from_axis_angle(&Vector3::x_axis(), std::f64::consts::PI)
+                        });
                         let mid = (a + b) / 2.0;
                         (Geometry::Capsule { radius: *radius, length: len }, Iso::from_parts(mid.into(), rot))
                     })

@@ -12,6 +12,10 @@ use crate::controller::ArmController;
 use crate::math::Iso;
 use crate::robot::{IkConfig, IkSolver, Kinematics, RobotModel};
 
+/// Smallest normal impulse of a contact point that counts as touching, N·s (a 1 g object resting
+/// on the table gives about 4e-5 per step).
+pub const TOUCH_IMPULSE: f32 = 1e-6;
+
 /// Time stepping and solver settings. Every default is documented.
 #[derive(Clone, Debug, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -166,15 +170,18 @@ impl SimWorld {
         self.arm.tcp_pose(&self.physics)
     }
 
-    /// Whether any collider of body `a` has an active contact with a collider of body `b` (after the
-    /// last step).
+    /// Whether body `a` touches body `b`: some contact point between their colliders carried a
+    /// normal impulse above [`TOUCH_IMPULSE`] in the last step. (Rapier also keeps speculative
+    /// contacts up to its prediction distance, 2 cm, apart, and recycles contact distances between
+    /// full updates, so neither "active contact" nor the stored distance says that two bodies touch.)
     #[must_use]
     pub fn bodies_touch(&self, a: RigidBodyHandle, b: RigidBodyHandle) -> bool {
         let Some(body) = self.physics.bodies.get(a) else { return false };
         body.colliders().iter().any(|&c| {
             self.physics.contact_pairs_with(c).any(|pair| {
                 let other = if pair.collider1 == c { pair.collider2 } else { pair.collider1 };
-                pair.has_any_active_contact() && self.physics.colliders.get(other).and_then(|o| o.parent()) == Some(b)
+                self.physics.colliders.get(other).and_then(|o| o.parent()) == Some(b)
+                    && pair.manifolds().iter().any(|m| m.points.iter().any(|p| p.data.impulse > TOUCH_IMPULSE))
             })
         })
     }
