@@ -210,6 +210,13 @@ fn main() {
                     let g = spec.glyph.as_ref().map(|g| GlyphSet::bundled().unwrap().get(g).unwrap().clone()).unwrap();
                     let desk = h2r_scenes::predicate::glyph_on_desk(&g, *center, *size);
                     println!("score {:?}", h2r_scenes::predicate::score_trace(t, &desk, *size));
+                    let g = h2r_scenes::predicate::resample(&desk, 0.001);
+                    for (i, p) in t.iter().enumerate() {
+                        let d = g.iter().map(|q| (p[0] - q[0]).hypot(p[1] - q[1])).fold(f64::INFINITY, f64::min);
+                        if d > 0.008 {
+                            println!("far point {i}: [{:.3}, {:.3}] {:.3}", p[0], p[1], d);
+                        }
+                    }
                 }
             }
         }

@@ -13,6 +13,8 @@ use crate::predicate::{
     ON_MAX_SPEED, TABLE,
 };
 
+/// A held pen whose tip rose this high has been picked up: its trace starts, metres.
+const LIFTED_HEIGHT: f64 = 0.01;
 /// Trace jumps longer than this are pen lifts, metres.
 const TRACE_MAX_JUMP: f64 = 0.02;
 
@@ -84,14 +86,14 @@ impl GoalMonitor {
         for (name, trace) in &mut self.traces {
             if let Some(o) = world.object(name) {
                 // The tip counts while the pen is held (a finger on it) and touches the desk, once it
-                // has been lifted (not where it stood when the gripper closed on it).
+                // has been lifted 1 cm (not where it stood when the gripper closed on it).
                 let held = world.arm.finger_bodies().iter().any(|f| world.bodies_touch(o.body, *f));
                 let on_desk = world.bodies_touch(o.body, world.table_body);
-                if held && !on_desk {
+                let tip = lower_tip(&o.spec.shape, &o.pose(&world.physics));
+                if held && tip.z > LIFTED_HEIGHT {
                     self.lifted.insert(name.clone());
                 }
                 if held && on_desk && self.lifted.contains(name) {
-                    let tip = lower_tip(&o.spec.shape, &o.pose(&world.physics));
                     trace.push([tip.x, tip.y]);
                 }
             }
