@@ -57,8 +57,10 @@ pub struct ScriptedConfig {
     pub pen_lift: f64,
     /// Grip the pen again when its tip is this far off the jaws' axis, metres. Default 0.005.
     pub pen_regrip_offset: f64,
-    /// Grip the pen again when it tilts more than this, degrees. Default 5.
+    /// Grip the pen again when it tilts more than this, degrees. Default 3.
     pub pen_regrip_tilt_deg: f64,
+    /// A pen tilted more than this has fallen over; the planner gives up, degrees. Default 45.
+    pub pen_fallen_deg: f64,
     /// Height of the pen's tip above the desk when setting it down, metres. Default 0.002.
     pub pen_set_gap: f64,
     /// Hold time at the end of `hold_upright`, seconds. Default 1.0.
@@ -87,8 +89,9 @@ impl Default for ScriptedConfig {
             pen_lift: 0.015,
             hold_s: 1.0,
             pen_regrip_offset: 0.005,
-            pen_regrip_tilt_deg: 5.0,
+            pen_regrip_tilt_deg: 3.0,
             pen_set_gap: 0.002,
+            pen_fallen_deg: 45.0,
         }
     }
 }
@@ -456,8 +459,13 @@ impl ScriptedPolicy {
                 // The tip's offset from the TCP in the tool frame, measured now that the pen is held.
                 let tcp = self.tcp_actual;
                 let off_tool = tcp.rotation.inverse() * (tip.coords - tcp.translation.vector);
-                // A pen that slid off the jaws' centre or tilted is set down and gripped again.
+                // A pen that fell over cannot be gripped from above again: give up (the episode ends).
                 let tilt = h2r_scenes::predicate::tilt_deg(&shape, &pen);
+                if tilt > c.pen_fallen_deg {
+                    self.skills.clear();
+                    return Ok(());
+                }
+                // A pen that slid off the jaws' centre or tilted is set down and gripped again.
                 if off_tool.x.hypot(off_tool.y) > c.pen_regrip_offset || tilt > c.pen_regrip_tilt_deg {
                     self.skills.push_front(Skill::Strokes { object: object.clone(), strokes });
                     self.skills.push_front(Skill::PenGrasp { object: object.clone() });
