@@ -15,6 +15,7 @@ struct Cli {
 }
 
 #[derive(Subcommand, Debug)]
+#[allow(clippy::large_enum_variant)] // parsed once per process
 enum Command {
     /// Run seeded episodes of a task (or a suite's fixed episode set) with a policy and report the
     /// success rate per task row.

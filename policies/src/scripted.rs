@@ -556,13 +556,10 @@ fn split_runs(stroke: &[[f64; 2]]) -> Vec<Vec<[f64; 2]>> {
                 runs.push(Vec::new());
             }
         }
-        let run = runs.last_mut().map(|r| {
+        if let Some(r) = runs.last_mut() {
             if r.is_empty() {
                 r.push(w[0]);
             }
-            r
-        });
-        if let Some(r) = run {
             r.push(w[1]);
         }
         prev_dir = Some(dir);

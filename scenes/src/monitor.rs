@@ -171,7 +171,7 @@ impl GoalMonitor {
                 let op = o.pose(&world.physics);
                 let still = o.speed(&world.physics) < ON_MAX_SPEED;
                 if support == TABLE {
-                    return still && on_table(&o.spec.shape, &op);
+                    return still && on_table(&o.spec.shape, &op) && world.bodies_touch(o.body, world.table_body);
                 }
                 let Some(s) = world.object(support) else { return false };
                 still && on_top(&o.spec.shape, &op, &s.spec.shape, &s.pose(&world.physics))

@@ -27,9 +27,9 @@ pub const ROBOT: &str = "robot";
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case", deny_unknown_fields)]
 pub enum Predicate {
-    /// `object` rests on top of `support` (an object, or `"table"`): its centre lies over the
-    /// support's top face (1 cm from the edge), its bottom is within 1.5 cm of that face, and it is
-    /// nearly still (< 0.1 m/s).
+    /// `object` rests on top of `support`: its centre lies over the support's top face (1 cm from the
+    /// edge), its bottom is within 1.5 cm of that face, and it is nearly still (< 0.1 m/s). With
+    /// `support = "table"`: it touches the table, its bottom is within 5 mm of it, and it is still.
     On { object: String, support: String },
     /// `object`'s centre moved at least `distance` metres along `direction` (x, y in the robot base
     /// frame, normalised when read) since the episode's first frame.
@@ -211,10 +211,14 @@ pub fn on_top(obj: &Shape, obj_pose: &Iso, sup: &Shape, sup_pose: &Iso) -> bool 
     inside && (bottom - support_top).abs() < ON_HEIGHT_TOL
 }
 
-/// `On` with the table as support: the object's bottom (as it rests) is within 1.5 cm of z = 0.
+/// Height tolerance of an object's bottom above the table for `on(object, table)`, metres.
+const ON_TABLE_TOL: f64 = 0.005;
+
+/// `On` with the table as support, geometrically: the object's bottom (as it rests upright) is within
+/// 5 mm of z = 0. (The monitor also asks for a contact with the table.)
 #[must_use]
 pub fn on_table(obj: &Shape, obj_pose: &Iso) -> bool {
-    (obj_pose.translation.vector.z - obj.half_height()).abs() < ON_HEIGHT_TOL
+    (obj_pose.translation.vector.z - obj.half_height()).abs() < ON_TABLE_TOL
 }
 
 /// Displacement of a centre from `start` to `now` along `direction` (normalised here), metres.

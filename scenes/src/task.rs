@@ -251,10 +251,8 @@ impl TaskSpec {
                         return Err(bad(format!("script[{i}].distance"), "must be positive".into()));
                     }
                 }
-                Step::Scribble { size, strokes, .. } => {
-                    if !(*size > 0.0) || *strokes == 0 {
-                        return Err(bad(format!("script[{i}]"), "size and strokes must be positive".into()));
-                    }
+                Step::Scribble { size, strokes, .. } if !(*size > 0.0) || *strokes == 0 => {
+                    return Err(bad(format!("script[{i}]"), "size and strokes must be positive".into()));
                 }
                 Step::Write { .. } if !self.writes_glyph() => {
                     return Err(bad(format!("script[{i}]"), "`write` needs a `trace_matches` goal".into()));

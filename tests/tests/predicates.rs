@@ -73,10 +73,11 @@ fn on_displaced_and_then_with_placed_poses() {
     // The cube onto the plate where it stands: on, but the plate has not moved.
     place(&mut w, "cube", &Iso::translation(0.55, 0.05, 0.012 + 0.02 + 0.001));
     assert_eq!(holds(&mut m, &w), [true, false, false, false, false]);
-    // The cube back on the table, the plate pulled 12 cm towards the robot.
+    // The cube back on the table, the plate pulled 12 cm towards the robot: the second `then`
+    // (cube on the plate earlier, plate displaced now) holds, the first does not yet.
     place(&mut w, "cube", &Iso::translation(0.35, -0.2, 0.021));
     place(&mut w, "plate", &Iso::translation(0.43, 0.05, 0.0065));
-    assert_eq!(holds(&mut m, &w), [false, true, true, false, false]);
+    assert_eq!(holds(&mut m, &w), [false, true, true, false, true]);
     // Then the cube onto the plate's new place: both sequences completed, in their order.
     place(&mut w, "cube", &Iso::translation(0.43, 0.05, 0.012 + 0.02 + 0.001));
     assert_eq!(holds(&mut m, &w), [true, false, true, true, true]);
@@ -86,7 +87,9 @@ fn on_displaced_and_then_with_placed_poses() {
     let mut m2 = GoalMonitor::new(&g, &w, None);
     place(&mut w, "plate", &Iso::translation(0.66, 0.05, 0.0065));
     assert!(!holds(&mut m2, &w)[2]);
-    assert!(m.success_once());
+    // The goal as a whole (contradictory on purpose) never held; each `then` did at some frame.
+    assert!(!m.success_once());
+    assert!(m.values().iter().filter(|v| v.name.starts_with("then")).all(|v| v.once));
 }
 
 #[test]
