@@ -176,8 +176,9 @@ pub fn sample_episode(
                 message: "the instance axis needs at least one object to replace".into(),
             });
         }
+        // In turn by index, from an offset fixed per task and seed: 20 episodes cover every instance.
         let n = variants.instance.objects.len();
-        let offset = vrng.below(n as u64) as usize;
+        let offset = Rng::derive(seed, &[name, axis.as_str(), "instance_offset"]).below(n as u64) as usize;
         for (k, role) in task.instance_objects.iter().enumerate() {
             let inst = &variants.instance.objects[(index as usize + offset + k) % n];
             swaps.push((role.clone(), inst.clone()));
