@@ -81,10 +81,13 @@ pub fn run_generate(opts: &GenerateOptions) -> Result<GenerateSummary> {
     let mut renderer = Renderer::new()?;
     let total = opts.episodes * tasks.len() as u32;
     let resumed = writer.committed() as u32;
-    let bar = if opts.progress { indicatif::ProgressBar::new(u64::from(total)) } else { indicatif::ProgressBar::hidden() };
+    let bar =
+        if opts.progress { indicatif::ProgressBar::new(u64::from(total)) } else { indicatif::ProgressBar::hidden() };
     bar.set_style(
-        indicatif::ProgressStyle::with_template("{prefix} [{bar:30}] {pos}/{len} paired episodes ({elapsed}, eta {eta}) {msg}")
-            .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
+        indicatif::ProgressStyle::with_template(
+            "{prefix} [{bar:30}] {pos}/{len} paired episodes ({elapsed}, eta {eta}) {msg}",
+        )
+        .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
     );
     bar.set_prefix("generate");
     bar.set_position(u64::from(resumed));
@@ -100,7 +103,8 @@ pub fn run_generate(opts: &GenerateOptions) -> Result<GenerateSummary> {
                 continue;
             }
             let spec = EpisodeSpec::sample(task, Axis::Seen, i, opts.seed)?;
-            let cam = camera.camera(&mut Rng::derive(spec.seed, &["camera", &spec.task.0, spec.axis.as_str(), &i.to_string()]));
+            let cam = camera
+                .camera(&mut Rng::derive(spec.seed, &["camera", &spec.task.0, spec.axis.as_str(), &i.to_string()]));
             let [th, tr] = writer.video_tmp_paths(e);
             for p in [&th, &tr] {
                 if let Some(d) = p.parent() {
@@ -136,5 +140,11 @@ pub fn run_generate(opts: &GenerateOptions) -> Result<GenerateSummary> {
     }
     writer.finish(&task_names)?;
     bar.finish_and_clear();
-    Ok(GenerateSummary { episodes: total, resumed, robot_successes: successes, frames, wall_s: t0.elapsed().as_secs_f64() })
+    Ok(GenerateSummary {
+        episodes: total,
+        resumed,
+        robot_successes: successes,
+        frames,
+        wall_s: t0.elapsed().as_secs_f64(),
+    })
 }

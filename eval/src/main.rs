@@ -17,18 +17,31 @@ struct Cli {
 }
 
 #[derive(Subcommand, Debug)]
+#[allow(clippy::large_enum_variant)] // parsed once per process
 enum Command {
-    /// Run seeded episodes of a task with a policy and report the success rate.
+    /// Run seeded episodes of a task (or a suite's fixed episode set) with a policy and report the
+    /// success rate per task row.
     Eval {
         /// Task name (a file in assets/tasks/).
         #[arg(long, default_value = "pick_place_cube")]
         task: String,
+        /// Run a suite (a file in assets/suites/: basic, generalization, long_horizon, writing) instead
+        /// of --task.
+        #[arg(long)]
+        suite: Option<String>,
+        /// Generalisation axis for --task: seen, appearance, position, instance, background,
+        /// combination, brand_new.
+        #[arg(long, default_value = "seen")]
+        axis: h2r_scenes::Axis,
+        /// Glyphs for writing tasks, e.g. H,R [default: the suite's, else H,R].
+        #[arg(long, value_delimiter = ',')]
+        glyphs: Vec<String>,
         /// Policy name.
         #[arg(long, default_value = "scripted")]
         policy: String,
-        /// Number of episodes (1–100000).
-        #[arg(long, default_value_t = 50)]
-        episodes: u32,
+        /// Episodes per task row (1–100000) [default: 50 for --task, the suite's (20) for --suite].
+        #[arg(long)]
+        episodes: Option<u32>,
         /// Seed of the episode set.
         #[arg(long, default_value_t = 0)]
         seed: u64,
@@ -56,6 +69,9 @@ enum Command {
         /// Folder of task files [default: the bundled assets/tasks].
         #[arg(long)]
         tasks_dir: Option<PathBuf>,
+        /// Folder of suite files [default: the bundled assets/suites].
+        #[arg(long)]
+        suites_dir: Option<PathBuf>,
     },
     /// Generate a paired human/robot dataset (LeRobot v3.0 layout): scripted human demonstrations,
     /// live retargeting, both cameras at 30 Hz. An interrupted run resumes with the same command.
@@ -152,6 +168,16 @@ enum BenchWhat {
         #[arg(long, default_value_t = 10.0)]
         seconds: f64,
     },
+    /// Paired episodes per minute of `h2r generate` (demonstration, retargeting, two cameras
+    /// rendered and encoded, dataset written) on this machine.
+    Generate {
+        /// Print one JSON object `{"episodes_per_min": x}` instead of text.
+        #[arg(long)]
+        json: bool,
+        /// Episodes to time.
+        #[arg(long, default_value_t = 3)]
+        episodes: u32,
+    },
     /// Render frames per second for shadows + 4x MSAA, 4x MSAA alone and neither, one and two
     /// cameras per frame.
     Render {
@@ -199,6 +225,9 @@ fn run(cli: Cli) -> anyhow::Result<()> {
     match cli.command {
         Command::Eval {
             task,
+            suite,
+            axis,
+            glyphs,
             policy,
             episodes,
             seed,
@@ -210,14 +239,20 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             no_render,
             urdf,
             tasks_dir,
+            suites_dir,
         } => {
             let camera = match camera {
                 Some(p) => load_camera(&p)?,
                 None => CameraSpec::default(),
             };
-            let out = out.unwrap_or_else(|| PathBuf::from(format!("results/{task}-{policy}-seed{seed}")));
+            let what = suite.clone().unwrap_or_else(|| task.clone());
+            let out = out.unwrap_or_else(|| PathBuf::from(format!("results/{what}-{policy}-seed{seed}")));
             let opts = EvalOptions {
                 task,
+                suite,
+                axis,
+                glyphs,
+                suites_dir,
                 policy,
                 episodes,
                 seed,
@@ -326,6 +361,33 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                     r.physics_dt_s * 1e3,
                     r.physics_steps_per_s_2ms_equiv,
                     r.physics_realtime_factor
+                );
+            }
+            Ok(())
+        }
+        Command::Bench { what: BenchWhat::Generate { json, episodes } } => {
+            if episodes == 0 || episodes > 1000 {
+                anyhow::bail!("--episodes {episodes} is out of range: use 1 to 1000");
+            }
+            let dir = tempfile::tempdir()?;
+            let opts = h2r_eval::generate::GenerateOptions {
+                tasks: vec!["pick_place_cube".into()],
+                episodes,
+                seed: 0,
+                out: dir.path().join("dataset"),
+                progress: !json,
+            };
+            let s = h2r_eval::generate::run_generate(&opts)?;
+            let per_min = f64::from(s.episodes) / (s.wall_s / 60.0).max(1e-9);
+            if json {
+                println!(
+                    "{}",
+                    serde_json::json!({"episodes_per_min": per_min, "frames_per_s": s.frames as f64 / s.wall_s})
+                );
+            } else {
+                println!(
+                    "generate: {per_min:.2} paired episodes/min ({:.1} paired frames/s, two cameras each)",
+                    s.frames as f64 / s.wall_s
                 );
             }
             Ok(())

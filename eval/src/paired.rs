@@ -105,12 +105,7 @@ impl Demonstration {
         let s = world.object_pose(si);
         let o_half = world.objects[oi].spec.shape.half_height();
         let s_top = s.translation.vector.z + world.objects[si].spec.shape.half_height();
-        let width = match &world.objects[oi].spec.shape {
-            h2r_sim::physics::Shape::Box { size } => size[0].min(size[1]),
-            h2r_sim::physics::Shape::Cylinder { radius, .. } | h2r_sim::physics::Shape::Sphere { radius } => {
-                2.0 * radius
-            }
-        };
+        let width = h2r_sim::human::pinch_width(&world.objects[oi].spec.shape);
         let grasp_pinch = model.pinch_for_aperture((width - 0.006).max(0.005));
         let k = model.keypoints_local(0.0, grasp_pinch);
         let tool_in_hand = nalgebra::center(&k[THUMB_TIP], &k[INDEX_TIP]).coords;
@@ -298,6 +293,7 @@ pub fn run_paired(
     let pinch_map = PinchToGripper::default();
     let mut lag = SerialLag::new(latency_s);
 
+    let mut monitor = h2r_scenes::GoalMonitor::new(&task.goal, &robot, None);
     let first = demo.pose(0);
     human.hand = first.clone();
     human.step_frame(&first);
@@ -327,7 +323,7 @@ pub fn run_paired(
         if !robot.is_healthy() {
             bail!("episode {}: physics_unstable", spec.index);
         }
-        if task.goal.iter().all(|p| p.holds(&robot)) {
+        if monitor.update(&robot) {
             success_once = true;
         }
         let (open, closed) = robot.arm.finger_range();
@@ -352,7 +348,7 @@ pub fn run_paired(
         }
     }
     debug_assert_eq!(frames.first().map_or(NUM_KEYPOINTS, |f| f.hand_keypoints.len()), NUM_KEYPOINTS);
-    let success = task.goal.iter().all(|p| p.holds(&robot));
+    let success = monitor.values().iter().filter(|p| !p.path.contains('.')).all(|p| p.value);
     Ok(PairedEpisode { spec: spec.clone(), latency_s, frames, success, success_once })
 }
 
@@ -395,14 +391,17 @@ pub fn run_teleop(
         }
         None => None,
     };
-    let bar = if progress { indicatif::ProgressBar::new(u64::from(episodes)) } else { indicatif::ProgressBar::hidden() };
+    let bar =
+        if progress { indicatif::ProgressBar::new(u64::from(episodes)) } else { indicatif::ProgressBar::hidden() };
     let (mut ok, mut px, mut lat) = (0u32, Vec::new(), 0.0);
     for i in 0..episodes {
         let spec = EpisodeSpec::sample(task, h2r_scenes::Axis::Seen, i, seed)?;
         let mut writers = match video {
             Some(d) => {
                 let k = cam.intrinsics;
-                let w = |side: &str| Mp4Writer::create(&d.join(format!("episode_{i:04}_{side}.mp4")), k.width, k.height, 30.0);
+                let w = |side: &str| {
+                    Mp4Writer::create(&d.join(format!("episode_{i:04}_{side}.mp4")), k.width, k.height, 30.0)
+                };
                 Some((w("human")?, w("robot")?))
             }
             None => None,

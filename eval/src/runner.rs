@@ -7,7 +7,7 @@ use std::path::PathBuf;
 use std::sync::Arc;
 
 use h2r_policies::{EpisodeContext, Observation, Policy, PrivilegedState, Proprio};
-use h2r_scenes::{EpisodeSpec, TaskSpec};
+use h2r_scenes::{EpisodeSpec, GlyphSet, GoalMonitor, TaskSpec};
 use h2r_sim::math::Pose;
 use h2r_sim::physics::{FrameCommand, SimConfig, SimWorld};
 use h2r_sim::render::MaterialLibrary;
@@ -27,9 +27,10 @@ pub struct EpisodeEnv {
     /// Renders the robot camera every frame into the observation; `None` runs without images (only
     /// for policies that do not read them).
     pub renderer: Option<Renderer>,
-    /// Save every robot-camera frame as PNG under `DIR/episode_NNNN/`.
+    /// Save every robot-camera frame as PNG under `DIR/<task>-<axis>[-<glyph>]-NNNN/`.
     pub frames_dir: Option<PathBuf>,
-    /// Write the robot camera of every episode as `DIR/episode_NNNN_robot.mp4` (H.264, 30 fps).
+    /// Write the robot camera of every episode as `DIR/<task>-<axis>[-<glyph>]-NNNN-robot.mp4`
+    /// (H.264, 30 fps).
     pub video_dir: Option<PathBuf>,
     /// Materials by name, for the scene's look and the objects' materials.
     pub materials: Arc<MaterialLibrary>,
@@ -45,7 +46,8 @@ pub struct EpisodeResult {
     pub success: bool,
     /// Whether the goal held at any frame.
     pub success_once: bool,
-    /// Each goal predicate's value at the end.
+    /// Every predicate of the goal (inner ones of `and`/`then`/`not` too): its value at the end and
+    /// whether it ever held. Success is the top-level ones (paths without a dot) all true at the end.
     pub predicates: Vec<PredicateValue>,
     pub frames: u32,
     /// Simulated seconds.
@@ -54,11 +56,7 @@ pub struct EpisodeResult {
     pub failure: Option<String>,
 }
 
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-pub struct PredicateValue {
-    pub name: String,
-    pub value: bool,
-}
+pub use h2r_scenes::PredicateValue;
 
 fn proprio(world: &SimWorld) -> Proprio {
     let (open, closed) = world.arm.finger_range();
@@ -93,7 +91,7 @@ pub fn run_episode(
         spec: spec.clone(),
         success: false,
         success_once: false,
-        predicates: task.goal.iter().map(|p| PredicateValue { name: p.label(), value: false }).collect(),
+        predicates: Vec::new(),
         frames: 0,
         duration_s: 0.0,
         failure: None,
@@ -106,13 +104,39 @@ pub fn run_episode(
         }
     };
     let object_specs: Vec<_> = world.objects.iter().map(|o| o.spec.clone()).collect();
-    let look = match env.look.resolve(&env.materials, &object_specs) {
+    // The background axis names its own table and wall materials.
+    let mut look_spec = env.look.clone();
+    if let Some(t) = &spec.table_material {
+        look_spec.table = t.clone();
+    }
+    if let Some(w) = &spec.wall_material {
+        look_spec.wall = w.clone();
+    }
+    let look = match look_spec.resolve(&env.materials, &object_specs) {
         Ok(l) => l,
         Err(e) => {
             result.failure = Some(format!("setup: {e}"));
             return result;
         }
     };
+    let glyph = match &spec.glyph {
+        None => None,
+        Some(g) => match GlyphSet::bundled() {
+            Ok(set) => match set.get(g) {
+                Some(strokes) => Some(strokes.clone()),
+                None => {
+                    result.failure = Some(format!("setup: no glyph `{g}` in {}", set.path.display()));
+                    return result;
+                }
+            },
+            Err(e) => {
+                result.failure = Some(format!("setup: {e}"));
+                return result;
+            }
+        },
+    };
+    let mut monitor = GoalMonitor::new(&task.goal, &world, glyph);
+    result.predicates = monitor.values();
     let ctx = EpisodeContext { task, spec, instruction: &task.instruction };
     if let Err(e) = policy.reset(&ctx) {
         result.failure = Some(format!("policy_error: {e}"));
@@ -120,7 +144,9 @@ pub fn run_episode(
     }
     let inputs = policy.inputs();
     let max_frames = (task.time_limit_s * f64::from(env.sim.control_hz)).ceil() as u32;
-    let episode_dir = env.frames_dir.as_ref().map(|d| d.join(format!("episode_{:04}", spec.index)));
+    let glyph_part = spec.glyph.as_ref().map(|g| format!("-{g}")).unwrap_or_default();
+    let episode_name = format!("{}-{}{glyph_part}-{:04}", spec.task, spec.axis.as_str(), spec.index);
+    let episode_dir = env.frames_dir.as_ref().map(|d| d.join(&episode_name));
     if let Some(d) = &episode_dir {
         if let Err(e) = std::fs::create_dir_all(d) {
             result.failure = Some(format!("frames: cannot create {}: {e}", d.display()));
@@ -133,7 +159,7 @@ pub fn run_episode(
     let mut video = None;
     if let (Some(d), Some(_)) = (&env.video_dir, &env.renderer) {
         let k = camera.intrinsics;
-        let path = d.join(format!("episode_{:04}_robot.mp4", spec.index));
+        let path = d.join(format!("{episode_name}-robot.mp4"));
         match Mp4Writer::create(&path, k.width, k.height, f64::from(env.sim.control_hz)) {
             Ok(w) => video = Some(w),
             Err(e) => {
@@ -208,9 +234,7 @@ pub fn run_episode(
             result.failure = Some("physics_unstable: a body went non-finite or exploded".into());
             break;
         }
-        if task.goal.iter().all(|p| p.holds(&world)) {
-            result.success_once = true;
-        }
+        monitor.update(&world);
         if policy.done() {
             ended_by_policy = true;
             break;
@@ -222,11 +246,10 @@ pub fn run_episode(
         }
     }
     result.duration_s = world.time();
-    for (v, p) in result.predicates.iter_mut().zip(&task.goal) {
-        v.value = p.holds(&world);
-    }
+    result.success_once = monitor.success_once();
+    result.predicates = monitor.values();
     if result.failure.is_none() {
-        result.success = result.predicates.iter().all(|p| p.value);
+        result.success = result.predicates.iter().filter(|p| !p.path.contains('.')).all(|p| p.value);
         if !result.success {
             result.failure = Some(if ended_by_policy { "goal_not_met".into() } else { "timeout".into() });
         }

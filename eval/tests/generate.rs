@@ -37,11 +37,20 @@ fn files(dir: &Path) -> Vec<std::path::PathBuf> {
 }
 
 fn check_layout(root: &Path, episodes: u32) {
-    let info: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(root.join("meta/info.json")).unwrap()).unwrap();
+    let info: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(root.join("meta/info.json")).unwrap()).unwrap();
     assert_eq!(info["codebase_version"], "v3.0");
     assert_eq!(info["total_episodes"], episodes);
     assert_eq!(info["fps"], 30);
-    for k in ["observation.images.human", "observation.images.robot", "observation.state", "action", "observation.hand.keypoints", "timestamp", "index"] {
+    for k in [
+        "observation.images.human",
+        "observation.images.robot",
+        "observation.state",
+        "action",
+        "observation.hand.keypoints",
+        "timestamp",
+        "index",
+    ] {
         assert!(info["features"].get(k).is_some(), "feature {k} missing");
     }
     assert!(root.join("meta/tasks.parquet").exists() && root.join("meta/stats.json").exists());
@@ -127,7 +136,8 @@ fn foreign_mismatched_and_damaged_folders_are_refused_untouched() {
     one_error(&generate(&foreign, 1), "not an h2r dataset");
     assert_eq!(std::fs::read_to_string(foreign.join("thesis.tex")).unwrap(), "do not delete");
     // An unknown task.
-    let out = h2r().args(["generate", "--tasks", "juggle", "--out", d.path().join("x").to_str().unwrap()]).output().unwrap();
+    let out =
+        h2r().args(["generate", "--tasks", "juggle", "--out", d.path().join("x").to_str().unwrap()]).output().unwrap();
     one_error(&out, "juggle");
     // A dataset of ours with other options, then with a truncated video.
     let ds = d.path().join("ds");

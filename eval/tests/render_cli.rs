@@ -142,7 +142,7 @@ fn eval_video_writes_one_mp4_per_episode_with_every_frame() {
     for (i, line) in lines.lines().enumerate() {
         let v: serde_json::Value = serde_json::from_str(line).unwrap();
         let frames = v["frames"].as_u64().unwrap() as u32;
-        let bytes = std::fs::read(video.join(format!("episode_{i:04}_robot.mp4"))).unwrap();
+        let bytes = std::fs::read(video.join(format!("pick_place_cube-seen-{i:04}-robot.mp4"))).unwrap();
         assert_eq!(&bytes[4..8], b"ftyp");
         assert!(bytes.windows(4).any(|w| w == b"avc1"));
         // One sample per rendered frame (frames stepped, plus the last observation's render when the
@@ -186,7 +186,7 @@ fn camera_files_are_validated_and_jitter_is_seeded() {
         frames.to_str().unwrap(),
     ]);
     assert!(r.status.success(), "{}", String::from_utf8_lossy(&r.stderr));
-    let first = |e: u32| std::fs::read(frames.join(format!("episode_{e:04}/frame_0000.png"))).unwrap();
+    let first = |e: u32| std::fs::read(frames.join(format!("pick_place_cube-seen-{e:04}/frame_0000.png"))).unwrap();
     let (a, b) = (first(0), first(1));
     assert_ne!(a, b);
 }

@@ -21,7 +21,9 @@ use std::fs::File;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
-use arrow_array::{Array, ArrayRef, FixedSizeListArray, Float32Array, Float64Array, Int64Array, RecordBatch, StringArray};
+use arrow_array::{
+    Array, ArrayRef, FixedSizeListArray, Float32Array, Float64Array, Int64Array, RecordBatch, StringArray,
+};
 use arrow_schema::{DataType, Field, Schema};
 use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
 use parquet::arrow::ArrowWriter;
@@ -180,7 +182,8 @@ impl DatasetWriter {
         let info_path = root.join("meta/info.json");
         let gen_path = root.join("h2r/generation.json");
         let fresh = !root.exists() || std::fs::read_dir(root).map_err(io(root))?.next().is_none();
-        let mut w = Self { root: root.into(), fps, width, height, features: vector_features(), committed: BTreeMap::new() };
+        let mut w =
+            Self { root: root.into(), fps, width, height, features: vector_features(), committed: BTreeMap::new() };
         if fresh {
             std::fs::create_dir_all(root).map_err(io(root))?;
             write_atomic(&gen_path, serde_json::to_string_pretty(generation).unwrap_or_default().as_bytes())?;
@@ -225,7 +228,8 @@ impl DatasetWriter {
         }
         for f in files {
             let batches = read_parquet(&f)?;
-            let b = batches.first().ok_or_else(|| DatasetError::Corrupt { path: f.clone(), message: "empty".into() })?;
+            let b =
+                batches.first().ok_or_else(|| DatasetError::Corrupt { path: f.clone(), message: "empty".into() })?;
             let ep = int_col(b, "episode_index", &f)?[0] as u32;
             let len = int_col(b, "length", &f)?[0] as u32;
             let task = b
@@ -290,7 +294,11 @@ impl DatasetWriter {
             let mut values = Vec::with_capacity(n * dim);
             for r in &rec.frames {
                 if r.vectors[k].len() != dim {
-                    return Err(DatasetError::Mismatch(format!("{}: {} values, expected {dim}", f.key, r.vectors[k].len())));
+                    return Err(DatasetError::Mismatch(format!(
+                        "{}: {} values, expected {dim}",
+                        f.key,
+                        r.vectors[k].len()
+                    )));
                 }
                 values.extend_from_slice(&r.vectors[k]);
             }
@@ -434,7 +442,10 @@ impl DatasetWriter {
             "features": features,
             "h2r": H2R_MARKER,
         });
-        write_atomic(&self.root.join("meta/info.json"), serde_json::to_string_pretty(&info).unwrap_or_default().as_bytes())
+        write_atomic(
+            &self.root.join("meta/info.json"),
+            serde_json::to_string_pretty(&info).unwrap_or_default().as_bytes(),
+        )
     }
 
     /// Writes `meta/tasks.parquet` and `meta/stats.json` from the committed episodes.
@@ -450,7 +461,8 @@ impl DatasetWriter {
             "creator": {"library": "h2r", "version": env!("CARGO_PKG_VERSION")},
             "pandas_version": "2.2.3"
         });
-        let metadata: std::collections::HashMap<String, String> = [("pandas".to_string(), pandas.to_string())].into_iter().collect();
+        let metadata: std::collections::HashMap<String, String> =
+            [("pandas".to_string(), pandas.to_string())].into_iter().collect();
         let schema = Arc::new(Schema::new_with_metadata(
             vec![Field::new("task_index", DataType::Int64, true), Field::new("task", DataType::Utf8, true)],
             metadata,
@@ -469,7 +481,8 @@ impl DatasetWriter {
         let mut stats = serde_json::Map::new();
         for (k, f) in self.features.iter().enumerate() {
             let dim = f.names.len();
-            let (mut min, mut max, mut sum, mut sq) = (vec![f64::INFINITY; dim], vec![f64::NEG_INFINITY; dim], vec![0.0; dim], vec![0.0; dim]);
+            let (mut min, mut max, mut sum, mut sq) =
+                (vec![f64::INFINITY; dim], vec![f64::NEG_INFINITY; dim], vec![0.0; dim], vec![0.0; dim]);
             let mut count = 0u64;
             for e in reader.episodes() {
                 for r in &reader.episode(e)?.frames {
@@ -488,7 +501,10 @@ impl DatasetWriter {
             let std: Vec<f64> = sq.iter().zip(&mean).map(|(s, m)| (s / c - m * m).max(0.0).sqrt()).collect();
             stats.insert(f.key.into(), json!({"min": min, "max": max, "mean": mean, "std": std, "count": [count]}));
         }
-        write_atomic(&self.root.join("meta/stats.json"), serde_json::to_string_pretty(&Value::Object(stats)).unwrap_or_default().as_bytes())
+        write_atomic(
+            &self.root.join("meta/stats.json"),
+            serde_json::to_string_pretty(&Value::Object(stats)).unwrap_or_default().as_bytes(),
+        )
     }
 }
 
@@ -503,12 +519,43 @@ fn int_col(b: &RecordBatch, name: &str, path: &Path) -> Result<Vec<i64>, Dataset
         .ok_or_else(|| DatasetError::Corrupt { path: path.into(), message: format!("no int64 column {name:?}") })
 }
 
-/// A video file must exist and be a complete MP4 (ftyp first, with moov and mdat boxes).
+/// A video file must exist and be a complete MP4: its top-level boxes tile the file exactly (a
+/// truncated file ends inside one) and include `ftyp`, `moov` and `mdat`.
 fn check_mp4(path: &Path) -> Result<(), DatasetError> {
     let bytes = std::fs::read(path).map_err(io(path))?;
-    let has = |tag: &[u8]| bytes.windows(4).any(|w| w == tag);
-    if bytes.len() < 8 || &bytes[4..8] != b"ftyp" || !has(b"moov") || !has(b"mdat") {
-        return Err(DatasetError::Corrupt { path: path.into(), message: "not a complete MP4 (truncated?)".into() });
+    let bad = |m: &str| DatasetError::Corrupt { path: path.into(), message: format!("not a complete MP4: {m}") };
+    let (mut at, mut seen) = (0usize, Vec::new());
+    while at < bytes.len() {
+        if at + 8 > bytes.len() {
+            return Err(bad("it ends inside a box header (truncated?)"));
+        }
+        let size32 = u32::from_be_bytes([bytes[at], bytes[at + 1], bytes[at + 2], bytes[at + 3]]) as u64;
+        let kind = [bytes[at + 4], bytes[at + 5], bytes[at + 6], bytes[at + 7]];
+        let size = match size32 {
+            0 => (bytes.len() - at) as u64,
+            1 => {
+                if at + 16 > bytes.len() {
+                    return Err(bad("it ends inside a box header (truncated?)"));
+                }
+                let mut b = [0u8; 8];
+                b.copy_from_slice(&bytes[at + 8..at + 16]);
+                u64::from_be_bytes(b)
+            }
+            s => s,
+        };
+        if size < 8 || at as u64 + size > bytes.len() as u64 {
+            return Err(bad(&format!(
+                "box {:?} runs past the end of the file (truncated?)",
+                String::from_utf8_lossy(&kind)
+            )));
+        }
+        seen.push(kind);
+        at += size as usize;
+    }
+    for need in [b"ftyp", b"moov", b"mdat"] {
+        if !seen.iter().any(|k| k == need) {
+            return Err(bad(&format!("no {:?} box", String::from_utf8_lossy(need))));
+        }
     }
     Ok(())
 }
@@ -537,7 +584,10 @@ impl DatasetReader {
         let info: Value = serde_json::from_str(&text)
             .map_err(|e| DatasetError::Corrupt { path: info_path.clone(), message: e.to_string() })?;
         if info.get("codebase_version").and_then(Value::as_str) != Some(CODEBASE_VERSION) {
-            return Err(DatasetError::Corrupt { path: info_path, message: format!("codebase_version is not {CODEBASE_VERSION}") });
+            return Err(DatasetError::Corrupt {
+                path: info_path,
+                message: format!("codebase_version is not {CODEBASE_VERSION}"),
+            });
         }
         let total = info.get("total_episodes").and_then(Value::as_u64).unwrap_or(0) as u32;
         Ok(Self { root: root.into(), episodes: (0..total).collect(), features: vector_features() })
@@ -561,7 +611,8 @@ impl DatasetReader {
             let n = b.num_rows();
             let mut cols = Vec::new();
             for f in &self.features {
-                let missing = || DatasetError::Corrupt { path: data.clone(), message: format!("no float32 column {:?}", f.key) };
+                let missing =
+                    || DatasetError::Corrupt { path: data.clone(), message: format!("no float32 column {:?}", f.key) };
                 let c = b.column_by_name(f.key).ok_or_else(missing)?;
                 let vals = if f.names.len() == 1 {
                     c.as_any().downcast_ref::<Float32Array>().ok_or_else(missing)?.values().to_vec()

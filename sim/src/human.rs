@@ -35,10 +35,16 @@ const HOLD_MARGIN: f64 = 0.01;
 const RELEASE_MARGIN: f64 = 0.016;
 
 /// Width of an object across a pinch (its smallest horizontal extent).
-fn pinch_width(shape: &crate::physics::Shape) -> f64 {
+#[must_use]
+pub fn pinch_width(shape: &crate::physics::Shape) -> f64 {
+    use crate::physics::Shape;
     match shape {
-        crate::physics::Shape::Box { size } => size[0].min(size[1]),
-        crate::physics::Shape::Cylinder { radius, .. } | crate::physics::Shape::Sphere { radius } => 2.0 * radius,
+        Shape::Box { size } => size[0].min(size[1]),
+        Shape::Cylinder { radius, .. }
+        | Shape::Sphere { radius }
+        | Shape::Capsule { radius, .. }
+        | Shape::Cup { radius, .. }
+        | Shape::Chain { radius, .. } => 2.0 * radius,
     }
 }
 

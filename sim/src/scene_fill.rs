@@ -123,8 +123,16 @@ pub fn robot_scene(world: &SimWorld, look: &ResolvedLook) -> RenderScene {
             });
         }
     }
-    let objects: Vec<(Geometry, Iso)> =
-        world.objects.iter().map(|o| (o.spec.shape.geometry(), o.pose(&world.physics))).collect();
+    // One instance per part of a shape (a cup's walls, a banana's segments), one id per object.
+    let objects: Vec<(usize, Geometry, Iso)> = world
+        .objects
+        .iter()
+        .enumerate()
+        .flat_map(|(i, o)| {
+            let pose = o.pose(&world.physics);
+            o.spec.shape.parts().into_iter().map(move |(g, local)| (i, g, pose * local))
+        })
+        .collect();
     push_workspace(&mut scene, &world.table, &objects, look);
     scene
 }
@@ -156,8 +164,12 @@ pub fn human_scene(world: &crate::human::HumanWorld, look: &ResolvedLook) -> Ren
         id: ID_HAND,
         casts_shadow: true,
     });
-    let objects: Vec<(Geometry, Iso)> =
-        (0..world.objects.len()).map(|i| (world.objects[i].spec.shape.geometry(), world.object_pose(i))).collect();
+    let objects: Vec<(usize, Geometry, Iso)> = (0..world.objects.len())
+        .flat_map(|i| {
+            let pose = world.object_pose(i);
+            world.objects[i].spec.shape.parts().into_iter().map(move |(g, local)| (i, g, pose * local))
+        })
+        .collect();
     push_workspace(&mut scene, &world.table, &objects, look);
     scene
 }
@@ -166,10 +178,11 @@ pub fn human_scene(world: &crate::human::HumanWorld, look: &ResolvedLook) -> Ren
 fn push_workspace(
     scene: &mut RenderScene,
     table: &crate::physics::TableSpec,
-    objects: &[(Geometry, Iso)],
+    objects: &[(usize, Geometry, Iso)],
     look: &ResolvedLook,
 ) {
-    for (i, (geometry, pose)) in objects.iter().enumerate() {
+    for (i, geometry, pose) in objects {
+        let i = *i;
         let material = look.objects.get(i).cloned().unwrap_or_else(|| Material::matte([0.6, 0.6, 0.6, 1.0]));
         scene.instances.push(Instance {
             geometry: geometry.clone(),
