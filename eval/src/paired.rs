@@ -87,7 +87,13 @@ fn min_jerk(s: f64) -> f64 {
 impl Demonstration {
     /// The demonstration for `task` from the human world's initial state. Tasks whose goal is
     /// `on(object, support)` are pick-and-place; others have no human script yet (an error).
-    pub fn plan(task: &TaskSpec, world: &HumanWorld, start_tool: Vector3<f64>, rng: &mut Rng) -> Result<Self> {
+    pub fn plan(
+        task: &TaskSpec,
+        world: &HumanWorld,
+        start_tool: Vector3<f64>,
+        start_yaw: f64,
+        rng: &mut Rng,
+    ) -> Result<Self> {
         let model = world.hand_model.clone();
         let (object, support) = match task.goal.first() {
             Some(Predicate::On { object, support }) => (object.clone(), support.clone()),
@@ -115,13 +121,19 @@ impl Demonstration {
         // approach offsets.
         let speed = rng.uniform(0.22, 0.34);
         let cruise = rng.uniform(0.13, 0.18);
-        let (_, _, obj_yaw) = o.rotation.euler_angles();
-        let q = std::f64::consts::FRAC_PI_2;
-        let yaw = obj_yaw - q * (obj_yaw / q).round();
+        // The scripted planner's grasp rule (jaws across a rod, on two faces of a box, …).
+        let cfg = h2r_policies::ScriptedConfig::default();
+        let (abs_yaw, grasp_z) = h2r_policies::top_grasp(&cfg, &world.objects[oi].spec.shape, &o);
+        // The hand turns by the robot's yaw change (the retargeting maps relative rotations); a
+        // parallel gripper is the same turned by π, so take the smaller turn.
+        let half = std::f64::consts::FRAC_PI_2;
+        let d = abs_yaw - start_yaw;
+        let yaw = d - std::f64::consts::PI * (d / std::f64::consts::PI).round();
+        debug_assert!(yaw.abs() <= half + 1e-9);
         let ov = o.translation.vector;
         let sv = s.translation.vector;
-        let grasp_z = (ov.z - 0.012).max(0.004);
-        let place_z = (s_top + o_half + 0.01 - 0.012).max(0.004);
+        let depth = ov.z - grasp_z;
+        let place_z = (s_top + o_half + 0.01 - depth).max(0.004);
         let approach = Vector3::new(rng.uniform(-0.02, 0.02), rng.uniform(-0.02, 0.02), 0.0);
         let via = Vector3::new(rng.uniform(-0.03, 0.03), rng.uniform(-0.03, 0.03), rng.uniform(0.0, 0.03));
         let p = |x: f64, y: f64, z: f64| Vector3::new(x, y, z);
@@ -276,7 +288,10 @@ pub fn run_paired(
         human.add_object(&o.spec, &o.pose(&robot.physics));
     }
     let start_tcp = robot.base.inverse() * robot.tcp_pose();
-    let demo = Demonstration::plan(task, &human, start_tcp.translation.vector, &mut rng)?;
+    // The TCP's yaw at the start (it points down; its x axis's heading).
+    let x_axis = start_tcp.rotation * Vector3::x();
+    let start_yaw = x_axis.y.atan2(x_axis.x);
+    let demo = Demonstration::plan(task, &human, start_tcp.translation.vector, start_yaw, &mut rng)?;
 
     // Calibration as in the paper: the operator pinches at each anchor; the headset records the
     // index MCP there; the robot's anchors are the same points for its TCP.

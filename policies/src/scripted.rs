@@ -181,6 +181,36 @@ fn min_jerk(s: f64) -> f64 {
     s * s * s * (10.0 - 15.0 * s + 6.0 * s * s)
 }
 
+/// Jaw yaw and TCP height of the planner's top-down grasp of `shape` at `pose` (the human
+/// demonstrations use the same rule, so the retargeted robot grasps as the scripted one does).
+#[must_use]
+pub fn top_grasp(c: &ScriptedConfig, shape: &Shape, pose: &Iso) -> (f64, f64) {
+    let z = pose.translation.vector.z;
+    let (_, _, obj_yaw) = pose.rotation.euler_angles();
+    let q = std::f64::consts::FRAC_PI_2;
+    match shape {
+        // Jaws across the rod: tool x along its axis.
+        Shape::Capsule { .. } | Shape::Chain { .. } => {
+            let a = pose.rotation * Vector3::x();
+            (wrap(a.y.atan2(a.x), std::f64::consts::PI), (z - c.grasp_depth).max(c.min_tcp_z))
+        }
+        Shape::Cup { height, segments, .. } => {
+            let seg = std::f64::consts::TAU / f64::from((*segments).max(6));
+            (wrap(obj_yaw, seg), (z + height / 2.0 - c.rim_grasp).max(c.min_tcp_z))
+        }
+        // A standing cylinder or tall box (a pen) is gripped below its top.
+        Shape::Cylinder { height, radius } if *height > 2.0 * radius => {
+            (0.0, (z + height / 2.0 - c.rim_grasp).max(c.min_tcp_z))
+        }
+        // A standing pen: gripped with its top against the gripper's palm, so pressing on the
+        // desk cannot push it up through the fingers.
+        Shape::Box { size } if size[2] > 2.0 * size[0].max(size[1]) => {
+            (wrap(obj_yaw, q), (z + size[2] / 2.0 - c.palm_grasp).max(c.min_tcp_z))
+        }
+        _ => (wrap(obj_yaw, q), (z - c.grasp_depth).max(c.min_tcp_z)),
+    }
+}
+
 fn norm2(d: [f64; 2]) -> [f64; 2] {
     let n = d[0].hypot(d[1]).max(1e-12);
     [d[0] / n, d[1] / n]
@@ -315,31 +345,7 @@ impl ScriptedPolicy {
 
     /// Jaw yaw and fingertip height for a top-down grasp of `shape` at `pose`.
     fn grasp(&self, shape: &Shape, pose: &Iso) -> (f64, f64) {
-        let c = &self.cfg;
-        let z = pose.translation.vector.z;
-        let (_, _, obj_yaw) = pose.rotation.euler_angles();
-        let q = std::f64::consts::FRAC_PI_2;
-        match shape {
-            // Jaws across the rod: tool x along its axis.
-            Shape::Capsule { .. } | Shape::Chain { .. } => {
-                let a = pose.rotation * Vector3::x();
-                (wrap(a.y.atan2(a.x), std::f64::consts::PI), (z - c.grasp_depth).max(c.min_tcp_z))
-            }
-            Shape::Cup { height, segments, .. } => {
-                let seg = std::f64::consts::TAU / f64::from((*segments).max(6));
-                (wrap(obj_yaw, seg), (z + height / 2.0 - c.rim_grasp).max(c.min_tcp_z))
-            }
-            // A standing cylinder or tall box (a pen) is gripped below its top.
-            Shape::Cylinder { height, radius } if *height > 2.0 * radius => {
-                (0.0, (z + height / 2.0 - c.rim_grasp).max(c.min_tcp_z))
-            }
-            // A standing pen: gripped with its top against the gripper's palm, so pressing on the
-            // desk cannot push it up through the fingers.
-            Shape::Box { size } if size[2] > 2.0 * size[0].max(size[1]) => {
-                (wrap(obj_yaw, q), (z + size[2] / 2.0 - c.palm_grasp).max(c.min_tcp_z))
-            }
-            _ => (wrap(obj_yaw, q), (z - c.grasp_depth).max(c.min_tcp_z)),
-        }
+        top_grasp(&self.cfg, shape, pose)
     }
 
     /// Expands the next skill into segments, from the last commanded pose.
