@@ -6,7 +6,7 @@
 use std::sync::Arc;
 
 use anyhow::{bail, Result};
-use h2r_scenes::{EpisodeSpec, Predicate, TaskSpec};
+use h2r_scenes::{EpisodeSpec, TaskSpec};
 use h2r_sim::hand::{HandModel, HandPose, INDEX_MCP, INDEX_TIP, NUM_KEYPOINTS, THUMB_TIP};
 use h2r_sim::human::HumanWorld;
 use h2r_sim::math::{Iso, Pose};
@@ -58,7 +58,7 @@ fn canonical_rotation(model: &HandModel, pinch: f64) -> Rotation3<f64> {
     Rotation3::from_matrix_unchecked(hand.transpose())
 }
 
-/// One keyframe of a demonstration: where the pinch point goes, the hand's yaw, the pinch.
+/// One keyframe of a demonstration: where the tool point goes, the hand's yaw, the pinch value.
 #[derive(Clone, Copy, Debug)]
 struct Key {
     tool: Vector3<f64>,
@@ -85,8 +85,10 @@ fn min_jerk(s: f64) -> f64 {
 }
 
 impl Demonstration {
-    /// The demonstration for `task` from the human world's initial state. Tasks whose goal is
-    /// `on(object, support)` are pick-and-place; others have no human script yet (an error).
+    /// The demonstration for `task` from the human world's initial state, one motion per step of
+    /// the task's script: `pick_place`, `carry`, `push` (a pull is a push towards the robot) and
+    /// `home`; other steps have no human script yet (an error). Grasp and push geometry are the
+    /// scripted planner's, so the retargeted robot moves as the scripted one would.
     pub fn plan(
         task: &TaskSpec,
         world: &HumanWorld,
@@ -94,70 +96,123 @@ impl Demonstration {
         start_yaw: f64,
         rng: &mut Rng,
     ) -> Result<Self> {
+        use h2r_scenes::Step;
         let model = world.hand_model.clone();
-        let (object, support) = match task.goal.first() {
-            Some(Predicate::On { object, support }) => (object.clone(), support.clone()),
-            _ => bail!("task {}: no human demonstration script for its goal yet", task.name),
+        // The hand's reference pinch (a 3.4 cm aperture): its fingertip midpoint is the tool point the
+        // anchors and the canonical orientation are defined with.
+        let ref_pinch = model.pinch_for_aperture(0.034);
+        let k = model.keypoints_local(0.0, ref_pinch);
+        let tool_in_hand = nalgebra::center(&k[THUMB_TIP], &k[INDEX_TIP]).coords;
+        let canonical = canonical_rotation(&model, ref_pinch);
+        let cfg = h2r_policies::ScriptedConfig::default();
+        let pinch_map = PinchToGripper::default();
+        // A gripper command as the hand's pinch (the inverse of the pinch-to-gripper map).
+        let pinch_for_grip = |g: f64| {
+            model.pinch_for_aperture(pinch_map.open_m - g.clamp(0.0, 1.0) * (pinch_map.open_m - pinch_map.closed_m))
         };
-        let find = |name: &str| -> Result<usize> {
+        let rel_yaw = |abs: f64| {
+            // The hand turns by the robot's yaw change (the retargeting maps relative rotations); a
+            // parallel gripper is the same turned by π, so take the smaller turn.
+            let d = abs - start_yaw;
+            d - std::f64::consts::PI * (d / std::f64::consts::PI).round()
+        };
+        // Where each object is believed to be as the script proceeds.
+        let mut poses: std::collections::BTreeMap<String, Iso> =
+            world.objects.iter().enumerate().map(|(i, o)| (o.spec.name.clone(), world.object_pose(i))).collect();
+        let shape_of = |name: &str| -> Result<h2r_sim::physics::Shape> {
             world
                 .objects
                 .iter()
-                .position(|o| o.spec.name == name)
+                .find(|o| o.spec.name == name)
+                .map(|o| o.spec.shape.clone())
                 .ok_or_else(|| anyhow::anyhow!("task {}: no object {name}", task.name))
         };
-        let (oi, si) = (find(&object)?, find(&support)?);
-        let o = world.object_pose(oi);
-        let s = world.object_pose(si);
-        let o_half = world.objects[oi].spec.shape.half_height();
-        let s_top = s.translation.vector.z + world.objects[si].spec.shape.half_height();
-        let width = h2r_sim::human::pinch_width(&world.objects[oi].spec.shape);
-        let grasp_pinch = model.pinch_for_aperture((width - 0.006).max(0.005));
-        let k = model.keypoints_local(0.0, grasp_pinch);
-        let tool_in_hand = nalgebra::center(&k[THUMB_TIP], &k[INDEX_TIP]).coords;
-        let canonical = canonical_rotation(&model, grasp_pinch);
 
-        // Human variation, all seeded: overall speed, cruise height, a via-point offset on the carry,
-        // approach offsets.
+        // Human variation, all seeded: overall speed, cruise height, via-point and approach offsets.
         let speed = rng.uniform(0.22, 0.34);
         let cruise = rng.uniform(0.13, 0.18);
-        // The scripted planner's grasp rule (jaws across a rod, on two faces of a box, …).
-        let cfg = h2r_policies::ScriptedConfig::default();
-        let (abs_yaw, grasp_z) = h2r_policies::top_grasp(&cfg, &world.objects[oi].spec.shape, &o);
-        // The hand turns by the robot's yaw change (the retargeting maps relative rotations); a
-        // parallel gripper is the same turned by π, so take the smaller turn.
-        let half = std::f64::consts::FRAC_PI_2;
-        let d = abs_yaw - start_yaw;
-        let yaw = d - std::f64::consts::PI * (d / std::f64::consts::PI).round();
-        debug_assert!(yaw.abs() <= half + 1e-9);
-        let ov = o.translation.vector;
-        let sv = s.translation.vector;
-        let depth = ov.z - grasp_z;
-        let place_z = (s_top + o_half + 0.01 - depth).max(0.004);
-        let approach = Vector3::new(rng.uniform(-0.02, 0.02), rng.uniform(-0.02, 0.02), 0.0);
-        let via = Vector3::new(rng.uniform(-0.03, 0.03), rng.uniform(-0.03, 0.03), rng.uniform(0.0, 0.03));
         let p = |x: f64, y: f64, z: f64| Vector3::new(x, y, z);
-        let targets = [
-            (p(ov.x, ov.y, cruise) + approach, yaw, 0.0),
-            (p(ov.x, ov.y, grasp_z + 0.03), yaw, 0.0),
-            (p(ov.x, ov.y, grasp_z), yaw, 0.0),
-            (p(ov.x, ov.y, grasp_z), yaw, 1.0),
-            (p(ov.x, ov.y, cruise), yaw, 1.0),
-            ((p(ov.x, ov.y, cruise) + p(sv.x, sv.y, cruise)) * 0.5 + via, yaw, 1.0),
-            (p(sv.x, sv.y, cruise), yaw, 1.0),
-            (p(sv.x, sv.y, place_z), yaw, 1.0),
-            (p(sv.x, sv.y, place_z), yaw, 0.0),
-            (p(sv.x, sv.y, cruise + 0.04), yaw, 0.0),
-        ];
+        let mut targets: Vec<(Vector3<f64>, f64, f64, f64)> = Vec::new(); // tool, yaw, pinch, speed
+        for step in &task.script {
+            match step {
+                Step::PickPlace { object, .. } | Step::Carry { object, .. } => {
+                    let shape = shape_of(object)?;
+                    let o = poses[object.as_str()];
+                    let (abs_yaw, grasp_z) = h2r_policies::top_grasp(&cfg, &shape, &o);
+                    let yaw = rel_yaw(abs_yaw);
+                    let ov = o.translation.vector;
+                    let depth = ov.z - grasp_z;
+                    let (tx, ty, rest_z) = match step {
+                        Step::PickPlace { support, offset, .. } => {
+                            let sp = poses
+                                .get(support.as_str())
+                                .ok_or_else(|| anyhow::anyhow!("task {}: no support {support}", task.name))?;
+                            let s_top = sp.translation.vector.z + shape_of(support)?.half_height();
+                            (sp.translation.vector.x + offset[0], sp.translation.vector.y + offset[1], s_top)
+                        }
+                        Step::Carry { direction, distance, .. } => {
+                            let n = direction[0].hypot(direction[1]).max(1e-9);
+                            (ov.x + direction[0] / n * distance, ov.y + direction[1] / n * distance, 0.0)
+                        }
+                        _ => unreachable!(),
+                    };
+                    let place_center = rest_z + shape.half_height() + 0.01;
+                    let place_z = (place_center - depth).max(0.004);
+                    let grasp_pinch =
+                        model.pinch_for_aperture((h2r_sim::human::pinch_width(&shape) - 0.006).max(0.005));
+                    let approach = p(rng.uniform(-0.02, 0.02), rng.uniform(-0.02, 0.02), 0.0);
+                    let via = p(rng.uniform(-0.03, 0.03), rng.uniform(-0.03, 0.03), rng.uniform(0.0, 0.03));
+                    let up = cruise.max(grasp_z + 0.1);
+                    targets.extend([
+                        (p(ov.x, ov.y, up) + approach, yaw, 0.0, speed),
+                        (p(ov.x, ov.y, grasp_z + 0.03), yaw, 0.0, speed),
+                        (p(ov.x, ov.y, grasp_z), yaw, 0.0, speed),
+                        (p(ov.x, ov.y, grasp_z), yaw, grasp_pinch, speed),
+                        (p(ov.x, ov.y, up), yaw, grasp_pinch, speed),
+                        ((p(ov.x, ov.y, up) + p(tx, ty, up)) * 0.5 + via, yaw, grasp_pinch, speed),
+                        (p(tx, ty, up), yaw, grasp_pinch, speed),
+                        (p(tx, ty, place_z), yaw, grasp_pinch, speed),
+                        (p(tx, ty, place_z), yaw, 0.0, speed),
+                        (p(tx, ty, up + 0.04), yaw, 0.0, speed),
+                    ]);
+                    let placed = Iso::from_parts(Translation3::new(tx, ty, place_center - 0.01), o.rotation);
+                    poses.insert(object.clone(), placed);
+                }
+                Step::Push { object, direction, distance } => {
+                    let shape = shape_of(object)?;
+                    let o = poses[object.as_str()];
+                    let n = direction[0].hypot(direction[1]).max(1e-9);
+                    let d = [direction[0] / n, direction[1] / n];
+                    let plan = h2r_policies::push_plan(&cfg, &shape, &o, d, *distance);
+                    let yaw = rel_yaw(plan.yaw);
+                    let pinch = pinch_for_grip(f64::from(plan.grip));
+                    let (s0, e0) = (plan.start, plan.end);
+                    targets.extend([
+                        (p(s0[0], s0[1], cruise), yaw, pinch, speed),
+                        (p(s0[0], s0[1], cfg.push_z), yaw, pinch, speed),
+                        (p(e0[0], e0[1], cfg.push_z), yaw, pinch, cfg.push_speed * rng.uniform(0.9, 1.1)),
+                        (p(e0[0], e0[1], cruise), yaw, pinch, speed),
+                    ]);
+                    let mut moved = o;
+                    moved.translation.vector += Vector3::new(d[0], d[1], 0.0) * *distance;
+                    poses.insert(object.clone(), moved);
+                }
+                Step::Home {} => targets.push((start_tool, 0.0, 0.0, speed)),
+                other => bail!("task {}: no human demonstration for the script step {other:?} yet", task.name),
+            }
+        }
+        if targets.is_empty() {
+            bail!("task {}: its script is empty", task.name);
+        }
         let mut keys = vec![Key { tool: start_tool, yaw: 0.0, pinch: 0.0, duration: 0.0 }];
-        for (tool, yaw, g) in targets {
+        for (tool, yaw, pinch, v) in targets {
             let prev = keys[keys.len() - 1];
             let dist = (tool - prev.tool).norm();
-            let mut d = (dist / speed).max((yaw - prev.yaw).abs() / 1.5).max(0.45);
-            if (g - prev.pinch).abs() > 0.5 {
+            let mut d = (dist / v).max((yaw - prev.yaw).abs() / 1.5).max(0.45);
+            if (pinch - prev.pinch).abs() > 0.2 {
                 d = d.max(rng.uniform(0.45, 0.7));
             }
-            keys.push(Key { tool, yaw, pinch: g, duration: d * rng.uniform(0.9, 1.1) });
+            keys.push(Key { tool, yaw, pinch, duration: d * rng.uniform(0.9, 1.1) });
         }
         // Hold still a moment at the end.
         let last = keys[keys.len() - 1];
@@ -173,7 +228,7 @@ impl Demonstration {
             t += (w - t) * 0.45;
             tremor.push(t);
         }
-        Ok(Self { keys, grasp_pinch, tool_in_hand, canonical, tremor, frame_dt })
+        Ok(Self { keys, grasp_pinch: ref_pinch, tool_in_hand, canonical, tremor, frame_dt })
     }
 
     /// Number of frames the demonstration lasts.
@@ -182,7 +237,7 @@ impl Demonstration {
         self.tremor.len() as u32
     }
 
-    /// The pinch value at which the grasp closes (aperture a little under the object's width).
+    /// The reference pinch: the anchors are recorded, and the tool point defined, at it.
     #[must_use]
     pub fn grasp_pinch(&self) -> f64 {
         self.grasp_pinch
@@ -220,8 +275,7 @@ impl Demonstration {
         };
         let tool = a.tool + (b.tool - a.tool) * s + self.tremor[(f as usize).min(self.tremor.len() - 1)];
         let yaw = a.yaw + (b.yaw - a.yaw) * s;
-        // The pinch closes to the grasp aperture, not beyond (the object is in the way).
-        let pinch = (a.pinch + (b.pinch - a.pinch) * s) * self.grasp_pinch;
+        let pinch = a.pinch + (b.pinch - a.pinch) * s;
         self.pose_at(&tool, yaw, pinch)
     }
 }

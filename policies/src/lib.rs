@@ -7,4 +7,4 @@ pub mod scripted;
 
 pub use policy::{Action, EpisodeContext, Observation, Policy, PolicyError, PolicyInputs, PrivilegedState, Proprio};
 pub use registry::{make_policy, UnknownPolicy, POLICY_NAMES};
-pub use scripted::{top_grasp, ScriptedConfig, ScriptedPickPlace, ScriptedPolicy};
+pub use scripted::{push_plan, top_grasp, PushPlan, ScriptedConfig, ScriptedPickPlace, ScriptedPolicy};

@@ -383,24 +383,7 @@ impl ScriptedPolicy {
             Skill::Push { object, direction: d, distance } => {
                 let shape = self.shape(&object)?.clone();
                 let obj = Self::pose(state, &object)?;
-                let o = obj.translation.vector;
-                // Tool x along the push; the two pads, spread across it, touch the object's face.
-                let yaw = d[1].atan2(d[0]);
-                let (extent, half_width) = push_extent(&shape, &obj, d);
-                let spread = (0.6 * half_width).min(0.047);
-                let grip = ((0.047 - spread) / 0.042).clamp(0.0, 1.0) as f32;
-                // Where the pads meet the face: a round face is met off its centre line.
-                let contact = match shape {
-                    Shape::Cylinder { radius, .. } | Shape::Cup { radius, .. } if spread < radius => {
-                        (radius * radius - spread * spread).sqrt()
-                    }
-                    _ => extent,
-                };
-                let pad_front = 0.01;
-                let back = contact + pad_front + c.push_gap;
-                let start = [o.x - d[0] * back, o.y - d[1] * back];
-                let travel = distance + c.push_margin + c.push_gap;
-                let end = [start[0] + d[0] * travel, start[1] + d[1] * travel];
+                let PushPlan { yaw, grip, start, end } = push_plan(&c, &shape, &obj, d, distance);
                 self.push_move(&mut prev, at(start[0], start[1], c.cruise_z, yaw), grip, c.speed);
                 self.push_move(&mut prev, at(start[0], start[1], c.push_z, yaw), grip, c.speed);
                 self.push_move(&mut prev, at(end[0], end[1], c.push_z, yaw), grip, c.push_speed);
@@ -534,6 +517,41 @@ impl ScriptedPolicy {
 }
 
 /// The object's extent from its centre along `d` and its half width across `d`, on the table.
+/// A push along the table: the tool's yaw (x along the push), the gripper command that spreads
+/// the pads across the face, and the start and end of the TCP's path at `push_z`.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct PushPlan {
+    pub yaw: f64,
+    pub grip: f32,
+    pub start: [f64; 2],
+    pub end: [f64; 2],
+}
+
+/// The planner's push of `shape` at `pose` by `distance` along the unit direction `d` (the human
+/// demonstrations use the same geometry).
+#[must_use]
+pub fn push_plan(c: &ScriptedConfig, shape: &Shape, pose: &Iso, d: [f64; 2], distance: f64) -> PushPlan {
+    let o = pose.translation.vector;
+    // Tool x along the push; the two pads, spread across it, touch the object's face.
+    let yaw = d[1].atan2(d[0]);
+    let (extent, half_width) = push_extent(shape, pose, d);
+    let spread = (0.6 * half_width).min(0.047);
+    let grip = ((0.047 - spread) / 0.042).clamp(0.0, 1.0) as f32;
+    // Where the pads meet the face: a round face is met off its centre line.
+    let contact = match shape {
+        Shape::Cylinder { radius, .. } | Shape::Cup { radius, .. } if spread < *radius => {
+            (radius * radius - spread * spread).sqrt()
+        }
+        _ => extent,
+    };
+    let pad_front = 0.01;
+    let back = contact + pad_front + c.push_gap;
+    let start = [o.x - d[0] * back, o.y - d[1] * back];
+    let travel = distance + c.push_margin + c.push_gap;
+    let end = [start[0] + d[0] * travel, start[1] + d[1] * travel];
+    PushPlan { yaw, grip, start, end }
+}
+
 fn push_extent(shape: &Shape, pose: &Iso, d: [f64; 2]) -> (f64, f64) {
     match shape {
         Shape::Box { size } => {
