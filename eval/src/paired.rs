@@ -167,6 +167,8 @@ impl Demonstration {
                         (p(ov.x, ov.y, up) + approach, yaw, 0.0, speed),
                         (p(ov.x, ov.y, grasp_z + 0.03), yaw, 0.0, speed),
                         (p(ov.x, ov.y, grasp_z), yaw, 0.0, speed),
+                        // A pause before closing: the robot, a serial lag behind, arrives too.
+                        (p(ov.x, ov.y, grasp_z), yaw, 0.0, speed),
                         (p(ov.x, ov.y, grasp_z), yaw, grasp_pinch, speed),
                         (p(ov.x, ov.y, up), yaw, grasp_pinch, speed),
                         ((p(ov.x, ov.y, up) + p(tx, ty, up)) * 0.5 + via, yaw, grasp_pinch, speed),
