@@ -7,7 +7,7 @@ use std::sync::Arc;
 
 use anyhow::{bail, Result};
 use h2r_scenes::{EpisodeSpec, TaskSpec};
-use h2r_sim::hand::{HandModel, HandPose, INDEX_MCP, INDEX_TIP, NUM_KEYPOINTS, THUMB_TIP};
+use h2r_sim::hand::{HandModel, HandPose, INDEX_MCP, INDEX_TIP, THUMB_TIP};
 use h2r_sim::human::HumanWorld;
 use h2r_sim::math::{Iso, Pose};
 use h2r_sim::physics::{FrameCommand, SimConfig, SimWorld};
@@ -72,7 +72,7 @@ struct Key {
 /// (speed, via-point and approach variation, tremor).
 pub struct Demonstration {
     keys: Vec<Key>,
-    grasp_pinch: f64,
+    ref_pinch: f64,
     tool_in_hand: Vector3<f64>,
     canonical: Rotation3<f64>,
     tremor: Vec<Vector3<f64>>,
@@ -230,7 +230,7 @@ impl Demonstration {
             t += (w - t) * 0.45;
             tremor.push(t);
         }
-        Ok(Self { keys, grasp_pinch: ref_pinch, tool_in_hand, canonical, tremor, frame_dt })
+        Ok(Self { keys, ref_pinch, tool_in_hand, canonical, tremor, frame_dt })
     }
 
     /// Number of frames the demonstration lasts.
@@ -241,8 +241,8 @@ impl Demonstration {
 
     /// The reference pinch: the anchors are recorded, and the tool point defined, at it.
     #[must_use]
-    pub fn grasp_pinch(&self) -> f64 {
-        self.grasp_pinch
+    pub fn ref_pinch(&self) -> f64 {
+        self.ref_pinch
     }
 
     /// The hand's world rotation for a yaw.
@@ -353,12 +353,13 @@ pub fn run_paired(
     // index MCP there; the robot's anchors are the same points for its TCP.
     let ra = robot_anchors();
     let mcp_at = |p: &Point3<f64>| {
-        let pose = demo.pose_at(&p.coords, 0.0, demo.grasp_pinch());
+        let pose = demo.pose_at(&p.coords, 0.0, demo.ref_pinch());
         headset.point(&hand_model.keypoints(&pose)[INDEX_MCP])
     };
     let ha = Anchors { origin: mcp_at(&ra.origin), x_end: mcp_at(&ra.x_end), y_end: mcp_at(&ra.y_end) };
     let align = Alignment::new(&ha, &ra, Alignment::metric_eta(&ha, &ra))?;
-    let metric = Alignment::metric_eta(&ha, &ra);
+    // Headset units to metres: the metric η is the headset's scale.
+    let metric = align.eta;
     let m_h0 = headset.rotation * demo.rotation(0.0);
     let retarget = RotationRetarget::new(&m_h0, &start_tcp.rotation.to_rotation_matrix(), &align.frame_rotation());
     let pinch_map = PinchToGripper::default();
@@ -418,7 +419,6 @@ pub fn run_paired(
             break;
         }
     }
-    debug_assert_eq!(frames.first().map_or(NUM_KEYPOINTS, |f| f.hand_keypoints.len()), NUM_KEYPOINTS);
     let success = monitor.values().iter().filter(|p| !p.path.contains('.')).all(|p| p.value);
     Ok(PairedEpisode { spec: spec.clone(), latency_s, frames, success, success_once })
 }
@@ -464,6 +464,8 @@ pub fn run_teleop(
     };
     let bar =
         if progress { indicatif::ProgressBar::new(u64::from(episodes)) } else { indicatif::ProgressBar::hidden() };
+    let specs: Vec<_> = task.objects.iter().map(|o| o.object_spec()).collect();
+    let look = SceneLook::default().resolve(&materials, &specs)?;
     let (mut ok, mut px, mut lat) = (0u32, Vec::new(), 0.0);
     for i in 0..episodes {
         let spec = EpisodeSpec::sample(task, h2r_scenes::Axis::Seen, i, seed)?;
@@ -477,8 +479,6 @@ pub fn run_teleop(
             }
             None => None,
         };
-        let specs: Vec<_> = task.objects.iter().map(|o| o.object_spec()).collect();
-        let look = SceneLook::default().resolve(&materials, &specs)?;
         let mut worst: f64 = 0.0;
         let ep = run_paired(task, &spec, model.clone(), &sim, |human, robot, _| {
             let mcp = human.hand_model.keypoints(&human.hand)[INDEX_MCP];

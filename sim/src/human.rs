@@ -50,12 +50,7 @@ pub fn pinch_width(shape: &crate::physics::Shape) -> f64 {
 
 impl HumanWorld {
     pub fn new(cfg: &SimConfig, table: &TableSpec, hand_model: HandModel, hand: HandPose) -> Self {
-        let mut physics = PhysicsWorld::new();
-        physics.gravity = Vector::new(0.0, 0.0, -cfg.gravity as f32);
-        let p = &mut physics.integration_parameters;
-        p.dt = cfg.dt() as f32;
-        p.num_solver_iterations = cfg.solver_iterations;
-        p.friction_model = FrictionModel::Coulomb;
+        let mut physics = cfg.physics_world();
         insert_table(&mut physics, table);
         let mut hand_bodies = Vec::new();
         for c in hand_model.capsules(&hand) {

@@ -11,7 +11,7 @@
 //! - The tracked point is the index finger's MCP joint; the thumb–index pinch distance drives the
 //!   gripper.
 
-use nalgebra::{Matrix3, Point3, Rotation3, UnitQuaternion, Vector3};
+use nalgebra::{Matrix3, Point3, Rotation3, Vector3};
 
 use crate::math::Iso;
 
@@ -187,17 +187,12 @@ impl SerialLag {
     }
 }
 
-/// Robot TCP rotation convention for a hand orientation: both frames as unit quaternions.
-#[must_use]
-pub fn to_quat(r: &Rotation3<f64>) -> UnitQuaternion<f64> {
-    UnitQuaternion::from_rotation_matrix(r)
-}
-
 #[cfg(test)]
 #[allow(clippy::unwrap_used)]
 mod tests {
     use super::*;
     use crate::rng::Rng;
+    use nalgebra::UnitQuaternion;
 
     /// A headset frame: robot frame rotated, shifted and scaled.
     fn headset(p: &Point3<f64>) -> Point3<f64> {

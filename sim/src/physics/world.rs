@@ -57,6 +57,18 @@ impl SimConfig {
     pub fn frame_dt(&self) -> f64 {
         1.0 / f64::from(self.control_hz)
     }
+
+    /// An empty rapier world with this configuration's gravity, step, solver and friction model.
+    #[must_use]
+    pub fn physics_world(&self) -> PhysicsWorld {
+        let mut physics = PhysicsWorld::new();
+        physics.gravity = Vector::new(0.0, 0.0, -self.gravity as f32);
+        let p = &mut physics.integration_parameters;
+        p.dt = self.dt() as f32;
+        p.num_solver_iterations = self.solver_iterations;
+        p.friction_model = FrictionModel::Coulomb;
+        physics
+    }
 }
 
 /// A command for one control frame.
@@ -88,12 +100,7 @@ pub struct SimWorld {
 impl SimWorld {
     /// A world with the table and the robot at `q0`, gripper open.
     pub fn new(model: Arc<RobotModel>, cfg: &SimConfig, table: &TableSpec, q0: &[f64]) -> Result<Self, ArmError> {
-        let mut physics = PhysicsWorld::new();
-        physics.gravity = Vector::new(0.0, 0.0, -cfg.gravity as f32);
-        let p = &mut physics.integration_parameters;
-        p.dt = cfg.dt() as f32;
-        p.num_solver_iterations = cfg.solver_iterations;
-        p.friction_model = FrictionModel::Coulomb;
+        let mut physics = cfg.physics_world();
         let table_body = insert_table(&mut physics, table);
         let base = Iso::identity();
         let arm = Arm::build(&mut physics, &model, &cfg.arm, &base, q0)?;

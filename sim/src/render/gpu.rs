@@ -290,6 +290,24 @@ fn light_view_proj(direction: [f32; 3]) -> Matrix4<f64> {
     m
 }
 
+/// Writes every mip level of `img` into `layer` of the texture array.
+fn upload_layer(queue: &wgpu::Queue, texture: &wgpu::Texture, img: &TextureImage, layer: u32) {
+    for (level, data) in img.mips.iter().enumerate() {
+        let side = (img.size >> level).max(1);
+        queue.write_texture(
+            wgpu::TexelCopyTextureInfo {
+                texture,
+                mip_level: level as u32,
+                origin: wgpu::Origin3d { x: 0, y: 0, z: layer },
+                aspect: wgpu::TextureAspect::All,
+            },
+            data,
+            wgpu::TexelCopyBufferLayout { offset: 0, bytes_per_row: Some(4 * side), rows_per_image: Some(side) },
+            wgpu::Extent3d { width: side, height: side, depth_or_array_layers: 1 },
+        );
+    }
+}
+
 fn color_target(format: wgpu::TextureFormat) -> Option<wgpu::ColorTargetState> {
     Some(wgpu::ColorTargetState { format, blend: None, write_mask: wgpu::ColorWrites::ALL })
 }
@@ -640,24 +658,7 @@ impl Renderer {
         let mut layers = HashMap::new();
         for (layer, img) in images.iter().enumerate() {
             layers.insert(img.hash, layer as u32);
-            for (level, data) in img.mips.iter().enumerate() {
-                let side = (img.size >> level).max(1);
-                queue.write_texture(
-                    wgpu::TexelCopyTextureInfo {
-                        texture: &texture,
-                        mip_level: level as u32,
-                        origin: wgpu::Origin3d { x: 0, y: 0, z: layer as u32 },
-                        aspect: wgpu::TextureAspect::All,
-                    },
-                    data,
-                    wgpu::TexelCopyBufferLayout {
-                        offset: 0,
-                        bytes_per_row: Some(4 * side),
-                        rows_per_image: Some(side),
-                    },
-                    wgpu::Extent3d { width: side, height: side, depth_or_array_layers: 1 },
-                );
-            }
+            upload_layer(queue, &texture, img, layer as u32);
         }
         TextureArray { texture, capacity, layers, images }
     }
@@ -740,24 +741,7 @@ impl Renderer {
         if capacity == self.textures.capacity {
             // Room left: upload just the new layer.
             let layer = (images.len() - 1) as u32;
-            for (level, data) in img.mips.iter().enumerate() {
-                let side = (img.size >> level).max(1);
-                self.queue.write_texture(
-                    wgpu::TexelCopyTextureInfo {
-                        texture: &self.textures.texture,
-                        mip_level: level as u32,
-                        origin: wgpu::Origin3d { x: 0, y: 0, z: layer },
-                        aspect: wgpu::TextureAspect::All,
-                    },
-                    data,
-                    wgpu::TexelCopyBufferLayout {
-                        offset: 0,
-                        bytes_per_row: Some(4 * side),
-                        rows_per_image: Some(side),
-                    },
-                    wgpu::Extent3d { width: side, height: side, depth_or_array_layers: 1 },
-                );
-            }
+            upload_layer(&self.queue, &self.textures.texture, img, layer);
             self.textures.layers.insert(img.hash, layer);
             self.textures.images = images;
             layer
