@@ -122,3 +122,61 @@ pub fn run_render_bench(frames: u32, width: u32, height: u32, shadow_map_size: u
     }
     Ok(RenderBench { rows, shadow_map_size, adapter: renderer.adapter().to_string() })
 }
+
+/// Closed-loop evaluation throughput.
+#[derive(Debug, Serialize)]
+pub struct EvalBench {
+    pub episodes_per_min: f64,
+    /// Simulated seconds per wall second over the whole run (set-up included).
+    pub realtime_factor: f64,
+    pub episodes: u32,
+    pub simulated_s: f64,
+    pub wall_s: f64,
+    pub workers: usize,
+}
+
+/// Runs `episodes` per row of the basic suite with the scripted policy on `workers` workers, the
+/// robot camera rendered every frame (as `h2r eval` does by default), into a temporary folder.
+pub fn run_eval_bench(episodes: u32, workers: usize, progress: bool) -> Result<EvalBench> {
+    let dir = tempfile::tempdir()?;
+    let opts = crate::EvalOptions {
+        task: String::new(),
+        suite: Some("basic".into()),
+        axis: Axis::Seen,
+        glyphs: Vec::new(),
+        policy: "scripted".into(),
+        episodes: Some(episodes),
+        seed: 0,
+        out: dir.path().join("run"),
+        workers,
+        frames: None,
+        video: None,
+        camera: h2r_sim::render::CameraSpec::default(),
+        urdf: h2r_sim::xarm7_urdf(),
+        tasks_dir: None,
+        suites_dir: None,
+        progress,
+        no_render: false,
+        resume: false,
+        overwrite: false,
+        shard: None,
+        rerun: None,
+    };
+    let t0 = Instant::now();
+    let results = crate::run_eval(&opts)?;
+    let wall_s = t0.elapsed().as_secs_f64();
+    let text = std::fs::read_to_string(opts.out.join("episodes.jsonl"))?;
+    let mut simulated_s = 0.0;
+    for line in text.lines() {
+        let r: crate::EpisodeResult = serde_json::from_str(line)?;
+        simulated_s += r.duration_s;
+    }
+    Ok(EvalBench {
+        episodes_per_min: f64::from(results.overall.episodes) / (wall_s / 60.0),
+        realtime_factor: simulated_s / wall_s,
+        episodes: results.overall.episodes,
+        simulated_s,
+        wall_s,
+        workers,
+    })
+}

@@ -1,6 +1,8 @@
 //! `h2r eval`: validate everything up front, gather the episode specs (one task on one axis, or a
-//! suite's fixed episode set), run them on N workers, write `episodes.jsonl` in episode order as
-//! results arrive and `results.json` at the end.
+//! suite's fixed episode set), take this shard's slice, run it on N workers, write `episodes.jsonl`
+//! in episode order as results arrive (flushed per episode) and `results.json` plus the reports at
+//! the end. `run.json`, written first, says what the folder holds, so an interrupted run resumes
+//! (`--resume`) with its finished episodes kept and none repeated.
 
 use std::collections::BTreeMap;
 use std::io::Write;
@@ -8,7 +10,7 @@ use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::{mpsc, Arc};
 
-use anyhow::{bail, Context, Result};
+use anyhow::{anyhow, bail, Context, Result};
 use h2r_policies::make_policy;
 use h2r_scenes::suite::episode_set_file;
 use h2r_scenes::{
@@ -18,9 +20,11 @@ use h2r_sim::physics::SimConfig;
 use h2r_sim::render::{CameraSpec, MaterialLibrary, Renderer};
 use h2r_sim::robot::load_urdf;
 use h2r_sim::scene_fill::SceneLook;
+use serde::{Deserialize, Serialize};
 
-use crate::results::{write_atomic, Results};
-use crate::runner::{run_episode, EpisodeEnv, EpisodeResult};
+use crate::record::{RerunRecorder, RerunSelection, Target};
+use crate::results::{fnv64, write_atomic, EpisodeSetInfo, Results, RunMeta, GIT_COMMIT};
+use crate::runner::{run_episode_recorded, EpisodeEnv, EpisodeResult, NoRecorder};
 
 #[derive(Clone, Debug)]
 pub struct EvalOptions {
@@ -50,6 +54,169 @@ pub struct EvalOptions {
     pub progress: bool,
     /// Skip rendering when the policy does not read images (faster; the default renders every frame).
     pub no_render: bool,
+    /// Continue the interrupted run in `out` (same command): finished episodes are kept.
+    pub resume: bool,
+    /// Start over in an `out` that holds an unfinished run.
+    pub overwrite: bool,
+    /// Run only this slice of the episode set.
+    pub shard: Option<Shard>,
+    /// Write `.rrd` recordings of these episodes.
+    pub rerun: Option<RerunSelection>,
+}
+
+/// One slice of an episode set: episode `j` (in set order) belongs to shard `j mod count`.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Shard {
+    /// 0-based.
+    pub index: u32,
+    pub count: u32,
+}
+
+impl Shard {
+    #[must_use]
+    pub fn contains(&self, job: usize) -> bool {
+        job % self.count as usize == self.index as usize
+    }
+}
+
+impl std::fmt::Display for Shard {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "{}/{}", self.index + 1, self.count)
+    }
+}
+
+impl std::str::FromStr for Shard {
+    type Err = String;
+    /// `i/N` with 1 ≤ i ≤ N ≤ 10000 (1-based, as Slurm array and Kubernetes indices are shifted to).
+    fn from_str(s: &str) -> Result<Self, String> {
+        let bad = || format!("--shard `{s}` is not of the form i/N (e.g. 2/8)");
+        let (i, n) = s.split_once('/').ok_or_else(bad)?;
+        let i: u32 = i.trim().parse().map_err(|_| bad())?;
+        let n: u32 = n.trim().parse().map_err(|_| bad())?;
+        if n == 0 || n > 10_000 {
+            return Err(format!("--shard {s}: N = {n} is out of range: use 1 to 10000 shards"));
+        }
+        if i == 0 || i > n {
+            return Err(format!("--shard {s} is out of range: i must be between 1 and {n}"));
+        }
+        Ok(Self { index: i - 1, count: n })
+    }
+}
+
+/// Schema of `run.json`.
+pub const RUN_SCHEMA: &str = "h2r.run.v1";
+
+/// `run.json`: what determines a run's episodes and results. A resumed run must match it exactly;
+/// shards of one run differ only in `shard`.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct RunManifest {
+    pub schema: String,
+    pub harness_version: String,
+    pub git_commit: String,
+    pub policy: String,
+    pub suite: String,
+    /// The task of a single-task run (`None` for suites).
+    pub task: Option<String>,
+    pub axis: Option<String>,
+    pub glyphs: Vec<String>,
+    pub seed: u64,
+    pub episodes_per_row: u32,
+    pub episode_set: EpisodeSetInfo,
+    /// FNV-1a 64 of the camera spec, the URDF path and the tasks folder.
+    pub setup_hash: String,
+    pub shard: Option<Shard>,
+}
+
+impl RunManifest {
+    /// The first field where two manifests differ, in the order a reader thinks of a run (policy,
+    /// suite, task, seed, … before the derived episode-set hash), with both values as JSON. The git
+    /// commit is not compared (a rebuilt binary may resume a run; the caller warns).
+    #[must_use]
+    pub fn first_difference(&self, other: &Self) -> Option<(String, String, String)> {
+        let a = serde_json::to_value(self).ok()?;
+        let b = serde_json::to_value(other).ok()?;
+        const ORDER: [&str; 12] = [
+            "schema",
+            "policy",
+            "suite",
+            "task",
+            "axis",
+            "glyphs",
+            "seed",
+            "episodes_per_row",
+            "setup_hash",
+            "episode_set",
+            "shard",
+            "harness_version",
+        ];
+        ORDER.iter().find_map(|k| {
+            let (x, y) = (a.get(*k), b.get(*k));
+            (x != y).then(|| {
+                let show = |v: Option<&serde_json::Value>| v.map_or_else(|| "absent".to_string(), ToString::to_string);
+                ((*k).to_string(), show(x), show(y))
+            })
+        })
+    }
+}
+
+/// Reads a folder's `run.json`; an error names the file and what is wrong (another schema version,
+/// not JSON).
+pub fn read_manifest(dir: &Path) -> Result<RunManifest> {
+    let path = dir.join("run.json");
+    let text = std::fs::read_to_string(&path).with_context(|| format!("cannot read {}", path.display()))?;
+    let v: serde_json::Value =
+        serde_json::from_str(&text).with_context(|| format!("{} is not valid JSON", path.display()))?;
+    let schema = v.get("schema").and_then(|s| s.as_str()).unwrap_or("(none)");
+    if schema != RUN_SCHEMA {
+        bail!("{}: schema `{schema}` is not the `{RUN_SCHEMA}` this h2r reads", path.display());
+    }
+    serde_json::from_value(v).with_context(|| format!("{}: unexpected contents", path.display()))
+}
+
+/// The episodes already in `episodes.jsonl` that belong to this run, in order; the file is cut back
+/// to them (a line torn by a kill is dropped). Anything else in the file is an error, and then
+/// nothing is changed.
+fn read_finished(jsonl: &Path, jobs: &[&Job]) -> Result<Vec<EpisodeResult>> {
+    let bytes = match std::fs::read(jsonl) {
+        Ok(b) => b,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(Vec::new()),
+        Err(e) => return Err(anyhow!("cannot read {}: {e}", jsonl.display())),
+    };
+    let mut done = Vec::new();
+    let mut valid = 0usize;
+    let mut start = 0usize;
+    while let Some(nl) = bytes[start..].iter().position(|b| *b == b'\n') {
+        let line = &bytes[start..start + nl];
+        let k = done.len();
+        let r: EpisodeResult = serde_json::from_slice(line)
+            .with_context(|| format!("{} line {}: not an episode result", jsonl.display(), k + 1))?;
+        let Some(job) = jobs.get(k) else {
+            bail!("{} has more episodes ({}) than this run ({})", jsonl.display(), k + 1, jobs.len());
+        };
+        if r.spec != job.spec {
+            bail!(
+                "{} line {}: episode {} of {} on {} is not this run's episode {} of {} on {}",
+                jsonl.display(),
+                k + 1,
+                r.spec.index,
+                r.spec.task,
+                r.spec.axis.as_str(),
+                job.spec.index,
+                job.spec.task,
+                job.spec.axis.as_str()
+            );
+        }
+        done.push(r);
+        start += nl + 1;
+        valid = start;
+    }
+    if valid < bytes.len() {
+        log::info!("{}: dropping a torn last line ({} bytes)", jsonl.display(), bytes.len() - valid);
+        let f = std::fs::OpenOptions::new().write(true).open(jsonl)?;
+        f.set_len(valid as u64)?;
+        f.sync_all()?;
+    }
+    Ok(done)
 }
 
 /// Checks that `dir` can be created and written, without leaving anything behind but the folder.
@@ -70,7 +237,13 @@ struct Job {
 
 /// The episodes of a suite: its committed set when the run asks for the committed one (the suite's
 /// count, seed 0, the suite's glyphs), else sampled the same way.
-fn suite_jobs(opts: &EvalOptions, tasks_dir: &Path, variants: &Variants, glyph_set: &GlyphSet) -> Result<Vec<Job>> {
+/// Returns the jobs, whether they are the committed set, and the glyphs used.
+fn suite_jobs(
+    opts: &EvalOptions,
+    tasks_dir: &Path,
+    variants: &Variants,
+    glyph_set: &GlyphSet,
+) -> Result<(Vec<Job>, bool, Vec<String>)> {
     let sdir = opts.suites_dir.clone().unwrap_or_else(suites_dir);
     let name = opts.suite.as_deref().unwrap_or_default();
     let suite = load_suite(&sdir, name, tasks_dir)?;
@@ -82,20 +255,87 @@ fn suite_jobs(opts: &EvalOptions, tasks_dir: &Path, variants: &Variants, glyph_s
     }
     let episodes = opts.episodes.unwrap_or(suite.episodes);
     let committed = episode_set_file(name);
-    let eps = if opts.suites_dir.is_none()
+    let use_committed = opts.suites_dir.is_none()
         && episodes == suite.episodes
         && opts.seed == 0
         && glyphs == suite.glyphs
-        && committed.exists()
-    {
+        && committed.exists();
+    let eps = if use_committed {
         suite.read_episode_set(&committed)?
     } else {
         suite.sample(&specs, variants, episodes, opts.seed, &glyphs)?
     };
-    Ok(eps
+    let jobs = eps
         .into_iter()
         .map(|e| Job { task: tasks[e.row].clone(), spec: e.spec, group: Some(suite.rows[e.row].group.clone()) })
-        .collect())
+        .collect();
+    Ok((jobs, use_committed, glyphs))
+}
+
+/// Hash of a list of episode specs (their JSON lines, in order).
+fn episode_set_hash(jobs: &[Job]) -> Result<String> {
+    let mut bytes = Vec::new();
+    for j in jobs {
+        serde_json::to_writer(&mut bytes, &j.spec)?;
+        bytes.push(b'\n');
+    }
+    Ok(format!("{:016x}", fnv64(&bytes)))
+}
+
+/// Checks what `out` holds before anything is written there. Returns the finished episodes to keep
+/// (resume) or none (a fresh start).
+fn prepare_out(opts: &EvalOptions, manifest: &RunManifest, mine: &[&Job]) -> Result<Vec<EpisodeResult>> {
+    let out = &opts.out;
+    let run_path = out.join("run.json");
+    let jsonl_path = out.join("episodes.jsonl");
+    let results_path = out.join("results.json");
+    if run_path.exists() {
+        let old = read_manifest(out)?;
+        let finished = results_path.exists();
+        if opts.resume {
+            if let Some((field, was, now)) = old.first_difference(manifest) {
+                bail!(
+                    "--resume: {} is a different run (`{field}` was {was}, this command gives {now}); nothing was changed",
+                    run_path.display()
+                );
+            }
+            if old.git_commit != manifest.git_commit {
+                log::warn!(
+                    "--resume: the run was started by the h2r of commit {}, this is {}",
+                    old.git_commit,
+                    manifest.git_commit
+                );
+            }
+            return read_finished(&jsonl_path, mine);
+        }
+        if !finished && !opts.overwrite {
+            bail!(
+                "--out {} holds an unfinished run; pass --resume to continue it or --overwrite to start over",
+                out.display()
+            );
+        }
+        return Ok(Vec::new());
+    }
+    // No run.json: a folder from another tool or another schema version must not be overwritten.
+    if results_path.exists() {
+        let text = std::fs::read_to_string(&results_path).unwrap_or_default();
+        let schema = serde_json::from_str::<serde_json::Value>(&text)
+            .ok()
+            .and_then(|v| v.get("schema").and_then(|s| s.as_str()).map(str::to_string))
+            .unwrap_or_else(|| "(none)".into());
+        bail!(
+            "--out {}: its results.json (schema `{schema}`) was not written by this version of h2r; \
+             use another folder (nothing was changed)",
+            out.display()
+        );
+    }
+    if jsonl_path.exists() && !opts.overwrite {
+        bail!(
+            "--out {} holds an episodes.jsonl without run.json; pass --overwrite to replace it (nothing was changed)",
+            out.display()
+        );
+    }
+    Ok(Vec::new())
 }
 
 pub fn run_eval(opts: &EvalOptions) -> Result<Results> {
@@ -106,11 +346,16 @@ pub fn run_eval(opts: &EvalOptions) -> Result<Results> {
     if opts.workers == 0 || opts.workers > 64 {
         bail!("--workers {} is out of range: use 1 to 64", opts.workers);
     }
+    if opts.resume && opts.overwrite {
+        bail!("--resume and --overwrite contradict each other: pass one");
+    }
     let dir = opts.tasks_dir.clone().unwrap_or_else(tasks_dir);
     let variants = Variants::bundled()?;
     let glyph_set = GlyphSet::bundled()?;
-    let jobs: Vec<Job> = if opts.suite.is_some() {
-        suite_jobs(opts, &dir, &variants, &glyph_set)?
+    let (jobs, set_name, glyphs): (Vec<Job>, String, Vec<String>) = if opts.suite.is_some() {
+        let (jobs, committed, glyphs) = suite_jobs(opts, &dir, &variants, &glyph_set)?;
+        let name = if committed { opts.suite.clone().unwrap_or_default() } else { "sampled".into() };
+        (jobs, name, glyphs)
     } else {
         let task = Arc::new(load_task(&dir, &opts.task)?);
         let glyphs: Vec<Option<String>> = if task.writes_glyph() {
@@ -127,8 +372,13 @@ pub fn run_eval(opts: &EvalOptions) -> Result<Results> {
                 jobs.push(Job { task: task.clone(), spec, group: None });
             }
         }
-        jobs
+        (jobs, "sampled".into(), glyphs.into_iter().flatten().collect())
     };
+    if let Some(sh) = opts.shard {
+        if sh.count as usize > jobs.len() {
+            bail!("--shard {sh}: the episode set has only {} episodes, fewer than {} shards", jobs.len(), sh.count);
+        }
+    }
     // The policy name is checked before any work starts.
     let probe_policy = make_policy(&opts.policy)?;
     let inputs = probe_policy.inputs();
@@ -137,13 +387,16 @@ pub fn run_eval(opts: &EvalOptions) -> Result<Results> {
     if model.dof() != 7 {
         bail!("URDF {}: expected a 7-DoF arm, found {} movable joints on the chain", opts.urdf.display(), model.dof());
     }
-    opts.camera.validate().map_err(|e| anyhow::anyhow!("camera: {e}"))?;
+    opts.camera.validate().map_err(|e| anyhow!("camera: {e}"))?;
     check_writable(&opts.out, "--out")?;
     if let Some(f) = &opts.frames {
         check_writable(f, "--frames")?;
     }
     if let Some(v) = &opts.video {
         check_writable(v, "--video")?;
+    }
+    if let Some(r) = &opts.rerun {
+        check_writable(&r.dir, "--rerun")?;
     }
     let render = inputs.robot_rgb || opts.frames.is_some() || opts.video.is_some() || !opts.no_render;
     // Every material an episode names (task objects, variant overrides, background table and wall)
@@ -162,17 +415,50 @@ pub fn run_eval(opts: &EvalOptions) -> Result<Results> {
         }
     }
 
-    // Results arrive in any order; episodes.jsonl is written in index order, flushed per episode.
+    let suite = opts.suite.clone().unwrap_or_else(|| "single_task".into());
+    let episode_set = EpisodeSetInfo { name: set_name, episodes: jobs.len() as u32, hash: episode_set_hash(&jobs)? };
+    let setup = serde_json::to_vec(&(&opts.camera, &opts.urdf, &opts.tasks_dir))?;
+    let manifest = RunManifest {
+        schema: RUN_SCHEMA.into(),
+        harness_version: env!("CARGO_PKG_VERSION").into(),
+        git_commit: GIT_COMMIT.into(),
+        policy: opts.policy.clone(),
+        suite: suite.clone(),
+        task: opts.suite.is_none().then(|| opts.task.clone()),
+        axis: opts.suite.is_none().then(|| opts.axis.as_str().to_string()),
+        glyphs,
+        seed: opts.seed,
+        episodes_per_row: episodes,
+        episode_set: episode_set.clone(),
+        setup_hash: format!("{:016x}", fnv64(&setup)),
+        shard: opts.shard,
+    };
+    // This shard's jobs, as (index in the set, job).
+    let mine: Vec<(usize, &Job)> =
+        jobs.iter().enumerate().filter(|(j, _)| opts.shard.is_none_or(|s| s.contains(*j))).collect();
+    let mine_jobs: Vec<&Job> = mine.iter().map(|(_, j)| *j).collect();
+    let kept = prepare_out(opts, &manifest, &mine_jobs)?;
+
     let jsonl_path = opts.out.join("episodes.jsonl");
     let results_path = opts.out.join("results.json");
-    // A stale results.json from an earlier run must not survive a failed run.
+    // A stale results.json must not survive a failed run; run.json says what the folder holds.
     let _ = std::fs::remove_file(&results_path);
-    let mut jsonl = std::io::BufWriter::new(
-        std::fs::File::create(&jsonl_path).with_context(|| format!("cannot create {}", jsonl_path.display()))?,
-    );
+    let mut manifest_bytes = serde_json::to_vec_pretty(&manifest)?;
+    manifest_bytes.push(b'\n');
+    let run_path = opts.out.join("run.json");
+    write_atomic(&run_path, &manifest_bytes).with_context(|| format!("cannot write {}", run_path.display()))?;
+    let mut jsonl = if kept.is_empty() {
+        std::fs::File::create(&jsonl_path)
+    } else {
+        std::fs::OpenOptions::new().append(true).open(&jsonl_path)
+    }
+    .with_context(|| format!("cannot open {}", jsonl_path.display()))?;
+    if !kept.is_empty() {
+        eprintln!("resuming: {} of {} episodes already finished", kept.len(), mine.len());
+    }
 
     let bar = if opts.progress {
-        let b = indicatif::ProgressBar::new(jobs.len() as u64);
+        let b = indicatif::ProgressBar::new(mine.len() as u64);
         b.set_style(
             indicatif::ProgressStyle::with_template(
                 "{prefix} [{bar:30}] {pos}/{len} episodes, {msg} ({elapsed}, eta {eta})",
@@ -180,28 +466,36 @@ pub fn run_eval(opts: &EvalOptions) -> Result<Results> {
             .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar())
             .progress_chars("=> "),
         );
-        b.set_prefix(format!("{} · {}", opts.suite.as_deref().unwrap_or(&opts.task), opts.policy));
+        let shard = opts.shard.map(|s| format!(" · shard {s}")).unwrap_or_default();
+        b.set_prefix(format!("{} · {}{shard}", opts.suite.as_deref().unwrap_or(&opts.task), opts.policy));
+        b.set_position(kept.len() as u64);
         b
     } else {
         indicatif::ProgressBar::hidden()
     };
 
-    let next = AtomicUsize::new(0);
+    let start = kept.len();
+    let next = AtomicUsize::new(start);
     let (tx, rx) = mpsc::channel::<Result<(usize, EpisodeResult)>>();
-    let workers = opts.workers.min(jobs.len());
-    let mut done: Vec<EpisodeResult> = Vec::with_capacity(jobs.len());
+    let workers = opts.workers.min(mine.len() - start);
+    let mut done: Vec<EpisodeResult> = kept;
+    let adapter = std::sync::Mutex::new(if render { None } else { Some("none".to_string()) });
     std::thread::scope(|scope| -> Result<()> {
         for _ in 0..workers {
             let tx = tx.clone();
-            let (model, jobs, next) = (model.clone(), &jobs, &next);
+            let (model, mine, next, adapter) = (model.clone(), &mine, &next, &adapter);
             let policy_name = opts.policy.clone();
             let frames = opts.frames.clone();
             let video = opts.video.clone();
+            let rerun = opts.rerun.clone();
             let (materials, look, camera) = (materials.clone(), look.clone(), opts.camera.clone());
             scope.spawn(move || {
                 let setup = || -> Result<(Box<dyn h2r_policies::Policy>, EpisodeEnv)> {
                     let policy = make_policy(&policy_name)?;
                     let renderer = if render { Some(Renderer::new()?) } else { None };
+                    if let (Some(r), Ok(mut a)) = (&renderer, adapter.lock()) {
+                        a.get_or_insert_with(|| r.adapter().to_string());
+                    }
                     let env = EpisodeEnv {
                         model,
                         sim: SimConfig::default(),
@@ -221,11 +515,47 @@ pub fn run_eval(opts: &EvalOptions) -> Result<Results> {
                         return;
                     }
                 };
+                let mut recorder: Option<RerunRecorder> = None;
                 loop {
-                    let i = next.fetch_add(1, Ordering::SeqCst);
-                    let Some(job) = jobs.get(i) else { break };
-                    let r = run_episode(&job.task, &job.spec, policy.as_mut(), &mut env);
-                    if tx.send(Ok((i, r))).is_err() {
+                    let k = next.fetch_add(1, Ordering::SeqCst);
+                    let Some(&(j, job)) = mine.get(k) else { break };
+                    let record = rerun.as_ref().is_some_and(|r| r.wants(j));
+                    let outcome = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+                        if record {
+                            let rec = match recorder.as_mut() {
+                                Some(r) => r,
+                                None => recorder.insert(RerunRecorder::new(Target::Dir(
+                                    rerun.as_ref().map(|r| r.dir.clone()).unwrap_or_default(),
+                                ))),
+                            };
+                            let r = run_episode_recorded(&job.task, &job.spec, policy.as_mut(), &mut env, rec);
+                            rec.take_error().map_or(Ok(r), Err)
+                        } else {
+                            Ok(run_episode_recorded(&job.task, &job.spec, policy.as_mut(), &mut env, &mut NoRecorder))
+                        }
+                    }));
+                    let msg = match outcome {
+                        Ok(Ok(r)) => Ok((k, r)),
+                        Ok(Err(e)) => Err(e.context(format!("recording episode {j}"))),
+                        Err(panic) => {
+                            // A panicking policy (or part of the harness) fails this episode with its
+                            // message; the next episode starts from a fresh policy.
+                            let text = panic
+                                .downcast_ref::<String>()
+                                .cloned()
+                                .or_else(|| panic.downcast_ref::<&str>().map(|s| (*s).to_string()))
+                                .unwrap_or_else(|| "unknown panic".into());
+                            match make_policy(&policy_name) {
+                                Ok(p) => policy = p,
+                                Err(e) => {
+                                    let _ = tx.send(Err(e.into()));
+                                    return;
+                                }
+                            }
+                            Ok((k, EpisodeResult::failed(&job.spec, format!("panic: {text}"))))
+                        }
+                    };
+                    if tx.send(msg).is_err() {
                         break;
                     }
                 }
@@ -233,8 +563,8 @@ pub fn run_eval(opts: &EvalOptions) -> Result<Results> {
         }
         drop(tx);
         let mut pending: BTreeMap<usize, EpisodeResult> = BTreeMap::new();
-        let mut next_to_write = 0usize;
-        let mut successes = 0u32;
+        let mut next_to_write = start;
+        let mut successes = done.iter().filter(|r| r.success).count();
         for msg in rx.iter() {
             let (i, r) = match msg {
                 Ok(x) => x,
@@ -245,11 +575,13 @@ pub fn run_eval(opts: &EvalOptions) -> Result<Results> {
                     return Err(e);
                 }
             };
-            successes += u32::from(r.success);
+            successes += usize::from(r.success);
             pending.insert(i, r);
             while let Some(r) = pending.remove(&next_to_write) {
-                serde_json::to_writer(&mut jsonl, &r)?;
-                jsonl.write_all(b"\n")?;
+                // One write per line, flushed: a kill leaves at most a torn last line.
+                let mut line = serde_json::to_vec(&r)?;
+                line.push(b'\n');
+                jsonl.write_all(&line)?;
                 jsonl.flush()?;
                 done.push(r);
                 next_to_write += 1;
@@ -260,15 +592,28 @@ pub fn run_eval(opts: &EvalOptions) -> Result<Results> {
         Ok(())
     })?;
     bar.finish_and_clear();
-    if done.len() != jobs.len() {
-        bail!("only {} of {} episodes finished", done.len(), jobs.len());
+    jsonl.sync_all()?;
+    if done.len() != mine.len() {
+        bail!("only {} of {} episodes finished", done.len(), mine.len());
     }
-    let groups: Vec<Option<String>> = jobs.iter().map(|j| j.group.clone()).collect();
-    let suite = opts.suite.as_deref().unwrap_or("single_task");
-    let results =
-        Results::from_episodes_grouped(&opts.policy, inputs.is_privileged(), suite, opts.seed, &done, &groups);
-    let mut bytes = serde_json::to_vec_pretty(&results)?;
-    bytes.push(b'\n');
-    write_atomic(&results_path, &bytes).with_context(|| format!("cannot write {}", results_path.display()))?;
+    let groups: Vec<Option<String>> = mine.iter().map(|(_, j)| j.group.clone()).collect();
+    let mut adapter = adapter.into_inner().ok().flatten();
+    if adapter.is_none() {
+        // Every episode was already finished (a resumed, complete run): ask the adapter anyway, so
+        // results.json is the same as the uninterrupted run's.
+        adapter = Some(Renderer::new()?.adapter().to_string());
+    }
+    let meta = RunMeta {
+        policy: opts.policy.clone(),
+        privileged: inputs.is_privileged(),
+        suite,
+        seed: opts.seed,
+        episode_set,
+        adapter: adapter.unwrap_or_else(|| "none".into()),
+        policy_checkpoint: None,
+        shard: opts.shard.map(|s| s.to_string()),
+    };
+    let results = Results::from_episodes(&meta, &done, &groups);
+    crate::report::write_run_outputs(&opts.out, &results)?;
     Ok(results)
 }

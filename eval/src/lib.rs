@@ -2,13 +2,18 @@
 //! `h2r` command line (in `main.rs`).
 
 pub mod bench;
+pub mod chart;
 pub mod eval_run;
 pub mod generate;
+pub mod merge;
 pub mod metrics;
 pub mod paired;
+pub mod record;
 pub mod render_cmd;
+pub mod report;
 pub mod results;
 pub mod runner;
+pub mod view;
 
 pub use eval_run::{run_eval, EvalOptions};
 pub use results::{Results, Row};

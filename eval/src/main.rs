@@ -72,6 +72,59 @@ enum Command {
         /// Folder of suite files [default: the bundled assets/suites].
         #[arg(long)]
         suites_dir: Option<PathBuf>,
+        /// Continue the interrupted run in --out (same command): finished episodes are kept, none
+        /// is repeated, and the results equal an uninterrupted run's.
+        #[arg(long)]
+        resume: bool,
+        /// Start over in an --out that holds an unfinished run (its episodes are discarded).
+        #[arg(long)]
+        overwrite: bool,
+        /// Run one deterministic slice i/N of the episode set (episode j goes to shard j mod N + 1);
+        /// `h2r merge` combines the shards.
+        #[arg(long)]
+        shard: Option<h2r_eval::eval_run::Shard>,
+        /// Write one rerun recording (.rrd) per episode into <out>/rerun/.
+        #[arg(long)]
+        rerun: bool,
+        /// Record only these episodes (positions in the run's episode set, as in episodes.jsonl of
+        /// the whole run); implies --rerun.
+        #[arg(long, value_delimiter = ',')]
+        rerun_episodes: Vec<usize>,
+    },
+    /// Re-render report.md, report.csv and the chart from finished result folders; several folders
+    /// are laid side by side (e.g. the full Table 1 once several policies have run).
+    Report {
+        /// Result folders (each with results.json).
+        #[arg(required = true)]
+        dirs: Vec<PathBuf>,
+        /// Where to write the combined report [default: the folder itself when there is one].
+        #[arg(long)]
+        out: Option<PathBuf>,
+    },
+    /// Combine the shard folders of one run (`h2r eval --shard i/N`) into the folder the unsharded
+    /// run would have written, byte for byte.
+    Merge {
+        /// Shard folders, all N of them, any order.
+        #[arg(required = true)]
+        dirs: Vec<PathBuf>,
+        /// The merged folder (new or empty).
+        #[arg(long)]
+        out: PathBuf,
+    },
+    /// Replay one episode into the rerun viewer (`--connect`) or an .rrd file (`--out`).
+    View {
+        /// The episode: a JSON file with an episode spec or an episode result, or `episodes.jsonl:N`
+        /// for line N (1-based) of a results file.
+        episode: String,
+        /// Policy to replay it with.
+        #[arg(long, default_value = "scripted")]
+        policy: String,
+        /// Stream to a running viewer at this address.
+        #[arg(long, num_args = 0..=1, default_missing_value = "rerun+http://127.0.0.1:9876/proxy")]
+        connect: Option<String>,
+        /// Write this .rrd file [default: <episode name>.rrd when not connecting].
+        #[arg(long)]
+        out: Option<PathBuf>,
     },
     /// Generate a paired human/robot dataset (LeRobot v3.0 layout): scripted human demonstrations,
     /// live retargeting, both cameras at 30 Hz. An interrupted run resumes with the same command.
@@ -159,6 +212,19 @@ enum Command {
 
 #[derive(Subcommand, Debug)]
 enum BenchWhat {
+    /// Closed-loop evaluation throughput: the basic suite with the scripted policy, the robot
+    /// camera rendered every frame (episodes per minute and simulated seconds per wall second).
+    Eval {
+        /// Print one JSON object `{"episodes_per_min": x, "realtime_factor": y}` instead of text.
+        #[arg(long)]
+        json: bool,
+        /// Episodes per suite row.
+        #[arg(long, default_value_t = 2)]
+        episodes: u32,
+        /// Parallel workers.
+        #[arg(long, default_value_t = 2)]
+        workers: usize,
+    },
     /// Physics steps per second of the pick-place scene with the arm sweeping (IK and control included).
     Physics {
         /// Print one JSON object instead of text.
@@ -240,6 +306,11 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             urdf,
             tasks_dir,
             suites_dir,
+            resume,
+            overwrite,
+            shard,
+            rerun,
+            rerun_episodes,
         } => {
             let camera = match camera {
                 Some(p) => load_camera(&p)?,
@@ -265,10 +336,54 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 tasks_dir,
                 progress: true,
                 no_render,
+                resume,
+                overwrite,
+                shard,
+                rerun: (rerun || !rerun_episodes.is_empty()).then(|| h2r_eval::record::RerunSelection {
+                    dir: out.join("rerun"),
+                    episodes: (!rerun_episodes.is_empty()).then_some(rerun_episodes),
+                }),
             };
             let results = run_eval(&opts)?;
             print!("{}", results.table());
-            eprintln!("wrote {}/results.json and episodes.jsonl", out.display());
+            eprintln!(
+                "wrote {0}/results.json, episodes.jsonl, report.md, report.csv, chart.png and chart.svg",
+                out.display()
+            );
+            if opts.rerun.is_some() {
+                eprintln!("recordings in {}/rerun/ (open with `rerun FILE.rrd`, viewer 0.36.3)", out.display());
+            }
+            Ok(())
+        }
+        Command::Report { dirs, out } => {
+            let out = h2r_eval::report::run_report(&dirs, out.as_deref())?;
+            eprintln!("wrote {0}/report.md, report.csv, chart.png and chart.svg", out.display());
+            Ok(())
+        }
+        Command::Merge { dirs, out } => {
+            let results = h2r_eval::merge::run_merge(&dirs, &out)?;
+            print!("{}", results.table());
+            eprintln!("merged {} shards into {}", dirs.len(), out.display());
+            Ok(())
+        }
+        Command::View { episode, policy, connect, out } => {
+            let wrote = h2r_eval::view::run_view(&episode, &policy, connect.as_deref(), out.as_deref())?;
+            eprintln!("{wrote}");
+            Ok(())
+        }
+        Command::Bench { what: BenchWhat::Eval { json, episodes, workers } } => {
+            if episodes == 0 || episodes > 1000 {
+                anyhow::bail!("--episodes {episodes} is out of range: use 1 to 1000");
+            }
+            let r = h2r_eval::bench::run_eval_bench(episodes, workers, !json)?;
+            if json {
+                println!("{}", serde_json::to_string(&r)?);
+            } else {
+                println!(
+                    "eval: {:.1} episodes/min, {:.2}x real time ({} episodes of the basic suite, {:.0} simulated s in {:.1} wall s, {} workers, robot camera rendered every frame)",
+                    r.episodes_per_min, r.realtime_factor, r.episodes, r.simulated_s, r.wall_s, r.workers
+                );
+            }
             Ok(())
         }
         Command::Generate { tasks, episodes, seed, out } => {

@@ -65,15 +65,54 @@ pub struct Overall {
     pub ci95: [f64; 2],
 }
 
+/// Where a run's numbers come from: everything besides the episodes that a reader needs to trust
+/// and reproduce them.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-pub struct Results {
-    pub schema: String,
-    pub harness_version: String,
+pub struct RunMeta {
     pub policy: String,
     /// Whether the policy read privileged simulator state.
     pub privileged: bool,
     pub suite: String,
     pub seed: u64,
+    /// The episode set the run drew from (all shards together).
+    pub episode_set: EpisodeSetInfo,
+    /// The graphics adapter that rendered the frames ("none" when nothing was rendered).
+    pub adapter: String,
+    /// Hash of the policy's checkpoint file; `None` for policies without weights (scripted).
+    pub policy_checkpoint: Option<String>,
+    /// `i/N` for one shard of a run; absent for a whole run (and a merge of all its shards).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub shard: Option<String>,
+}
+
+/// Identifies an episode set: its name, its size and a hash of every episode spec in order.
+#[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub struct EpisodeSetInfo {
+    /// The suite's committed set (`assets/episodes/<suite>.jsonl`), or `sampled` when the run drew
+    /// its own (another seed or count, one task).
+    pub name: String,
+    pub episodes: u32,
+    /// FNV-1a 64 of the specs' JSON lines, hex.
+    pub hash: String,
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Results {
+    pub schema: String,
+    pub harness_version: String,
+    /// The git commit the `h2r` binary was built from (`-dirty` with uncommitted changes, as far as
+    /// the build could tell).
+    pub git_commit: String,
+    pub policy: String,
+    /// Whether the policy read privileged simulator state.
+    pub privileged: bool,
+    pub suite: String,
+    pub seed: u64,
+    pub episode_set: EpisodeSetInfo,
+    pub adapter: String,
+    pub policy_checkpoint: Option<String>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub shard: Option<String>,
     pub rows: Vec<Row>,
     /// Rows pooled by group, in the order groups first appear (suites only).
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
@@ -83,24 +122,26 @@ pub struct Results {
     pub failures: Vec<(String, u32)>,
 }
 
-impl Results {
-    /// Aggregates episode results (any order) into rows by (task, axis, glyph), sorted.
-    #[must_use]
-    pub fn from_episodes(policy: &str, privileged: bool, suite: &str, seed: u64, episodes: &[EpisodeResult]) -> Self {
-        Self::from_episodes_grouped(policy, privileged, suite, seed, episodes, &vec![None; episodes.len()])
+/// FNV-1a, 64 bit: a stable content hash for episode sets and checkpoints (not cryptographic).
+#[must_use]
+pub fn fnv64(bytes: &[u8]) -> u64 {
+    let mut h: u64 = 0xcbf2_9ce4_8422_2325;
+    for b in bytes {
+        h ^= u64::from(*b);
+        h = h.wrapping_mul(0x0100_0000_01b3);
     }
+    h
+}
 
-    /// As [`Results::from_episodes`], with each episode's group (`groups[i]` for `episodes[i]`):
-    /// rows are then in the order they first appear and groups are pooled.
+/// The git commit this binary was built from.
+pub const GIT_COMMIT: &str = env!("H2R_GIT_COMMIT");
+
+impl Results {
+    /// Aggregates episode results into rows by (task, axis, glyph). Without groups (`groups[i]` for
+    /// `episodes[i]`, all `None`) rows are sorted; with groups they keep the order they first appear
+    /// in and groups are pooled.
     #[must_use]
-    pub fn from_episodes_grouped(
-        policy: &str,
-        privileged: bool,
-        suite: &str,
-        seed: u64,
-        episodes: &[EpisodeResult],
-        groups: &[Option<String>],
-    ) -> Self {
+    pub fn from_episodes(meta: &RunMeta, episodes: &[EpisodeResult], groups: &[Option<String>]) -> Self {
         type Key = (String, String, Option<String>);
         let key = |e: &EpisodeResult| -> Key {
             (e.spec.task.0.clone(), e.spec.axis.as_str().to_string(), e.spec.glyph.clone())
@@ -168,10 +209,15 @@ impl Results {
         Self {
             schema: SCHEMA.into(),
             harness_version: env!("CARGO_PKG_VERSION").into(),
-            policy: policy.into(),
-            privileged,
-            suite: suite.into(),
-            seed,
+            git_commit: GIT_COMMIT.into(),
+            policy: meta.policy.clone(),
+            privileged: meta.privileged,
+            suite: meta.suite.clone(),
+            seed: meta.seed,
+            episode_set: meta.episode_set.clone(),
+            adapter: meta.adapter.clone(),
+            policy_checkpoint: meta.policy_checkpoint.clone(),
+            shard: meta.shard.clone(),
             rows,
             groups: group_rows,
             overall: Overall { episodes: n, successes: s, success_rate: r.success_rate, ci95: r.ci95 },

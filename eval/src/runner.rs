@@ -6,15 +6,15 @@ use std::collections::VecDeque;
 use std::path::PathBuf;
 use std::sync::Arc;
 
-use h2r_policies::{EpisodeContext, Observation, Policy, PrivilegedState, Proprio};
+use h2r_policies::{Action, EpisodeContext, Observation, Policy, PrivilegedState, Proprio};
 use h2r_scenes::{EpisodeSpec, GlyphSet, GoalMonitor, TaskSpec};
 use h2r_sim::math::Pose;
 use h2r_sim::physics::{FrameCommand, SimConfig, SimWorld};
 use h2r_sim::render::MaterialLibrary;
-use h2r_sim::render::{CameraSpec, Outputs, Renderer};
+use h2r_sim::render::{Camera, CameraSpec, Outputs, Renderer, RgbImage};
 use h2r_sim::rng::Rng;
 use h2r_sim::robot::RobotModel;
-use h2r_sim::scene_fill::{robot_scene, SceneLook};
+use h2r_sim::scene_fill::{robot_scene, ResolvedLook, SceneLook};
 use h2r_sim::video::Mp4Writer;
 use serde::{Deserialize, Serialize};
 
@@ -58,6 +58,74 @@ pub struct EpisodeResult {
 
 pub use h2r_scenes::PredicateValue;
 
+impl EpisodeResult {
+    /// An episode that failed before or outside the episode loop (e.g. a panic), with its reason.
+    #[must_use]
+    pub fn failed(spec: &EpisodeSpec, reason: String) -> Self {
+        Self {
+            index: spec.index,
+            spec: spec.clone(),
+            success: false,
+            success_once: false,
+            predicates: Vec::new(),
+            frames: 0,
+            duration_s: 0.0,
+            failure: Some(reason),
+        }
+    }
+}
+
+/// What a recorder sees of an episode once its world is built.
+pub struct EpisodeStart<'a> {
+    pub task: &'a TaskSpec,
+    pub spec: &'a EpisodeSpec,
+    pub world: &'a SimWorld,
+    pub look: &'a ResolvedLook,
+    pub camera: &'a Camera,
+    /// Physics and control settings the episode runs with.
+    pub sim: &'a SimConfig,
+}
+
+/// What a recorder sees after each control frame.
+pub struct FrameRecord<'a> {
+    pub frame: u32,
+    /// Simulated seconds at the end of the frame.
+    pub time_s: f64,
+    pub world: &'a SimWorld,
+    pub look: &'a ResolvedLook,
+    /// The robot camera's image the policy saw this frame (when rendering).
+    pub image: Option<&'a RgbImage>,
+    /// The action executed this frame (robot base frame).
+    pub action: &'a Action,
+    pub proprio: &'a Proprio,
+    pub predicates: &'a [PredicateValue],
+}
+
+/// Receives an episode as it runs (rerun recordings). Recording never changes the episode; a
+/// recorder keeps its own errors for the caller to collect.
+pub trait Recorder {
+    /// Whether [`Recorder::frame`] is wanted (the runner skips gathering a frame's values if not).
+    fn wants_frames(&self) -> bool {
+        true
+    }
+    fn begin(&mut self, start: &EpisodeStart<'_>);
+    fn frame(&mut self, frame: &FrameRecord<'_>);
+    fn end(&mut self, result: &EpisodeResult);
+}
+
+/// Records nothing.
+#[derive(Debug, Default)]
+pub struct NoRecorder;
+
+impl Recorder for NoRecorder {
+    fn wants_frames(&self) -> bool {
+        false
+    }
+    fn begin(&mut self, _: &EpisodeStart<'_>) {}
+    fn frame(&mut self, _: &FrameRecord<'_>) {}
+    fn end(&mut self, _: &EpisodeResult) {}
+}
+
 fn proprio(world: &SimWorld) -> Proprio {
     let (open, closed) = world.arm.finger_range();
     let span = (closed - open).max(1e-9);
@@ -79,12 +147,30 @@ fn privileged(world: &SimWorld) -> PrivilegedState {
     }
 }
 
+/// `<task>-<axis>[-<glyph>]-NNNN`: how an episode's frames, videos and recordings are named.
+#[must_use]
+pub fn episode_name(spec: &EpisodeSpec) -> String {
+    let glyph_part = spec.glyph.as_ref().map(|g| format!("-{g}")).unwrap_or_default();
+    format!("{}-{}{glyph_part}-{:04}", spec.task, spec.axis.as_str(), spec.index)
+}
+
 /// Runs one episode to the end. Failures of any part are recorded in the result, not raised.
 pub fn run_episode(
     task: &TaskSpec,
     spec: &EpisodeSpec,
     policy: &mut dyn Policy,
     env: &mut EpisodeEnv,
+) -> EpisodeResult {
+    run_episode_recorded(task, spec, policy, env, &mut NoRecorder)
+}
+
+/// [`run_episode`], telling `rec` about every frame.
+pub fn run_episode_recorded(
+    task: &TaskSpec,
+    spec: &EpisodeSpec,
+    policy: &mut dyn Policy,
+    env: &mut EpisodeEnv,
+    rec: &mut dyn Recorder,
 ) -> EpisodeResult {
     let mut result = EpisodeResult {
         index: spec.index,
@@ -144,8 +230,7 @@ pub fn run_episode(
     }
     let inputs = policy.inputs();
     let max_frames = (task.time_limit_s * f64::from(env.sim.control_hz)).ceil() as u32;
-    let glyph_part = spec.glyph.as_ref().map(|g| format!("-{g}")).unwrap_or_default();
-    let episode_name = format!("{}-{}{glyph_part}-{:04}", spec.task, spec.axis.as_str(), spec.index);
+    let episode_name = episode_name(spec);
     let episode_dir = env.frames_dir.as_ref().map(|d| d.join(&episode_name));
     if let Some(d) = &episode_dir {
         if let Err(e) = std::fs::create_dir_all(d) {
@@ -168,7 +253,8 @@ pub fn run_episode(
             }
         }
     }
-    let mut queue: VecDeque<h2r_policies::Action> = VecDeque::new();
+    rec.begin(&EpisodeStart { task, spec, world: &world, look: &look, camera: &camera, sim: &env.sim });
+    let mut queue: VecDeque<Action> = VecDeque::new();
     let mut ended_by_policy = false;
     for frame in 0..max_frames {
         let want_image = env.renderer.is_some();
@@ -235,6 +321,19 @@ pub fn run_episode(
             break;
         }
         monitor.update(&world);
+        if rec.wants_frames() {
+            let values = monitor.values();
+            rec.frame(&FrameRecord {
+                frame,
+                time_s: world.time(),
+                world: &world,
+                look: &look,
+                image: image.as_ref(),
+                action: &a,
+                proprio: &prop,
+                predicates: &values,
+            });
+        }
         if policy.done() {
             ended_by_policy = true;
             break;
@@ -254,5 +353,6 @@ pub fn run_episode(
             result.failure = Some(if ended_by_policy { "goal_not_met".into() } else { "timeout".into() });
         }
     }
+    rec.end(&result);
     result
 }

@@ -29,6 +29,10 @@ fn opts(seed: u64, episodes: u32, workers: usize, out: &std::path::Path) -> Eval
         suites_dir: None,
         progress: false,
         no_render: true,
+        resume: false,
+        overwrite: false,
+        shard: None,
+        rerun: None,
     }
 }
 

@@ -34,6 +34,10 @@ fn opts(suite: &str, episodes: u32, workers: usize, out: &std::path::Path) -> Ev
         suites_dir: None,
         progress: false,
         no_render: true,
+        resume: false,
+        overwrite: false,
+        shard: None,
+        rerun: None,
     }
 }
 

@@ -1,0 +1,398 @@
+//! Reports of finished runs: `report.md` in the paper's Table 1 / Table 2 layout with Wilson 95 %
+//! intervals and the paper's figures beside ours, `report.csv`, and a bar chart (`chart.svg`,
+//! `chart.png`) of success per row with interval whiskers, one colour per policy. `h2r eval` writes
+//! them for its run; `h2r report DIR...` lays several runs side by side.
+
+use std::fmt::Write as _;
+use std::path::{Path, PathBuf};
+
+use anyhow::{bail, Context, Result};
+use serde::Deserialize;
+
+use crate::chart::{BarChart, Series};
+use crate::results::{write_atomic, Results, Row, SCHEMA};
+
+#[derive(Clone, Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PaperTable1 {
+    pub caption: String,
+    pub groups: Vec<String>,
+    pub labels: Vec<String>,
+    pub rows: Vec<PaperTable1Row>,
+}
+
+#[derive(Clone, Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PaperTable1Row {
+    pub policy: String,
+    pub values: Vec<f64>,
+    pub average: f64,
+}
+
+#[derive(Clone, Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PaperTable2 {
+    pub caption: String,
+    pub policies: Vec<String>,
+    pub rows: Vec<PaperTable2Row>,
+}
+
+#[derive(Clone, Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PaperTable2Row {
+    pub group: String,
+    pub label: String,
+    pub values: Vec<f64>,
+}
+
+/// The paper's reported success rates (`assets/paper/results.toml`).
+#[derive(Clone, Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PaperFigures {
+    pub table1: PaperTable1,
+    pub table2: PaperTable2,
+    #[serde(default)]
+    pub aliases: std::collections::BTreeMap<String, String>,
+}
+
+impl PaperFigures {
+    pub fn load(path: &Path) -> Result<Self> {
+        let text = std::fs::read_to_string(path).with_context(|| format!("cannot read {}", path.display()))?;
+        let p: Self = toml::from_str(&text)
+            .map_err(|e| anyhow::anyhow!("{}: {}", path.display(), h2r_sim::toml_message(&text, &e)))?;
+        if p.table1.groups.len() != p.table1.labels.len()
+            || p.table1.rows.iter().any(|r| r.values.len() != p.table1.groups.len())
+        {
+            bail!("{}: table1: every row needs one value per group", path.display());
+        }
+        if p.table2.rows.iter().any(|r| r.values.len() != p.table2.policies.len()) {
+            bail!("{}: table2: every row needs one value per policy", path.display());
+        }
+        Ok(p)
+    }
+
+    pub fn bundled() -> Result<Self> {
+        Self::load(&h2r_sim::assets_dir().join("paper").join("results.toml"))
+    }
+
+    /// The paper's Human2Robot figure (%) for a suite group, if it reports one.
+    #[must_use]
+    pub fn h2r(&self, group: &str) -> Option<f64> {
+        let g = self.aliases.get(group).map_or(group, String::as_str);
+        if let Some(i) = self.table1.groups.iter().position(|x| x == g) {
+            return self.table1.rows.iter().find(|r| r.policy == "H2R").map(|r| r.values[i]);
+        }
+        let col = self.table2.policies.iter().position(|p| p == "H2R")?;
+        self.table2.rows.iter().find(|r| r.group == g).map(|r| r.values[col])
+    }
+}
+
+/// Reads `DIR/results.json`, refusing other schema versions with a clear error.
+pub fn read_results(dir: &Path) -> Result<Results> {
+    let path = dir.join("results.json");
+    let text = std::fs::read_to_string(&path).with_context(|| format!("cannot read {}", path.display()))?;
+    let v: serde_json::Value =
+        serde_json::from_str(&text).with_context(|| format!("{} is not valid JSON", path.display()))?;
+    let schema = v.get("schema").and_then(|s| s.as_str()).unwrap_or("(none)");
+    if schema != SCHEMA {
+        bail!("{}: schema `{schema}` is not the `{SCHEMA}` this h2r reads", path.display());
+    }
+    serde_json::from_value(v).with_context(|| format!("{}: unexpected contents", path.display()))
+}
+
+fn pct(x: f64) -> String {
+    format!("{:.1}", x * 100.0)
+}
+
+fn cell(rate: f64, ci: [f64; 2]) -> String {
+    format!("{} [{}, {}]", pct(rate), pct(ci[0]), pct(ci[1]))
+}
+
+fn policy_label(r: &Results) -> String {
+    if r.privileged {
+        format!("{} (privileged)", r.policy)
+    } else {
+        r.policy.clone()
+    }
+}
+
+fn row_label(r: &Row) -> String {
+    match &r.glyph {
+        Some(g) => format!("{} / {} [{g}]", r.task, r.axis),
+        None => format!("{} / {}", r.task, r.axis),
+    }
+}
+
+fn group_of<'a>(r: &'a Results, g: &str) -> Option<&'a crate::results::GroupRow> {
+    r.groups.iter().find(|x| x.group == g)
+}
+
+/// The reports of one or more runs.
+#[derive(Clone, Debug)]
+pub struct Report {
+    pub markdown: String,
+    pub csv: String,
+    pub svg: String,
+    pub png: Vec<u8>,
+}
+
+/// Builds the reports of `runs` (`sources[i]` names where `runs[i]` came from).
+pub fn build_report(runs: &[Results], sources: &[String], paper: &PaperFigures) -> Result<Report> {
+    let mut md = String::from("# h2r evaluation report\n\n");
+    md += "Success rates in % with Wilson 95 % intervals; the paper's figures (20 trials per task) beside them. ";
+    md += "Privileged policies read simulator state and are references, not results to compare with the paper's.\n\n";
+    md += "| run | policy | suite | episodes | success | seed | episode set | commit | renderer |\n";
+    md += "|---|---|---|---|---|---|---|---|---|\n";
+    for (r, src) in runs.iter().zip(sources) {
+        let shard = r.shard.as_ref().map(|s| format!(" (shard {s})")).unwrap_or_default();
+        let _ = writeln!(
+            md,
+            "| `{src}` | {} | {}{shard} | {} | {} | {} | {} ({} episodes, {}) | `{}` | {} |",
+            policy_label(r),
+            r.suite,
+            r.overall.episodes,
+            cell(r.overall.success_rate, r.overall.ci95),
+            r.seed,
+            r.episode_set.name,
+            r.episode_set.episodes,
+            r.episode_set.hash,
+            r.git_commit.get(..12).unwrap_or(&r.git_commit),
+            r.adapter,
+        );
+    }
+    md += "\n";
+
+    // Table 1: the basic suite's groups.
+    let t1 = &paper.table1;
+    let basic: Vec<&Results> = runs.iter().filter(|r| t1.groups.iter().any(|g| group_of(r, g).is_some())).collect();
+    if !basic.is_empty() {
+        let _ = writeln!(md, "## {} (layout of the paper's Table 1)\n", t1.caption);
+        md += "| policy |";
+        for l in &t1.labels {
+            let _ = write!(md, " {l} |");
+        }
+        md += " Average |\n|---|";
+        md += &"---|".repeat(t1.labels.len() + 1);
+        md += "\n";
+        for r in &basic {
+            let _ = write!(md, "| **{}** (h2r) |", policy_label(r));
+            let mut rates = Vec::new();
+            for g in &t1.groups {
+                match group_of(r, g) {
+                    Some(x) => {
+                        rates.push(x.success_rate);
+                        let paper_h2r = paper.h2r(g).map(|v| format!(" (paper H2R {v:.0})")).unwrap_or_default();
+                        let _ = write!(md, " {}{paper_h2r} |", cell(x.success_rate, x.ci95));
+                    }
+                    None => md += " – |",
+                }
+            }
+            let avg = if rates.is_empty() { 0.0 } else { rates.iter().sum::<f64>() / rates.len() as f64 };
+            let _ = writeln!(md, " {} |", pct(avg));
+        }
+        for p in &t1.rows {
+            let _ = write!(md, "| paper: {} |", p.policy);
+            for v in &p.values {
+                let _ = write!(md, " {v:.0} |");
+            }
+            let _ = writeln!(md, " {:.0} |", p.average);
+        }
+        md += "\nAverage: the mean of the group rates, as in the paper.\n\n";
+    }
+
+    // Table 2: generalization groups (and the suites aliased to them).
+    let t2 = &paper.table2;
+    let gen: Vec<&Results> = runs
+        .iter()
+        .filter(|r| {
+            r.groups.iter().any(|g| {
+                let g = paper.aliases.get(&g.group).unwrap_or(&g.group);
+                t2.rows.iter().any(|x| &x.group == g)
+            })
+        })
+        .collect();
+    if !gen.is_empty() {
+        let _ = writeln!(md, "## {} (layout of the paper's Table 2)\n", t2.caption);
+        md += "| axis |";
+        for p in &t2.policies {
+            let _ = write!(md, " paper {p} |");
+        }
+        for r in &gen {
+            let _ = write!(md, " **{}** on {} (h2r) |", policy_label(r), r.suite);
+        }
+        md += "\n|---|";
+        md += &"---|".repeat(t2.policies.len() + gen.len());
+        md += "\n";
+        for row in &t2.rows {
+            let _ = write!(md, "| {} |", row.label);
+            for v in &row.values {
+                let _ = write!(md, " {v:.0} |");
+            }
+            for r in &gen {
+                let g = r.groups.iter().find(|g| paper.aliases.get(&g.group).unwrap_or(&g.group) == &row.group);
+                match g {
+                    Some(x) => {
+                        let _ = write!(md, " {} |", cell(x.success_rate, x.ci95));
+                    }
+                    None => md += " – |",
+                }
+            }
+            md += "\n";
+        }
+        md += "\n";
+    }
+
+    // Every row of every run.
+    md += "## Rows\n\n![success per row](chart.png)\n\n";
+    md += "| policy | suite | group | task / axis | episodes | successes | success [95 % CI] | success once | paper H2R |\n";
+    md += "|---|---|---|---|---|---|---|---|---|\n";
+    let mut csv = String::from(
+        "policy,privileged,suite,level,group,task,axis,glyph,episodes,successes,success_rate,ci95_low,ci95_high,successes_once,paper_h2r\n",
+    );
+    for r in runs {
+        for row in &r.rows {
+            let group = row.group.clone().unwrap_or_default();
+            let paper_v = row.group.as_deref().and_then(|g| paper.h2r(g));
+            let _ = writeln!(
+                md,
+                "| {} | {} | {} | {} | {} | {} | {} | {} | {} |",
+                policy_label(r),
+                r.suite,
+                if group.is_empty() { "–" } else { &group },
+                row_label(row),
+                row.episodes,
+                row.successes,
+                cell(row.success_rate, row.ci95),
+                row.successes_once,
+                paper_v.map_or_else(|| "–".to_string(), |v| format!("{v:.0}")),
+            );
+            let _ = writeln!(
+                csv,
+                "{},{},{},row,{},{},{},{},{},{},{},{},{},{},{}",
+                r.policy,
+                r.privileged,
+                r.suite,
+                group,
+                row.task,
+                row.axis,
+                row.glyph.clone().unwrap_or_default(),
+                row.episodes,
+                row.successes,
+                row.success_rate,
+                row.ci95[0],
+                row.ci95[1],
+                row.successes_once,
+                paper_v.map(|v| v.to_string()).unwrap_or_default()
+            );
+        }
+        for g in &r.groups {
+            let paper_v = paper.h2r(&g.group);
+            let _ = writeln!(
+                csv,
+                "{},{},{},group,{},,,,{},{},{},{},{},,{}",
+                r.policy,
+                r.privileged,
+                r.suite,
+                g.group,
+                g.episodes,
+                g.successes,
+                g.success_rate,
+                g.ci95[0],
+                g.ci95[1],
+                paper_v.map(|v| v.to_string()).unwrap_or_default()
+            );
+        }
+        let o = &r.overall;
+        let _ = writeln!(
+            csv,
+            "{},{},{},overall,,,,,{},{},{},{},{},,",
+            r.policy, r.privileged, r.suite, o.episodes, o.successes, o.success_rate, o.ci95[0], o.ci95[1]
+        );
+    }
+    md += "\n";
+    let failing: Vec<&Results> = runs.iter().filter(|r| !r.failures.is_empty()).collect();
+    if !failing.is_empty() {
+        md += "## Failures\n\n| policy | suite | reason | episodes |\n|---|---|---|---|\n";
+        for r in failing {
+            for (reason, n) in &r.failures {
+                let _ = writeln!(md, "| {} | {} | {reason} | {n} |", policy_label(r), r.suite);
+            }
+        }
+        md += "\n";
+    }
+
+    // The chart: one bar per row and policy; rows of all runs, in first-seen order.
+    let mut labels: Vec<String> = Vec::new();
+    for r in runs {
+        for row in &r.rows {
+            let l = format!("{} {}", r.suite, row_label(row));
+            if !labels.contains(&l) {
+                labels.push(l);
+            }
+        }
+    }
+    let mut series: Vec<Series> = Vec::new();
+    for r in runs {
+        let name = format!("{} ({})", policy_label(r), r.suite);
+        let mut values = vec![None; labels.len()];
+        for row in &r.rows {
+            let l = format!("{} {}", r.suite, row_label(row));
+            if let Some(i) = labels.iter().position(|x| *x == l) {
+                values[i] = Some((row.success_rate, row.ci95));
+            }
+        }
+        // Runs of one policy on several suites share a colour.
+        let colour = runs.iter().position(|x| x.policy == r.policy).unwrap_or(0);
+        series.push(Series { name, colour, values });
+    }
+    let chart = BarChart { title: "success per row (95 % Wilson interval)".into(), labels, series };
+    Ok(Report { markdown: md, csv, svg: chart.svg(), png: chart.png()? })
+}
+
+/// Writes a report's four files into `dir`, each atomically.
+pub fn write_report(dir: &Path, report: &Report) -> Result<()> {
+    for (name, bytes) in [
+        ("report.md", report.markdown.as_bytes()),
+        ("report.csv", report.csv.as_bytes()),
+        ("chart.svg", report.svg.as_bytes()),
+        ("chart.png", report.png.as_slice()),
+    ] {
+        let p = dir.join(name);
+        write_atomic(&p, bytes).with_context(|| format!("cannot write {}", p.display()))?;
+    }
+    Ok(())
+}
+
+/// `results.json` and the reports of a finished run.
+pub fn write_run_outputs(dir: &Path, results: &Results) -> Result<()> {
+    let paper = PaperFigures::bundled()?;
+    // The folder is named `.`: its report reads the same wherever the folder is (and a merge of
+    // shards writes the same report as the single run).
+    let report = build_report(std::slice::from_ref(results), &[".".to_string()], &paper)?;
+    write_report(dir, &report)?;
+    // results.json last: its presence marks the run finished.
+    let mut bytes = serde_json::to_vec_pretty(results)?;
+    bytes.push(b'\n');
+    let p = dir.join("results.json");
+    write_atomic(&p, &bytes).with_context(|| format!("cannot write {}", p.display()))
+}
+
+/// `h2r report DIR... [--out DIR]`: re-renders the reports of existing result folders, side by side.
+pub fn run_report(dirs: &[PathBuf], out: Option<&Path>) -> Result<PathBuf> {
+    if dirs.is_empty() {
+        bail!("h2r report: name at least one results folder");
+    }
+    let runs: Vec<Results> = dirs.iter().map(|d| read_results(d)).collect::<Result<_>>()?;
+    let out = match (out, dirs) {
+        (Some(o), _) => o.to_path_buf(),
+        (None, [one]) => one.clone(),
+        (None, _) => bail!("h2r report: several folders need --out DIR for the combined report"),
+    };
+    crate::eval_run::check_writable(&out, "--out")?;
+    // A folder reported into itself is `.`, as `h2r eval` names it.
+    let sources: Vec<String> =
+        dirs.iter().map(|d| if *d == out { ".".to_string() } else { d.display().to_string() }).collect();
+    let report = build_report(&runs, &sources, &PaperFigures::bundled()?)?;
+    write_report(&out, &report)?;
+    Ok(out)
+}
