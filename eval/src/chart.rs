@@ -256,7 +256,7 @@ mod tests {
             let i = ((y * info.width + x) * 3) as usize;
             [buf[i], buf[i + 1], buf[i + 2]]
         };
-        assert_eq!(at(l.plot_x + PLOT_W / 4, l.top + 3), PALETTE[0]);
-        assert_eq!(at(l.plot_x + PLOT_W / 4, l.top + l.row_h + 3), [255, 255, 255]);
+        assert_eq!(at(l.plot_x + PLOT_W / 3, l.top + 3), PALETTE[0]);
+        assert_eq!(at(l.plot_x + PLOT_W / 3, l.top + l.row_h + 3), [255, 255, 255]);
     }
 }

@@ -10,8 +10,8 @@ use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::{mpsc, Arc};
 
+use crate::retarget::make_policy;
 use anyhow::{anyhow, bail, Context, Result};
-use h2r_policies::make_policy;
 use h2r_scenes::suite::episode_set_file;
 use h2r_scenes::{
     load_suite, load_task, sample_episode, suites_dir, tasks_dir, Axis, EpisodeSpec, GlyphSet, TaskSpec, Variants,
@@ -379,14 +379,14 @@ pub fn run_eval(opts: &EvalOptions) -> Result<Results> {
             bail!("--shard {sh}: the episode set has only {} episodes, fewer than {} shards", jobs.len(), sh.count);
         }
     }
-    // The policy name is checked before any work starts.
-    let probe_policy = make_policy(&opts.policy)?;
-    let inputs = probe_policy.inputs();
-    drop(probe_policy);
     let model = Arc::new(load_urdf(&opts.urdf)?);
     if model.dof() != 7 {
         bail!("URDF {}: expected a 7-DoF arm, found {} movable joints on the chain", opts.urdf.display(), model.dof());
     }
+    // The policy name is checked before any work starts.
+    let probe_policy = make_policy(&opts.policy, &model)?;
+    let inputs = probe_policy.inputs();
+    drop(probe_policy);
     opts.camera.validate().map_err(|e| anyhow!("camera: {e}"))?;
     check_writable(&opts.out, "--out")?;
     if let Some(f) = &opts.frames {
@@ -491,7 +491,7 @@ pub fn run_eval(opts: &EvalOptions) -> Result<Results> {
             let (materials, look, camera) = (materials.clone(), look.clone(), opts.camera.clone());
             scope.spawn(move || {
                 let setup = || -> Result<(Box<dyn h2r_policies::Policy>, EpisodeEnv)> {
-                    let policy = make_policy(&policy_name)?;
+                    let policy = make_policy(&policy_name, &model)?;
                     let renderer = if render { Some(Renderer::new()?) } else { None };
                     if let (Some(r), Ok(mut a)) = (&renderer, adapter.lock()) {
                         a.get_or_insert_with(|| r.adapter().to_string());
@@ -545,10 +545,10 @@ pub fn run_eval(opts: &EvalOptions) -> Result<Results> {
                                 .cloned()
                                 .or_else(|| panic.downcast_ref::<&str>().map(|s| (*s).to_string()))
                                 .unwrap_or_else(|| "unknown panic".into());
-                            match make_policy(&policy_name) {
+                            match make_policy(&policy_name, &env.model) {
                                 Ok(p) => policy = p,
                                 Err(e) => {
-                                    let _ = tx.send(Err(e.into()));
+                                    let _ = tx.send(Err(e));
                                     return;
                                 }
                             }

@@ -12,6 +12,7 @@ pub mod record;
 pub mod render_cmd;
 pub mod report;
 pub mod results;
+pub mod retarget;
 pub mod runner;
 pub mod view;
 

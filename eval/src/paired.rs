@@ -322,6 +322,126 @@ fn robot_anchors() -> Anchors {
     }
 }
 
+/// The operator's side of a paired episode: the human workspace with the hand, the headset frame,
+/// the scripted demonstration, the calibrated alignment and the serial link. It is fixed by the
+/// episode spec and the robot's start state; each [`Teleoperator::step`] moves the hand one frame
+/// and returns the retargeted command the robot receives.
+pub struct Teleoperator {
+    pub human: HumanWorld,
+    pub demo: Demonstration,
+    pub headset: Headset,
+    pub latency_s: f64,
+    align: Alignment,
+    retarget: RotationRetarget,
+    pinch_map: PinchToGripper,
+    lag: SerialLag,
+    /// Headset units to metres.
+    metric: f64,
+    dt: f64,
+    /// Frames of the episode: the task's time limit, or the demonstration if longer.
+    pub max_frames: u32,
+}
+
+/// What the operator does in one frame, as tracked and as sent.
+#[derive(Clone, Debug)]
+pub struct TeleopStep {
+    /// Keypoints in the headset frame.
+    pub keypoints: Vec<Point3<f64>>,
+    /// The wrist in the headset frame.
+    pub hand_transform: Iso,
+    pub pinch_m: f64,
+    /// The command after the serial lag: TCP in the robot base frame, gripper in [0, 1].
+    pub tcp: Iso,
+    pub gripper: f64,
+}
+
+impl Teleoperator {
+    /// The operator for `spec`, calibrated against the robot world `robot` at its start state.
+    pub fn new(task: &TaskSpec, spec: &EpisodeSpec, robot: &SimWorld, sim: &SimConfig) -> Result<Self> {
+        let hand_model = HandModel::default();
+        let mut rng = Rng::derive(spec.seed, &["paired", &spec.task.0, spec.axis.as_str(), &spec.index.to_string()]);
+        let headset = Headset::sample(&mut rng);
+        let latency_s = rng.uniform(0.1, 0.3);
+
+        // The human workspace: the same table and objects where the robot's are.
+        let placeholder = HandPose { wrist: Pose::from_iso(&Iso::translation(0.0, 0.0, 1.0)), curl: 0.25, pinch: 0.0 };
+        let mut human = HumanWorld::new(sim, &robot.table, hand_model.clone(), placeholder);
+        for o in &robot.objects {
+            human.add_object(&o.spec, &o.pose(&robot.physics));
+        }
+        let start_tcp = robot.base.inverse() * robot.tcp_pose();
+        // The TCP's yaw at the start (it points down; its x axis's heading).
+        let x_axis = start_tcp.rotation * Vector3::x();
+        let start_yaw = x_axis.y.atan2(x_axis.x);
+        let demo = Demonstration::plan(task, &human, start_tcp.translation.vector, start_yaw, &mut rng)?;
+
+        // Calibration as in the paper: the operator pinches at each anchor; the headset records the
+        // index MCP there; the robot's anchors are the same points for its TCP.
+        let ra = robot_anchors();
+        let mcp_at = |p: &Point3<f64>| {
+            let pose = demo.pose_at(&p.coords, 0.0, demo.ref_pinch());
+            headset.point(&hand_model.keypoints(&pose)[INDEX_MCP])
+        };
+        let ha = Anchors { origin: mcp_at(&ra.origin), x_end: mcp_at(&ra.x_end), y_end: mcp_at(&ra.y_end) };
+        let align = Alignment::new(&ha, &ra, Alignment::metric_eta(&ha, &ra))?;
+        // Headset units to metres: the metric η is the headset's scale.
+        let metric = align.eta;
+        let m_h0 = headset.rotation * demo.rotation(0.0);
+        let retarget = RotationRetarget::new(&m_h0, &start_tcp.rotation.to_rotation_matrix(), &align.frame_rotation());
+        let first = demo.pose(0);
+        human.hand = first.clone();
+        human.step_frame(&first);
+        let max_frames = ((task.time_limit_s * f64::from(sim.control_hz)).ceil() as u32).max(demo.frames());
+        Ok(Self {
+            human,
+            demo,
+            headset,
+            latency_s,
+            align,
+            retarget,
+            pinch_map: PinchToGripper::default(),
+            lag: SerialLag::new(latency_s),
+            metric,
+            dt: 1.0 / f64::from(sim.control_hz),
+            max_frames,
+        })
+    }
+
+    /// Whether the episode is over at frame `f`: half a second after the demonstration ends, the
+    /// robot has settled.
+    #[must_use]
+    pub fn finished_after(&self, f: u32) -> bool {
+        f >= self.demo.frames() + 15 || f + 1 >= self.max_frames
+    }
+
+    /// Frame `f`: the hand moves (and, with `film`, the human workspace steps so its objects follow
+    /// a pinch); tracking and retargeting give the robot's command.
+    pub fn step(&mut self, f: u32, film: bool) -> TeleopStep {
+        let pose = self.demo.pose(f.min(self.demo.frames().saturating_sub(1)));
+        if film {
+            self.human.step_frame(&pose);
+        } else {
+            self.human.hand = pose.clone();
+        }
+        // Tracking, in the headset frame.
+        let kp = self.human.hand_model.keypoints(&pose);
+        let kp_h: Vec<Point3<f64>> = kp.iter().map(|p| self.headset.point(p)).collect();
+        let wrist = pose.wrist.to_iso();
+        let m_hi = self.headset.rotation * wrist.rotation.to_rotation_matrix();
+        let hand_transform = Iso::from_parts(
+            Translation3::from(self.headset.point(&Point3::from(wrist.translation.vector)).coords),
+            UnitQuaternion::from_rotation_matrix(&m_hi),
+        );
+        let pinch_m = (kp_h[THUMB_TIP] - kp_h[INDEX_TIP]).norm() * self.metric;
+        // Retargeting: index MCP → TCP position, hand rotation → TCP rotation, pinch → gripper.
+        let p_r = self.align.position(&kp_h[INDEX_MCP]);
+        let m_r = self.retarget.rotation(&m_hi);
+        let target = Iso::from_parts(Translation3::from(p_r.coords), UnitQuaternion::from_rotation_matrix(&m_r));
+        let (tcp, gripper) = self.lag.step(&target, self.pinch_map.command(pinch_m), self.dt);
+        TeleopStep { keypoints: kp_h, hand_transform, pinch_m, tcp, gripper }
+    }
+}
+
 /// Builds both workspaces of a paired episode, runs the demonstration with live retargeting, and
 /// calls `on_frame` after every control frame with both worlds (for rendering and recording).
 pub fn run_paired(
@@ -332,66 +452,13 @@ pub fn run_paired(
     mut on_frame: impl FnMut(&HumanWorld, &SimWorld, &PairedFrame) -> Result<()>,
 ) -> Result<PairedEpisode> {
     let mut robot = spec.build_world(task, model, sim)?;
-    let hand_model = HandModel::default();
-    let mut rng = Rng::derive(spec.seed, &["paired", &spec.task.0, spec.axis.as_str(), &spec.index.to_string()]);
-    let headset = Headset::sample(&mut rng);
-    let latency_s = rng.uniform(0.1, 0.3);
-
-    // The human workspace: the same table and objects where the robot's are.
-    let placeholder = HandPose { wrist: Pose::from_iso(&Iso::translation(0.0, 0.0, 1.0)), curl: 0.25, pinch: 0.0 };
-    let mut human = HumanWorld::new(sim, &robot.table, hand_model.clone(), placeholder);
-    for o in &robot.objects {
-        human.add_object(&o.spec, &o.pose(&robot.physics));
-    }
-    let start_tcp = robot.base.inverse() * robot.tcp_pose();
-    // The TCP's yaw at the start (it points down; its x axis's heading).
-    let x_axis = start_tcp.rotation * Vector3::x();
-    let start_yaw = x_axis.y.atan2(x_axis.x);
-    let demo = Demonstration::plan(task, &human, start_tcp.translation.vector, start_yaw, &mut rng)?;
-
-    // Calibration as in the paper: the operator pinches at each anchor; the headset records the
-    // index MCP there; the robot's anchors are the same points for its TCP.
-    let ra = robot_anchors();
-    let mcp_at = |p: &Point3<f64>| {
-        let pose = demo.pose_at(&p.coords, 0.0, demo.ref_pinch());
-        headset.point(&hand_model.keypoints(&pose)[INDEX_MCP])
-    };
-    let ha = Anchors { origin: mcp_at(&ra.origin), x_end: mcp_at(&ra.x_end), y_end: mcp_at(&ra.y_end) };
-    let align = Alignment::new(&ha, &ra, Alignment::metric_eta(&ha, &ra))?;
-    // Headset units to metres: the metric η is the headset's scale.
-    let metric = align.eta;
-    let m_h0 = headset.rotation * demo.rotation(0.0);
-    let retarget = RotationRetarget::new(&m_h0, &start_tcp.rotation.to_rotation_matrix(), &align.frame_rotation());
-    let pinch_map = PinchToGripper::default();
-    let mut lag = SerialLag::new(latency_s);
-
+    let mut op = Teleoperator::new(task, spec, &robot, sim)?;
     let mut monitor = h2r_scenes::GoalMonitor::new(&task.goal, &robot, None);
-    let first = demo.pose(0);
-    human.hand = first.clone();
-    human.step_frame(&first);
-    let max_frames = ((task.time_limit_s * f64::from(sim.control_hz)).ceil() as u32).max(demo.frames());
-    let mut frames = Vec::with_capacity(max_frames as usize);
+    let mut frames = Vec::with_capacity(op.max_frames as usize);
     let mut success_once = false;
-    let dt = 1.0 / f64::from(sim.control_hz);
-    for f in 0..max_frames {
-        let pose = demo.pose(f.min(demo.frames() - 1));
-        human.step_frame(&pose);
-        // Tracking, in the headset frame.
-        let kp = hand_model.keypoints(&pose);
-        let kp_h: Vec<Point3<f64>> = kp.iter().map(|p| headset.point(p)).collect();
-        let wrist = pose.wrist.to_iso();
-        let m_hi = headset.rotation * wrist.rotation.to_rotation_matrix();
-        let hand_transform = Iso::from_parts(
-            Translation3::from(headset.point(&Point3::from(wrist.translation.vector)).coords),
-            UnitQuaternion::from_rotation_matrix(&m_hi),
-        );
-        let pinch_m = (kp_h[THUMB_TIP] - kp_h[INDEX_TIP]).norm() * metric;
-        // Retargeting: index MCP → TCP position, hand rotation → TCP rotation, pinch → gripper.
-        let p_r = align.position(&kp_h[INDEX_MCP]);
-        let m_r = retarget.rotation(&m_hi);
-        let target = Iso::from_parts(Translation3::from(p_r.coords), UnitQuaternion::from_rotation_matrix(&m_r));
-        let (cmd, grip) = lag.step(&target, pinch_map.command(pinch_m), dt);
-        robot.step_frame(&FrameCommand { tcp: robot.base * cmd, gripper: grip });
+    for f in 0..op.max_frames {
+        let t = op.step(f, true);
+        robot.step_frame(&FrameCommand { tcp: robot.base * t.tcp, gripper: t.gripper });
         if !robot.is_healthy() {
             bail!("episode {}: physics_unstable", spec.index);
         }
@@ -401,26 +468,25 @@ pub fn run_paired(
         let (open, closed) = robot.arm.finger_range();
         let rec = PairedFrame {
             frame: f,
-            time_s: f64::from(f + 1) * dt,
-            hand_keypoints: kp_h.iter().map(|p| [p.x, p.y, p.z]).collect(),
-            hand_transform: Pose::from_iso(&hand_transform),
-            pinch_m,
-            action_tcp: Pose::from_iso(&cmd),
-            action_gripper: grip,
+            time_s: f64::from(f + 1) * op.dt,
+            hand_keypoints: t.keypoints.iter().map(|p| [p.x, p.y, p.z]).collect(),
+            hand_transform: Pose::from_iso(&t.hand_transform),
+            pinch_m: t.pinch_m,
+            action_tcp: Pose::from_iso(&t.tcp),
+            action_gripper: t.gripper,
             tcp: Pose::from_iso(&(robot.base.inverse() * robot.tcp_pose())),
             gripper: ((robot.arm.finger_position(&robot.physics) - open) / (closed - open).max(1e-9)).clamp(0.0, 1.0),
             joint_positions: robot.arm.arm_positions(&robot.physics),
             joint_velocities: robot.arm.arm_velocities(&robot.physics),
         };
-        on_frame(&human, &robot, &rec)?;
+        on_frame(&op.human, &robot, &rec)?;
         frames.push(rec);
-        // Half a second after the demonstration ends, the robot has settled.
-        if f >= demo.frames() + 15 {
+        if f >= op.demo.frames() + 15 {
             break;
         }
     }
     let success = monitor.values().iter().filter(|p| !p.path.contains('.')).all(|p| p.value);
-    Ok(PairedEpisode { spec: spec.clone(), latency_s, frames, success, success_once })
+    Ok(PairedEpisode { spec: spec.clone(), latency_s: op.latency_s, frames, success, success_once })
 }
 
 /// Summary of a `h2r teleop` run.

@@ -4,7 +4,6 @@ use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
 use anyhow::{bail, Context, Result};
-use h2r_policies::make_policy;
 use h2r_scenes::{load_task, tasks_dir, EpisodeSpec};
 use h2r_sim::physics::SimConfig;
 use h2r_sim::render::{CameraSpec, MaterialLibrary, Renderer};
@@ -42,7 +41,8 @@ pub fn read_episode(arg: &str) -> Result<EpisodeSpec> {
 pub fn run_view(arg: &str, policy: &str, connect: Option<&str>, out: Option<&Path>) -> Result<String> {
     let spec = read_episode(arg)?;
     let task = load_task(&tasks_dir(), &spec.task.0)?;
-    let mut policy = make_policy(policy)?;
+    let model = Arc::new(load_urdf(&h2r_sim::xarm7_urdf())?);
+    let mut policy = crate::retarget::make_policy(policy, &model)?;
     let (target, said) = match (connect, out) {
         (Some(_), Some(_)) => bail!("--connect and --out: pass one"),
         (Some(url), None) => (Target::Connect(url.to_string()), format!("streamed {} to {url}", episode_name(&spec))),
@@ -59,7 +59,7 @@ pub fn run_view(arg: &str, policy: &str, connect: Option<&str>, out: Option<&Pat
         }
     };
     let mut env = EpisodeEnv {
-        model: Arc::new(load_urdf(&h2r_sim::xarm7_urdf())?),
+        model,
         sim: SimConfig::default(),
         camera: CameraSpec::default(),
         renderer: Some(Renderer::new()?),
