@@ -331,19 +331,23 @@ pub fn build_report(runs: &[Results], sources: &[String], paper: &PaperFigures) 
             }
         }
     }
+    // One series per policy (its runs on several suites fill different rows).
     let mut series: Vec<Series> = Vec::new();
     for r in runs {
-        let name = format!("{} ({})", policy_label(r), r.suite);
-        let mut values = vec![None; labels.len()];
+        let name = policy_label(r);
+        let k = match series.iter().position(|s| s.name == name) {
+            Some(k) => k,
+            None => {
+                series.push(Series { name, colour: series.len(), values: vec![None; labels.len()] });
+                series.len() - 1
+            }
+        };
         for row in &r.rows {
             let l = format!("{} {}", r.suite, row_label(row));
             if let Some(i) = labels.iter().position(|x| *x == l) {
-                values[i] = Some((row.success_rate, row.ci95));
+                series[k].values[i] = Some((row.success_rate, row.ci95));
             }
         }
-        // Runs of one policy on several suites share a colour.
-        let colour = runs.iter().position(|x| x.policy == r.policy).unwrap_or(0);
-        series.push(Series { name, colour, values });
     }
     let chart = BarChart { title: "success per row (95 % Wilson interval)".into(), labels, series };
     Ok(Report { markdown: md, csv, svg: chart.svg(), png: chart.png()? })
