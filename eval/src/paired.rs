@@ -64,6 +64,10 @@ struct Key {
     tool: Vector3<f64>,
     yaw: f64,
     pinch: f64,
+    /// A turn of the hand by `tilt` radians about the world axis `axis`, after the yaw (0 but for
+    /// holding something upright).
+    tilt: f64,
+    axis: Vector3<f64>,
     /// Seconds to get here from the previous keyframe.
     duration: f64,
 }
@@ -74,6 +78,8 @@ pub struct Demonstration {
     keys: Vec<Key>,
     ref_pinch: f64,
     tool_in_hand: Vector3<f64>,
+    /// The index MCP in the wrist frame (the tracked point).
+    mcp_in_hand: Vector3<f64>,
     canonical: Rotation3<f64>,
     tremor: Vec<Vector3<f64>>,
     frame_dt: f64,
@@ -103,6 +109,7 @@ impl Demonstration {
         let ref_pinch = model.pinch_for_aperture(0.034);
         let k = model.keypoints_local(0.0, ref_pinch);
         let tool_in_hand = nalgebra::center(&k[THUMB_TIP], &k[INDEX_TIP]).coords;
+        let mcp_in_hand = k[INDEX_MCP].coords;
         let canonical = canonical_rotation(&model, ref_pinch);
         let cfg = h2r_policies::ScriptedConfig::default();
         let pinch_map = PinchToGripper::default();
@@ -133,6 +140,8 @@ impl Demonstration {
         let cruise = rng.uniform(0.13, 0.18);
         let p = |x: f64, y: f64, z: f64| Vector3::new(x, y, z);
         let mut targets: Vec<(Vector3<f64>, f64, f64, f64)> = Vec::new(); // tool, yaw, pinch, speed
+                                                                          // The tilt and its axis of each target (index-aligned; zero for all but hold_upright).
+        let mut tilts: Vec<(usize, f64, Vector3<f64>)> = Vec::new();
         for step in &task.script {
             match step {
                 Step::PickPlace { object, .. } | Step::Carry { object, .. } => {
@@ -199,6 +208,49 @@ impl Demonstration {
                     moved.translation.vector += Vector3::new(d[0], d[1], 0.0) * *distance;
                     poses.insert(object.clone(), moved);
                 }
+                Step::HoldUpright { object, height } => {
+                    // As the scripted planner: grasp across the rod, lift, turn about the vertical
+                    // until the rod lies across the radial direction, then a quarter turn about the
+                    // jaw axis, and hold. The hand turns as the tool should (the retargeting maps
+                    // the hand's rotation relative to its start onto the TCP's).
+                    let shape = shape_of(object)?;
+                    let o = poses[object.as_str()];
+                    let (abs_yaw, grasp_z) = h2r_policies::top_grasp(&cfg, &shape, &o);
+                    let yaw = rel_yaw(abs_yaw);
+                    let ov = o.translation.vector;
+                    let lift = height.max(shape.half_length() + 0.05) - (ov.z - grasp_z);
+                    let grasp_pinch =
+                        model.pinch_for_aperture((h2r_sim::human::pinch_width(&shape) - 0.006).max(0.005));
+                    let side = ov.y.atan2(ov.x) + std::f64::consts::FRAC_PI_2;
+                    let turn_by = |y: f64| {
+                        let d = (y - abs_yaw).rem_euclid(std::f64::consts::TAU);
+                        if d > std::f64::consts::PI {
+                            d - std::f64::consts::TAU
+                        } else {
+                            d
+                        }
+                    };
+                    let d1 = turn_by(side);
+                    let d2 = turn_by(side + std::f64::consts::PI);
+                    let yaw2 = yaw + if d1.abs() <= d2.abs() { d1 } else { d2 };
+                    // The jaw axis (the TCP's y) once the robot has turned by yaw2 from its start.
+                    let axis = h2r_sim::math::down_rotation(start_yaw + yaw2) * Vector3::y();
+                    let up = cruise.max(grasp_z + 0.1);
+                    targets.extend([
+                        (p(ov.x, ov.y, up), yaw, 0.0, speed),
+                        (p(ov.x, ov.y, grasp_z + 0.03), yaw, 0.0, speed),
+                        (p(ov.x, ov.y, grasp_z), yaw, 0.0, speed),
+                        (p(ov.x, ov.y, grasp_z), yaw, 0.0, speed),
+                        (p(ov.x, ov.y, grasp_z), yaw, grasp_pinch, speed),
+                        (p(ov.x, ov.y, lift), yaw, grasp_pinch, speed),
+                        (p(ov.x, ov.y, lift), yaw2, grasp_pinch, speed),
+                    ]);
+                    targets.push((p(ov.x, ov.y, lift), yaw2, grasp_pinch, speed));
+                    tilts.push((targets.len() - 1, std::f64::consts::FRAC_PI_2, axis));
+                    // Hold it up.
+                    targets.push((p(ov.x, ov.y, lift), yaw2, grasp_pinch, speed));
+                    tilts.push((targets.len() - 1, std::f64::consts::FRAC_PI_2, axis));
+                }
                 Step::Home {} => targets.push((start_tool, 0.0, 0.0, speed)),
                 other => bail!("task {}: no human demonstration for the script step {other:?} yet", task.name),
             }
@@ -206,15 +258,23 @@ impl Demonstration {
         if targets.is_empty() {
             bail!("task {}: its script is empty", task.name);
         }
-        let mut keys = vec![Key { tool: start_tool, yaw: 0.0, pinch: 0.0, duration: 0.0 }];
-        for (tool, yaw, pinch, v) in targets {
+        let mut keys =
+            vec![Key { tool: start_tool, yaw: 0.0, pinch: 0.0, tilt: 0.0, axis: Vector3::z(), duration: 0.0 }];
+        for (k, (tool, yaw, pinch, v)) in targets.into_iter().enumerate() {
             let prev = keys[keys.len() - 1];
+            let (tilt, axis) = tilts.iter().find(|t| t.0 == k).map_or((0.0, prev.axis), |t| (t.1, t.2));
             let dist = (tool - prev.tool).norm();
             let mut d = (dist / v).max((yaw - prev.yaw).abs() / 1.5).max(0.45);
             if (pinch - prev.pinch).abs() > 0.2 {
                 d = d.max(rng.uniform(0.45, 0.7));
             }
-            keys.push(Key { tool, yaw, pinch, duration: d * rng.uniform(0.9, 1.1) });
+            if (tilt - prev.tilt).abs() > 1e-9 {
+                d = d.max(1.5);
+            } else if tilt > 0.0 {
+                // Holding still, tilted: the hold of the scripted planner.
+                d = d.max(1.0);
+            }
+            keys.push(Key { tool, yaw, pinch, tilt, axis, duration: d * rng.uniform(0.9, 1.1) });
         }
         // Hold still a moment at the end.
         let last = keys[keys.len() - 1];
@@ -230,7 +290,7 @@ impl Demonstration {
             t += (w - t) * 0.45;
             tremor.push(t);
         }
-        Ok(Self { keys, ref_pinch, tool_in_hand, canonical, tremor, frame_dt })
+        Ok(Self { keys, ref_pinch, tool_in_hand, mcp_in_hand, canonical, tremor, frame_dt })
     }
 
     /// Number of frames the demonstration lasts.
@@ -254,9 +314,19 @@ impl Demonstration {
     /// Hand pose with the pinch point at `tool`.
     #[must_use]
     pub fn pose_at(&self, tool: &Vector3<f64>, yaw: f64, pinch: f64) -> HandPose {
-        let r = self.rotation(yaw);
+        self.pose_tilted(tool, yaw, 0.0, &Vector3::z(), pinch)
+    }
+
+    /// [`Demonstration::pose_at`], then turned by `tilt` about the world axis `axis` through the
+    /// index MCP (the operator turns the hand about the knuckle, so the tracked point, and the
+    /// robot's TCP with it, stays put while the held object turns).
+    fn pose_tilted(&self, tool: &Vector3<f64>, yaw: f64, tilt: f64, axis: &Vector3<f64>, pinch: f64) -> HandPose {
+        let turn = Rotation3::from_axis_angle(&nalgebra::Unit::new_normalize(*axis), tilt);
+        let r0 = self.rotation(yaw);
+        let r = turn * r0;
+        let mcp = tool - r0 * self.tool_in_hand + r0 * self.mcp_in_hand;
         let wrist =
-            Iso::from_parts(Translation3::from(tool - r * self.tool_in_hand), UnitQuaternion::from_rotation_matrix(&r));
+            Iso::from_parts(Translation3::from(mcp - r * self.mcp_in_hand), UnitQuaternion::from_rotation_matrix(&r));
         HandPose { wrist: Pose::from_iso(&wrist), curl: 0.25, pinch }
     }
 
@@ -278,7 +348,8 @@ impl Demonstration {
         let tool = a.tool + (b.tool - a.tool) * s + self.tremor[(f as usize).min(self.tremor.len() - 1)];
         let yaw = a.yaw + (b.yaw - a.yaw) * s;
         let pinch = a.pinch + (b.pinch - a.pinch) * s;
-        self.pose_at(&tool, yaw, pinch)
+        let tilt = a.tilt + (b.tilt - a.tilt) * s;
+        self.pose_tilted(&tool, yaw, tilt, &b.axis, pinch)
     }
 }
 
