@@ -321,12 +321,16 @@ impl Demonstration {
     /// index MCP (the operator turns the hand about the knuckle, so the tracked point, and the
     /// robot's TCP with it, stays put while the held object turns).
     fn pose_tilted(&self, tool: &Vector3<f64>, yaw: f64, tilt: f64, axis: &Vector3<f64>, pinch: f64) -> HandPose {
-        let turn = Rotation3::from_axis_angle(&nalgebra::Unit::new_normalize(*axis), tilt);
         let r0 = self.rotation(yaw);
-        let r = turn * r0;
-        let mcp = tool - r0 * self.tool_in_hand + r0 * self.mcp_in_hand;
-        let wrist =
-            Iso::from_parts(Translation3::from(mcp - r * self.mcp_in_hand), UnitQuaternion::from_rotation_matrix(&r));
+        let (r, origin) = if tilt == 0.0 {
+            (r0, tool - r0 * self.tool_in_hand)
+        } else {
+            let turn = Rotation3::from_axis_angle(&nalgebra::Unit::new_normalize(*axis), tilt);
+            let r = turn * r0;
+            let mcp = tool - r0 * self.tool_in_hand + r0 * self.mcp_in_hand;
+            (r, mcp - r * self.mcp_in_hand)
+        };
+        let wrist = Iso::from_parts(Translation3::from(origin), UnitQuaternion::from_rotation_matrix(&r));
         HandPose { wrist: Pose::from_iso(&wrist), curl: 0.25, pinch }
     }
 
