@@ -122,3 +122,24 @@ pub fn run_render_bench(frames: u32, width: u32, height: u32, shadow_map_size: u
     }
     Ok(RenderBench { rows, shadow_map_size, adapter: renderer.adapter().to_string() })
 }
+
+/// `h2r bench train`: the training workloads of `shared/bench/peer_torch_train.py` on our candle
+/// ops (or candle's own with `reference`), printed as JSON or text.
+pub fn run_train_bench_cli(json: bool, steps: usize, reference: bool) -> Result<()> {
+    use h2r_policies::nn::{run_train_bench, Kernels};
+    if steps == 0 || steps > 10_000 {
+        anyhow::bail!("--steps {steps} is out of range: use 1 to 10000");
+    }
+    let kernels = if reference { Kernels::Reference } else { Kernels::Fast };
+    let r = run_train_bench(steps, kernels)?;
+    if json {
+        println!("{}", serde_json::to_string(&r)?);
+    } else {
+        println!("training on candle ({:?} ops, {} threads, mean of {} steps):", r.kernels, r.threads, r.steps);
+        for (name, t) in [("unet", &r.unet), ("transformer", &r.transformer)] {
+            println!("{name:<12} {:>9} params  fwd {:>8.1} ms  step {:>8.1} ms", t.params, t.fwd_ms, t.step_ms);
+        }
+        println!("{:<12} {:>9}         fwd {:>8.1} ms (batch 1, no backward)", "unet_infer", "", r.unet_infer.fwd_ms);
+    }
+    Ok(())
+}

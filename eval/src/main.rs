@@ -178,6 +178,19 @@ enum BenchWhat {
         #[arg(long, default_value_t = 3)]
         episodes: u32,
     },
+    /// Training step times of the workloads of shared/bench/peer_torch_train.py (unet, transformer,
+    /// unet_infer) on our candle ops; compare them as ratios against PyTorch measured in the same sitting.
+    Train {
+        /// Print one JSON object instead of text.
+        #[arg(long)]
+        json: bool,
+        /// Timed steps per workload (after two warm-up steps).
+        #[arg(long, default_value_t = 10)]
+        steps: usize,
+        /// Use candle's own ops instead of ours (the baseline).
+        #[arg(long)]
+        reference: bool,
+    },
     /// Render frames per second for shadows + 4x MSAA, 4x MSAA alone and neither, one and two
     /// cameras per frame.
     Render {
@@ -391,6 +404,9 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 );
             }
             Ok(())
+        }
+        Command::Bench { what: BenchWhat::Train { json, steps, reference } } => {
+            h2r_eval::bench::run_train_bench_cli(json, steps, reference)
         }
         Command::Bench { what: BenchWhat::Render { json, frames, width, height, shadow_map } } => {
             if frames == 0 || frames > 100_000 {

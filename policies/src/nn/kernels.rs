@@ -1,0 +1,443 @@
+//! Plain-slice CPU kernels behind the custom ops in [`super::ops`]: im2col/col2im, group norm (with
+//! an optional fused SiLU), layer norm, softmax, GELU, nearest ×2 upsampling, and a vectorisable
+//! `exp`. Everything here works on contiguous `f32` slices and is parallel over rayon's pool;
+//! the gemms go through candle's CPU matmul (the `gemm` crate, itself on rayon).
+
+use rayon::prelude::*;
+
+/// Lanes of the accumulators in the reductions: wide enough for the compiler to vectorise.
+const LANES: usize = 16;
+
+/// `Σ f(i, x[i])` with lane-wise partial sums (vectorises; more accurate than one running sum).
+#[inline(always)]
+pub(crate) fn sum_map(x: &[f32], f: impl Fn(f32) -> f32) -> f32 {
+    let mut acc = [0f32; LANES];
+    let mut it = x.chunks_exact(LANES);
+    for c in &mut it {
+        for (a, &v) in acc.iter_mut().zip(c) {
+            *a += f(v);
+        }
+    }
+    let mut s: f32 = acc.iter().sum();
+    for &v in it.remainder() {
+        s += f(v);
+    }
+    s
+}
+
+/// `Σ f(x[i], y[i])` with lane-wise partial sums.
+#[inline(always)]
+pub(crate) fn sum_map2(x: &[f32], y: &[f32], f: impl Fn(f32, f32) -> f32) -> f32 {
+    let mut acc = [0f32; LANES];
+    let mut ix = x.chunks_exact(LANES);
+    let mut iy = y.chunks_exact(LANES);
+    for (cx, cy) in (&mut ix).zip(&mut iy) {
+        for ((a, &u), &v) in acc.iter_mut().zip(cx).zip(cy) {
+            *a += f(u, v);
+        }
+    }
+    let mut s: f32 = acc.iter().sum();
+    for (&u, &v) in ix.remainder().iter().zip(iy.remainder()) {
+        s += f(u, v);
+    }
+    s
+}
+
+/// `exp(x)` to about 2 ulp for x in [-87, 88] (clamped outside), branch-free so that loops over
+/// it vectorise: x = n ln2 + r, |r| ≤ ln2/2, e^r by the Cephes degree-6 polynomial, 2^n by exponent bits.
+#[inline(always)]
+pub(crate) fn fast_exp(x: f32) -> f32 {
+    const MAGIC: f32 = 12_582_912.0; // 1.5 · 2^23: adding it rounds to an integer held in the mantissa
+    let x = x.clamp(-87.0, 88.0);
+    let t = x * std::f32::consts::LOG2_E + MAGIC;
+    let n = t - MAGIC;
+    let r = x - n * 0.693_359_4 - n * -2.121_944_4e-4;
+    let p = ((((1.987_569_1e-4 * r + 1.398_199_9e-3) * r + 8.333_452e-3) * r + 4.166_579_6e-2) * r + 0.166_666_65) * r
+        + 0.5;
+    let e = p * r * r + r + 1.0;
+    let ni = (t.to_bits() as i32).wrapping_sub(MAGIC.to_bits() as i32);
+    e * f32::from_bits(((ni + 127) << 23) as u32)
+}
+
+#[inline(always)]
+pub(crate) fn sigmoid(x: f32) -> f32 {
+    1.0 / (1.0 + fast_exp(-x))
+}
+
+/// Geometry of one 2-D convolution (square stride and padding, no dilation, one group).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub(crate) struct ConvGeom {
+    pub c: usize,
+    pub h: usize,
+    pub w: usize,
+    pub o: usize,
+    pub kh: usize,
+    pub kw: usize,
+    pub stride: usize,
+    pub pad: usize,
+    pub ho: usize,
+    pub wo: usize,
+}
+
+impl ConvGeom {
+    /// Rows of the column matrix: input channels × kernel taps.
+    pub fn k(&self) -> usize {
+        self.c * self.kh * self.kw
+    }
+    /// Output pixels per image.
+    pub fn l(&self) -> usize {
+        self.ho * self.wo
+    }
+    /// A 1×1 convolution with stride 1 and no padding: the input already is its column matrix.
+    pub fn direct(&self) -> bool {
+        self.kh == 1 && self.kw == 1 && self.stride == 1 && self.pad == 0
+    }
+}
+
+/// Output positions `o` in `[lo, hi)` whose input position `o·stride + k − pad` lies in `[0, n_in)`.
+fn valid_range(k: usize, pad: usize, stride: usize, n_in: usize, n_out: usize) -> (usize, usize) {
+    let lo = if pad > k { (pad - k).div_ceil(stride) } else { 0 };
+    let hi = if n_in + pad > k { (n_in + pad - k).div_ceil(stride).min(n_out) } else { 0 };
+    (lo.min(hi), hi)
+}
+
+/// Columns of one image: `cols[(c, ki, kj), oh·wo + ow] = x[c, oh·s + ki − p, ow·s + kj − p]` (0 outside).
+pub(crate) fn im2col(x: &[f32], g: &ConvGeom, cols: &mut [f32]) {
+    let (l, taps) = (g.l(), g.kh * g.kw);
+    cols.par_chunks_mut(l).enumerate().for_each(|(r, row)| {
+        let (c, ki, kj) = (r / taps, (r % taps) / g.kw, r % g.kw);
+        let plane = &x[c * g.h * g.w..][..g.h * g.w];
+        let (lo, hi) = valid_range(kj, g.pad, g.stride, g.w, g.wo);
+        for (oh, dst) in row.chunks_mut(g.wo).enumerate() {
+            let ih = oh * g.stride + ki;
+            if ih < g.pad || ih - g.pad >= g.h {
+                dst.fill(0.0);
+                continue;
+            }
+            let src = &plane[(ih - g.pad) * g.w..][..g.w];
+            dst[..lo].fill(0.0);
+            dst[hi..].fill(0.0);
+            if g.stride == 1 {
+                let start = lo + kj - g.pad;
+                dst[lo..hi].copy_from_slice(&src[start..start + hi - lo]);
+            } else {
+                for (ow, d) in (lo..hi).zip(&mut dst[lo..hi]) {
+                    *d = src[ow * g.stride + kj - g.pad];
+                }
+            }
+        }
+    });
+}
+
+/// The adjoint of [`im2col`]: adds every column entry back onto the input pixel it was read from.
+/// `dx` (one image, `c·h·w`) is accumulated into, not overwritten.
+pub(crate) fn col2im(cols: &[f32], g: &ConvGeom, dx: &mut [f32]) {
+    let (l, taps) = (g.l(), g.kh * g.kw);
+    dx.par_chunks_mut(g.h * g.w).enumerate().for_each(|(c, plane)| {
+        for ki in 0..g.kh {
+            for kj in 0..g.kw {
+                let row = &cols[(c * taps + ki * g.kw + kj) * l..][..l];
+                let (lo, hi) = valid_range(kj, g.pad, g.stride, g.w, g.wo);
+                for (oh, src) in row.chunks(g.wo).enumerate() {
+                    let ih = oh * g.stride + ki;
+                    if ih < g.pad || ih - g.pad >= g.h {
+                        continue;
+                    }
+                    let dst = &mut plane[(ih - g.pad) * g.w..][..g.w];
+                    if g.stride == 1 {
+                        let start = lo + kj - g.pad;
+                        for (d, &v) in dst[start..start + hi - lo].iter_mut().zip(&src[lo..hi]) {
+                            *d += v;
+                        }
+                    } else {
+                        for (ow, &v) in (lo..hi).zip(&src[lo..hi]) {
+                            dst[ow * g.stride + kj - g.pad] += v;
+                        }
+                    }
+                }
+            }
+        }
+    });
+}
+
+/// Group norm geometry: `b` images of `c` channels of `s` values, `groups` groups of channels.
+#[derive(Clone, Copy, Debug)]
+pub(crate) struct GnGeom {
+    pub c: usize,
+    pub s: usize,
+    pub groups: usize,
+    pub eps: f32,
+    pub silu: bool,
+}
+
+fn mean_rstd(x: &[f32], eps: f32) -> (f32, f32) {
+    let n = x.len() as f32;
+    let mean = sum_map(x, |v| v) / n;
+    let var = sum_map(x, |v| (v - mean) * (v - mean)) / n;
+    (mean, 1.0 / (var + eps).sqrt())
+}
+
+/// `y = act((x − μ_g)/σ_g · γ_c + β_c)` per (image, group); `act` is SiLU or the identity.
+pub(crate) fn group_norm_fwd(x: &[f32], gamma: &[f32], beta: &[f32], g: &GnGeom, y: &mut [f32]) {
+    let cpg = g.c / g.groups;
+    let block = cpg * g.s;
+    y.par_chunks_mut(block).zip(x.par_chunks(block)).enumerate().for_each(|(bi, (yb, xb))| {
+        let (mean, rstd) = mean_rstd(xb, g.eps);
+        let c0 = (bi % g.groups) * cpg;
+        for (ci, (yc, xc)) in yb.chunks_mut(g.s).zip(xb.chunks(g.s)).enumerate() {
+            let scale = rstd * gamma[c0 + ci];
+            let shift = beta[c0 + ci] - mean * scale;
+            if g.silu {
+                for (o, &v) in yc.iter_mut().zip(xc) {
+                    let z = v * scale + shift;
+                    *o = z * sigmoid(z);
+                }
+            } else {
+                for (o, &v) in yc.iter_mut().zip(xc) {
+                    *o = v * scale + shift;
+                }
+            }
+        }
+    });
+}
+
+/// Backward of [`group_norm_fwd`]: writes `dx` and returns `(dγ, dβ)`.
+pub(crate) fn group_norm_bwd(
+    x: &[f32],
+    gamma: &[f32],
+    beta: &[f32],
+    dy: &[f32],
+    g: &GnGeom,
+    dx: &mut [f32],
+) -> (Vec<f32>, Vec<f32>) {
+    let cpg = g.c / g.groups;
+    let block = cpg * g.s;
+    let partials: Vec<(Vec<f32>, Vec<f32>)> = dx
+        .par_chunks_mut(block)
+        .zip(x.par_chunks(block).zip(dy.par_chunks(block)))
+        .enumerate()
+        .map(|(bi, (dxb, (xb, dyb)))| {
+            let (mean, rstd) = mean_rstd(xb, g.eps);
+            let c0 = (bi % g.groups) * cpg;
+            let (mut dgam, mut dbet) = (vec![0f32; cpg], vec![0f32; cpg]);
+            let (mut s1, mut s2) = (0f32, 0f32);
+            // Pass 1: dz (the gradient at the norm's output, through SiLU) into dx; sums per channel.
+            for ci in 0..cpg {
+                let (gm, bt) = (gamma[c0 + ci], beta[c0 + ci]);
+                let r = ci * g.s..(ci + 1) * g.s;
+                let (dzc, xc, dyc) = (&mut dxb[r.clone()], &xb[r.clone()], &dyb[r]);
+                if g.silu {
+                    for ((d, &v), &gy) in dzc.iter_mut().zip(xc).zip(dyc) {
+                        let z = (v - mean) * rstd * gm + bt;
+                        let sg = sigmoid(z);
+                        *d = gy * (sg + z * sg * (1.0 - sg));
+                    }
+                } else {
+                    dzc.copy_from_slice(dyc);
+                }
+                let db = sum_map(dzc, |v| v);
+                let dg = sum_map2(dzc, xc, |d, v| d * (v - mean)) * rstd;
+                dgam[ci] = dg;
+                dbet[ci] = db;
+                s1 += gm * db;
+                s2 += gm * dg;
+            }
+            // Pass 2: dx = rstd · (γ dz − mean(γ dz) − x̂ · mean(γ dz · x̂)).
+            let n = block as f32;
+            let (m1, m2) = (s1 / n, s2 / n);
+            for ci in 0..cpg {
+                let gm = gamma[c0 + ci];
+                let r = ci * g.s..(ci + 1) * g.s;
+                for (d, &v) in dxb[r.clone()].iter_mut().zip(&xb[r]) {
+                    let xh = (v - mean) * rstd;
+                    *d = rstd * (gm * *d - m1 - xh * m2);
+                }
+            }
+            (dgam, dbet)
+        })
+        .collect();
+    let (mut dgamma, mut dbeta) = (vec![0f32; g.c], vec![0f32; g.c]);
+    for (bi, (dg, db)) in partials.iter().enumerate() {
+        let c0 = (bi % g.groups) * cpg;
+        for ci in 0..cpg {
+            dgamma[c0 + ci] += dg[ci];
+            dbeta[c0 + ci] += db[ci];
+        }
+    }
+    (dgamma, dbeta)
+}
+
+/// Rows per rayon task in the row-wise kernels.
+fn rows_per_task(d: usize) -> usize {
+    (16384 / d.max(1)).max(1)
+}
+
+/// Layer norm without affine parameters over rows of `d` values.
+pub(crate) fn layer_norm_fwd(x: &[f32], d: usize, eps: f32, y: &mut [f32]) {
+    let chunk = rows_per_task(d) * d;
+    y.par_chunks_mut(chunk).zip(x.par_chunks(chunk)).for_each(|(yc, xc)| {
+        for (yr, xr) in yc.chunks_mut(d).zip(xc.chunks(d)) {
+            let (mean, rstd) = mean_rstd(xr, eps);
+            for (o, &v) in yr.iter_mut().zip(xr) {
+                *o = (v - mean) * rstd;
+            }
+        }
+    });
+}
+
+/// Backward of [`layer_norm_fwd`] given its output `y`: `dx = rstd · (dy − mean(dy) − y · mean(dy · y))`.
+pub(crate) fn layer_norm_bwd(x: &[f32], y: &[f32], dy: &[f32], d: usize, eps: f32, dx: &mut [f32]) {
+    let chunk = rows_per_task(d) * d;
+    dx.par_chunks_mut(chunk).zip(x.par_chunks(chunk).zip(y.par_chunks(chunk).zip(dy.par_chunks(chunk)))).for_each(
+        |(dxc, (xc, (yc, dyc)))| {
+            for (((dxr, xr), yr), dyr) in dxc.chunks_mut(d).zip(xc.chunks(d)).zip(yc.chunks(d)).zip(dyc.chunks(d)) {
+                let (_, rstd) = mean_rstd(xr, eps);
+                let n = d as f32;
+                let m1 = sum_map(dyr, |v| v) / n;
+                let m2 = sum_map2(dyr, yr, |a, b| a * b) / n;
+                for ((o, &g), &v) in dxr.iter_mut().zip(dyr).zip(yr) {
+                    *o = rstd * (g - m1 - v * m2);
+                }
+            }
+        },
+    );
+}
+
+/// Softmax of `scale · x` over one row, in place.
+pub(crate) fn softmax_row(row: &mut [f32], scale: f32) {
+    let max = row.iter().fold(f32::NEG_INFINITY, |m, &v| m.max(v));
+    for v in row.iter_mut() {
+        *v = fast_exp(scale * (*v - max));
+    }
+    let inv = 1.0 / sum_map(row, |v| v);
+    for v in row.iter_mut() {
+        *v *= inv;
+    }
+}
+
+/// Softmax of `scale · x` over rows of `d` values (`scale > 0`).
+pub(crate) fn softmax_fwd(x: &[f32], d: usize, scale: f32, y: &mut [f32]) {
+    let chunk = rows_per_task(d) * d;
+    y.par_chunks_mut(chunk).zip(x.par_chunks(chunk)).for_each(|(yc, xc)| {
+        yc.copy_from_slice(xc);
+        for r in yc.chunks_mut(d) {
+            softmax_row(r, scale);
+        }
+    });
+}
+
+/// Backward of one softmax row in place: `dy ← scale · y · (dy − Σ dy·y)`.
+pub(crate) fn softmax_row_bwd(y: &[f32], dy: &mut [f32], scale: f32) {
+    let dot = sum_map2(dy, y, |a, b| a * b);
+    for (g, &p) in dy.iter_mut().zip(y) {
+        *g = scale * p * (*g - dot);
+    }
+}
+
+/// Backward of [`softmax_fwd`] given its output `y`.
+pub(crate) fn softmax_bwd(y: &[f32], dy: &[f32], d: usize, scale: f32, dx: &mut [f32]) {
+    let chunk = rows_per_task(d) * d;
+    dx.par_chunks_mut(chunk).zip(y.par_chunks(chunk).zip(dy.par_chunks(chunk))).for_each(|(dxc, (yc, dyc))| {
+        dxc.copy_from_slice(dyc);
+        for (dr, yr) in dxc.chunks_mut(d).zip(yc.chunks(d)) {
+            softmax_row_bwd(yr, dr, scale);
+        }
+    });
+}
+
+const SQRT_2_OVER_PI: f32 = 0.797_884_6;
+const GELU_C: f32 = 0.044_715;
+
+/// `tanh(u) = 1 − 2 / (e^{2u} + 1)`, through [`fast_exp`].
+#[inline(always)]
+fn fast_tanh(u: f32) -> f32 {
+    1.0 - 2.0 / (fast_exp(2.0 * u) + 1.0)
+}
+
+/// GELU, tanh approximation (PyTorch's `approximate="tanh"`, candle's `gelu`).
+pub(crate) fn gelu_fwd(x: &[f32], y: &mut [f32]) {
+    y.par_chunks_mut(16384).zip(x.par_chunks(16384)).for_each(|(yc, xc)| {
+        for (o, &v) in yc.iter_mut().zip(xc) {
+            *o = 0.5 * v * (1.0 + fast_tanh(SQRT_2_OVER_PI * (v + GELU_C * v * v * v)));
+        }
+    });
+}
+
+pub(crate) fn gelu_bwd(x: &[f32], dy: &[f32], dx: &mut [f32]) {
+    dx.par_chunks_mut(16384).zip(x.par_chunks(16384).zip(dy.par_chunks(16384))).for_each(|(dc, (xc, gc))| {
+        for ((o, &v), &g) in dc.iter_mut().zip(xc).zip(gc) {
+            let t = fast_tanh(SQRT_2_OVER_PI * (v + GELU_C * v * v * v));
+            let du = SQRT_2_OVER_PI * (1.0 + 3.0 * GELU_C * v * v);
+            *o = g * (0.5 * (1.0 + t) + 0.5 * v * (1.0 - t * t) * du);
+        }
+    });
+}
+
+/// Nearest ×2 upsampling of planes of `h × w`.
+pub(crate) fn upsample2_fwd(x: &[f32], h: usize, w: usize, y: &mut [f32]) {
+    y.par_chunks_mut(4 * h * w).zip(x.par_chunks(h * w)).for_each(|(yp, xp)| {
+        for (i, xr) in xp.chunks(w).enumerate() {
+            let (top, bottom) = yp[2 * i * 2 * w..(2 * i + 2) * 2 * w].split_at_mut(2 * w);
+            for (j, &v) in xr.iter().enumerate() {
+                top[2 * j] = v;
+                top[2 * j + 1] = v;
+            }
+            bottom.copy_from_slice(top);
+        }
+    });
+}
+
+/// Backward of [`upsample2_fwd`]: each input pixel gathers the four it was copied to.
+pub(crate) fn upsample2_bwd(dy: &[f32], h: usize, w: usize, dx: &mut [f32]) {
+    dx.par_chunks_mut(h * w).zip(dy.par_chunks(4 * h * w)).for_each(|(xp, yp)| {
+        for (i, xr) in xp.chunks_mut(w).enumerate() {
+            let top = &yp[2 * i * 2 * w..][..2 * w];
+            let bottom = &yp[(2 * i + 1) * 2 * w..][..2 * w];
+            for (j, o) in xr.iter_mut().enumerate() {
+                *o = top[2 * j] + top[2 * j + 1] + bottom[2 * j] + bottom[2 * j + 1];
+            }
+        }
+    });
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn fast_exp_matches_std() {
+        let mut worst = 0f32;
+        let mut x = -87.0f32;
+        while x < 88.0 {
+            let (a, b) = (fast_exp(x), x.exp());
+            worst = worst.max(((a - b) / b).abs());
+            x += 0.0137;
+        }
+        assert!(worst < 3e-7, "relative error {worst}");
+        assert_eq!(fast_exp(-1000.0), (-87f32).exp());
+    }
+
+    #[test]
+    fn valid_range_matches_brute_force() {
+        for n_in in 1..7 {
+            for k in 0..4 {
+                for pad in 0..3 {
+                    for stride in 1..4 {
+                        if n_in + 2 * pad < k + 1 {
+                            continue;
+                        }
+                        let n_out = (n_in + 2 * pad - (k + 1)) / stride + 1;
+                        let want: Vec<usize> = (0..n_out)
+                            .filter(|&o| {
+                                let i = (o * stride + k) as isize - pad as isize;
+                                i >= 0 && (i as usize) < n_in
+                            })
+                            .collect();
+                        let (lo, hi) = valid_range(k, pad, stride, n_in, n_out);
+                        assert_eq!((lo..hi).collect::<Vec<_>>(), want, "n_in {n_in} k {k} pad {pad} stride {stride}");
+                    }
+                }
+            }
+        }
+    }
+}
