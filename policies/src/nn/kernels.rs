@@ -160,6 +160,20 @@ pub(crate) fn col2im(cols: &[f32], g: &ConvGeom, dx: &mut [f32]) {
     });
 }
 
+/// `dst[c, r] = src[r, c] + bias[c]` for `src` of `rows × cols` (blocked over rows).
+pub(crate) fn transpose_add_bias(src: &[f32], rows: usize, cols: usize, bias: &[f32], dst: &mut [f32]) {
+    const BLOCK: usize = 64;
+    for r0 in (0..rows).step_by(BLOCK) {
+        let r1 = (r0 + BLOCK).min(rows);
+        for (c, &bv) in bias.iter().enumerate().take(cols) {
+            let d = &mut dst[c * rows + r0..c * rows + r1];
+            for (r, o) in (r0..r1).zip(d) {
+                *o = src[r * cols + c] + bv;
+            }
+        }
+    }
+}
+
 /// Group norm geometry: `b` images of `c` channels of `s` values, `groups` groups of channels.
 #[derive(Clone, Copy, Debug)]
 pub(crate) struct GnGeom {

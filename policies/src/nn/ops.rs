@@ -151,20 +151,20 @@ impl CustomOp3 for Conv2dOp {
         cpu_slice(ws, wl, self.name())?;
         let bias = cpu_slice(bs, bl, self.name())?;
         let (kk, l, img) = (g.k(), g.l(), g.c * g.h * g.w);
-        let mut out = Vec::with_capacity(b * g.o * l);
+        let mut out = vec![0f32; b * g.o * l];
         let mut cols = if g.direct() { CpuStorage::F32(Vec::new()) } else { CpuStorage::F32(vec![0f32; kk * l]) };
-        for bi in 0..b {
-            let prod = if g.direct() {
-                gemm(ws, wl.start_offset(), kk, 1, xs, xl.start_offset() + bi * img, l, 1, g.o, l, kk)?
+        for (bi, ob) in out.chunks_mut(g.o * l).enumerate() {
+            // outᵀ [L, O] = colsᵀ [L, K] · Wᵀ [K, O]: the gemm crate is much faster with the long
+            // side (output pixels) as rows than with the few output channels as rows.
+            let prod_t = if g.direct() {
+                gemm(xs, xl.start_offset() + bi * img, 1, l, ws, wl.start_offset(), 1, kk, l, g.o, kk)?
             } else {
                 if let CpuStorage::F32(c) = &mut cols {
                     k::im2col(&x[bi * img..][..img], &g, c);
                 }
-                gemm(ws, wl.start_offset(), kk, 1, &cols, 0, l, 1, g.o, l, kk)?
+                gemm(&cols, 0, 1, l, ws, wl.start_offset(), 1, kk, l, g.o, kk)?
             };
-            for (row, &bv) in prod.chunks(l).zip(bias) {
-                out.extend(row.iter().map(|&v| v + bv));
-            }
+            k::transpose_add_bias(&prod_t, l, g.o, bias, ob);
         }
         Ok((CpuStorage::F32(out), Shape::from((b, g.o, g.ho, g.wo))))
     }
@@ -186,7 +186,7 @@ impl CustomOp3 for Conv2dOp {
         let (kk, l, img) = (g.k(), g.l(), g.c * g.h * g.w);
         let need_dx = x.track_op();
         let mut db = vec![0f32; g.o];
-        let mut dw = vec![0f32; g.o * kk];
+        let mut dw_t = vec![0f32; kk * g.o];
         let mut dx = if need_dx { vec![0f32; b * img] } else { Vec::new() };
         let mut cols = if g.direct() { CpuStorage::F32(Vec::new()) } else { CpuStorage::F32(vec![0f32; kk * l]) };
         for bi in 0..b {
@@ -194,16 +194,16 @@ impl CustomOp3 for Conv2dOp {
             for (d, row) in db.iter_mut().zip(g_sl[bi * g.o * l..][..g.o * l].chunks(l)) {
                 *d += k::sum_map(row, |v| v);
             }
-            // dW += dY_b [O, L] · cols_bᵀ [L, K]
+            // dWᵀ [K, O] += cols_b [K, L] · dY_bᵀ [L, O] (the long side, K, as rows).
             let dwb = if g.direct() {
-                gemm(gs, g_off, l, 1, xs, xv.offset() + bi * img, 1, l, g.o, kk, l)?
+                gemm(xs, xv.offset() + bi * img, l, 1, gs, g_off, 1, l, kk, g.o, l)?
             } else {
                 if let CpuStorage::F32(c) = &mut cols {
                     k::im2col(&x_sl[bi * img..][..img], &g, c);
                 }
-                gemm(gs, g_off, l, 1, &cols, 0, 1, l, g.o, kk, l)?
+                gemm(&cols, 0, l, 1, gs, g_off, 1, l, kk, g.o, l)?
             };
-            for (d, v) in dw.iter_mut().zip(dwb) {
+            for (d, v) in dw_t.iter_mut().zip(dwb) {
                 *d += v;
             }
             if need_dx {
@@ -217,6 +217,8 @@ impl CustomOp3 for Conv2dOp {
                 }
             }
         }
+        let mut dw = vec![0f32; g.o * kk];
+        k::transpose_add_bias(&dw_t, kk, g.o, &vec![0f32; g.o], &mut dw);
         let dx = if need_dx { Some(f32_tensor(dx, x.dims(), x)?) } else { None };
         Ok((dx, Some(f32_tensor(dw, w.dims(), w)?), Some(f32_tensor(db, bias.dims(), bias)?)))
     }
