@@ -120,7 +120,9 @@ fn conv2d_matches_reference_and_finite_differences() {
 #[test]
 fn conv2d_without_input_gradient_still_trains_weights() {
     let mut rng = Rng::new(12);
-    let x = randn(&mut rng, &[2, 3, 7, 9]); // a constant: no gradient wanted (candle's own conv2d backward fails on 6×7 at stride 2)
+    // A constant: no gradient wanted. (Candle's own conv2d backward fails with a shape mismatch on
+    // e.g. a 6×7 input at stride 2, padding 1; ours does not, but the comparison needs candle's.)
+    let x = randn(&mut rng, &[2, 3, 7, 9]);
     let w = Var::from_tensor(&randn(&mut rng, &[4, 3, 3, 3])).unwrap();
     let b = Var::from_tensor(&randn(&mut rng, &[4])).unwrap();
     let y = ops::conv2d(&x, &w, &b, 2, 1, Kernels::Fast).unwrap();
@@ -218,7 +220,7 @@ fn clean_images(n: usize, side: usize, rng: &mut Rng) -> Tensor {
             for i in 0..side {
                 for j in 0..side {
                     let (x, y) = (j as f64 / side as f64, i as f64 / side as f64);
-                    v.push((amp * (6.28 * (fx * x + fy * y) + ph).sin()) as f32);
+                    v.push((amp * (std::f64::consts::TAU * (fx * x + fy * y) + ph).sin()) as f32);
                 }
             }
         }
@@ -244,17 +246,18 @@ fn train_denoiser(kernels: Kernels, steps: usize) -> Vec<f32> {
         .collect()
 }
 
-/// The small UNet learns to denoise: loss falls by ≥ 4× in 60 AdamW steps, and the fast ops and
-/// candle's reference ops give the same loss curve (relative difference ≤ 1e-3 at every step).
+/// The small UNet (width 8, six 16×16 images) learns to denoise: loss falls by ≥ 20× in 60 AdamW
+/// steps (measured: 0.713 → 0.0105), and the fast ops and candle's reference ops give the same loss
+/// curve (relative difference ≤ 1e-4 at every step; measured 3e-7 at the last).
 #[test]
 fn unet_learns_to_denoise_with_fast_and_reference_ops_alike() {
     let steps = 60;
     let fast = train_denoiser(Kernels::Fast, steps);
     let reference = train_denoiser(Kernels::Reference, steps);
     let (first, last) = (fast[0], fast[steps - 1]);
-    assert!(last * 4.0 <= first, "loss fell only from {first} to {last}: {fast:?}");
+    assert!(last * 20.0 <= first, "loss fell only from {first} to {last}: {fast:?}");
     for (i, (a, b)) in fast.iter().zip(&reference).enumerate() {
-        assert!((a - b).abs() <= 1e-3 * b.abs(), "step {i}: fast loss {a} vs reference {b}");
+        assert!((a - b).abs() <= 1e-4 * b.abs(), "step {i}: fast loss {a} vs reference {b}");
     }
     // Deterministic: the same seed gives the same curve bit for bit.
     assert_eq!(fast, train_denoiser(Kernels::Fast, steps));

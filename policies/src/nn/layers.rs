@@ -140,7 +140,7 @@ pub struct GroupNorm {
 
 impl GroupNorm {
     pub fn new(p: &mut ParamStore, name: &str, groups: usize, channels: usize) -> Result<Self> {
-        if groups == 0 || channels % groups != 0 {
+        if groups == 0 || !channels.is_multiple_of(groups) {
             bail!("group norm {name}: {channels} channels do not split into {groups} groups");
         }
         let gamma = p.constant(&format!("{name}.weight"), &[channels], 1.0)?;
@@ -225,7 +225,7 @@ pub struct UNet {
 impl UNet {
     /// `width` is the first level's channel count (32 in the benchmark; a multiple of 8).
     pub fn new(p: &mut ParamStore, width: usize, channels: usize, kernels: Kernels) -> Result<Self> {
-        if width == 0 || width % 8 != 0 {
+        if width == 0 || !width.is_multiple_of(8) {
             bail!("unet: width {width} must be a positive multiple of 8 (GroupNorm(8))");
         }
         let w = width;
@@ -272,7 +272,7 @@ pub struct TransformerLayer {
 
 impl TransformerLayer {
     pub fn new(p: &mut ParamStore, name: &str, width: usize, heads: usize) -> Result<Self> {
-        if heads == 0 || width % heads != 0 {
+        if heads == 0 || !width.is_multiple_of(heads) {
             bail!("transformer layer {name}: width {width} does not split into {heads} heads");
         }
         Ok(TransformerLayer {
