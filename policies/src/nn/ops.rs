@@ -103,6 +103,30 @@ fn f32_tensor(v: Vec<f32>, shape: &[usize], like: &Tensor) -> Result<Tensor> {
     Tensor::from_vec(v, shape, like.device())
 }
 
+thread_local! {
+    /// The column buffer of the convolutions, kept between calls on the calling thread: no
+    /// allocation, page faults or zero fill per convolution once it has grown to the largest one.
+    static COLS: std::cell::RefCell<Vec<f32>> = const { std::cell::RefCell::new(Vec::new()) };
+}
+
+/// A buffer of `n` floats (contents unspecified: im2col overwrites every one).
+fn take_cols(n: usize) -> CpuStorage {
+    let mut v = COLS.with(|c| std::mem::take(&mut *c.borrow_mut()));
+    v.resize(n, 0.0);
+    CpuStorage::F32(v)
+}
+
+fn return_cols(s: CpuStorage) {
+    if let CpuStorage::F32(v) = s {
+        COLS.with(|c| {
+            let mut c = c.borrow_mut();
+            if v.capacity() >= c.capacity() {
+                *c = v;
+            }
+        });
+    }
+}
+
 // ---------------------------------------------------------------------------------------------
 // conv2d
 
@@ -152,7 +176,7 @@ impl CustomOp3 for Conv2dOp {
         let bias = cpu_slice(bs, bl, self.name())?;
         let (kk, l, img) = (g.k(), g.l(), g.c * g.h * g.w);
         let mut out = vec![0f32; b * g.o * l];
-        let mut cols = if g.direct() { CpuStorage::F32(Vec::new()) } else { CpuStorage::F32(vec![0f32; kk * l]) };
+        let mut cols = take_cols(if g.direct() { 0 } else { kk * l });
         for (bi, ob) in out.chunks_mut(g.o * l).enumerate() {
             // outᵀ [L, O] = colsᵀ [L, K] · Wᵀ [K, O]: the gemm crate is much faster with the long
             // side (output pixels) as rows than with the few output channels as rows.
@@ -166,6 +190,7 @@ impl CustomOp3 for Conv2dOp {
             };
             k::transpose_add_bias(&prod_t, l, g.o, bias, ob);
         }
+        return_cols(cols);
         Ok((CpuStorage::F32(out), Shape::from((b, g.o, g.ho, g.wo))))
     }
 
@@ -188,7 +213,7 @@ impl CustomOp3 for Conv2dOp {
         let mut db = vec![0f32; g.o];
         let mut dw_t = vec![0f32; kk * g.o];
         let mut dx = if need_dx { vec![0f32; b * img] } else { Vec::new() };
-        let mut cols = if g.direct() { CpuStorage::F32(Vec::new()) } else { CpuStorage::F32(vec![0f32; kk * l]) };
+        let mut cols = take_cols(if g.direct() { 0 } else { kk * l });
         for bi in 0..b {
             let g_off = gv.offset() + bi * g.o * l;
             for (d, row) in db.iter_mut().zip(g_sl[bi * g.o * l..][..g.o * l].chunks(l)) {
@@ -217,6 +242,7 @@ impl CustomOp3 for Conv2dOp {
                 }
             }
         }
+        return_cols(cols);
         let mut dw = vec![0f32; g.o * kk];
         k::transpose_add_bias(&dw_t, kk, g.o, &vec![0f32; g.o], &mut dw);
         let dx = if need_dx { Some(f32_tensor(dx, x.dims(), x)?) } else { None };
