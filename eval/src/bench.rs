@@ -179,6 +179,8 @@ pub fn run_eval_bench(episodes: u32, workers: usize, progress: bool) -> Result<E
         wall_s,
         workers,
     })
+}
+
 /// `h2r bench train`: the training workloads of `shared/bench/peer_torch_train.py` on our candle
 /// ops (or candle's own with `reference`), printed as JSON or text.
 pub fn run_train_bench_cli(json: bool, steps: usize, reference: bool) -> Result<()> {
