@@ -172,16 +172,7 @@ pub fn run_episode_recorded(
     env: &mut EpisodeEnv,
     rec: &mut dyn Recorder,
 ) -> EpisodeResult {
-    let mut result = EpisodeResult {
-        index: spec.index,
-        spec: spec.clone(),
-        success: false,
-        success_once: false,
-        predicates: Vec::new(),
-        frames: 0,
-        duration_s: 0.0,
-        failure: None,
-    };
+    let mut result = EpisodeResult { failure: None, ..EpisodeResult::failed(spec, String::new()) };
     let mut world = match spec.build_world(task, env.model.clone(), &env.sim) {
         Ok(w) => w,
         Err(e) => {
