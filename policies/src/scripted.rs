@@ -460,7 +460,6 @@ impl ScriptedPolicy {
                     self.skills.push_front(Skill::PenGrasp { object: object.clone() });
                     return self.plan_skill(Skill::SetDown { object }, state);
                 }
-                let base_yaw = prev.0.rotation.euler_angles().2;
                 let tcp_at = |x: f64, y: f64, tip_z: f64, yaw: f64| {
                     let rot = down_rotation(yaw);
                     let off = rot * off_tool;
@@ -472,7 +471,11 @@ impl ScriptedPolicy {
                     // Jaws along each segment: the desk's drag then pushes the pen into a pad instead
                     // of pivoting it between the pads.
                     let mut yaws = Vec::new();
-                    let mut y_prev = wrap(base_yaw, std::f64::consts::TAU);
+                    // Each run starts from the yaw (mod a half turn) nearest the home pose's, turned
+                    // to in the air: starting from the previous run's yaw drifts the wrist towards
+                    // its limits over a glyph, where the arm lurches with the pen on the desk (the
+                    // pen then tilts in the grasp and falls when set down to be gripped again).
+                    let mut y_prev = 0.0;
                     for w in s.windows(2) {
                         let (dx, dy) = (w[1][0] - w[0][0], w[1][1] - w[0][1]);
                         let y = dx.atan2(-dy);

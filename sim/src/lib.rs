@@ -21,13 +21,27 @@ pub mod scene_fill;
 pub mod teleop;
 pub mod video;
 
-/// Path of the asset folder: `H2R_ASSETS` if set, else `assets/` at the workspace root.
+/// Path of the asset folder: `H2R_ASSETS` if set, else `assets/` at the workspace root this was
+/// built from, else the first `assets/` (one holding `tasks/`) above the executable or the current
+/// directory — so a binary copied elsewhere, or built in a clone whose build cache another clone
+/// filled, still finds the checkout's assets.
 #[must_use]
 pub fn assets_dir() -> std::path::PathBuf {
     if let Ok(p) = std::env::var("H2R_ASSETS") {
         return p.into();
     }
-    std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("..").join("assets")
+    let built = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("..").join("assets");
+    if built.join("tasks").is_dir() {
+        return built;
+    }
+    let starts = [std::env::current_exe().ok(), std::env::current_dir().ok()];
+    starts
+        .iter()
+        .flatten()
+        .flat_map(|s| s.ancestors())
+        .map(|a| a.join("assets"))
+        .find(|a| a.join("tasks").is_dir())
+        .unwrap_or(built)
 }
 
 /// The bundled xArm 7 URDF.
