@@ -70,6 +70,8 @@ struct Key {
     axis: Vector3<f64>,
     /// Seconds to get here from the previous keyframe.
     duration: f64,
+    /// The hand rests on the desk on the way here (writing): its tremor is a quarter.
+    steady: bool,
 }
 
 /// A scripted human demonstration: keyframes with minimum-jerk timing and human-like variation
@@ -92,11 +94,13 @@ fn min_jerk(s: f64) -> f64 {
 
 impl Demonstration {
     /// The demonstration for `task` from the human world's initial state, one motion per step of
-    /// the task's script: `pick_place`, `carry`, `push` (a pull is a push towards the robot) and
-    /// `home`; other steps have no human script yet (an error). Grasp and push geometry are the
-    /// scripted planner's, so the retargeted robot moves as the scripted one would.
+    /// the task's script: `pick_place`, `carry`, `push` (a pull is a push towards the robot),
+    /// `hold_upright`, `write` and `scribble` (the episode's glyph or play strokes) and `home`. Grasp,
+    /// push and stroke geometry are the scripted planner's, so the retargeted robot moves as the
+    /// scripted one would — open loop: the human cannot see the pen slip in the robot's grasp.
     pub fn plan(
         task: &TaskSpec,
+        spec: &EpisodeSpec,
         world: &HumanWorld,
         start_tool: Vector3<f64>,
         start_yaw: f64,
@@ -142,6 +146,9 @@ impl Demonstration {
         let mut targets: Vec<(Vector3<f64>, f64, f64, f64)> = Vec::new(); // tool, yaw, pinch, speed
                                                                           // The tilt and its axis of each target (index-aligned; zero for all but hold_upright).
         let mut tilts: Vec<(usize, f64, Vector3<f64>)> = Vec::new();
+        // Indices of the targets reached with the hand resting on the desk (pen on paper).
+        let mut steady: Vec<usize> = Vec::new();
+        let mut glyphs = None;
         for step in &task.script {
             match step {
                 Step::PickPlace { object, .. } | Step::Carry { object, .. } => {
@@ -251,15 +258,67 @@ impl Demonstration {
                     targets.push((p(ov.x, ov.y, lift), yaw2, grasp_pinch, speed));
                     tilts.push((targets.len() - 1, std::f64::consts::FRAC_PI_2, axis));
                 }
+                Step::Write { object } | Step::Scribble { object, .. } => {
+                    // Grip the standing pen as the planner does (its top against the palm), lift it,
+                    // and draw each run: in the air to its start, down until the tip presses on the
+                    // desk, along it with the jaws along each segment, up again.
+                    let runs = h2r_policies::pen_runs(task, spec, step, &mut glyphs)
+                        .map_err(|e| anyhow::anyhow!("task {}: {e}", task.name))?;
+                    let shape = shape_of(object)?;
+                    let o = poses[object.as_str()];
+                    let (abs_yaw, grasp_z) = h2r_policies::top_grasp(&cfg, &shape, &o);
+                    let yaw = rel_yaw(abs_yaw);
+                    let ov = o.translation.vector;
+                    // The tool point's height over the pen's tip, as gripped.
+                    let tool_over_tip = grasp_z - (ov.z - shape.half_height());
+                    let grasp_pinch =
+                        model.pinch_for_aperture((h2r_sim::human::pinch_width(&shape) - 0.006).max(0.005));
+                    let above = grasp_z + shape.half_length() + 0.06;
+                    let write_speed = cfg.write_speed * rng.uniform(0.85, 1.15);
+                    targets.extend([
+                        (p(ov.x, ov.y, above), yaw, 0.0, speed),
+                        (p(ov.x, ov.y, grasp_z), yaw, 0.0, speed),
+                        (p(ov.x, ov.y, grasp_z), yaw, 0.0, speed),
+                        (p(ov.x, ov.y, grasp_z), yaw, grasp_pinch, speed),
+                        (p(ov.x, ov.y, grasp_z), yaw, grasp_pinch, speed),
+                        (p(ov.x, ov.y, grasp_z + 0.04), yaw, grasp_pinch, speed),
+                    ]);
+                    let mut last = p(ov.x, ov.y, grasp_z + 0.04);
+                    for run in &runs {
+                        let (Some(first), Some(end)) = (run.first(), run.last()) else { continue };
+                        let yaws: Vec<f64> = h2r_policies::stroke_yaws(run).into_iter().map(rel_yaw).collect();
+                        let y0 = yaws.first().copied().unwrap_or(yaw);
+                        let lift = tool_over_tip + cfg.pen_lift;
+                        let down = tool_over_tip - cfg.pen_press;
+                        targets.push((p(first[0], first[1], lift), y0, grasp_pinch, speed));
+                        targets.push((p(first[0], first[1], down), y0, grasp_pinch, write_speed));
+                        for (q, y) in run[1..].iter().zip(&yaws) {
+                            targets.push((p(q[0], q[1], down), *y, grasp_pinch, write_speed));
+                            steady.push(targets.len() - 1);
+                        }
+                        let y_end = yaws.last().copied().unwrap_or(y0);
+                        targets.push((p(end[0], end[1], lift), y_end, grasp_pinch, write_speed));
+                        last = p(end[0], end[1], lift);
+                    }
+                    let mut held = o;
+                    held.translation.vector = last - Vector3::new(0.0, 0.0, tool_over_tip - shape.half_height());
+                    poses.insert(object.clone(), held);
+                }
                 Step::Home {} => targets.push((start_tool, 0.0, 0.0, speed)),
-                other => bail!("task {}: no human demonstration for the script step {other:?} yet", task.name),
             }
         }
         if targets.is_empty() {
             bail!("task {}: its script is empty", task.name);
         }
-        let mut keys =
-            vec![Key { tool: start_tool, yaw: 0.0, pinch: 0.0, tilt: 0.0, axis: Vector3::z(), duration: 0.0 }];
+        let mut keys = vec![Key {
+            tool: start_tool,
+            yaw: 0.0,
+            pinch: 0.0,
+            tilt: 0.0,
+            axis: Vector3::z(),
+            duration: 0.0,
+            steady: false,
+        }];
         for (k, (tool, yaw, pinch, v)) in targets.into_iter().enumerate() {
             let prev = keys[keys.len() - 1];
             let (tilt, axis) = tilts.iter().find(|t| t.0 == k).map_or((0.0, prev.axis), |t| (t.1, t.2));
@@ -274,7 +333,8 @@ impl Demonstration {
                 // Holding still, tilted: the hold of the scripted planner.
                 d = d.max(1.0);
             }
-            keys.push(Key { tool, yaw, pinch, tilt, axis, duration: d * rng.uniform(0.9, 1.1) });
+            let steady = steady.contains(&k);
+            keys.push(Key { tool, yaw, pinch, tilt, axis, duration: d * rng.uniform(0.9, 1.1), steady });
         }
         // Hold still a moment at the end.
         let last = keys[keys.len() - 1];
@@ -349,7 +409,8 @@ impl Demonstration {
         } else {
             (self.keys[i - 1], self.keys[i], min_jerk(t / self.keys[i].duration.max(1e-9)))
         };
-        let tool = a.tool + (b.tool - a.tool) * s + self.tremor[(f as usize).min(self.tremor.len() - 1)];
+        let tremor = self.tremor[(f as usize).min(self.tremor.len() - 1)] * if b.steady { 0.25 } else { 1.0 };
+        let tool = a.tool + (b.tool - a.tool) * s + tremor;
         let yaw = a.yaw + (b.yaw - a.yaw) * s;
         let pinch = a.pinch + (b.pinch - a.pinch) * s;
         let tilt = a.tilt + (b.tilt - a.tilt) * s;
@@ -448,7 +509,7 @@ impl Teleoperator {
         // The TCP's yaw at the start (it points down; its x axis's heading).
         let x_axis = start_tcp.rotation * Vector3::x();
         let start_yaw = x_axis.y.atan2(x_axis.x);
-        let demo = Demonstration::plan(task, &human, start_tcp.translation.vector, start_yaw, &mut rng)?;
+        let demo = Demonstration::plan(task, spec, &human, start_tcp.translation.vector, start_yaw, &mut rng)?;
 
         // Calibration as in the paper: the operator pinches at each anchor; the headset records the
         // index MCP there; the robot's anchors are the same points for its TCP.

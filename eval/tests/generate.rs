@@ -149,6 +149,14 @@ fn foreign_mismatched_and_damaged_folders_are_refused_untouched() {
     std::fs::write(&videos[1], &full[..full.len() / 3]).unwrap();
     one_error(&generate(&ds, 1), "file-000.mp4");
     std::fs::write(&videos[1], &full).unwrap();
+    // A truncated frame table, then a truncated episode record.
+    let (meta, data, _) = episode_paths(&ds, 0);
+    for (path, name) in [(&data, "data/chunk-000/file-000.parquet"), (&meta, "episodes/chunk-000/file-000.parquet")] {
+        let full = std::fs::read(path).unwrap();
+        std::fs::write(path, &full[..full.len() / 2]).unwrap();
+        one_error(&generate(&ds, 1), name);
+        std::fs::write(path, &full).unwrap();
+    }
     let after = files(&ds).iter().map(|p| (p.clone(), std::fs::read(p).unwrap())).collect::<Vec<_>>();
     assert_eq!(before, after, "a refused run changed the dataset");
 }

@@ -49,6 +49,27 @@ fn live_retargeting_solves_pick_place_and_the_views_align() {
 }
 
 #[test]
+fn live_retargeting_writes_play_strokes_with_the_held_pen() {
+    // The hand grips the standing pen, lifts it and draws the episode's random strokes; the robot's
+    // pen, gripped by friction, must trace at least 12 cm on the desk.
+    let task = load_task(&tasks_dir(), "handwriting_play").unwrap();
+    let model = Arc::new(load_urdf(&h2r_sim::xarm7_urdf()).unwrap());
+    for i in 0..3 {
+        let spec = EpisodeSpec::sample(&task, Axis::Seen, i, 5).unwrap();
+        let mut pen_down_frames = 0;
+        let ep = run_paired(&task, &spec, model.clone(), &SimConfig::default(), |human, _, _| {
+            // The human's pen is held by the pinch while it writes.
+            pen_down_frames += u32::from(human.held().is_some());
+            Ok(())
+        })
+        .unwrap();
+        println!("episode {i}: success {}, {} frames, pen held {pen_down_frames}", ep.success, ep.frames.len());
+        assert!(ep.success, "episode {i}: the robot's pen traced too little");
+        assert!(pen_down_frames > 150, "episode {i}: the hand held the pen for {pen_down_frames} frames");
+    }
+}
+
+#[test]
 fn a_paired_frame_renders_both_views() {
     let task = load_task(&tasks_dir(), "pick_place_cube").unwrap();
     let model = Arc::new(load_urdf(&h2r_sim::xarm7_urdf()).unwrap());

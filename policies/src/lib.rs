@@ -8,4 +8,6 @@ pub mod scripted;
 
 pub use policy::{Action, EpisodeContext, Observation, Policy, PolicyError, PolicyInputs, PrivilegedState, Proprio};
 pub use registry::{make_policy, UnknownPolicy, POLICY_NAMES};
-pub use scripted::{push_plan, top_grasp, PushPlan, ScriptedConfig, ScriptedPickPlace, ScriptedPolicy};
+pub use scripted::{
+    pen_runs, push_plan, stroke_yaws, top_grasp, PushPlan, ScriptedConfig, ScriptedPickPlace, ScriptedPolicy,
+};

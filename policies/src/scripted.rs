@@ -282,41 +282,11 @@ impl ScriptedPolicy {
                 Step::HoldUpright { object, height } => {
                     out.push_back(Skill::HoldUpright { object: object.clone(), height: *height });
                 }
-                Step::Write { object } => {
-                    let glyph = spec.glyph.as_deref().ok_or_else(|| fail("the episode names no glyph".into()))?;
-                    if self.glyphs.is_none() {
-                        self.glyphs = Some(GlyphSet::bundled().map_err(|e| fail(e.to_string()))?);
-                    }
-                    let strokes = self
-                        .glyphs
-                        .as_ref()
-                        .and_then(|g| g.get(glyph))
-                        .ok_or_else(|| fail(format!("no glyph `{glyph}`")))?;
-                    let (center, size) =
-                        find_trace_area(&task.goal).ok_or_else(|| fail("no trace_matches goal".into()))?;
-                    let desk = h2r_scenes::predicate::glyph_on_desk(strokes, center, size);
+                Step::Write { object } | Step::Scribble { object, .. } => {
+                    let runs = pen_runs(task, spec, st, &mut self.glyphs).map_err(fail)?;
                     out.push_back(Skill::PenGrasp { object: object.clone() });
-                    // One skill per stroke: each measures the pen's tip again (it may slip in the grasp).
-                    for run in desk.iter().flat_map(|st| split_runs(st)) {
-                        out.push_back(Skill::Strokes { object: object.clone(), strokes: vec![run] });
-                    }
-                }
-                Step::Scribble { object, center, size, strokes } => {
-                    let mut rng = Rng::derive(spec.seed, &[task.name.0.as_str(), "scribble", &spec.index.to_string()]);
-                    let lines: Vec<Vec<[f64; 2]>> = (0..*strokes)
-                        .map(|_| {
-                            (0..3)
-                                .map(|_| {
-                                    [
-                                        center[0] + rng.uniform(-0.5, 0.5) * size,
-                                        center[1] + rng.uniform(-0.5, 0.5) * size,
-                                    ]
-                                })
-                                .collect()
-                        })
-                        .collect();
-                    out.push_back(Skill::PenGrasp { object: object.clone() });
-                    for run in lines.iter().flat_map(|st| split_runs(st)) {
+                    // One skill per run: each measures the pen's tip again (it may slip in the grasp).
+                    for run in runs {
                         out.push_back(Skill::Strokes { object: object.clone(), strokes: vec![run] });
                     }
                 }
@@ -468,22 +438,8 @@ impl ScriptedPolicy {
                 let first_seg = self.plan.len();
                 for s in &strokes {
                     let (Some(first), Some(last)) = (s.first(), s.last()) else { continue };
-                    // Jaws along each segment: the desk's drag then pushes the pen into a pad instead
-                    // of pivoting it between the pads.
-                    let mut yaws = Vec::new();
-                    // Each run starts from the yaw (mod a half turn) nearest the home pose's, turned
-                    // to in the air: starting from the previous run's yaw drifts the wrist towards
-                    // its limits over a glyph, where the arm lurches with the pen on the desk (the
-                    // pen then tilts in the grasp and falls when set down to be gripped again).
-                    let mut y_prev = 0.0;
-                    for w in s.windows(2) {
-                        let (dx, dy) = (w[1][0] - w[0][0], w[1][1] - w[0][1]);
-                        let y = dx.atan2(-dy);
-                        let y = y_prev + wrap(y - y_prev, std::f64::consts::PI);
-                        yaws.push(y);
-                        y_prev = y;
-                    }
-                    let y0 = yaws.first().copied().unwrap_or(y_prev);
+                    let yaws = stroke_yaws(s);
+                    let y0 = yaws.first().copied().unwrap_or(0.0);
                     self.push_move(&mut prev, tcp_at(first[0], first[1], c.pen_lift, y0), 1.0, c.speed);
                     self.push_move(&mut prev, tcp_at(first[0], first[1], -c.pen_press, y0), 1.0, c.write_speed);
                     for (p, y) in s[1..].iter().zip(&yaws) {
@@ -569,6 +525,61 @@ fn push_extent(shape: &Shape, pose: &Iso, d: [f64; 2]) -> (f64, f64) {
         }
         other => (other.footprint_radius(), other.footprint_radius()),
     }
+}
+
+/// The desk runs (polylines, metres) the pen draws for a writing step of `task`: the episode's glyph
+/// placed in the `trace_matches` square (`write`), or the seeded random strokes of play writing
+/// (`scribble`, derived from the episode's seed and index), each split where it turns sharply.
+/// `glyphs` caches the bundled stroke font. Other steps have no runs (an error).
+pub fn pen_runs(
+    task: &TaskSpec,
+    spec: &EpisodeSpec,
+    step: &Step,
+    glyphs: &mut Option<GlyphSet>,
+) -> Result<Vec<Vec<[f64; 2]>>, String> {
+    let lines = match step {
+        Step::Write { .. } => {
+            let glyph = spec.glyph.as_deref().ok_or(
+                "the episode names no glyph (glyphs are written on the brand_new axis: --axis brand_new --glyphs H,R)",
+            )?;
+            if glyphs.is_none() {
+                *glyphs = Some(GlyphSet::bundled().map_err(|e| e.to_string())?);
+            }
+            let strokes = glyphs.as_ref().and_then(|g| g.get(glyph)).ok_or_else(|| format!("no glyph `{glyph}`"))?;
+            let (center, size) = find_trace_area(&task.goal).ok_or("no trace_matches goal")?;
+            h2r_scenes::predicate::glyph_on_desk(strokes, center, size)
+        }
+        Step::Scribble { center, size, strokes, .. } => {
+            let mut rng = Rng::derive(spec.seed, &[task.name.0.as_str(), "scribble", &spec.index.to_string()]);
+            (0..*strokes)
+                .map(|_| {
+                    (0..3)
+                        .map(|_| [center[0] + rng.uniform(-0.5, 0.5) * size, center[1] + rng.uniform(-0.5, 0.5) * size])
+                        .collect()
+                })
+                .collect()
+        }
+        other => return Err(format!("the step {other:?} draws nothing")),
+    };
+    Ok(lines.iter().flat_map(|l| split_runs(l)).collect())
+}
+
+/// The tool yaw for each segment of a run: the jaws along the segment (the desk's drag then pushes
+/// the pen into a pad instead of pivoting it between the pads). The first is the one (mod a half
+/// turn) nearest the home pose's yaw 0, turned to in the air; starting from the previous run's yaw
+/// instead drifts the wrist towards its limits over a glyph, where the arm lurches with the pen on
+/// the desk (the pen then tilts in the grasp). Each next one is the nearest to its predecessor.
+#[must_use]
+pub fn stroke_yaws(run: &[[f64; 2]]) -> Vec<f64> {
+    let mut yaws = Vec::new();
+    let mut y_prev = 0.0;
+    for w in run.windows(2) {
+        let (dx, dy) = (w[1][0] - w[0][0], w[1][1] - w[0][1]);
+        let y = y_prev + wrap(dx.atan2(-dy) - y_prev, std::f64::consts::PI);
+        yaws.push(y);
+        y_prev = y;
+    }
+    yaws
 }
 
 /// Splits a polyline where it turns by more than 35°: the pen lifts there and the jaws turn in the
