@@ -186,6 +186,9 @@ impl Demonstration {
                         // A pause before closing: the robot, a serial lag behind, arrives too.
                         (p(ov.x, ov.y, grasp_z), yaw, 0.0, speed),
                         (p(ov.x, ov.y, grasp_z), yaw, grasp_pinch, speed),
+                        // Holding the pinch a moment: the fingers close and squeeze before the lift.
+                        (p(ov.x, ov.y, grasp_z), yaw, grasp_pinch, speed),
+                        (p(ov.x, ov.y, grasp_z), yaw, grasp_pinch, speed),
                         (p(ov.x, ov.y, up), yaw, grasp_pinch, speed),
                         ((p(ov.x, ov.y, up) + p(tx, ty, up)) * 0.5 + via, yaw, grasp_pinch, speed),
                         (p(tx, ty, up), yaw, grasp_pinch, speed),
@@ -248,6 +251,8 @@ impl Demonstration {
                         (p(ov.x, ov.y, grasp_z + 0.03), yaw, 0.0, speed),
                         (p(ov.x, ov.y, grasp_z), yaw, 0.0, speed),
                         (p(ov.x, ov.y, grasp_z), yaw, 0.0, speed),
+                        (p(ov.x, ov.y, grasp_z), yaw, grasp_pinch, speed),
+                        (p(ov.x, ov.y, grasp_z), yaw, grasp_pinch, speed),
                         (p(ov.x, ov.y, grasp_z), yaw, grasp_pinch, speed),
                         (p(ov.x, ov.y, lift), yaw, grasp_pinch, speed),
                         (p(ov.x, ov.y, lift), yaw2, grasp_pinch, speed),
