@@ -140,27 +140,11 @@ pub struct EvalBench {
 pub fn run_eval_bench(episodes: u32, workers: usize, progress: bool) -> Result<EvalBench> {
     let dir = tempfile::tempdir()?;
     let opts = crate::EvalOptions {
-        task: String::new(),
         suite: Some("basic".into()),
-        axis: Axis::Seen,
-        glyphs: Vec::new(),
-        policy: "scripted".into(),
         episodes: Some(episodes),
-        seed: 0,
-        out: dir.path().join("run"),
         workers,
-        frames: None,
-        video: None,
-        camera: h2r_sim::render::CameraSpec::default(),
-        urdf: h2r_sim::xarm7_urdf(),
-        tasks_dir: None,
-        suites_dir: None,
         progress,
-        no_render: false,
-        resume: false,
-        overwrite: false,
-        shard: None,
-        rerun: None,
+        ..crate::EvalOptions::new("scripted", &dir.path().join("run"))
     };
     let t0 = Instant::now();
     let results = crate::run_eval(&opts)?;

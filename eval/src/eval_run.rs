@@ -64,6 +64,38 @@ pub struct EvalOptions {
     pub rerun: Option<RerunSelection>,
 }
 
+impl EvalOptions {
+    /// `policy` on the default task (`pick_place_cube`, seen axis) into `out`, with `h2r eval`'s
+    /// defaults for everything else (one worker, rendering on, no progress bar, no resume). Set
+    /// the fields that differ with struct update syntax.
+    #[must_use]
+    pub fn new(policy: &str, out: &Path) -> Self {
+        Self {
+            task: "pick_place_cube".into(),
+            suite: None,
+            axis: Axis::Seen,
+            glyphs: Vec::new(),
+            policy: policy.into(),
+            episodes: None,
+            seed: 0,
+            out: out.to_owned(),
+            workers: 1,
+            frames: None,
+            video: None,
+            camera: CameraSpec::default(),
+            urdf: h2r_sim::xarm7_urdf(),
+            tasks_dir: None,
+            suites_dir: None,
+            progress: false,
+            no_render: false,
+            resume: false,
+            overwrite: false,
+            shard: None,
+            rerun: None,
+        }
+    }
+}
+
 /// One slice of an episode set: episode `j` (in set order) belongs to shard `j mod count`.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
 pub struct Shard {

@@ -149,6 +149,17 @@ impl Demonstration {
         // Indices of the targets reached with the hand resting on the desk (pen on paper).
         let mut steady: Vec<usize> = Vec::new();
         let mut glyphs = None;
+        // The pinch that holds `shape`: the fingertips 6 mm inside its width.
+        let grasp_pinch_for = |shape: &h2r_sim::physics::Shape| {
+            model.pinch_for_aperture((h2r_sim::human::pinch_width(shape) - 0.006).max(0.005))
+        };
+        // A grasp at `at`: arrive open, pause (the robot, a serial lag behind, arrives too), close
+        // the pinch, and hold it closed `holds` moments (the fingers squeeze before the lift).
+        let close_at = |at: Vector3<f64>, yaw: f64, pinch: f64, holds: usize| {
+            let mut keys = vec![(at, yaw, 0.0, speed), (at, yaw, 0.0, speed), (at, yaw, pinch, speed)];
+            keys.extend(std::iter::repeat((at, yaw, pinch, speed)).take(holds));
+            keys
+        };
         for step in &task.script {
             match step {
                 Step::PickPlace { object, .. } | Step::Carry { object, .. } => {
@@ -174,21 +185,16 @@ impl Demonstration {
                     };
                     let place_center = rest_z + shape.half_height() + 0.01;
                     let place_z = (place_center - depth).max(0.004);
-                    let grasp_pinch =
-                        model.pinch_for_aperture((h2r_sim::human::pinch_width(&shape) - 0.006).max(0.005));
+                    let grasp_pinch = grasp_pinch_for(&shape);
                     let approach = p(rng.uniform(-0.02, 0.02), rng.uniform(-0.02, 0.02), 0.0);
                     let via = p(rng.uniform(-0.03, 0.03), rng.uniform(-0.03, 0.03), rng.uniform(0.0, 0.03));
                     let up = cruise.max(grasp_z + 0.1);
                     targets.extend([
                         (p(ov.x, ov.y, up) + approach, yaw, 0.0, speed),
                         (p(ov.x, ov.y, grasp_z + 0.03), yaw, 0.0, speed),
-                        (p(ov.x, ov.y, grasp_z), yaw, 0.0, speed),
-                        // A pause before closing: the robot, a serial lag behind, arrives too.
-                        (p(ov.x, ov.y, grasp_z), yaw, 0.0, speed),
-                        (p(ov.x, ov.y, grasp_z), yaw, grasp_pinch, speed),
-                        // Holding the pinch a moment: the fingers close and squeeze before the lift.
-                        (p(ov.x, ov.y, grasp_z), yaw, grasp_pinch, speed),
-                        (p(ov.x, ov.y, grasp_z), yaw, grasp_pinch, speed),
+                    ]);
+                    targets.extend(close_at(p(ov.x, ov.y, grasp_z), yaw, grasp_pinch, 2));
+                    targets.extend([
                         (p(ov.x, ov.y, up), yaw, grasp_pinch, speed),
                         ((p(ov.x, ov.y, up) + p(tx, ty, up)) * 0.5 + via, yaw, grasp_pinch, speed),
                         (p(tx, ty, up), yaw, grasp_pinch, speed),
@@ -229,8 +235,7 @@ impl Demonstration {
                     let yaw = rel_yaw(abs_yaw);
                     let ov = o.translation.vector;
                     let lift = height.max(shape.half_length() + 0.05) - (ov.z - grasp_z);
-                    let grasp_pinch =
-                        model.pinch_for_aperture((h2r_sim::human::pinch_width(&shape) - 0.006).max(0.005));
+                    let grasp_pinch = grasp_pinch_for(&shape);
                     let side = ov.y.atan2(ov.x) + std::f64::consts::FRAC_PI_2;
                     let turn_by = |y: f64| {
                         let d = (y - abs_yaw).rem_euclid(std::f64::consts::TAU);
@@ -249,11 +254,9 @@ impl Demonstration {
                     targets.extend([
                         (p(ov.x, ov.y, up), yaw, 0.0, speed),
                         (p(ov.x, ov.y, grasp_z + 0.03), yaw, 0.0, speed),
-                        (p(ov.x, ov.y, grasp_z), yaw, 0.0, speed),
-                        (p(ov.x, ov.y, grasp_z), yaw, 0.0, speed),
-                        (p(ov.x, ov.y, grasp_z), yaw, grasp_pinch, speed),
-                        (p(ov.x, ov.y, grasp_z), yaw, grasp_pinch, speed),
-                        (p(ov.x, ov.y, grasp_z), yaw, grasp_pinch, speed),
+                    ]);
+                    targets.extend(close_at(p(ov.x, ov.y, grasp_z), yaw, grasp_pinch, 2));
+                    targets.extend([
                         (p(ov.x, ov.y, lift), yaw, grasp_pinch, speed),
                         (p(ov.x, ov.y, lift), yaw2, grasp_pinch, speed),
                     ]);
@@ -276,18 +279,12 @@ impl Demonstration {
                     let ov = o.translation.vector;
                     // The tool point's height over the pen's tip, as gripped.
                     let tool_over_tip = grasp_z - (ov.z - shape.half_height());
-                    let grasp_pinch =
-                        model.pinch_for_aperture((h2r_sim::human::pinch_width(&shape) - 0.006).max(0.005));
+                    let grasp_pinch = grasp_pinch_for(&shape);
                     let above = grasp_z + shape.half_length() + 0.06;
                     let write_speed = cfg.write_speed * rng.uniform(0.85, 1.15);
-                    targets.extend([
-                        (p(ov.x, ov.y, above), yaw, 0.0, speed),
-                        (p(ov.x, ov.y, grasp_z), yaw, 0.0, speed),
-                        (p(ov.x, ov.y, grasp_z), yaw, 0.0, speed),
-                        (p(ov.x, ov.y, grasp_z), yaw, grasp_pinch, speed),
-                        (p(ov.x, ov.y, grasp_z), yaw, grasp_pinch, speed),
-                        (p(ov.x, ov.y, grasp_z + 0.04), yaw, grasp_pinch, speed),
-                    ]);
+                    targets.push((p(ov.x, ov.y, above), yaw, 0.0, speed));
+                    targets.extend(close_at(p(ov.x, ov.y, grasp_z), yaw, grasp_pinch, 1));
+                    targets.push((p(ov.x, ov.y, grasp_z + 0.04), yaw, grasp_pinch, speed));
                     let mut last = p(ov.x, ov.y, grasp_z + 0.04);
                     for run in &runs {
                         let (Some(first), Some(end)) = (run.first(), run.last()) else { continue };

@@ -11,29 +11,7 @@ use h2r_sim::physics::SimConfig;
 use h2r_sim::robot::load_urdf;
 
 fn opts(seed: u64, episodes: u32, workers: usize, out: &std::path::Path) -> EvalOptions {
-    EvalOptions {
-        task: "pick_place_cube".into(),
-        suite: None,
-        axis: Axis::Seen,
-        glyphs: Vec::new(),
-        policy: "scripted".into(),
-        episodes: Some(episodes),
-        seed,
-        out: out.to_owned(),
-        workers,
-        frames: None,
-        video: None,
-        camera: h2r_sim::render::CameraSpec::default(),
-        urdf: h2r_sim::xarm7_urdf(),
-        tasks_dir: None,
-        suites_dir: None,
-        progress: false,
-        no_render: true,
-        resume: false,
-        overwrite: false,
-        shard: None,
-        rerun: None,
-    }
+    EvalOptions { episodes: Some(episodes), seed, workers, no_render: true, ..EvalOptions::new("scripted", out) }
 }
 
 #[test]

@@ -11,7 +11,7 @@ use std::sync::Arc;
 use h2r_eval::{run_episode, run_eval, EpisodeEnv, EpisodeResult, EvalOptions, Results};
 use h2r_policies::make_policy;
 use h2r_scenes::suite::episode_set_file;
-use h2r_scenes::{load_suite, suites_dir, tasks_dir, Axis};
+use h2r_scenes::{load_suite, suites_dir, tasks_dir};
 use h2r_sim::physics::SimConfig;
 use h2r_sim::robot::load_urdf;
 
@@ -19,25 +19,10 @@ fn opts(suite: &str, episodes: u32, workers: usize, out: &std::path::Path) -> Ev
     EvalOptions {
         task: String::new(),
         suite: Some(suite.into()),
-        axis: Axis::Seen,
-        glyphs: Vec::new(),
-        policy: "scripted".into(),
         episodes: Some(episodes),
-        seed: 0,
-        out: out.to_owned(),
         workers,
-        frames: None,
-        video: None,
-        camera: h2r_sim::render::CameraSpec::default(),
-        urdf: h2r_sim::xarm7_urdf(),
-        tasks_dir: None,
-        suites_dir: None,
-        progress: false,
         no_render: true,
-        resume: false,
-        overwrite: false,
-        shard: None,
-        rerun: None,
+        ..EvalOptions::new("scripted", out)
     }
 }
 
