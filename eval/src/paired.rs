@@ -157,7 +157,7 @@ impl Demonstration {
         // the pinch, and hold it closed `holds` moments (the fingers squeeze before the lift).
         let close_at = |at: Vector3<f64>, yaw: f64, pinch: f64, holds: usize| {
             let mut keys = vec![(at, yaw, 0.0, speed), (at, yaw, 0.0, speed), (at, yaw, pinch, speed)];
-            keys.extend(std::iter::repeat((at, yaw, pinch, speed)).take(holds));
+            keys.extend(std::iter::repeat_n((at, yaw, pinch, speed), holds));
             keys
         };
         for step in &task.script {
