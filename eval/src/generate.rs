@@ -1,11 +1,14 @@
 //! `h2r generate`: paired human/robot episodes (scripted demonstrations, live retargeting, both
-//! cameras at 30 Hz) into a LeRobot v3.0 dataset, one committed episode at a time, resumable.
+//! cameras at 30 Hz) into a LeRobot v3.0 dataset, one committed episode at a time, resumable;
+//! optionally also one HDF5 file per episode in the layout of the Human2Robot authors' training
+//! code (`--hdf5`), and one shard of the episodes (`--shard i/N`, joined by `h2r merge`).
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
 use anyhow::{bail, Context, Result};
-use h2r_policies::dataset::{DatasetWriter, EpisodeRecord, FrameRow};
+use h2r_policies::dataset::{DatasetReader, DatasetWriter, EpisodeRecord, FrameRow};
+use h2r_policies::hdf5::{check_complete, Dtype, Hdf5Writer};
 use h2r_scenes::{load_task, tasks_dir, Axis, EpisodeSpec, TaskSpec};
 use h2r_sim::physics::SimConfig;
 use h2r_sim::render::{CameraSpec, MaterialLibrary, Outputs, Renderer};
@@ -14,6 +17,7 @@ use h2r_sim::scene_fill::{human_scene, robot_scene, SceneLook};
 use h2r_sim::video::Mp4Writer;
 use serde_json::json;
 
+use crate::eval_run::Shard;
 use crate::paired::{run_paired, PairedFrame};
 
 #[derive(Debug, Clone)]
@@ -24,6 +28,11 @@ pub struct GenerateOptions {
     pub seed: u64,
     pub out: PathBuf,
     pub progress: bool,
+    /// Also write `hdf5/<task>/episode_<i>.hdf5` per episode.
+    pub hdf5: bool,
+    /// Generate only this slice of the episodes (episode j, in task-major order, goes to shard
+    /// j mod N); the shard is a dataset of its own, with its episodes numbered from 0.
+    pub shard: Option<Shard>,
 }
 
 #[derive(Debug, Clone, serde::Serialize)]
@@ -63,6 +72,80 @@ fn row(f: &PairedFrame) -> FrameRow {
     }
 }
 
+/// The parameters that fix a dataset's contents; a resume must repeat them and a merge checks
+/// that its shards share them.
+fn generation(opts: &GenerateOptions) -> serde_json::Value {
+    let mut g = json!({"tasks": opts.tasks, "episodes_per_task": opts.episodes, "seed": opts.seed, "fps": 30, "width": 424, "height": 240});
+    if opts.hdf5 {
+        g["hdf5"] = json!(true);
+    }
+    if let Some(s) = opts.shard {
+        g["shard"] = json!(s.to_string());
+    }
+    g
+}
+
+/// The HDF5 file of `task`'s episode `i` (`i` counts the task's episodes, whatever the shard).
+#[must_use]
+pub fn hdf5_path(root: &Path, task: &str, i: u32) -> PathBuf {
+    root.join("hdf5").join(task).join(format!("episode_{i}.hdf5"))
+}
+
+/// The episodes a run writes, in dataset order: (task position, the task's episode).
+fn jobs(tasks: usize, episodes: u32, shard: Option<Shard>) -> Vec<(usize, u32)> {
+    (0..tasks)
+        .flat_map(|t| (0..episodes).map(move |i| (t, i)))
+        .enumerate()
+        .filter(|(j, _)| shard.is_none_or(|s| s.contains(*j)))
+        .map(|(_, x)| x)
+        .collect()
+}
+
+fn pose_rpy(p: &h2r_sim::math::Pose) -> [f64; 6] {
+    let (r, pi, y) = p.to_iso().rotation.euler_angles();
+    [p.position[0], p.position[1], p.position[2], r, pi, y]
+}
+
+/// One episode in the layout the Human2Robot authors' training code reads (their field names;
+/// images BGR as their capture wrote them; metres, radians, roll-pitch-yaw about fixed x, y, z).
+fn hdf5_episode(frames: &[PairedFrame], human_bgr: Vec<u8>, robot_bgr: Vec<u8>, w: u32, h: u32) -> Result<Hdf5Writer> {
+    let t = frames.len() as u64;
+    let mut f = Hdf5Writer::new();
+    let (w, h) = (u64::from(w), u64::from(h));
+    f.dataset("/cam_data/human_camera", Dtype::U8, &[t, h, w, 3], human_bgr)?;
+    f.dataset("/cam_data/robot_camera", Dtype::U8, &[t, h, w, 3], robot_bgr)?;
+    let flat = |g: &dyn Fn(&PairedFrame) -> Vec<f64>| frames.iter().flat_map(g).collect::<Vec<f64>>();
+    f.f64("/end_position", &[t, 6], &flat(&|x| pose_rpy(&x.tcp).to_vec()))?;
+    f.f64("/gripper_state", &[t], &flat(&|x| vec![x.gripper]))?;
+    f.f64(
+        "/action",
+        &[t, 7],
+        &flat(&|x| {
+            let mut a = pose_rpy(&x.action_tcp).to_vec();
+            a.push(x.action_gripper);
+            a
+        }),
+    )?;
+    f.f64("/qpos", &[t, 7], &flat(&|x| x.joint_positions.clone()))?;
+    f.f64("/qvel", &[t, 7], &flat(&|x| x.joint_velocities.clone()))?;
+    f.i64("/step", &[t], &frames.iter().map(|x| i64::from(x.frame)).collect::<Vec<_>>())?;
+    f.f64("/timestamp", &[t], &flat(&|x| vec![f64::from(x.frame) / 30.0]))?;
+    f.f64("/hand_keypoints", &[t, 21, 3], &flat(&|x| x.hand_keypoints.iter().flatten().copied().collect()))?;
+    f.f64(
+        "/hand_pose",
+        &[t, 7],
+        &flat(&|x| x.hand_transform.position.iter().chain(&x.hand_transform.quat_wxyz).copied().collect()),
+    )?;
+    f.f64("/hand_pinch", &[t], &flat(&|x| vec![x.pinch_m]))?;
+    Ok(f)
+}
+
+fn push_bgr(out: &mut Vec<u8>, rgb: &[u8]) {
+    for p in rgb.chunks_exact(3) {
+        out.extend_from_slice(&[p[2], p[1], p[0]]);
+    }
+}
+
 pub fn run_generate(opts: &GenerateOptions) -> Result<GenerateSummary> {
     if opts.episodes == 0 || opts.episodes > 100_000 {
         bail!("--episodes {} is out of range: use 1 to 100000", opts.episodes);
@@ -71,15 +154,39 @@ pub fn run_generate(opts: &GenerateOptions) -> Result<GenerateSummary> {
         bail!("--tasks is empty: name at least one task");
     }
     let tasks: Vec<TaskSpec> = opts.tasks.iter().map(|t| load_task(&tasks_dir(), t)).collect::<Result<_, _>>()?;
-    let generation = json!({"tasks": opts.tasks, "episodes_per_task": opts.episodes, "seed": opts.seed, "fps": 30, "width": 424, "height": 240});
+    let jobs = jobs(tasks.len(), opts.episodes, opts.shard);
+    if jobs.is_empty() {
+        bail!(
+            "--shard {}: there are only {} episodes, so this shard has none",
+            opts.shard.map(|s| s.to_string()).unwrap_or_default(),
+            opts.episodes as usize * tasks.len()
+        );
+    }
     let camera = CameraSpec::default();
-    let mut writer = DatasetWriter::open(&opts.out, 30, camera.intrinsics.width, camera.intrinsics.height, &generation)
+    let (width, height) = (camera.intrinsics.width, camera.intrinsics.height);
+    let mut writer = DatasetWriter::open(&opts.out, 30, width, height, &generation(opts))
         .with_context(|| format!("--out {}", opts.out.display()))?;
+    if opts.hdf5 {
+        for (e, (ti, i)) in jobs.iter().enumerate() {
+            if writer.has(e as u32) {
+                check_complete(&hdf5_path(&opts.out, &tasks[*ti].name.0, *i)).with_context(|| {
+                    format!("--out {}: episode {e} is committed but its HDF5 file is not whole", opts.out.display())
+                })?;
+            }
+        }
+    }
     let model = Arc::new(h2r_sim::robot::load_urdf(&h2r_sim::xarm7_urdf())?);
     let sim = SimConfig::default();
     let materials = MaterialLibrary::load_default()?;
+    let looks = tasks
+        .iter()
+        .map(|t| {
+            let specs: Vec<_> = t.objects.iter().map(|o| o.object_spec()).collect();
+            SceneLook::default().resolve(&materials, &specs)
+        })
+        .collect::<Result<Vec<_>, _>>()?;
     let mut renderer = Renderer::new()?;
-    let total = opts.episodes * tasks.len() as u32;
+    let total = jobs.len() as u32;
     let resumed = writer.committed() as u32;
     let bar =
         if opts.progress { indicatif::ProgressBar::new(u64::from(total)) } else { indicatif::ProgressBar::hidden() };
@@ -94,49 +201,59 @@ pub fn run_generate(opts: &GenerateOptions) -> Result<GenerateSummary> {
     let t0 = std::time::Instant::now();
     let (mut successes, mut frames) = (0u32, 0u64);
     let task_names: Vec<String> = tasks.iter().map(|t| t.instruction.clone()).collect();
-    for (ti, task) in tasks.iter().enumerate() {
-        let specs: Vec<_> = task.objects.iter().map(|o| o.object_spec()).collect();
-        let look = SceneLook::default().resolve(&materials, &specs)?;
-        for i in 0..opts.episodes {
-            let e = ti as u32 * opts.episodes + i;
-            if writer.has(e) {
-                continue;
-            }
-            let spec = EpisodeSpec::sample(task, Axis::Seen, i, opts.seed)?;
-            let cam = camera
-                .camera(&mut Rng::derive(spec.seed, &["camera", &spec.task.0, spec.axis.as_str(), &i.to_string()]));
-            let [th, tr] = writer.video_tmp_paths(e);
-            for p in [&th, &tr] {
-                if let Some(d) = p.parent() {
-                    std::fs::create_dir_all(d).with_context(|| format!("cannot create {}", d.display()))?;
-                }
-            }
-            let k = cam.intrinsics;
-            let mut wh = Mp4Writer::create(&th, k.width, k.height, 30.0)?;
-            let mut wr = Mp4Writer::create(&tr, k.width, k.height, 30.0)?;
-            let ep = run_paired(task, &spec, model.clone(), &sim, |human, robot, _| {
-                let h = renderer.render_cameras(&human_scene(human, &look), &[cam], Outputs::RGB)?;
-                wh.push(&h[0].rgb)?;
-                let r = renderer.render_cameras(&robot_scene(robot, &look), &[cam], Outputs::RGB)?;
-                wr.push(&r[0].rgb)?;
-                Ok(())
-            })?;
-            // The writers finish into NAME.mp4.tmp's own temporary and rename to the path given,
-            // which is already the dataset's temporary name; `commit` moves it into place.
-            wh.finish()?;
-            wr.finish()?;
-            let rec = EpisodeRecord {
-                episode_index: e,
-                task: task.instruction.clone(),
-                frames: ep.frames.iter().map(row).collect(),
-                extras: json!({"spec": ep.spec, "success": ep.success, "success_once": ep.success_once, "latency_s": ep.latency_s, "task": task.name.to_string()}),
-            };
-            writer.commit(&rec, ti as u32)?;
-            successes += u32::from(ep.success);
-            frames += ep.frames.len() as u64;
-            bar.inc(1);
-            bar.set_message(format!("{successes} robot successes"));
+    for (e, &(ti, i)) in jobs.iter().enumerate() {
+        let e = e as u32;
+        if writer.has(e) {
+            continue;
         }
+        let (task, look) = (&tasks[ti], &looks[ti]);
+        let spec = EpisodeSpec::sample(task, Axis::Seen, i, opts.seed)?;
+        let cam =
+            camera.camera(&mut Rng::derive(spec.seed, &["camera", &spec.task.0, spec.axis.as_str(), &i.to_string()]));
+        let [th, tr] = writer.video_tmp_paths(e);
+        for p in [&th, &tr] {
+            if let Some(d) = p.parent() {
+                std::fs::create_dir_all(d).with_context(|| format!("cannot create {}", d.display()))?;
+            }
+        }
+        let k = cam.intrinsics;
+        let mut wh = Mp4Writer::create(&th, k.width, k.height, 30.0)?;
+        let mut wr = Mp4Writer::create(&tr, k.width, k.height, 30.0)?;
+        let (mut human_bgr, mut robot_bgr) = (Vec::new(), Vec::new());
+        let ep = run_paired(task, &spec, model.clone(), &sim, |human, robot, _| {
+            let h = renderer.render_cameras(&human_scene(human, look), &[cam], Outputs::RGB)?;
+            wh.push(&h[0].rgb)?;
+            let r = renderer.render_cameras(&robot_scene(robot, look), &[cam], Outputs::RGB)?;
+            wr.push(&r[0].rgb)?;
+            if opts.hdf5 {
+                push_bgr(&mut human_bgr, &h[0].rgb.data);
+                push_bgr(&mut robot_bgr, &r[0].rgb.data);
+            }
+            Ok(())
+        })?;
+        // The writers finish into NAME.mp4.tmp's own temporary and rename to the path given,
+        // which is already the dataset's temporary name; `commit` moves it into place.
+        wh.finish()?;
+        wr.finish()?;
+        if opts.hdf5 {
+            // Written whole before the episode commits; an uncommitted episode's file is rewritten.
+            hdf5_episode(&ep.frames, human_bgr, robot_bgr, k.width, k.height)?.write(&hdf5_path(
+                &opts.out,
+                &task.name.0,
+                i,
+            ))?;
+        }
+        let rec = EpisodeRecord {
+            episode_index: e,
+            task: task.instruction.clone(),
+            frames: ep.frames.iter().map(row).collect(),
+            extras: json!({"spec": ep.spec, "success": ep.success, "success_once": ep.success_once, "latency_s": ep.latency_s, "task": task.name.to_string()}),
+        };
+        writer.commit(&rec, ti as u32)?;
+        successes += u32::from(ep.success);
+        frames += ep.frames.len() as u64;
+        bar.inc(1);
+        bar.set_message(format!("{successes} robot successes"));
     }
     writer.finish(&task_names)?;
     bar.finish_and_clear();
@@ -147,4 +264,145 @@ pub fn run_generate(opts: &GenerateOptions) -> Result<GenerateSummary> {
         frames,
         wall_s: t0.elapsed().as_secs_f64(),
     })
+}
+
+/// Whether `dir` holds a dataset of ours (rather than an evaluation run).
+#[must_use]
+pub fn is_dataset(dir: &Path) -> bool {
+    dir.join("meta/info.json").exists() && dir.join("h2r/generation.json").exists()
+}
+
+/// What `h2r merge` of dataset shards did.
+#[derive(Debug, Clone)]
+pub struct MergeSummary {
+    pub episodes: u32,
+    pub resumed: u32,
+    pub frames: u64,
+}
+
+fn read_generation(dir: &Path) -> Result<serde_json::Value> {
+    let p = dir.join("h2r/generation.json");
+    let text = std::fs::read_to_string(&p).with_context(|| format!("cannot read {}", p.display()))?;
+    serde_json::from_str(&text).with_context(|| format!("{}: not JSON", p.display()))
+}
+
+/// Joins the shards of one `h2r generate --shard i/N` into the dataset the unsharded command
+/// writes, byte for byte (episodes re-numbered into task-major order, frame indices offset, HDF5
+/// files copied). Every shard is checked first (all N of one command, each finished, each episode
+/// whole); `out` resumes like a dataset being generated.
+pub fn run_merge_datasets(dirs: &[PathBuf], out: &Path) -> Result<MergeSummary> {
+    let mut base: Option<serde_json::Value> = None;
+    let mut count = 0u32;
+    let mut by_index: Vec<Option<&PathBuf>> = Vec::new();
+    for d in dirs {
+        let mut g = read_generation(d)?;
+        let shard: Shard = g
+            .get("shard")
+            .and_then(serde_json::Value::as_str)
+            .ok_or_else(|| anyhow::anyhow!("{}: not a dataset shard (written without --shard i/N)", d.display()))?
+            .parse()
+            .map_err(|e: String| anyhow::anyhow!("{}: h2r/generation.json: {e}", d.display()))?;
+        if let Some(o) = g.as_object_mut() {
+            o.remove("shard");
+        }
+        match &base {
+            None => {
+                base = Some(g);
+                count = shard.count;
+                by_index = vec![None; count as usize];
+            }
+            Some(b) if *b != g || shard.count != count => bail!(
+                "{} is a shard of another command ({g}, {} shards) than {} ({b}, {count} shards)",
+                d.display(),
+                shard.count,
+                dirs[0].display()
+            ),
+            Some(_) => {}
+        }
+        if let Some(prev) = by_index[shard.index as usize] {
+            bail!("{} and {} are both shard {shard}", prev.display(), d.display());
+        }
+        by_index[shard.index as usize] = Some(d);
+    }
+    let base = base.ok_or_else(|| anyhow::anyhow!("h2r merge: name the shard folders to merge"))?;
+    let missing: Vec<String> =
+        by_index.iter().enumerate().filter(|(_, d)| d.is_none()).map(|(i, _)| format!("{}/{count}", i + 1)).collect();
+    if !missing.is_empty() {
+        bail!("h2r merge: shards {} are missing", missing.join(", "));
+    }
+    let opts: GenerateOptions = GenerateOptions {
+        tasks: serde_json::from_value(base["tasks"].clone()).context("h2r/generation.json: tasks")?,
+        episodes: base["episodes_per_task"].as_u64().unwrap_or(0) as u32,
+        seed: base["seed"].as_u64().unwrap_or(0),
+        out: out.to_path_buf(),
+        progress: false,
+        hdf5: base.get("hdf5").is_some(),
+        shard: None,
+    };
+    let tasks: Vec<TaskSpec> = opts.tasks.iter().map(|t| load_task(&tasks_dir(), t)).collect::<Result<_, _>>()?;
+    let all = jobs(tasks.len(), opts.episodes, None);
+    // Every shard whole before anything is written.
+    let mut readers = Vec::new();
+    for (s, d) in by_index.iter().enumerate() {
+        let d = d.map_or_else(PathBuf::new, Clone::clone);
+        let shard = Shard { index: s as u32, count };
+        let mut g = base.clone();
+        g["shard"] = json!(shard.to_string());
+        let w = DatasetWriter::open(&d, 30, 424, 240, &g).with_context(|| format!("shard {}", d.display()))?;
+        let want = jobs(tasks.len(), opts.episodes, Some(shard)).len();
+        if w.committed() != want || !d.join("meta/tasks.parquet").exists() {
+            bail!(
+                "{}: shard {shard} is unfinished ({} of {want} episodes); run its h2r generate again to finish it",
+                d.display(),
+                w.committed()
+            );
+        }
+        if opts.hdf5 {
+            for (e, (ti, i)) in jobs(tasks.len(), opts.episodes, Some(shard)).iter().enumerate() {
+                check_complete(&hdf5_path(&d, &tasks[*ti].name.0, *i))
+                    .with_context(|| format!("shard {} episode {e}", d.display()))?;
+            }
+        }
+        readers.push((d.clone(), DatasetReader::open(&d)?));
+    }
+    let mut writer =
+        DatasetWriter::open(out, 30, 424, 240, &base).with_context(|| format!("--out {}", out.display()))?;
+    let resumed = writer.committed() as u32;
+    let mut frames = 0u64;
+    for (e, &(ti, i)) in all.iter().enumerate() {
+        let e = e as u32;
+        if writer.has(e) {
+            continue;
+        }
+        let (s, local) = (e % count, e / count);
+        let (dir, reader) = &readers[s as usize];
+        let ep = reader.episode(local)?;
+        for (src, dst) in ep.videos.iter().zip(writer.video_tmp_paths(e)) {
+            copy_atomic(src, &dst)?;
+        }
+        if opts.hdf5 {
+            copy_atomic(&hdf5_path(dir, &tasks[ti].name.0, i), &hdf5_path(out, &tasks[ti].name.0, i))?;
+        }
+        let extras_path = dir.join("h2r").join(format!("episode_{local:06}.json"));
+        let extras: serde_json::Value = serde_json::from_str(
+            &std::fs::read_to_string(&extras_path).with_context(|| format!("cannot read {}", extras_path.display()))?,
+        )
+        .with_context(|| format!("{}: not JSON", extras_path.display()))?;
+        frames += ep.frames.len() as u64;
+        let rec = EpisodeRecord { episode_index: e, task: tasks[ti].instruction.clone(), frames: ep.frames, extras };
+        writer.commit(&rec, ti as u32)?;
+    }
+    writer.finish(&tasks.iter().map(|t| t.instruction.clone()).collect::<Vec<_>>())?;
+    Ok(MergeSummary { episodes: all.len() as u32, resumed, frames })
+}
+
+/// Copies `src` to `dst` through `dst.tmp` (the video temporaries are already `.tmp` names, and a
+/// second suffix keeps them apart).
+fn copy_atomic(src: &Path, dst: &Path) -> Result<()> {
+    if let Some(d) = dst.parent() {
+        std::fs::create_dir_all(d).with_context(|| format!("cannot create {}", d.display()))?;
+    }
+    let tmp = h2r_policies::dataset::tmp_path(dst);
+    std::fs::copy(src, &tmp).with_context(|| format!("cannot copy {} to {}", src.display(), tmp.display()))?;
+    std::fs::rename(&tmp, dst).with_context(|| format!("cannot move {} into place", dst.display()))
 }

@@ -102,7 +102,8 @@ enum Command {
         out: Option<PathBuf>,
     },
     /// Combine the shard folders of one run (`h2r eval --shard i/N`) into the folder the unsharded
-    /// run would have written, byte for byte.
+    /// run would have written, byte for byte; or the shards of one `h2r generate --shard i/N` into
+    /// the dataset the unsharded command writes.
     Merge {
         /// Shard folders, all N of them, any order.
         #[arg(required = true)]
@@ -140,6 +141,14 @@ enum Command {
         /// Dataset folder (new, empty, or an interrupted dataset of the same command).
         #[arg(long)]
         out: PathBuf,
+        /// Also write one HDF5 file per episode, `<out>/hdf5/<task>/episode_<i>.hdf5`, in the layout
+        /// the Human2Robot authors' training code reads (raw BGR frames: ~60 MB per 10 s episode).
+        #[arg(long)]
+        hdf5: bool,
+        /// Generate one deterministic slice i/N of the episodes (episode j, task-major, goes to
+        /// shard j mod N + 1) as a dataset of its own; `h2r merge` joins the shards.
+        #[arg(long)]
+        shard: Option<h2r_eval::eval_run::Shard>,
     },
     /// Live teleoperation in simulation: scripted human demonstrations retargeted through the
     /// paper's 3-anchor alignment drive the robot; prints the robot's success rate.
@@ -373,6 +382,18 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             eprintln!("wrote {0}/report.md, report.csv, chart.png and chart.svg", out.display());
             Ok(())
         }
+        Command::Merge { dirs, out } if dirs.first().is_some_and(|d| h2r_eval::generate::is_dataset(d)) => {
+            let s = h2r_eval::generate::run_merge_datasets(&dirs, &out)?;
+            eprintln!(
+                "merged {} dataset shards into {}: {} paired episodes ({} already there), {} frames copied",
+                dirs.len(),
+                out.display(),
+                s.episodes,
+                s.resumed,
+                s.frames
+            );
+            Ok(())
+        }
         Command::Merge { dirs, out } => {
             let results = h2r_eval::merge::run_merge(&dirs, &out)?;
             print!("{}", results.table());
@@ -399,8 +420,16 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             }
             Ok(())
         }
-        Command::Generate { tasks, episodes, seed, out } => {
-            let opts = h2r_eval::generate::GenerateOptions { tasks, episodes, seed, out: out.clone(), progress: true };
+        Command::Generate { tasks, episodes, seed, out, hdf5, shard } => {
+            let opts = h2r_eval::generate::GenerateOptions {
+                tasks,
+                episodes,
+                seed,
+                out: out.clone(),
+                progress: true,
+                hdf5,
+                shard,
+            };
             let s = h2r_eval::generate::run_generate(&opts)?;
             println!(
                 "{} paired episodes in {} ({} resumed from an earlier run), {} frames; robot succeeded in {} of the {} generated now; {:.1} episodes/min",
@@ -504,6 +533,8 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 seed: 0,
                 out: dir.path().join("dataset"),
                 progress: !json,
+                hdf5: false,
+                shard: None,
             };
             let s = h2r_eval::generate::run_generate(&opts)?;
             let per_min = f64::from(s.episodes) / (s.wall_s / 60.0).max(1e-9);

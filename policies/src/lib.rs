@@ -1,6 +1,7 @@
 //! h2r-policies: the [`Policy`] trait with its observations and actions, and the reference policies.
 
 pub mod dataset;
+pub mod hdf5;
 pub mod nn;
 pub mod policy;
 pub mod registry;
