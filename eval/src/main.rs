@@ -142,7 +142,7 @@ enum Command {
         #[arg(long)]
         out: PathBuf,
         /// Also write one HDF5 file per episode, `<out>/hdf5/<task>/episode_<i>.hdf5`, in the layout
-        /// the Human2Robot authors' training code reads (raw BGR frames: ~60 MB per 10 s episode).
+        /// the Human2Robot authors' training code reads (raw BGR frames: ~180 MB per 10 s episode).
         #[arg(long)]
         hdf5: bool,
         /// Generate one deterministic slice i/N of the episodes (episode j, task-major, goes to
