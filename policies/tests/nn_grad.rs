@@ -262,3 +262,35 @@ fn unet_learns_to_denoise_with_fast_and_reference_ops_alike() {
     // Deterministic: the same seed gives the same curve bit for bit.
     assert_eq!(fast, train_denoiser(Kernels::Fast, steps));
 }
+
+/// The fast ops' outputs and gradients are bit-identical whatever the thread count: images and
+/// heads are split among threads, but every sum is taken in a fixed order.
+#[test]
+fn gradients_are_bit_identical_for_any_thread_count() {
+    let run = |threads: usize, batch: usize| -> Vec<Vec<f32>> {
+        let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
+        pool.install(|| {
+            let dev = Device::Cpu;
+            let mut p = ParamStore::new(5, &dev);
+            let unet = UNet::new(&mut p, 16, 3, Kernels::Fast).unwrap();
+            let mut rng = Rng::new(9);
+            // Large enough that the gemm crate splits single gemms among threads, too.
+            let x = rng.randn(&[batch, 3, 48, 64], &dev).unwrap();
+            let qkv = Var::from_tensor(&rng.randn(&[batch, 130, 96], &dev).unwrap()).unwrap();
+            let y = unet.forward(&x).unwrap();
+            let a = ops::attention(qkv.as_tensor(), 2, Kernels::Fast).unwrap();
+            let loss = (y.sqr().unwrap().mean_all().unwrap() + a.sqr().unwrap().mean_all().unwrap()).unwrap();
+            let grads = loss.backward().unwrap();
+            let mut out = vec![y.flatten_all().unwrap().to_vec1::<f32>().unwrap()];
+            for v in p.vars().iter().chain([&qkv]) {
+                out.push(grads.get(v.as_tensor()).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap());
+            }
+            out
+        })
+    };
+    for batch in [1, 3] {
+        let one = run(1, batch);
+        assert_eq!(one, run(2, batch), "batch {batch}: 1 and 2 threads differ");
+        assert_eq!(one, run(3, batch), "batch {batch}: 1 and 3 threads differ");
+    }
+}

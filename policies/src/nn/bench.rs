@@ -71,6 +71,7 @@ pub fn run_train_bench(steps: usize, kernels: Kernels) -> Result<TrainBenchRepor
     if steps == 0 || steps > 10_000 {
         candle_core::bail!("train bench: steps {steps} is out of range: use 1 to 10000");
     }
+    super::keep_large_allocations();
     let dev = Device::Cpu;
     let mut rng = Rng::new(0);
 

@@ -1,7 +1,7 @@
 //! Plain-slice CPU kernels behind the custom ops in [`super::ops`]: im2col/col2im, group norm (with
 //! an optional fused SiLU), layer norm, softmax, GELU, nearest ×2 upsampling, and a vectorisable
-//! `exp`. Everything here works on contiguous `f32` slices and is parallel over rayon's pool;
-//! the gemms go through candle's CPU matmul (the `gemm` crate, itself on rayon).
+//! `exp`, and [`sgemm`], the `gemm` crate on slices. Everything here works on contiguous `f32`
+//! slices and is parallel over rayon's pool.
 
 use rayon::prelude::*;
 
@@ -102,9 +102,9 @@ fn valid_range(k: usize, pad: usize, stride: usize, n_in: usize, n_out: usize) -
 }
 
 /// Columns of one image: `cols[(c, ki, kj), oh·wo + ow] = x[c, oh·s + ki − p, ow·s + kj − p]` (0 outside).
-pub(crate) fn im2col(x: &[f32], g: &ConvGeom, cols: &mut [f32]) {
+pub(crate) fn im2col(x: &[f32], g: &ConvGeom, cols: &mut [f32], parallel: bool) {
     let (l, taps) = (g.l(), g.kh * g.kw);
-    cols.par_chunks_mut(l).enumerate().for_each(|(r, row)| {
+    let fill = |(r, row): (usize, &mut [f32])| {
         let (c, ki, kj) = (r / taps, (r % taps) / g.kw, r % g.kw);
         let plane = &x[c * g.h * g.w..][..g.h * g.w];
         let (lo, hi) = valid_range(kj, g.pad, g.stride, g.w, g.wo);
@@ -126,14 +126,19 @@ pub(crate) fn im2col(x: &[f32], g: &ConvGeom, cols: &mut [f32]) {
                 }
             }
         }
-    });
+    };
+    if parallel {
+        cols.par_chunks_mut(l).enumerate().for_each(fill);
+    } else {
+        cols.chunks_mut(l).enumerate().for_each(fill);
+    }
 }
 
 /// The adjoint of [`im2col`]: adds every column entry back onto the input pixel it was read from.
 /// `dx` (one image, `c·h·w`) is accumulated into, not overwritten.
-pub(crate) fn col2im(cols: &[f32], g: &ConvGeom, dx: &mut [f32]) {
+pub(crate) fn col2im(cols: &[f32], g: &ConvGeom, dx: &mut [f32], parallel: bool) {
     let (l, taps) = (g.l(), g.kh * g.kw);
-    dx.par_chunks_mut(g.h * g.w).enumerate().for_each(|(c, plane)| {
+    let add = |(c, plane): (usize, &mut [f32])| {
         for ki in 0..g.kh {
             for kj in 0..g.kw {
                 let row = &cols[(c * taps + ki * g.kw + kj) * l..][..l];
@@ -157,20 +162,67 @@ pub(crate) fn col2im(cols: &[f32], g: &ConvGeom, dx: &mut [f32]) {
                 }
             }
         }
-    });
+    };
+    if parallel {
+        dx.par_chunks_mut(g.h * g.w).enumerate().for_each(add);
+    } else {
+        dx.chunks_mut(g.h * g.w).enumerate().for_each(add);
+    }
 }
 
-/// `dst[c, r] = src[r, c] + bias[c]` for `src` of `rows × cols` (blocked over rows).
-pub(crate) fn transpose_add_bias(src: &[f32], rows: usize, cols: usize, bias: &[f32], dst: &mut [f32]) {
-    const BLOCK: usize = 64;
-    for r0 in (0..rows).step_by(BLOCK) {
-        let r1 = (r0 + BLOCK).min(rows);
-        for (c, &bv) in bias.iter().enumerate().take(cols) {
-            let d = &mut dst[c * rows + r0..c * rows + r1];
-            for (r, o) in (r0..r1).zip(d) {
-                *o = src[r * cols + c] + bv;
+/// `dst = a · b` (or `dst += a · b` with `accumulate`) for `m × k` `a` and `k × n` `b` read with
+/// the given row and column strides, `dst` row-major with row stride `dst_rs`; through the `gemm`
+/// crate on `threads` of rayon's threads (1: on the calling thread only).
+#[allow(unsafe_code, clippy::too_many_arguments)]
+pub(crate) fn sgemm(
+    (m, n, k): (usize, usize, usize),
+    dst: &mut [f32],
+    dst_rs: usize,
+    accumulate: bool,
+    (a, a_rs, a_cs): (&[f32], usize, usize),
+    (b, b_rs, b_cs): (&[f32], usize, usize),
+    threads: usize,
+) {
+    if m == 0 || n == 0 {
+        return;
+    }
+    if k == 0 {
+        if !accumulate {
+            for r in 0..m {
+                dst[r * dst_rs..][..n].fill(0.0);
             }
         }
+        return;
+    }
+    // Every element the gemm touches lies inside its slice.
+    assert!((m - 1) * dst_rs + n <= dst.len(), "sgemm: dst too short");
+    assert!((m - 1) * a_rs + (k - 1) * a_cs < a.len(), "sgemm: a too short");
+    assert!((k - 1) * b_rs + (n - 1) * b_cs < b.len(), "sgemm: b too short");
+    let par = if threads > 1 { gemm::Parallelism::Rayon(threads) } else { gemm::Parallelism::None };
+    // SAFETY: the asserts above keep every index the gemm reads or writes within its slice, and
+    // `dst` (a unique borrow) cannot alias `a` or `b` (shared borrows).
+    unsafe {
+        gemm::gemm(
+            m,
+            n,
+            k,
+            dst.as_mut_ptr(),
+            1,
+            dst_rs as isize,
+            accumulate,
+            a.as_ptr(),
+            a_cs as isize,
+            a_rs as isize,
+            b.as_ptr(),
+            b_cs as isize,
+            b_rs as isize,
+            1.0,
+            1.0,
+            false,
+            false,
+            false,
+            par,
+        );
     }
 }
 

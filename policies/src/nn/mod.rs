@@ -15,3 +15,20 @@ pub mod ops;
 pub use bench::{run_train_bench, TrainBenchReport};
 pub use layers::{Conv2d, GroupNorm, Linear, ParamStore, ResBlock, Rng, Transformer, TransformerLayer, UNet};
 pub use ops::Kernels;
+
+/// Keeps large freed buffers in the process's heap instead of returning them to the kernel
+/// (glibc's `M_MMAP_THRESHOLD`, `M_TRIM_THRESHOLD`, `M_TOP_PAD`): a training step allocates and
+/// frees tens of megabytes of activations and gradients, and by default each such buffer is a
+/// fresh `mmap` whose pages the kernel faults in and zeroes again on every step. Process-wide; a
+/// no-op on other C libraries. `h2r bench train` calls it first; so should training loops.
+#[allow(unsafe_code)]
+pub fn keep_large_allocations() {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    // SAFETY: mallopt only changes allocator parameters; it is called with valid parameter codes
+    // and values, and glibc serialises it with allocation.
+    unsafe {
+        libc::mallopt(libc::M_MMAP_THRESHOLD, 32 << 20);
+        libc::mallopt(libc::M_TRIM_THRESHOLD, i32::MAX);
+        libc::mallopt(libc::M_TOP_PAD, 256 << 20);
+    }
+}

@@ -18,6 +18,8 @@ use candle_core::{
 };
 use serde::{Deserialize, Serialize};
 
+use rayon::prelude::*;
+
 use super::kernels::{self as k, ConvGeom, GnGeom};
 
 /// Which implementation of the ops to run.
@@ -69,33 +71,6 @@ impl<'a> View<'a> {
     }
     fn slice(&self) -> Result<&[f32]> {
         cpu_slice(self.cpu()?, self.layout, self.op)
-    }
-    fn offset(&self) -> usize {
-        self.layout.start_offset()
-    }
-}
-
-/// `A · B` through candle's CPU matmul (the `gemm` crate on rayon): `a` is `m × k` read with row
-/// and column strides `a_rs`, `a_cs` from `a_off`, likewise `b` (`k × n`); returns `m × n` row-major.
-#[allow(clippy::too_many_arguments)]
-fn gemm(
-    a: &CpuStorage,
-    a_off: usize,
-    a_rs: usize,
-    a_cs: usize,
-    b: &CpuStorage,
-    b_off: usize,
-    b_rs: usize,
-    b_cs: usize,
-    m: usize,
-    n: usize,
-    kk: usize,
-) -> Result<Vec<f32>> {
-    let al = Layout::new(Shape::from((m, kk)), vec![a_rs, a_cs], a_off);
-    let bl = Layout::new(Shape::from((kk, n)), vec![b_rs, b_cs], b_off);
-    match a.matmul(b, (1, m, n, kk), &al, &bl)? {
-        CpuStorage::F32(v) => Ok(v),
-        other => bail!("gemm: unexpected {:?} result", other.dtype()),
     }
 }
 
@@ -172,25 +147,37 @@ impl CustomOp3 for Conv2dOp {
     ) -> Result<(CpuStorage, Shape)> {
         let (b, g) = self.geom(xl.dims(), wl.dims(), bl.dims())?;
         let x = cpu_slice(xs, xl, self.name())?;
-        cpu_slice(ws, wl, self.name())?;
+        let w = cpu_slice(ws, wl, self.name())?;
         let bias = cpu_slice(bs, bl, self.name())?;
         let (kk, l, img) = (g.k(), g.l(), g.c * g.h * g.w);
         let mut out = vec![0f32; b * g.o * l];
-        let mut cols = take_cols(if g.direct() { 0 } else { kk * l });
-        for (bi, ob) in out.chunks_mut(g.o * l).enumerate() {
-            // outᵀ [L, O] = colsᵀ [L, K] · Wᵀ [K, O]: the gemm crate is much faster with the long
-            // side (output pixels) as rows than with the few output channels as rows.
-            let prod_t = if g.direct() {
-                gemm(xs, xl.start_offset() + bi * img, 1, l, ws, wl.start_offset(), 1, kk, l, g.o, kk)?
+        // out_b [O, L] = bias + W [O, K] · cols_b [K, L], straight into the NCHW output. With
+        // several images and threads, each thread takes whole images (single-threaded gemms, no
+        // synchronisation inside an image); one image uses every thread inside its gemm.
+        let threads = rayon::current_num_threads();
+        let per_image = b > 1 && threads > 1;
+        let one = |(bi, ob): (usize, &mut [f32])| {
+            for (row, bv) in ob.chunks_mut(l).zip(bias) {
+                row.fill(*bv);
+            }
+            let xb = &x[bi * img..][..img];
+            let t = if per_image { 1 } else { threads };
+            if g.direct() {
+                k::sgemm((g.o, l, kk), ob, l, true, (w, kk, 1), (xb, l, 1), t);
             } else {
+                let mut cols = take_cols(kk * l);
                 if let CpuStorage::F32(c) = &mut cols {
-                    k::im2col(&x[bi * img..][..img], &g, c);
+                    k::im2col(xb, &g, c, !per_image);
+                    k::sgemm((g.o, l, kk), ob, l, true, (w, kk, 1), (c, l, 1), t);
                 }
-                gemm(&cols, 0, 1, l, ws, wl.start_offset(), 1, kk, l, g.o, kk)?
-            };
-            k::transpose_add_bias(&prod_t, l, g.o, bias, ob);
+                return_cols(cols);
+            }
+        };
+        if per_image {
+            out.par_chunks_mut(g.o * l).enumerate().for_each(one);
+        } else {
+            out.chunks_mut(g.o * l).enumerate().for_each(one);
         }
-        return_cols(cols);
         Ok((CpuStorage::F32(out), Shape::from((b, g.o, g.ho, g.wo))))
     }
 
@@ -206,45 +193,54 @@ impl CustomOp3 for Conv2dOp {
         let (b, g) = self.geom(x.dims(), w.dims(), bias.dims())?;
         let grad = grad.contiguous()?;
         let (xv, wv, gv) = (View::new(x, name)?, View::new(w, name)?, View::new(&grad, name)?);
-        let (xs, ws, gs) = (xv.cpu()?, wv.cpu()?, gv.cpu()?);
-        let (x_sl, g_sl) = (xv.slice()?, gv.slice()?);
+        let (x_sl, w_sl, g_sl) = (xv.slice()?, wv.slice()?, gv.slice()?);
         let (kk, l, img) = (g.k(), g.l(), g.c * g.h * g.w);
         let need_dx = x.track_op();
-        let mut db = vec![0f32; g.o];
-        let mut dw_t = vec![0f32; kk * g.o];
+        let threads = rayon::current_num_threads();
+        let per_image = b > 1 && threads > 1;
+        let t = if per_image { 1 } else { threads };
         let mut dx = if need_dx { vec![0f32; b * img] } else { Vec::new() };
-        let mut cols = take_cols(if g.direct() { 0 } else { kk * l });
-        for bi in 0..b {
-            let g_off = gv.offset() + bi * g.o * l;
-            for (d, row) in db.iter_mut().zip(g_sl[bi * g.o * l..][..g.o * l].chunks(l)) {
-                *d += k::sum_map(row, |v| v);
-            }
-            // dWᵀ [K, O] += cols_b [K, L] · dY_bᵀ [L, O] (the long side, K, as rows).
-            let dwb = if g.direct() {
-                gemm(xs, xv.offset() + bi * img, l, 1, gs, g_off, 1, l, kk, g.o, l)?
-            } else {
-                if let CpuStorage::F32(c) = &mut cols {
-                    k::im2col(&x_sl[bi * img..][..img], &g, c);
-                }
-                gemm(&cols, 0, l, 1, gs, g_off, 1, l, kk, g.o, l)?
-            };
-            for (d, v) in dw_t.iter_mut().zip(dwb) {
-                *d += v;
-            }
-            if need_dx {
-                // dcols = Wᵀ [K, O] · dY_b [O, L], scattered back onto the image.
-                let dcols = gemm(ws, wv.offset(), 1, kk, gs, g_off, l, 1, kk, l, g.o)?;
-                let dxb = &mut dx[bi * img..][..img];
-                if g.direct() {
-                    dxb.copy_from_slice(&dcols);
+        // Per image: db_b = Σ_L dY_b; dW_b [O, K] = dY_b [O, L] · cols_bᵀ [L, K]; dcols [K, L] =
+        // Wᵀ [K, O] · dY_b [O, L], scattered back onto the image. The per-image dW_b and db_b are
+        // added in image order afterwards, so the sums do not depend on the thread count.
+        let one = |bi: usize, dxb: Option<&mut [f32]>| {
+            let gb = &g_sl[bi * g.o * l..][..g.o * l];
+            let db: Vec<f32> = gb.chunks(l).map(|row| k::sum_map(row, |v| v)).collect();
+            let mut dw = vec![0f32; g.o * kk];
+            let xb = &x_sl[bi * img..][..img];
+            let mut cols = take_cols(if g.direct() { 0 } else { kk * l });
+            if let CpuStorage::F32(c) = &mut cols {
+                let colsb: &[f32] = if g.direct() {
+                    xb
                 } else {
-                    k::col2im(&dcols, &g, dxb);
+                    k::im2col(xb, &g, c, !per_image);
+                    c
+                };
+                k::sgemm((g.o, kk, l), &mut dw, kk, false, (gb, l, 1), (colsb, 1, l), t);
+                if let Some(dxb) = dxb {
+                    if g.direct() {
+                        k::sgemm((kk, l, g.o), dxb, l, false, (w_sl, 1, kk), (gb, l, 1), t);
+                    } else {
+                        // The column buffer is free once dW_b has it: dcols goes there.
+                        k::sgemm((kk, l, g.o), c, l, false, (w_sl, 1, kk), (gb, l, 1), t);
+                        k::col2im(c, &g, dxb, !per_image);
+                    }
                 }
             }
+            return_cols(cols);
+            (dw, db)
+        };
+        let parts: Vec<(Vec<f32>, Vec<f32>)> = match (per_image, need_dx) {
+            (true, true) => dx.par_chunks_mut(img).enumerate().map(|(bi, d)| one(bi, Some(d))).collect(),
+            (true, false) => (0..b).into_par_iter().map(|bi| one(bi, None)).collect(),
+            (false, true) => dx.chunks_mut(img).enumerate().map(|(bi, d)| one(bi, Some(d))).collect(),
+            (false, false) => (0..b).map(|bi| one(bi, None)).collect(),
+        };
+        let (mut dw, mut db) = (vec![0f32; g.o * kk], vec![0f32; g.o]);
+        for (pw, pb) in parts {
+            dw.iter_mut().zip(pw).for_each(|(a, v)| *a += v);
+            db.iter_mut().zip(pb).for_each(|(a, v)| *a += v);
         }
-        return_cols(cols);
-        let mut dw = vec![0f32; g.o * kk];
-        k::transpose_add_bias(&dw_t, kk, g.o, &vec![0f32; g.o], &mut dw);
         let dx = if need_dx { Some(f32_tensor(dx, x.dims(), x)?) } else { None };
         Ok((dx, Some(f32_tensor(dw, w.dims(), w)?), Some(f32_tensor(db, bias.dims(), bias)?)))
     }
@@ -474,23 +470,27 @@ impl CustomOp1 for AttentionOp {
     }
 
     fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
-        use rayon::prelude::*;
         let (b, n, dm, dh) = self.dims(l.dims())?;
-        cpu_slice(s, l, self.name())?;
+        let x = cpu_slice(s, l, self.name())?;
         let scale = 1.0 / (dh as f32).sqrt();
         let (h, row) = (self.heads, 3 * dm);
+        // One (image, head) per task, its gemms on the task's thread (all threads for one task).
+        let t = if b * h >= rayon::current_num_threads() { 1 } else { rayon::current_num_threads() };
         let outs: Vec<Vec<f32>> = (0..b * h)
             .into_par_iter()
             .map(|bh| {
-                let (bi, hi) = (bh / h, bh % h);
-                let base = l.start_offset() + bi * n * row + hi * dh;
-                let mut p = gemm(s, base, row, 1, s, base + dm, 1, row, n, n, dh)?;
+                let base = (bh / h) * n * row + (bh % h) * dh;
+                let mut p = vec![0f32; n * n];
+                // P = softmax(Q Kᵀ · scale); O = P V.
+                k::sgemm((n, n, dh), &mut p, n, false, (&x[base..], row, 1), (&x[base + dm..], 1, row), t);
                 for r in p.chunks_mut(n) {
                     k::softmax_row(r, scale);
                 }
-                gemm(&CpuStorage::F32(p), 0, n, 1, s, base + 2 * dm, row, 1, n, dh, n)
+                let mut o = vec![0f32; n * dh];
+                k::sgemm((n, dh, n), &mut o, dh, false, (&p, n, 1), (&x[base + 2 * dm..], row, 1), t);
+                o
             })
-            .collect::<Result<_>>()?;
+            .collect();
         let mut out = vec![0f32; b * n * dm];
         for (bh, o) in outs.iter().enumerate() {
             let (bi, hi) = (bh / h, bh % h);
@@ -502,38 +502,38 @@ impl CustomOp1 for AttentionOp {
     }
 
     fn bwd(&self, qkv: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
-        use rayon::prelude::*;
         let name = self.name();
         let (b, n, dm, dh) = self.dims(qkv.dims())?;
         let grad = grad.contiguous()?;
         let (qv, gv) = (View::new(qkv, name)?, View::new(&grad, name)?);
-        let (s, gs) = (qv.cpu()?, gv.cpu()?);
+        let (x, g) = (qv.slice()?, gv.slice()?);
         let scale = 1.0 / (dh as f32).sqrt();
         let (h, row) = (self.heads, 3 * dm);
+        let t = if b * h >= rayon::current_num_threads() { 1 } else { rayon::current_num_threads() };
         let parts: Vec<[Vec<f32>; 3]> = (0..b * h)
             .into_par_iter()
             .map(|bh| {
                 let (bi, hi) = (bh / h, bh % h);
-                let base = qv.offset() + bi * n * row + hi * dh;
-                let g_off = gv.offset() + bi * n * dm + hi * dh;
-                let mut p = gemm(s, base, row, 1, s, base + dm, 1, row, n, n, dh)?;
+                let base = bi * n * row + hi * dh;
+                let (q, kk, v, go) = (&x[base..], &x[base + dm..], &x[base + 2 * dm..], &g[bi * n * dm + hi * dh..]);
+                let mut p = vec![0f32; n * n];
+                k::sgemm((n, n, dh), &mut p, n, false, (q, row, 1), (kk, 1, row), t);
                 for r in p.chunks_mut(n) {
                     k::softmax_row(r, scale);
                 }
-                let ps = CpuStorage::F32(p);
-                let dv = gemm(&ps, 0, 1, n, gs, g_off, dm, 1, n, dh, n)?; // Pᵀ dO
-                let mut dp = gemm(gs, g_off, dm, 1, s, base + 2 * dm, 1, row, n, n, dh)?; // dO Vᵀ
-                if let CpuStorage::F32(p) = &ps {
-                    for (dr, pr) in dp.chunks_mut(n).zip(p.chunks(n)) {
-                        k::softmax_row_bwd(pr, dr, scale);
-                    }
+                let mut dv = vec![0f32; n * dh];
+                k::sgemm((n, dh, n), &mut dv, dh, false, (&p, 1, n), (go, dm, 1), t); // Pᵀ dO
+                let mut dp = vec![0f32; n * n];
+                k::sgemm((n, n, dh), &mut dp, n, false, (go, dm, 1), (v, 1, row), t); // dO Vᵀ
+                for (dr, pr) in dp.chunks_mut(n).zip(p.chunks(n)) {
+                    k::softmax_row_bwd(pr, dr, scale);
                 }
-                let ds = CpuStorage::F32(dp);
-                let dq = gemm(&ds, 0, n, 1, s, base + dm, row, 1, n, dh, n)?; // dS K
-                let dk = gemm(&ds, 0, 1, n, s, base, row, 1, n, dh, n)?; // dSᵀ Q
-                Ok([dq, dk, dv])
+                let (mut dq, mut dk) = (vec![0f32; n * dh], vec![0f32; n * dh]);
+                k::sgemm((n, dh, n), &mut dq, dh, false, (&dp, n, 1), (kk, row, 1), t); // dS K
+                k::sgemm((n, dh, n), &mut dk, dh, false, (&dp, 1, n), (q, row, 1), t); // dSᵀ Q
+                [dq, dk, dv]
             })
-            .collect::<Result<_>>()?;
+            .collect();
         let mut dqkv = vec![0f32; b * n * row];
         for (bh, part) in parts.iter().enumerate() {
             let (bi, hi) = (bh / h, bh % h);
@@ -591,19 +591,13 @@ impl CustomOp3 for LinearOp {
         bs: &CpuStorage,
         bl: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
-        use rayon::prelude::*;
         let (m, fin, o) = linear_dims(xl.dims(), wl.dims(), bl.dims())?;
-        cpu_slice(xs, xl, self.name())?;
-        cpu_slice(ws, wl, self.name())?;
+        let (x, w) = (cpu_slice(xs, xl, self.name())?, cpu_slice(ws, wl, self.name())?);
         let bias = cpu_slice(bs, bl, self.name())?;
-        let mut y = gemm(xs, xl.start_offset(), fin, 1, ws, wl.start_offset(), 1, fin, m, o, fin)?;
-        y.par_chunks_mut(o * 64).for_each(|c| {
-            for r in c.chunks_mut(o) {
-                for (v, &bv) in r.iter_mut().zip(bias) {
-                    *v += bv;
-                }
-            }
-        });
+        // y [M, O] = bias + x [M, in] · Wᵀ [in, O].
+        let mut y = vec![0f32; m * o];
+        y.par_chunks_mut(o * 64).for_each(|c| c.chunks_mut(o).for_each(|r| r.copy_from_slice(bias)));
+        k::sgemm((m, o, fin), &mut y, o, true, (x, fin, 1), (w, 1, fin), rayon::current_num_threads());
         let mut dims = xl.dims().to_vec();
         if let Some(last) = dims.last_mut() {
             *last = o;
@@ -619,18 +613,22 @@ impl CustomOp3 for LinearOp {
         _res: &Tensor,
         grad: &Tensor,
     ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
-        use rayon::prelude::*;
         let name = self.name();
         let (m, fin, o) = linear_dims(x.dims(), w.dims(), bias.dims())?;
         let grad = grad.contiguous()?;
         let (xv, wv, gv) = (View::new(x, name)?, View::new(w, name)?, View::new(&grad, name)?);
-        let (xs, ws, gs) = (xv.cpu()?, wv.cpu()?, gv.cpu()?);
+        let (xs, ws, gs) = (xv.slice()?, wv.slice()?, gv.slice()?);
+        let t = rayon::current_num_threads();
+        // dx [M, in] = dY [M, O] · W [O, in]; dW [O, in] = dYᵀ [O, M] · x [M, in].
         let dx = if x.track_op() {
-            Some(f32_tensor(gemm(gs, gv.offset(), o, 1, ws, wv.offset(), fin, 1, m, fin, o)?, x.dims(), x)?)
+            let mut dx = vec![0f32; m * fin];
+            k::sgemm((m, fin, o), &mut dx, fin, false, (gs, o, 1), (ws, fin, 1), t);
+            Some(f32_tensor(dx, x.dims(), x)?)
         } else {
             None
         };
-        let dw = gemm(gs, gv.offset(), 1, o, xs, xv.offset(), fin, 1, o, fin, m)?;
+        let mut dw = vec![0f32; o * fin];
+        k::sgemm((o, fin, m), &mut dw, fin, false, (gs, 1, o), (xs, fin, 1), t);
         // Column sums in fixed chunks, partials added in order: deterministic for any thread count.
         let partials: Vec<Vec<f32>> = gv
             .slice()?

@@ -1,0 +1,59 @@
+//! Where a training step's time goes: forward, backward and optimiser timed apart for the
+//! `h2r bench train` workloads (`cargo run --release --example train_split [STEPS]`).
+use std::time::Instant;
+
+use candle_core::{Device, Result, Tensor};
+use candle_nn::Optimizer;
+use h2r_policies::nn::bench::adamw;
+use h2r_policies::nn::layers::{ParamStore, Rng, Transformer, UNet};
+use h2r_policies::nn::ops::Kernels;
+
+fn split(name: &str, p: &ParamStore, f: impl Fn() -> Result<Tensor>, lr: f64, steps: usize) -> Result<()> {
+    let mut opt = adamw(p, lr)?;
+    let (mut tf, mut tb, mut to) = (0.0, 0.0, 0.0);
+    for i in 0..steps + 2 {
+        let t0 = Instant::now();
+        let loss = f()?;
+        let t1 = Instant::now();
+        let g = loss.backward()?;
+        let t2 = Instant::now();
+        opt.step(&g)?;
+        let t3 = Instant::now();
+        if i >= 2 {
+            tf += (t1 - t0).as_secs_f64();
+            tb += (t2 - t1).as_secs_f64();
+            to += (t3 - t2).as_secs_f64();
+        }
+    }
+    let n = steps as f64 / 1e3;
+    println!("{name}: forward {:.1} ms, backward {:.1} ms, optimiser {:.1} ms", tf / n, tb / n, to / n);
+    Ok(())
+}
+
+fn main() -> Result<()> {
+    let steps: usize = std::env::args().nth(1).and_then(|s| s.parse().ok()).unwrap_or(5);
+    let dev = Device::Cpu;
+    let mut rng = Rng::new(0);
+    let mut p = ParamStore::new(1, &dev);
+    let unet = UNet::new(&mut p, 32, 3, Kernels::Fast)?;
+    let (x, y) = (rng.randn(&[8, 3, 64, 64], &dev)?, rng.randn(&[8, 3, 64, 64], &dev)?);
+    if let Some(b) = std::env::args().nth(2).and_then(|s| s.parse::<usize>().ok()) {
+        // Forward passes alone at batch b (for a profiler).
+        let xb = rng.randn(&[b, 3, 64, 64], &dev)?.detach();
+        let mut times = Vec::new();
+        for _ in 0..steps {
+            let t0 = Instant::now();
+            unet.forward(&xb)?;
+            times.push(t0.elapsed().as_secs_f64() * 1e3);
+        }
+        times.sort_by(f64::total_cmp);
+        println!("unet forward, batch {b}: min {:.1} ms, median {:.1} ms", times[0], times[times.len() / 2]);
+        return Ok(());
+    }
+    split("unet", &p, || (unet.forward(&x)? - &y)?.sqr()?.mean_all(), 1e-4, steps)?;
+    let mut p = ParamStore::new(2, &dev);
+    let tf = Transformer::new(&mut p, 4, 256, 4, Kernels::Fast)?;
+    let xt = rng.randn(&[8, 256, 256], &dev)?;
+    split("transformer", &p, || tf.forward(&xt)?.sqr()?.mean_all(), 1e-3, steps)?;
+    Ok(())
+}
