@@ -294,3 +294,38 @@ fn gradients_are_bit_identical_for_any_thread_count() {
         assert_eq!(one, run(3, batch), "batch {batch}: 1 and 3 threads differ");
     }
 }
+
+/// The fused AdamW takes the same steps as candle's AdamW (PyTorch's update), to f32 rounding.
+#[test]
+fn fused_adamw_matches_candles_adamw() {
+    use candle_nn::{AdamW, Optimizer, ParamsAdamW};
+    let dev = Device::Cpu;
+    let mut rng = Rng::new(21);
+    let init = [rng.randn(&[37, 5], &dev).unwrap(), rng.randn(&[20_001], &dev).unwrap()];
+    let target = [rng.randn(&[37, 5], &dev).unwrap(), rng.randn(&[20_001], &dev).unwrap()];
+    let cfg = ParamsAdamW { lr: 0.05, weight_decay: 0.1, ..ParamsAdamW::default() };
+    let run = |fused: bool| -> Vec<Tensor> {
+        let vars: Vec<Var> = init.iter().map(|t| Var::from_tensor(&t.copy().unwrap()).unwrap()).collect();
+        let mut opt: Box<dyn FnMut(&candle_core::backprop::GradStore)> = if fused {
+            let mut o = h2r_policies::nn::optim::FusedAdamW::new(vars.clone(), cfg.clone()).unwrap();
+            Box::new(move |g| o.step(g).unwrap())
+        } else {
+            let mut o = AdamW::new(vars.clone(), cfg.clone()).unwrap();
+            Box::new(move |g| o.step(g).unwrap())
+        };
+        for _ in 0..25 {
+            let mut loss = Tensor::new(0f32, &dev).unwrap();
+            for (v, t) in vars.iter().zip(&target) {
+                loss = (loss + (v.as_tensor() - t).unwrap().sqr().unwrap().sum_all().unwrap()).unwrap();
+            }
+            opt(&loss.backward().unwrap());
+        }
+        vars.iter().map(|v| v.as_tensor().clone()).collect()
+    };
+    let (a, b) = (run(true), run(false));
+    for (x, y) in a.iter().zip(&b) {
+        let d = max_diff(x, y);
+        assert!(d < 1e-5, "fused and candle's AdamW differ by {d}");
+    }
+    assert!(max_diff(&a[0], &init[0]) > 0.5, "the parameters barely moved");
+}

@@ -6,11 +6,12 @@
 use std::time::Instant;
 
 use candle_core::{Device, Result, Tensor};
-use candle_nn::{AdamW, Optimizer, ParamsAdamW};
+use candle_nn::{Optimizer, ParamsAdamW};
 use serde::{Deserialize, Serialize};
 
 use super::layers::{ParamStore, Rng, Transformer, UNet};
 use super::ops::Kernels;
+use super::optim::FusedAdamW;
 
 /// One training workload: parameter count, forward (with loss) and full step (forward, backward,
 /// optimiser) in milliseconds.
@@ -37,9 +38,9 @@ pub struct TrainBenchReport {
     pub unet_infer: InferTiming,
 }
 
-/// AdamW with PyTorch's defaults (betas 0.9/0.999, eps 1e-8, weight decay 0.01).
-pub fn adamw(params: &ParamStore, lr: f64) -> Result<AdamW> {
-    AdamW::new(params.vars(), ParamsAdamW { lr, ..ParamsAdamW::default() })
+/// AdamW with PyTorch's defaults (betas 0.9/0.999, eps 1e-8, weight decay 0.01), fused.
+pub fn adamw(params: &ParamStore, lr: f64) -> Result<FusedAdamW> {
+    FusedAdamW::new(params.vars(), ParamsAdamW { lr, ..ParamsAdamW::default() })
 }
 
 fn time_train(
@@ -48,8 +49,23 @@ fn time_train(
     lr: f64,
     steps: usize,
     warmup: usize,
+    kernels: Kernels,
 ) -> Result<TrainTiming> {
-    let mut opt = adamw(params, lr)?;
+    if kernels == Kernels::Reference {
+        // candle as it comes: its own AdamW.
+        let opt = candle_nn::AdamW::new(params.vars(), ParamsAdamW { lr, ..ParamsAdamW::default() })?;
+        return time_steps(params, forward, opt, steps, warmup);
+    }
+    time_steps(params, forward, adamw(params, lr)?, steps, warmup)
+}
+
+fn time_steps(
+    params: &ParamStore,
+    forward: impl Fn() -> Result<Tensor>,
+    mut opt: impl Optimizer,
+    steps: usize,
+    warmup: usize,
+) -> Result<TrainTiming> {
     let (mut tf, mut ta) = (0.0, 0.0);
     for i in 0..steps + warmup {
         let t0 = Instant::now();
@@ -78,12 +94,12 @@ pub fn run_train_bench(steps: usize, kernels: Kernels) -> Result<TrainBenchRepor
     let mut p = ParamStore::new(1, &dev);
     let unet = UNet::new(&mut p, 32, 3, kernels)?;
     let (x, y) = (rng.randn(&[8, 3, 64, 64], &dev)?, rng.randn(&[8, 3, 64, 64], &dev)?);
-    let unet_t = time_train(&p, || (unet.forward(&x)? - &y)?.sqr()?.mean_all(), 1e-4, steps, 2)?;
+    let unet_t = time_train(&p, || (unet.forward(&x)? - &y)?.sqr()?.mean_all(), 1e-4, steps, 2, kernels)?;
 
     let mut p = ParamStore::new(2, &dev);
     let tf = Transformer::new(&mut p, 4, 256, 4, kernels)?;
     let xt = rng.randn(&[8, 256, 256], &dev)?;
-    let tf_t = time_train(&p, || tf.forward(&xt)?.sqr()?.mean_all(), 1e-3, steps, 2)?;
+    let tf_t = time_train(&p, || tf.forward(&xt)?.sqr()?.mean_all(), 1e-3, steps, 2, kernels)?;
 
     let mut p = ParamStore::new(3, &dev);
     let m = UNet::new(&mut p, 32, 3, kernels)?;

@@ -11,6 +11,7 @@ pub mod bench;
 pub(crate) mod kernels;
 pub mod layers;
 pub mod ops;
+pub mod optim;
 
 pub use bench::{run_train_bench, TrainBenchReport};
 pub use layers::{Conv2d, GroupNorm, Linear, ParamStore, ResBlock, Rng, Transformer, TransformerLayer, UNet};
