@@ -61,7 +61,10 @@ fn missing_and_malformed_urdf() {
 }
 
 fn h2r_sim_urdf() -> std::path::PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("../assets/robots/xarm7/xarm7.urdf")
+    // The running clone's (`cargo test` sets it at run time), not the one compiled in.
+    let dir = std::env::var_os("CARGO_MANIFEST_DIR")
+        .map_or_else(|| std::path::PathBuf::from(env!("CARGO_MANIFEST_DIR")), std::path::PathBuf::from);
+    dir.join("../assets/robots/xarm7/xarm7.urdf")
 }
 
 #[test]

@@ -52,7 +52,11 @@ fn psnr(a: &RgbImage, b: &RgbImage) -> f64 {
 }
 
 fn golden_path(name: &str) -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("tests").join("golden").join(name)
+    // `cargo test` sets CARGO_MANIFEST_DIR when it runs the test, too: prefer that to the path
+    // compiled in, which names another clone when the shared build folder's binary came from it.
+    let dir =
+        std::env::var_os("CARGO_MANIFEST_DIR").map_or_else(|| PathBuf::from(env!("CARGO_MANIFEST_DIR")), PathBuf::from);
+    dir.join("tests").join("golden").join(name)
 }
 
 fn check(renderer: &mut Renderer, look: &SceneLook, name: &str) {
