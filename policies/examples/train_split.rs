@@ -31,6 +31,7 @@ fn split(name: &str, p: &ParamStore, f: impl Fn() -> Result<Tensor>, lr: f64, st
 }
 
 fn main() -> Result<()> {
+    h2r_policies::nn::keep_large_allocations();
     let steps: usize = std::env::args().nth(1).and_then(|s| s.parse().ok()).unwrap_or(5);
     let dev = Device::Cpu;
     let mut rng = Rng::new(0);
