@@ -290,7 +290,7 @@ fn read_generation(dir: &Path) -> Result<serde_json::Value> {
 /// writes, byte for byte (episodes re-numbered into task-major order, frame indices offset, HDF5
 /// files copied). Every shard is checked first (all N of one command, each finished, each episode
 /// whole); `out` resumes like a dataset being generated.
-pub fn run_merge_datasets(dirs: &[PathBuf], out: &Path) -> Result<MergeSummary> {
+pub fn run_merge_datasets(dirs: &[PathBuf], out: &Path, progress: bool) -> Result<MergeSummary> {
     let mut base: Option<serde_json::Value> = None;
     let mut count = 0u32;
     let mut by_index: Vec<Option<&PathBuf>> = Vec::new();
@@ -368,6 +368,12 @@ pub fn run_merge_datasets(dirs: &[PathBuf], out: &Path) -> Result<MergeSummary> 
     let mut writer =
         DatasetWriter::open(out, 30, 424, 240, &base).with_context(|| format!("--out {}", out.display()))?;
     let resumed = writer.committed() as u32;
+    let bar = if progress { indicatif::ProgressBar::new(all.len() as u64) } else { indicatif::ProgressBar::hidden() };
+    bar.set_style(
+        indicatif::ProgressStyle::with_template("merge [{bar:30}] {pos}/{len} episodes ({elapsed}, eta {eta})")
+            .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
+    );
+    bar.set_position(u64::from(resumed));
     let mut frames = 0u64;
     for (e, &(ti, i)) in all.iter().enumerate() {
         let e = e as u32;
@@ -391,7 +397,9 @@ pub fn run_merge_datasets(dirs: &[PathBuf], out: &Path) -> Result<MergeSummary> 
         frames += ep.frames.len() as u64;
         let rec = EpisodeRecord { episode_index: e, task: tasks[ti].instruction.clone(), frames: ep.frames, extras };
         writer.commit(&rec, ti as u32)?;
+        bar.inc(1);
     }
+    bar.finish_and_clear();
     writer.finish(&tasks.iter().map(|t| t.instruction.clone()).collect::<Vec<_>>())?;
     Ok(MergeSummary { episodes: all.len() as u32, resumed, frames })
 }

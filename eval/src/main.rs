@@ -383,7 +383,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             Ok(())
         }
         Command::Merge { dirs, out } if dirs.first().is_some_and(|d| h2r_eval::generate::is_dataset(d)) => {
-            let s = h2r_eval::generate::run_merge_datasets(&dirs, &out)?;
+            let s = h2r_eval::generate::run_merge_datasets(&dirs, &out, true)?;
             eprintln!(
                 "merged {} dataset shards into {}: {} paired episodes ({} already there), {} frames copied",
                 dirs.len(),
