@@ -91,6 +91,23 @@ pub fn hdf5_path(root: &Path, task: &str, i: u32) -> PathBuf {
     root.join("hdf5").join(task).join(format!("episode_{i}.hdf5"))
 }
 
+/// Checks the HDF5 file of each of `jobs` (in dataset order) that `committed` says is committed.
+fn check_hdf5_files(
+    root: &Path,
+    tasks: &[TaskSpec],
+    jobs: &[(usize, u32)],
+    committed: impl Fn(u32) -> bool,
+) -> Result<()> {
+    for (e, (ti, i)) in jobs.iter().enumerate() {
+        if committed(e as u32) {
+            check_complete(&hdf5_path(root, &tasks[*ti].name.0, *i)).with_context(|| {
+                format!("{}: episode {e} is committed but its HDF5 file is not whole", root.display())
+            })?;
+        }
+    }
+    Ok(())
+}
+
 /// The episodes a run writes, in dataset order: (task position, the task's episode).
 fn jobs(tasks: usize, episodes: u32, shard: Option<Shard>) -> Vec<(usize, u32)> {
     (0..tasks)
@@ -167,13 +184,7 @@ pub fn run_generate(opts: &GenerateOptions) -> Result<GenerateSummary> {
     let mut writer = DatasetWriter::open(&opts.out, 30, width, height, &generation(opts))
         .with_context(|| format!("--out {}", opts.out.display()))?;
     if opts.hdf5 {
-        for (e, (ti, i)) in jobs.iter().enumerate() {
-            if writer.has(e as u32) {
-                check_complete(&hdf5_path(&opts.out, &tasks[*ti].name.0, *i)).with_context(|| {
-                    format!("--out {}: episode {e} is committed but its HDF5 file is not whole", opts.out.display())
-                })?;
-            }
-        }
+        check_hdf5_files(&opts.out, &tasks, &jobs, |e| writer.has(e)).context("--out")?;
     }
     let model = Arc::new(h2r_sim::robot::load_urdf(&h2r_sim::xarm7_urdf())?);
     let sim = SimConfig::default();
@@ -330,43 +341,36 @@ pub fn run_merge_datasets(dirs: &[PathBuf], out: &Path, progress: bool) -> Resul
     if !missing.is_empty() {
         bail!("h2r merge: shards {} are missing", missing.join(", "));
     }
-    let opts: GenerateOptions = GenerateOptions {
-        tasks: serde_json::from_value(base["tasks"].clone()).context("h2r/generation.json: tasks")?,
-        episodes: base["episodes_per_task"].as_u64().unwrap_or(0) as u32,
-        seed: base["seed"].as_u64().unwrap_or(0),
-        out: out.to_path_buf(),
-        progress: false,
-        hdf5: base.get("hdf5").is_some(),
-        shard: None,
-    };
-    let tasks: Vec<TaskSpec> = opts.tasks.iter().map(|t| load_task(&tasks_dir(), t)).collect::<Result<_, _>>()?;
-    let all = jobs(tasks.len(), opts.episodes, None);
+    let names: Vec<String> = serde_json::from_value(base["tasks"].clone()).context("h2r/generation.json: tasks")?;
+    let episodes = base["episodes_per_task"].as_u64().unwrap_or(0) as u32;
+    let hdf5 = base.get("hdf5").is_some();
+    let size = |k: &str| base[k].as_u64().unwrap_or(0) as u32;
+    let (fps, width, height) = (size("fps"), size("width"), size("height"));
+    let tasks: Vec<TaskSpec> = names.iter().map(|t| load_task(&tasks_dir(), t)).collect::<Result<_, _>>()?;
+    let all = jobs(tasks.len(), episodes, None);
     // Every shard whole before anything is written.
     let mut readers = Vec::new();
-    for (s, d) in by_index.iter().enumerate() {
-        let d = d.map_or_else(PathBuf::new, Clone::clone);
+    for (s, d) in by_index.into_iter().flatten().enumerate() {
         let shard = Shard { index: s as u32, count };
         let mut g = base.clone();
         g["shard"] = json!(shard.to_string());
-        let w = DatasetWriter::open(&d, 30, 424, 240, &g).with_context(|| format!("shard {}", d.display()))?;
-        let want = jobs(tasks.len(), opts.episodes, Some(shard)).len();
-        if w.committed() != want || !d.join("meta/tasks.parquet").exists() {
+        let w = DatasetWriter::open(d, fps, width, height, &g).with_context(|| format!("shard {}", d.display()))?;
+        let mine = jobs(tasks.len(), episodes, Some(shard));
+        if w.committed() != mine.len() || !d.join("meta/tasks.parquet").exists() {
             bail!(
-                "{}: shard {shard} is unfinished ({} of {want} episodes); run its h2r generate again to finish it",
+                "{}: shard {shard} is unfinished ({} of {} episodes); run its h2r generate again to finish it",
                 d.display(),
-                w.committed()
+                w.committed(),
+                mine.len()
             );
         }
-        if opts.hdf5 {
-            for (e, (ti, i)) in jobs(tasks.len(), opts.episodes, Some(shard)).iter().enumerate() {
-                check_complete(&hdf5_path(&d, &tasks[*ti].name.0, *i))
-                    .with_context(|| format!("shard {} episode {e}", d.display()))?;
-            }
+        if hdf5 {
+            check_hdf5_files(d, &tasks, &mine, |_| true)?;
         }
-        readers.push((d.clone(), DatasetReader::open(&d)?));
+        readers.push((d, DatasetReader::open(d)?));
     }
     let mut writer =
-        DatasetWriter::open(out, 30, 424, 240, &base).with_context(|| format!("--out {}", out.display()))?;
+        DatasetWriter::open(out, fps, width, height, &base).with_context(|| format!("--out {}", out.display()))?;
     let resumed = writer.committed() as u32;
     let bar = if progress { indicatif::ProgressBar::new(all.len() as u64) } else { indicatif::ProgressBar::hidden() };
     bar.set_style(
@@ -386,7 +390,7 @@ pub fn run_merge_datasets(dirs: &[PathBuf], out: &Path, progress: bool) -> Resul
         for (src, dst) in ep.videos.iter().zip(writer.video_tmp_paths(e)) {
             copy_atomic(src, &dst)?;
         }
-        if opts.hdf5 {
+        if hdf5 {
             copy_atomic(&hdf5_path(dir, &tasks[ti].name.0, i), &hdf5_path(out, &tasks[ti].name.0, i))?;
         }
         let extras_path = dir.join("h2r").join(format!("episode_{local:06}.json"));

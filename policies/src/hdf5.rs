@@ -139,9 +139,9 @@ impl Hdf5Writer {
         self.dataset(path, Dtype::I64, dims, values.iter().flat_map(|v| v.to_le_bytes()).collect())
     }
 
-    /// The whole file's bytes.
-    #[must_use]
-    pub fn to_bytes(&self) -> Vec<u8> {
+    /// Writes the whole file to `out`: the metadata assembled in memory, then each dataset's data
+    /// straight from its buffer (no copy of the data).
+    fn write_to(&self, out: &mut impl Write) -> std::io::Result<()> {
         // Pass 1: header sizes (they do not depend on addresses), so every address is known.
         let mut headers = Vec::new();
         collect(&self.root, &mut headers);
@@ -162,18 +162,18 @@ impl Hdf5Writer {
             }
         }
         let eof = at;
-        // Pass 2: bytes.
-        let mut out = Vec::with_capacity(eof as usize);
-        out.extend_from_slice(b"\x89HDF\r\n\x1a\n");
-        out.extend_from_slice(&[2, 8, 8, 0]);
-        out.extend_from_slice(&0u64.to_le_bytes());
-        out.extend_from_slice(&UNDEF.to_le_bytes());
-        out.extend_from_slice(&eof.to_le_bytes());
-        out.extend_from_slice(&header_addr[0].to_le_bytes());
-        let sum = lookup3(&out, 0);
-        out.extend_from_slice(&sum.to_le_bytes());
+        // Pass 2: the superblock and every object header, then the data.
+        let mut meta = Vec::new();
+        meta.extend_from_slice(b"\x89HDF\r\n\x1a\n");
+        meta.extend_from_slice(&[2, 8, 8, 0]);
+        meta.extend_from_slice(&0u64.to_le_bytes());
+        meta.extend_from_slice(&UNDEF.to_le_bytes());
+        meta.extend_from_slice(&eof.to_le_bytes());
+        meta.extend_from_slice(&header_addr[0].to_le_bytes());
+        let sum = lookup3(&meta, 0);
+        meta.extend_from_slice(&sum.to_le_bytes());
         for (k, h) in headers.iter().enumerate() {
-            debug_assert_eq!(out.len() as u64, header_addr[k]);
+            debug_assert_eq!(meta.len() as u64, header_addr[k]);
             let messages = match h {
                 Node::Group(g) => {
                     // Headers are in `collect`'s order: a group, then its subgroups' subtrees,
@@ -192,15 +192,19 @@ impl Hdf5Writer {
                 }
                 Node::Dataset(d) => dataset_messages(d, data_addr[k].unwrap_or(UNDEF)),
             };
-            out.extend_from_slice(&object_header(&messages));
+            meta.extend_from_slice(&object_header(&messages));
         }
+        out.write_all(&meta)?;
+        let mut written = meta.len() as u64;
         for (h, a) in headers.iter().zip(&data_addr) {
             if let (Node::Dataset(d), Some(a)) = (h, a) {
-                out.resize(*a as usize, 0);
-                out.extend_from_slice(&d.data);
+                out.write_all(&[0u8; 8][..(*a - written) as usize])?;
+                out.write_all(&d.data)?;
+                written = *a + d.data.len() as u64;
             }
         }
-        out
+        debug_assert_eq!(written, eof);
+        Ok(())
     }
 
     /// Writes the file atomically: to `NAME.tmp`, then renamed.
@@ -210,9 +214,10 @@ impl Hdf5Writer {
             std::fs::create_dir_all(d).map_err(|e| err(d, e))?;
         }
         let tmp = crate::dataset::tmp_path(path);
-        let mut f = std::fs::File::create(&tmp).map_err(|e| err(&tmp, e))?;
-        f.write_all(&self.to_bytes()).map_err(|e| err(&tmp, e))?;
-        f.sync_all().map_err(|e| err(&tmp, e))?;
+        let f = std::fs::File::create(&tmp).map_err(|e| err(&tmp, e))?;
+        let mut w = std::io::BufWriter::new(f);
+        self.write_to(&mut w).and_then(|()| w.flush()).map_err(|e| err(&tmp, e))?;
+        w.get_ref().sync_all().map_err(|e| err(&tmp, e))?;
         std::fs::rename(&tmp, path).map_err(|e| err(path, e))
     }
 }

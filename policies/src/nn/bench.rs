@@ -38,9 +38,14 @@ pub struct TrainBenchReport {
     pub unet_infer: InferTiming,
 }
 
-/// AdamW with PyTorch's defaults (betas 0.9/0.999, eps 1e-8, weight decay 0.01), fused.
+/// PyTorch's AdamW defaults (betas 0.9/0.999, eps 1e-8, weight decay 0.01) at learning rate `lr`.
+fn adamw_params(lr: f64) -> ParamsAdamW {
+    ParamsAdamW { lr, ..ParamsAdamW::default() }
+}
+
+/// AdamW with PyTorch's defaults, fused.
 pub fn adamw(params: &ParamStore, lr: f64) -> Result<FusedAdamW> {
-    FusedAdamW::new(params.vars(), ParamsAdamW { lr, ..ParamsAdamW::default() })
+    FusedAdamW::new(params.vars(), adamw_params(lr))
 }
 
 fn time_train(
@@ -53,7 +58,7 @@ fn time_train(
 ) -> Result<TrainTiming> {
     if kernels == Kernels::Reference {
         // candle as it comes: its own AdamW.
-        let opt = candle_nn::AdamW::new(params.vars(), ParamsAdamW { lr, ..ParamsAdamW::default() })?;
+        let opt = candle_nn::AdamW::new(params.vars(), adamw_params(lr))?;
         return time_steps(params, forward, opt, steps, warmup);
     }
     time_steps(params, forward, adamw(params, lr)?, steps, warmup)

@@ -170,6 +170,18 @@ pub(crate) fn col2im(cols: &[f32], g: &ConvGeom, dx: &mut [f32], parallel: bool)
     }
 }
 
+/// Threads for each gemm when `tasks` independent tasks (images, heads) run in parallel: 1 once
+/// there are at least as many tasks as threads (each task on its own thread, no synchronisation
+/// inside it), else all of them (the tasks run one after another, each gemm on every thread).
+pub(crate) fn gemm_threads(tasks: usize) -> usize {
+    let threads = rayon::current_num_threads();
+    if tasks >= threads {
+        1
+    } else {
+        threads
+    }
+}
+
 /// `dst = a · b` (or `dst += a · b` with `accumulate`) for `m × k` `a` and `k × n` `b` read with
 /// the given row and column strides, `dst` row-major with row stride `dst_rs`; through the `gemm`
 /// crate on `threads` of rayon's threads (1: on the calling thread only).

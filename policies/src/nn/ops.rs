@@ -152,16 +152,15 @@ impl CustomOp3 for Conv2dOp {
         let (kk, l, img) = (g.k(), g.l(), g.c * g.h * g.w);
         let mut out = vec![0f32; b * g.o * l];
         // out_b [O, L] = bias + W [O, K] · cols_b [K, L], straight into the NCHW output. With
-        // several images and threads, each thread takes whole images (single-threaded gemms, no
-        // synchronisation inside an image); one image uses every thread inside its gemm.
-        let threads = rayon::current_num_threads();
-        let per_image = b > 1 && threads > 1;
+        // enough images each thread takes whole images (single-threaded gemms, no synchronisation
+        // inside an image); otherwise the images go one by one, every thread inside each gemm.
+        let t = k::gemm_threads(b);
+        let per_image = t == 1 && b > 1;
         let one = |(bi, ob): (usize, &mut [f32])| {
             for (row, bv) in ob.chunks_mut(l).zip(bias) {
                 row.fill(*bv);
             }
             let xb = &x[bi * img..][..img];
-            let t = if per_image { 1 } else { threads };
             if g.direct() {
                 k::sgemm((g.o, l, kk), ob, l, true, (w, kk, 1), (xb, l, 1), t);
             } else {
@@ -196,9 +195,8 @@ impl CustomOp3 for Conv2dOp {
         let (x_sl, w_sl, g_sl) = (xv.slice()?, wv.slice()?, gv.slice()?);
         let (kk, l, img) = (g.k(), g.l(), g.c * g.h * g.w);
         let need_dx = x.track_op();
-        let threads = rayon::current_num_threads();
-        let per_image = b > 1 && threads > 1;
-        let t = if per_image { 1 } else { threads };
+        let t = k::gemm_threads(b);
+        let per_image = t == 1 && b > 1;
         let mut dx = if need_dx { vec![0f32; b * img] } else { Vec::new() };
         // Per image: db_b = Σ_L dY_b; dW_b [O, K] = dY_b [O, L] · cols_bᵀ [L, K]; dcols [K, L] =
         // Wᵀ [K, O] · dY_b [O, L], scattered back onto the image. The per-image dW_b and db_b are
@@ -474,8 +472,8 @@ impl CustomOp1 for AttentionOp {
         let x = cpu_slice(s, l, self.name())?;
         let scale = 1.0 / (dh as f32).sqrt();
         let (h, row) = (self.heads, 3 * dm);
-        // One (image, head) per task, its gemms on the task's thread (all threads for one task).
-        let t = if b * h >= rayon::current_num_threads() { 1 } else { rayon::current_num_threads() };
+        // One (image, head) per task.
+        let t = k::gemm_threads(b * h);
         let outs: Vec<Vec<f32>> = (0..b * h)
             .into_par_iter()
             .map(|bh| {
@@ -509,7 +507,7 @@ impl CustomOp1 for AttentionOp {
         let (x, g) = (qv.slice()?, gv.slice()?);
         let scale = 1.0 / (dh as f32).sqrt();
         let (h, row) = (self.heads, 3 * dm);
-        let t = if b * h >= rayon::current_num_threads() { 1 } else { rayon::current_num_threads() };
+        let t = k::gemm_threads(b * h);
         let parts: Vec<[Vec<f32>; 3]> = (0..b * h)
             .into_par_iter()
             .map(|bh| {
@@ -630,8 +628,7 @@ impl CustomOp3 for LinearOp {
         let mut dw = vec![0f32; o * fin];
         k::sgemm((o, fin, m), &mut dw, fin, false, (gs, 1, o), (xs, fin, 1), t);
         // Column sums in fixed chunks, partials added in order: deterministic for any thread count.
-        let partials: Vec<Vec<f32>> = gv
-            .slice()?
+        let partials: Vec<Vec<f32>> = gs
             .par_chunks(o * 256)
             .map(|c| {
                 let mut acc = vec![0f32; o];
