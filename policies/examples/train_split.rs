@@ -1,5 +1,6 @@
 //! Where a training step's time goes: forward, backward and optimiser timed apart for the
-//! `h2r bench train` workloads (`cargo run --release --example train_split [STEPS]`).
+//! `h2r bench train` workloads (`cargo run --release --example train_split [STEPS] [unet|transformer|BATCH]`;
+//! a batch size times the unet's forward pass alone at that batch).
 use std::time::Instant;
 
 use candle_core::{Device, Result, Tensor};
@@ -38,7 +39,8 @@ fn main() -> Result<()> {
     let mut p = ParamStore::new(1, &dev);
     let unet = UNet::new(&mut p, 32, 3, Kernels::Fast)?;
     let (x, y) = (rng.randn(&[8, 3, 64, 64], &dev)?, rng.randn(&[8, 3, 64, 64], &dev)?);
-    if let Some(b) = std::env::args().nth(2).and_then(|s| s.parse::<usize>().ok()) {
+    let only = std::env::args().nth(2).unwrap_or_default();
+    if let Ok(b) = only.parse::<usize>() {
         // Forward passes alone at batch b (for a profiler).
         let xb = rng.randn(&[b, 3, 64, 64], &dev)?.detach();
         let mut times = Vec::new();
@@ -51,7 +53,12 @@ fn main() -> Result<()> {
         println!("unet forward, batch {b}: min {:.1} ms, median {:.1} ms", times[0], times[times.len() / 2]);
         return Ok(());
     }
-    split("unet", &p, || (unet.forward(&x)? - &y)?.sqr()?.mean_all(), 1e-4, steps)?;
+    if only != "transformer" {
+        split("unet", &p, || (unet.forward(&x)? - &y)?.sqr()?.mean_all(), 1e-4, steps)?;
+    }
+    if only == "unet" {
+        return Ok(());
+    }
     let mut p = ParamStore::new(2, &dev);
     let tf = Transformer::new(&mut p, 4, 256, 4, Kernels::Fast)?;
     let xt = rng.randn(&[8, 256, 256], &dev)?;

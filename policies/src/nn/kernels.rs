@@ -5,6 +5,47 @@
 
 use rayon::prelude::*;
 
+/// Runs `f` compiled for the widest vector instructions the CPU has (AVX-512, else AVX2 + FMA,
+/// else the build's baseline), chosen at run time as the `gemm` crate chooses its microkernels:
+/// the kernels here are plain loops that the compiler vectorises, 16 lanes wide with AVX-512
+/// instead of 4 with the baseline SSE2. The kernels never reassociate sums (their partial sums
+/// are explicit lanes) and do not use fused multiply-adds, so every path gives the same bits.
+/// `f` and whatever it calls with `#[inline(always)]` are compiled for the chosen instructions.
+#[inline(always)]
+pub(crate) fn simd<R>(f: impl FnOnce() -> R) -> R {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if std::arch::is_x86_feature_detected!("avx512f")
+            && std::arch::is_x86_feature_detected!("avx512bw")
+            && std::arch::is_x86_feature_detected!("avx512dq")
+            && std::arch::is_x86_feature_detected!("avx512vl")
+        {
+            // SAFETY: the CPU has every feature the function is compiled for (checked above).
+            #[allow(unsafe_code)]
+            return unsafe { x86::avx512(f) };
+        }
+        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
+            // SAFETY: as above.
+            #[allow(unsafe_code)]
+            return unsafe { x86::avx2(f) };
+        }
+    }
+    f()
+}
+
+#[cfg(target_arch = "x86_64")]
+#[allow(unsafe_code)]
+mod x86 {
+    #[target_feature(enable = "avx512f,avx512bw,avx512dq,avx512vl,avx2,fma")]
+    pub(super) unsafe fn avx512<R>(f: impl FnOnce() -> R) -> R {
+        f()
+    }
+    #[target_feature(enable = "avx2,fma")]
+    pub(super) unsafe fn avx2<R>(f: impl FnOnce() -> R) -> R {
+        f()
+    }
+}
+
 /// Lanes of the accumulators in the reductions: wide enough for the compiler to vectorise.
 const LANES: usize = 16;
 
@@ -41,6 +82,19 @@ pub(crate) fn sum_map2(x: &[f32], y: &[f32], f: impl Fn(f32, f32) -> f32) -> f32
         s += f(u, v);
     }
     s
+}
+
+/// The largest value of `x` (−∞ when empty), with lane-wise partial maxima (vectorises).
+#[inline(always)]
+pub(crate) fn max_lanes(x: &[f32]) -> f32 {
+    let mut acc = [f32::NEG_INFINITY; LANES];
+    let mut it = x.chunks_exact(LANES);
+    for c in &mut it {
+        for (a, &v) in acc.iter_mut().zip(c) {
+            *a = a.max(v);
+        }
+    }
+    it.remainder().iter().chain(&acc).fold(f32::NEG_INFINITY, |m, &v| m.max(v))
 }
 
 /// `exp(x)` to about 2 ulp for x in [-87, 88] (clamped outside), branch-free so that loops over
@@ -101,72 +155,91 @@ fn valid_range(k: usize, pad: usize, stride: usize, n_in: usize, n_out: usize) -
     (lo.min(hi), hi)
 }
 
-/// Columns of one image: `cols[(c, ki, kj), oh·wo + ow] = x[c, oh·s + ki − p, ow·s + kj − p]` (0 outside).
-pub(crate) fn im2col(x: &[f32], g: &ConvGeom, cols: &mut [f32], parallel: bool) {
-    let (l, taps) = (g.l(), g.kh * g.kw);
-    let fill = |(r, row): (usize, &mut [f32])| {
-        let (c, ki, kj) = (r / taps, (r % taps) / g.kw, r % g.kw);
-        let plane = &x[c * g.h * g.w..][..g.h * g.w];
-        let (lo, hi) = valid_range(kj, g.pad, g.stride, g.w, g.wo);
-        for (oh, dst) in row.chunks_mut(g.wo).enumerate() {
-            let ih = oh * g.stride + ki;
-            if ih < g.pad || ih - g.pad >= g.h {
-                dst.fill(0.0);
-                continue;
-            }
-            let src = &plane[(ih - g.pad) * g.w..][..g.w];
-            dst[..lo].fill(0.0);
-            dst[hi..].fill(0.0);
-            if g.stride == 1 {
-                let start = lo + kj - g.pad;
-                dst[lo..hi].copy_from_slice(&src[start..start + hi - lo]);
-            } else {
-                for (ow, d) in (lo..hi).zip(&mut dst[lo..hi]) {
-                    *d = src[ow * g.stride + kj - g.pad];
-                }
-            }
-        }
-    };
-    if parallel {
-        cols.par_chunks_mut(l).enumerate().for_each(fill);
-    } else {
-        cols.chunks_mut(l).enumerate().for_each(fill);
-    }
-}
-
-/// The adjoint of [`im2col`]: adds every column entry back onto the input pixel it was read from.
-/// `dx` (one image, `c·h·w`) is accumulated into, not overwritten.
-pub(crate) fn col2im(cols: &[f32], g: &ConvGeom, dx: &mut [f32], parallel: bool) {
-    let (l, taps) = (g.l(), g.kh * g.kw);
-    let add = |(c, plane): (usize, &mut [f32])| {
-        for ki in 0..g.kh {
-            for kj in 0..g.kw {
-                let row = &cols[(c * taps + ki * g.kw + kj) * l..][..l];
+/// Columns of output rows `rows` of one image: `cols[(c, ki, kj), (oh − rows.start)·wo + ow] =
+/// x[c, oh·s + ki − p, ow·s + kj − p]` (0 outside the image); `cols` holds `k()` rows of
+/// `rows.len()·wo` values.
+pub(crate) fn im2col(x: &[f32], g: &ConvGeom, rows: std::ops::Range<usize>, cols: &mut [f32]) {
+    let (n, taps) = (rows.len() * g.wo, g.kh * g.kw);
+    simd(
+        #[inline(always)]
+        || {
+            for (r, row) in cols.chunks_mut(n).take(g.k()).enumerate() {
+                let (c, ki, kj) = (r / taps, (r % taps) / g.kw, r % g.kw);
+                let plane = &x[c * g.h * g.w..][..g.h * g.w];
                 let (lo, hi) = valid_range(kj, g.pad, g.stride, g.w, g.wo);
-                for (oh, src) in row.chunks(g.wo).enumerate() {
+                for (oh, dst) in rows.clone().zip(row.chunks_mut(g.wo)) {
                     let ih = oh * g.stride + ki;
                     if ih < g.pad || ih - g.pad >= g.h {
+                        dst.fill(0.0);
                         continue;
                     }
-                    let dst = &mut plane[(ih - g.pad) * g.w..][..g.w];
+                    let src = &plane[(ih - g.pad) * g.w..][..g.w];
+                    dst[..lo].fill(0.0);
+                    dst[hi..].fill(0.0);
                     if g.stride == 1 {
                         let start = lo + kj - g.pad;
-                        for (d, &v) in dst[start..start + hi - lo].iter_mut().zip(&src[lo..hi]) {
-                            *d += v;
-                        }
+                        dst[lo..hi].copy_from_slice(&src[start..start + hi - lo]);
                     } else {
-                        for (ow, &v) in (lo..hi).zip(&src[lo..hi]) {
-                            dst[ow * g.stride + kj - g.pad] += v;
+                        for (ow, d) in (lo..hi).zip(&mut dst[lo..hi]) {
+                            *d = src[ow * g.stride + kj - g.pad];
                         }
                     }
                 }
             }
-        }
-    };
-    if parallel {
-        dx.par_chunks_mut(g.h * g.w).enumerate().for_each(add);
-    } else {
-        dx.chunks_mut(g.h * g.w).enumerate().for_each(add);
+        },
+    )
+}
+
+/// The adjoint of [`im2col`]: adds every column entry of output rows `rows` back onto the input
+/// pixel it was read from. `dx` (one image, `c·h·w`) is accumulated into, not overwritten.
+pub(crate) fn col2im(cols: &[f32], g: &ConvGeom, rows: std::ops::Range<usize>, dx: &mut [f32]) {
+    let (n, taps) = (rows.len() * g.wo, g.kh * g.kw);
+    simd(
+        #[inline(always)]
+        || {
+            for (c, plane) in dx.chunks_mut(g.h * g.w).enumerate() {
+                for ki in 0..g.kh {
+                    for kj in 0..g.kw {
+                        let row = &cols[(c * taps + ki * g.kw + kj) * n..][..n];
+                        let (lo, hi) = valid_range(kj, g.pad, g.stride, g.w, g.wo);
+                        for (oh, src) in rows.clone().zip(row.chunks(g.wo)) {
+                            let ih = oh * g.stride + ki;
+                            if ih < g.pad || ih - g.pad >= g.h {
+                                continue;
+                            }
+                            let dst = &mut plane[(ih - g.pad) * g.w..][..g.w];
+                            if g.stride == 1 {
+                                let start = lo + kj - g.pad;
+                                for (d, &v) in dst[start..start + hi - lo].iter_mut().zip(&src[lo..hi]) {
+                                    *d += v;
+                                }
+                            } else {
+                                for (ow, &v) in (lo..hi).zip(&src[lo..hi]) {
+                                    dst[ow * g.stride + kj - g.pad] += v;
+                                }
+                            }
+                        }
+                    }
+                }
+            }
+        },
+    )
+}
+
+/// Output rows per column tile of a convolution: the tile's columns (`k()` × rows × `wo` floats)
+/// stay within about `TILE_FLOATS`, so that im2col writes and the gemm reads them in the core's
+/// cache instead of memory. Fixed by the geometry alone (not the thread count): the gradients'
+/// sums over tiles come out the same for any number of threads.
+pub(crate) const TILE_FLOATS: usize = 1 << 16;
+
+impl ConvGeom {
+    pub fn tile_rows(&self) -> usize {
+        (TILE_FLOATS / (self.k() * self.wo).max(1)).clamp(1, self.ho.max(1))
+    }
+    /// The tiles' output-row ranges, in order.
+    pub fn tiles(&self) -> impl Iterator<Item = std::ops::Range<usize>> + '_ {
+        let t = self.tile_rows();
+        (0..self.ho.div_ceil(t)).map(move |i| i * t..((i + 1) * t).min(self.ho))
     }
 }
 
@@ -248,6 +321,7 @@ pub(crate) struct GnGeom {
     pub silu: bool,
 }
 
+#[inline(always)]
 fn mean_rstd(x: &[f32], eps: f32) -> (f32, f32) {
     let n = x.len() as f32;
     let mean = sum_map(x, |v| v) / n;
@@ -260,22 +334,27 @@ pub(crate) fn group_norm_fwd(x: &[f32], gamma: &[f32], beta: &[f32], g: &GnGeom,
     let cpg = g.c / g.groups;
     let block = cpg * g.s;
     y.par_chunks_mut(block).zip(x.par_chunks(block)).enumerate().for_each(|(bi, (yb, xb))| {
-        let (mean, rstd) = mean_rstd(xb, g.eps);
-        let c0 = (bi % g.groups) * cpg;
-        for (ci, (yc, xc)) in yb.chunks_mut(g.s).zip(xb.chunks(g.s)).enumerate() {
-            let scale = rstd * gamma[c0 + ci];
-            let shift = beta[c0 + ci] - mean * scale;
-            if g.silu {
-                for (o, &v) in yc.iter_mut().zip(xc) {
-                    let z = v * scale + shift;
-                    *o = z * sigmoid(z);
+        simd(
+            #[inline(always)]
+            || {
+                let (mean, rstd) = mean_rstd(xb, g.eps);
+                let c0 = (bi % g.groups) * cpg;
+                for (ci, (yc, xc)) in yb.chunks_mut(g.s).zip(xb.chunks(g.s)).enumerate() {
+                    let scale = rstd * gamma[c0 + ci];
+                    let shift = beta[c0 + ci] - mean * scale;
+                    if g.silu {
+                        for (o, &v) in yc.iter_mut().zip(xc) {
+                            let z = v * scale + shift;
+                            *o = z * sigmoid(z);
+                        }
+                    } else {
+                        for (o, &v) in yc.iter_mut().zip(xc) {
+                            *o = v * scale + shift;
+                        }
+                    }
                 }
-            } else {
-                for (o, &v) in yc.iter_mut().zip(xc) {
-                    *o = v * scale + shift;
-                }
-            }
-        }
+            },
+        )
     });
 }
 
@@ -295,43 +374,48 @@ pub(crate) fn group_norm_bwd(
         .zip(x.par_chunks(block).zip(dy.par_chunks(block)))
         .enumerate()
         .map(|(bi, (dxb, (xb, dyb)))| {
-            let (mean, rstd) = mean_rstd(xb, g.eps);
-            let c0 = (bi % g.groups) * cpg;
-            let (mut dgam, mut dbet) = (vec![0f32; cpg], vec![0f32; cpg]);
-            let (mut s1, mut s2) = (0f32, 0f32);
-            // Pass 1: dz (the gradient at the norm's output, through SiLU) into dx; sums per channel.
-            for ci in 0..cpg {
-                let (gm, bt) = (gamma[c0 + ci], beta[c0 + ci]);
-                let r = ci * g.s..(ci + 1) * g.s;
-                let (dzc, xc, dyc) = (&mut dxb[r.clone()], &xb[r.clone()], &dyb[r]);
-                if g.silu {
-                    for ((d, &v), &gy) in dzc.iter_mut().zip(xc).zip(dyc) {
-                        let z = (v - mean) * rstd * gm + bt;
-                        let sg = sigmoid(z);
-                        *d = gy * (sg + z * sg * (1.0 - sg));
+            simd(
+                #[inline(always)]
+                || {
+                    let (mean, rstd) = mean_rstd(xb, g.eps);
+                    let c0 = (bi % g.groups) * cpg;
+                    let (mut dgam, mut dbet) = (vec![0f32; cpg], vec![0f32; cpg]);
+                    let (mut s1, mut s2) = (0f32, 0f32);
+                    // Pass 1: dz (the gradient at the norm's output, through SiLU) into dx; sums per channel.
+                    for ci in 0..cpg {
+                        let (gm, bt) = (gamma[c0 + ci], beta[c0 + ci]);
+                        let r = ci * g.s..(ci + 1) * g.s;
+                        let (dzc, xc, dyc) = (&mut dxb[r.clone()], &xb[r.clone()], &dyb[r]);
+                        if g.silu {
+                            for ((d, &v), &gy) in dzc.iter_mut().zip(xc).zip(dyc) {
+                                let z = (v - mean) * rstd * gm + bt;
+                                let sg = sigmoid(z);
+                                *d = gy * (sg + z * sg * (1.0 - sg));
+                            }
+                        } else {
+                            dzc.copy_from_slice(dyc);
+                        }
+                        let db = sum_map(dzc, |v| v);
+                        let dg = sum_map2(dzc, xc, |d, v| d * (v - mean)) * rstd;
+                        dgam[ci] = dg;
+                        dbet[ci] = db;
+                        s1 += gm * db;
+                        s2 += gm * dg;
                     }
-                } else {
-                    dzc.copy_from_slice(dyc);
-                }
-                let db = sum_map(dzc, |v| v);
-                let dg = sum_map2(dzc, xc, |d, v| d * (v - mean)) * rstd;
-                dgam[ci] = dg;
-                dbet[ci] = db;
-                s1 += gm * db;
-                s2 += gm * dg;
-            }
-            // Pass 2: dx = rstd · (γ dz − mean(γ dz) − x̂ · mean(γ dz · x̂)).
-            let n = block as f32;
-            let (m1, m2) = (s1 / n, s2 / n);
-            for ci in 0..cpg {
-                let gm = gamma[c0 + ci];
-                let r = ci * g.s..(ci + 1) * g.s;
-                for (d, &v) in dxb[r.clone()].iter_mut().zip(&xb[r]) {
-                    let xh = (v - mean) * rstd;
-                    *d = rstd * (gm * *d - m1 - xh * m2);
-                }
-            }
-            (dgam, dbet)
+                    // Pass 2: dx = rstd · (γ dz − mean(γ dz) − x̂ · mean(γ dz · x̂)).
+                    let n = block as f32;
+                    let (m1, m2) = (s1 / n, s2 / n);
+                    for ci in 0..cpg {
+                        let gm = gamma[c0 + ci];
+                        let r = ci * g.s..(ci + 1) * g.s;
+                        for (d, &v) in dxb[r.clone()].iter_mut().zip(&xb[r]) {
+                            let xh = (v - mean) * rstd;
+                            *d = rstd * (gm * *d - m1 - xh * m2);
+                        }
+                    }
+                    (dgam, dbet)
+                },
+            )
         })
         .collect();
     let (mut dgamma, mut dbeta) = (vec![0f32; g.c], vec![0f32; g.c]);
@@ -354,12 +438,17 @@ fn rows_per_task(d: usize) -> usize {
 pub(crate) fn layer_norm_fwd(x: &[f32], d: usize, eps: f32, y: &mut [f32]) {
     let chunk = rows_per_task(d) * d;
     y.par_chunks_mut(chunk).zip(x.par_chunks(chunk)).for_each(|(yc, xc)| {
-        for (yr, xr) in yc.chunks_mut(d).zip(xc.chunks(d)) {
-            let (mean, rstd) = mean_rstd(xr, eps);
-            for (o, &v) in yr.iter_mut().zip(xr) {
-                *o = (v - mean) * rstd;
-            }
-        }
+        simd(
+            #[inline(always)]
+            || {
+                for (yr, xr) in yc.chunks_mut(d).zip(xc.chunks(d)) {
+                    let (mean, rstd) = mean_rstd(xr, eps);
+                    for (o, &v) in yr.iter_mut().zip(xr) {
+                        *o = (v - mean) * rstd;
+                    }
+                }
+            },
+        )
     });
 }
 
@@ -368,22 +457,30 @@ pub(crate) fn layer_norm_bwd(x: &[f32], y: &[f32], dy: &[f32], d: usize, eps: f3
     let chunk = rows_per_task(d) * d;
     dx.par_chunks_mut(chunk).zip(x.par_chunks(chunk).zip(y.par_chunks(chunk).zip(dy.par_chunks(chunk)))).for_each(
         |(dxc, (xc, (yc, dyc)))| {
-            for (((dxr, xr), yr), dyr) in dxc.chunks_mut(d).zip(xc.chunks(d)).zip(yc.chunks(d)).zip(dyc.chunks(d)) {
-                let (_, rstd) = mean_rstd(xr, eps);
-                let n = d as f32;
-                let m1 = sum_map(dyr, |v| v) / n;
-                let m2 = sum_map2(dyr, yr, |a, b| a * b) / n;
-                for ((o, &g), &v) in dxr.iter_mut().zip(dyr).zip(yr) {
-                    *o = rstd * (g - m1 - v * m2);
-                }
-            }
+            simd(
+                #[inline(always)]
+                || {
+                    for (((dxr, xr), yr), dyr) in
+                        dxc.chunks_mut(d).zip(xc.chunks(d)).zip(yc.chunks(d)).zip(dyc.chunks(d))
+                    {
+                        let (_, rstd) = mean_rstd(xr, eps);
+                        let n = d as f32;
+                        let m1 = sum_map(dyr, |v| v) / n;
+                        let m2 = sum_map2(dyr, yr, |a, b| a * b) / n;
+                        for ((o, &g), &v) in dxr.iter_mut().zip(dyr).zip(yr) {
+                            *o = rstd * (g - m1 - v * m2);
+                        }
+                    }
+                },
+            )
         },
     );
 }
 
 /// Softmax of `scale · x` over one row, in place.
+#[inline(always)]
 pub(crate) fn softmax_row(row: &mut [f32], scale: f32) {
-    let max = row.iter().fold(f32::NEG_INFINITY, |m, &v| m.max(v));
+    let max = max_lanes(row);
     for v in row.iter_mut() {
         *v = fast_exp(scale * (*v - max));
     }
@@ -397,14 +494,20 @@ pub(crate) fn softmax_row(row: &mut [f32], scale: f32) {
 pub(crate) fn softmax_fwd(x: &[f32], d: usize, scale: f32, y: &mut [f32]) {
     let chunk = rows_per_task(d) * d;
     y.par_chunks_mut(chunk).zip(x.par_chunks(chunk)).for_each(|(yc, xc)| {
-        yc.copy_from_slice(xc);
-        for r in yc.chunks_mut(d) {
-            softmax_row(r, scale);
-        }
+        simd(
+            #[inline(always)]
+            || {
+                yc.copy_from_slice(xc);
+                for r in yc.chunks_mut(d) {
+                    softmax_row(r, scale);
+                }
+            },
+        )
     });
 }
 
 /// Backward of one softmax row in place: `dy ← scale · y · (dy − Σ dy·y)`.
+#[inline(always)]
 pub(crate) fn softmax_row_bwd(y: &[f32], dy: &mut [f32], scale: f32) {
     let dot = sum_map2(dy, y, |a, b| a * b);
     for (g, &p) in dy.iter_mut().zip(y) {
@@ -416,10 +519,15 @@ pub(crate) fn softmax_row_bwd(y: &[f32], dy: &mut [f32], scale: f32) {
 pub(crate) fn softmax_bwd(y: &[f32], dy: &[f32], d: usize, scale: f32, dx: &mut [f32]) {
     let chunk = rows_per_task(d) * d;
     dx.par_chunks_mut(chunk).zip(y.par_chunks(chunk).zip(dy.par_chunks(chunk))).for_each(|(dxc, (yc, dyc))| {
-        dxc.copy_from_slice(dyc);
-        for (dr, yr) in dxc.chunks_mut(d).zip(yc.chunks(d)) {
-            softmax_row_bwd(yr, dr, scale);
-        }
+        simd(
+            #[inline(always)]
+            || {
+                dxc.copy_from_slice(dyc);
+                for (dr, yr) in dxc.chunks_mut(d).zip(yc.chunks(d)) {
+                    softmax_row_bwd(yr, dr, scale);
+                }
+            },
+        )
     });
 }
 
@@ -435,52 +543,116 @@ fn fast_tanh(u: f32) -> f32 {
 /// GELU, tanh approximation (PyTorch's `approximate="tanh"`, candle's `gelu`).
 pub(crate) fn gelu_fwd(x: &[f32], y: &mut [f32]) {
     y.par_chunks_mut(16384).zip(x.par_chunks(16384)).for_each(|(yc, xc)| {
-        for (o, &v) in yc.iter_mut().zip(xc) {
-            *o = 0.5 * v * (1.0 + fast_tanh(SQRT_2_OVER_PI * (v + GELU_C * v * v * v)));
-        }
+        simd(
+            #[inline(always)]
+            || {
+                for (o, &v) in yc.iter_mut().zip(xc) {
+                    *o = 0.5 * v * (1.0 + fast_tanh(SQRT_2_OVER_PI * (v + GELU_C * v * v * v)));
+                }
+            },
+        )
     });
 }
 
 pub(crate) fn gelu_bwd(x: &[f32], dy: &[f32], dx: &mut [f32]) {
     dx.par_chunks_mut(16384).zip(x.par_chunks(16384).zip(dy.par_chunks(16384))).for_each(|(dc, (xc, gc))| {
-        for ((o, &v), &g) in dc.iter_mut().zip(xc).zip(gc) {
-            let t = fast_tanh(SQRT_2_OVER_PI * (v + GELU_C * v * v * v));
-            let du = SQRT_2_OVER_PI * (1.0 + 3.0 * GELU_C * v * v);
-            *o = g * (0.5 * (1.0 + t) + 0.5 * v * (1.0 - t * t) * du);
-        }
+        simd(
+            #[inline(always)]
+            || {
+                for ((o, &v), &g) in dc.iter_mut().zip(xc).zip(gc) {
+                    let t = fast_tanh(SQRT_2_OVER_PI * (v + GELU_C * v * v * v));
+                    let du = SQRT_2_OVER_PI * (1.0 + 3.0 * GELU_C * v * v);
+                    *o = g * (0.5 * (1.0 + t) + 0.5 * v * (1.0 - t * t) * du);
+                }
+            },
+        )
     });
 }
 
 /// Nearest ×2 upsampling of planes of `h × w`.
 pub(crate) fn upsample2_fwd(x: &[f32], h: usize, w: usize, y: &mut [f32]) {
     y.par_chunks_mut(4 * h * w).zip(x.par_chunks(h * w)).for_each(|(yp, xp)| {
-        for (i, xr) in xp.chunks(w).enumerate() {
-            let (top, bottom) = yp[2 * i * 2 * w..(2 * i + 2) * 2 * w].split_at_mut(2 * w);
-            for (j, &v) in xr.iter().enumerate() {
-                top[2 * j] = v;
-                top[2 * j + 1] = v;
-            }
-            bottom.copy_from_slice(top);
-        }
+        simd(
+            #[inline(always)]
+            || {
+                for (i, xr) in xp.chunks(w).enumerate() {
+                    let (top, bottom) = yp[2 * i * 2 * w..(2 * i + 2) * 2 * w].split_at_mut(2 * w);
+                    for (j, &v) in xr.iter().enumerate() {
+                        top[2 * j] = v;
+                        top[2 * j + 1] = v;
+                    }
+                    bottom.copy_from_slice(top);
+                }
+            },
+        )
     });
 }
 
 /// Backward of [`upsample2_fwd`]: each input pixel gathers the four it was copied to.
 pub(crate) fn upsample2_bwd(dy: &[f32], h: usize, w: usize, dx: &mut [f32]) {
     dx.par_chunks_mut(h * w).zip(dy.par_chunks(4 * h * w)).for_each(|(xp, yp)| {
-        for (i, xr) in xp.chunks_mut(w).enumerate() {
-            let top = &yp[2 * i * 2 * w..][..2 * w];
-            let bottom = &yp[(2 * i + 1) * 2 * w..][..2 * w];
-            for (j, o) in xr.iter_mut().enumerate() {
-                *o = top[2 * j] + top[2 * j + 1] + bottom[2 * j] + bottom[2 * j + 1];
-            }
-        }
+        simd(
+            #[inline(always)]
+            || {
+                for (i, xr) in xp.chunks_mut(w).enumerate() {
+                    let top = &yp[2 * i * 2 * w..][..2 * w];
+                    let bottom = &yp[(2 * i + 1) * 2 * w..][..2 * w];
+                    for (j, o) in xr.iter_mut().enumerate() {
+                        *o = top[2 * j] + top[2 * j + 1] + bottom[2 * j] + bottom[2 * j + 1];
+                    }
+                }
+            },
+        )
     });
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The row kernels (softmax and its backward, layer-norm statistics, GELU, SiLU, exp) give
+    /// the same bits compiled for AVX-512, for AVX2 and for the baseline.
+    #[test]
+    fn simd_paths_give_the_same_bits() {
+        let x: Vec<f32> =
+            (0..4099u32).map(|i| ((i.wrapping_mul(2_654_435_761) >> 8) as f32 / 65536.0 - 128.0) * 0.05).collect();
+        let run = || {
+            let mut out = x.clone();
+            softmax_row(&mut out[..1000], 0.7);
+            let y = out[..1000].to_vec();
+            softmax_row_bwd(&y, &mut out[1000..2000], 0.7);
+            let (m, r) = mean_rstd(&x, 1e-5);
+            for v in &mut out[2000..3000] {
+                let u = *v;
+                *v = 0.5 * u * (1.0 + fast_tanh(SQRT_2_OVER_PI * (u + GELU_C * u * u * u)));
+            }
+            for v in &mut out[3000..] {
+                *v = *v * sigmoid(*v) + fast_exp(*v);
+            }
+            out.push(m);
+            out.push(r);
+            out.push(max_lanes(&x));
+            out.iter().map(|v| v.to_bits()).collect::<Vec<u32>>()
+        };
+        let plain = run();
+        #[cfg(target_arch = "x86_64")]
+        #[allow(unsafe_code)]
+        {
+            if std::arch::is_x86_feature_detected!("avx512f")
+                && std::arch::is_x86_feature_detected!("avx512bw")
+                && std::arch::is_x86_feature_detected!("avx512dq")
+                && std::arch::is_x86_feature_detected!("avx512vl")
+            {
+                // SAFETY: the CPU has the features (checked above).
+                assert_eq!(unsafe { x86::avx512(run) }, plain, "AVX-512");
+            }
+            if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
+                // SAFETY: as above.
+                assert_eq!(unsafe { x86::avx2(run) }, plain, "AVX2");
+            }
+        }
+        assert_eq!(simd(run), plain);
+    }
 
     #[test]
     fn fast_exp_matches_std() {

@@ -80,26 +80,26 @@ fn f32_tensor(v: Vec<f32>, shape: &[usize], like: &Tensor) -> Result<Tensor> {
 
 thread_local! {
     /// The column buffer of the convolutions, kept between calls on the calling thread: no
-    /// allocation, page faults or zero fill per convolution once it has grown to the largest one.
+    /// allocation, page faults or zero fill per convolution once it has grown to the largest tile.
     static COLS: std::cell::RefCell<Vec<f32>> = const { std::cell::RefCell::new(Vec::new()) };
 }
 
-/// A buffer of `n` floats (contents unspecified: im2col overwrites every one).
-fn take_cols(n: usize) -> CpuStorage {
+/// Runs `f` on this thread's column buffer, `n` floats long (contents unspecified: im2col and
+/// the gemms overwrite what they use). A nested call on the same thread (a rayon task run while
+/// waiting inside `f`) gets a buffer of its own.
+fn with_cols<R>(n: usize, f: impl FnOnce(&mut [f32]) -> R) -> R {
     let mut v = COLS.with(|c| std::mem::take(&mut *c.borrow_mut()));
-    v.resize(n, 0.0);
-    CpuStorage::F32(v)
-}
-
-fn return_cols(s: CpuStorage) {
-    if let CpuStorage::F32(v) = s {
-        COLS.with(|c| {
-            let mut c = c.borrow_mut();
-            if v.capacity() >= c.capacity() {
-                *c = v;
-            }
-        });
+    if v.len() < n {
+        v.resize(n, 0.0);
     }
+    let r = f(&mut v[..n]);
+    COLS.with(|c| {
+        let mut c = c.borrow_mut();
+        if v.len() >= c.len() {
+            *c = v;
+        }
+    });
+    r
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -151,31 +151,65 @@ impl CustomOp3 for Conv2dOp {
         let bias = cpu_slice(bs, bl, self.name())?;
         let (kk, l, img) = (g.k(), g.l(), g.c * g.h * g.w);
         let mut out = vec![0f32; b * g.o * l];
-        // out_b [O, L] = bias + W [O, K] · cols_b [K, L], straight into the NCHW output. With
-        // enough images each thread takes whole images (single-threaded gemms, no synchronisation
-        // inside an image); otherwise the images go one by one, every thread inside each gemm.
-        let t = k::gemm_threads(b);
-        let per_image = t == 1 && b > 1;
-        let one = |(bi, ob): (usize, &mut [f32])| {
+        // out_b [O, L] = bias + W [O, K] · cols_b [K, L], straight into the NCHW output, one tile
+        // of output rows at a time (its columns stay in cache between im2col and the gemm). With
+        // at least as many images as threads each thread takes whole images; with fewer, the
+        // tiles of each image are shared out (each into a buffer of its own, then copied).
+        let threads = rayon::current_num_threads();
+        let tile_cols = g.tile_rows() * g.wo * kk;
+        let image = |bi: usize, ob: &mut [f32]| {
             for (row, bv) in ob.chunks_mut(l).zip(bias) {
                 row.fill(*bv);
             }
             let xb = &x[bi * img..][..img];
             if g.direct() {
-                k::sgemm((g.o, l, kk), ob, l, true, (w, kk, 1), (xb, l, 1), t);
-            } else {
-                let mut cols = take_cols(kk * l);
-                if let CpuStorage::F32(c) = &mut cols {
-                    k::im2col(xb, &g, c, !per_image);
-                    k::sgemm((g.o, l, kk), ob, l, true, (w, kk, 1), (c, l, 1), t);
-                }
-                return_cols(cols);
+                k::sgemm((g.o, l, kk), ob, l, true, (w, kk, 1), (xb, l, 1), 1);
+                return;
             }
+            with_cols(tile_cols, |c| {
+                for rows in g.tiles() {
+                    let n = rows.len() * g.wo;
+                    let c = &mut c[..kk * n];
+                    k::im2col(xb, &g, rows.clone(), c);
+                    k::sgemm((g.o, n, kk), &mut ob[rows.start * g.wo..], l, true, (w, kk, 1), (c, n, 1), 1);
+                }
+            });
         };
-        if per_image {
-            out.par_chunks_mut(g.o * l).enumerate().for_each(one);
+        if b >= threads {
+            out.par_chunks_mut(g.o * l).enumerate().for_each(|(bi, ob)| image(bi, ob));
+        } else if g.direct() {
+            for (bi, ob) in out.chunks_mut(g.o * l).enumerate() {
+                for (row, bv) in ob.chunks_mut(l).zip(bias) {
+                    row.fill(*bv);
+                }
+                k::sgemm((g.o, l, kk), ob, l, true, (w, kk, 1), (&x[bi * img..][..img], l, 1), threads);
+            }
         } else {
-            out.chunks_mut(g.o * l).enumerate().for_each(one);
+            let tiles: Vec<std::ops::Range<usize>> = g.tiles().collect();
+            for (bi, ob) in out.chunks_mut(g.o * l).enumerate() {
+                let xb = &x[bi * img..][..img];
+                let parts: Vec<Vec<f32>> = tiles
+                    .par_iter()
+                    .map(|rows| {
+                        let n = rows.len() * g.wo;
+                        let mut part = vec![0f32; g.o * n];
+                        for (row, bv) in part.chunks_mut(n).zip(bias) {
+                            row.fill(*bv);
+                        }
+                        with_cols(kk * n, |c| {
+                            k::im2col(xb, &g, rows.clone(), c);
+                            k::sgemm((g.o, n, kk), &mut part, n, true, (w, kk, 1), (c, n, 1), 1);
+                        });
+                        part
+                    })
+                    .collect();
+                for (rows, part) in tiles.iter().zip(&parts) {
+                    let n = rows.len() * g.wo;
+                    for (dst, src) in ob.chunks_mut(l).zip(part.chunks(n)) {
+                        dst[rows.start * g.wo..][..n].copy_from_slice(src);
+                    }
+                }
+            }
         }
         Ok((CpuStorage::F32(out), Shape::from((b, g.o, g.ho, g.wo))))
     }
@@ -198,34 +232,36 @@ impl CustomOp3 for Conv2dOp {
         let t = k::gemm_threads(b);
         let per_image = t == 1 && b > 1;
         let mut dx = if need_dx { vec![0f32; b * img] } else { Vec::new() };
-        // Per image: db_b = Σ_L dY_b; dW_b [O, K] = dY_b [O, L] · cols_bᵀ [L, K]; dcols [K, L] =
-        // Wᵀ [K, O] · dY_b [O, L], scattered back onto the image. The per-image dW_b and db_b are
-        // added in image order afterwards, so the sums do not depend on the thread count.
+        // Per image: db_b = Σ_L dY_b; dW_b [O, K] = Σ over tiles dY_b,tile [O, n] · cols_tileᵀ
+        // [n, K]; dcols_tile [K, n] = Wᵀ [K, O] · dY_b,tile, scattered back onto the image. The
+        // per-image dW_b and db_b are added in image order afterwards, and the tiles are fixed by
+        // the geometry, so the sums do not depend on the thread count.
         let one = |bi: usize, dxb: Option<&mut [f32]>| {
             let gb = &g_sl[bi * g.o * l..][..g.o * l];
             let db: Vec<f32> = gb.chunks(l).map(|row| k::sum_map(row, |v| v)).collect();
             let mut dw = vec![0f32; g.o * kk];
             let xb = &x_sl[bi * img..][..img];
-            let mut cols = take_cols(if g.direct() { 0 } else { kk * l });
-            if let CpuStorage::F32(c) = &mut cols {
-                let colsb: &[f32] = if g.direct() {
-                    xb
-                } else {
-                    k::im2col(xb, &g, c, !per_image);
-                    c
-                };
-                k::sgemm((g.o, kk, l), &mut dw, kk, false, (gb, l, 1), (colsb, 1, l), t);
+            if g.direct() {
+                k::sgemm((g.o, kk, l), &mut dw, kk, false, (gb, l, 1), (xb, 1, l), t);
                 if let Some(dxb) = dxb {
-                    if g.direct() {
-                        k::sgemm((kk, l, g.o), dxb, l, false, (w_sl, 1, kk), (gb, l, 1), t);
-                    } else {
-                        // The column buffer is free once dW_b has it: dcols goes there.
-                        k::sgemm((kk, l, g.o), c, l, false, (w_sl, 1, kk), (gb, l, 1), t);
-                        k::col2im(c, &g, dxb, !per_image);
+                    k::sgemm((kk, l, g.o), dxb, l, false, (w_sl, 1, kk), (gb, l, 1), t);
+                }
+                return (dw, db);
+            }
+            with_cols(g.tile_rows() * g.wo * kk, |c| {
+                let mut dxb = dxb;
+                for (ti, rows) in g.tiles().enumerate() {
+                    let n = rows.len() * g.wo;
+                    let (c, gt) = (&mut c[..kk * n], &gb[rows.start * g.wo..]);
+                    k::im2col(xb, &g, rows.clone(), c);
+                    k::sgemm((g.o, kk, n), &mut dw, kk, ti > 0, (gt, l, 1), (c, 1, n), t);
+                    if let Some(dxb) = dxb.as_deref_mut() {
+                        // The column buffer is free once dW has this tile: dcols goes there.
+                        k::sgemm((kk, n, g.o), c, n, false, (w_sl, 1, kk), (gt, l, 1), t);
+                        k::col2im(c, &g, rows, dxb);
                     }
                 }
-            }
-            return_cols(cols);
+            });
             (dw, db)
         };
         let parts: Vec<(Vec<f32>, Vec<f32>)> = match (per_image, need_dx) {
@@ -477,16 +513,21 @@ impl CustomOp1 for AttentionOp {
         let outs: Vec<Vec<f32>> = (0..b * h)
             .into_par_iter()
             .map(|bh| {
-                let base = (bh / h) * n * row + (bh % h) * dh;
-                let mut p = vec![0f32; n * n];
-                // P = softmax(Q Kᵀ · scale); O = P V.
-                k::sgemm((n, n, dh), &mut p, n, false, (&x[base..], row, 1), (&x[base + dm..], 1, row), t);
-                for r in p.chunks_mut(n) {
-                    k::softmax_row(r, scale);
-                }
-                let mut o = vec![0f32; n * dh];
-                k::sgemm((n, dh, n), &mut o, dh, false, (&p, n, 1), (&x[base + 2 * dm..], row, 1), t);
-                o
+                k::simd(
+                    #[inline(always)]
+                    || {
+                        let base = (bh / h) * n * row + (bh % h) * dh;
+                        let mut p = vec![0f32; n * n];
+                        // P = softmax(Q Kᵀ · scale); O = P V.
+                        k::sgemm((n, n, dh), &mut p, n, false, (&x[base..], row, 1), (&x[base + dm..], 1, row), t);
+                        for r in p.chunks_mut(n) {
+                            k::softmax_row(r, scale);
+                        }
+                        let mut o = vec![0f32; n * dh];
+                        k::sgemm((n, dh, n), &mut o, dh, false, (&p, n, 1), (&x[base + 2 * dm..], row, 1), t);
+                        o
+                    },
+                )
             })
             .collect();
         let mut out = vec![0f32; b * n * dm];
@@ -511,25 +552,31 @@ impl CustomOp1 for AttentionOp {
         let parts: Vec<[Vec<f32>; 3]> = (0..b * h)
             .into_par_iter()
             .map(|bh| {
-                let (bi, hi) = (bh / h, bh % h);
-                let base = bi * n * row + hi * dh;
-                let (q, kk, v, go) = (&x[base..], &x[base + dm..], &x[base + 2 * dm..], &g[bi * n * dm + hi * dh..]);
-                let mut p = vec![0f32; n * n];
-                k::sgemm((n, n, dh), &mut p, n, false, (q, row, 1), (kk, 1, row), t);
-                for r in p.chunks_mut(n) {
-                    k::softmax_row(r, scale);
-                }
-                let mut dv = vec![0f32; n * dh];
-                k::sgemm((n, dh, n), &mut dv, dh, false, (&p, 1, n), (go, dm, 1), t); // Pᵀ dO
-                let mut dp = vec![0f32; n * n];
-                k::sgemm((n, n, dh), &mut dp, n, false, (go, dm, 1), (v, 1, row), t); // dO Vᵀ
-                for (dr, pr) in dp.chunks_mut(n).zip(p.chunks(n)) {
-                    k::softmax_row_bwd(pr, dr, scale);
-                }
-                let (mut dq, mut dk) = (vec![0f32; n * dh], vec![0f32; n * dh]);
-                k::sgemm((n, dh, n), &mut dq, dh, false, (&dp, n, 1), (kk, row, 1), t); // dS K
-                k::sgemm((n, dh, n), &mut dk, dh, false, (&dp, 1, n), (q, row, 1), t); // dSᵀ Q
-                [dq, dk, dv]
+                k::simd(
+                    #[inline(always)]
+                    || {
+                        let (bi, hi) = (bh / h, bh % h);
+                        let base = bi * n * row + hi * dh;
+                        let (q, kk, v, go) =
+                            (&x[base..], &x[base + dm..], &x[base + 2 * dm..], &g[bi * n * dm + hi * dh..]);
+                        let mut p = vec![0f32; n * n];
+                        k::sgemm((n, n, dh), &mut p, n, false, (q, row, 1), (kk, 1, row), t);
+                        for r in p.chunks_mut(n) {
+                            k::softmax_row(r, scale);
+                        }
+                        let mut dv = vec![0f32; n * dh];
+                        k::sgemm((n, dh, n), &mut dv, dh, false, (&p, 1, n), (go, dm, 1), t); // Pᵀ dO
+                        let mut dp = vec![0f32; n * n];
+                        k::sgemm((n, n, dh), &mut dp, n, false, (go, dm, 1), (v, 1, row), t); // dO Vᵀ
+                        for (dr, pr) in dp.chunks_mut(n).zip(p.chunks(n)) {
+                            k::softmax_row_bwd(pr, dr, scale);
+                        }
+                        let (mut dq, mut dk) = (vec![0f32; n * dh], vec![0f32; n * dh]);
+                        k::sgemm((n, dh, n), &mut dq, dh, false, (&dp, n, 1), (kk, row, 1), t); // dS K
+                        k::sgemm((n, dh, n), &mut dk, dh, false, (&dp, 1, n), (q, row, 1), t); // dSᵀ Q
+                        [dq, dk, dv]
+                    },
+                )
             })
             .collect();
         let mut dqkv = vec![0f32; b * n * row];
@@ -631,13 +678,18 @@ impl CustomOp3 for LinearOp {
         let partials: Vec<Vec<f32>> = gs
             .par_chunks(o * 256)
             .map(|c| {
-                let mut acc = vec![0f32; o];
-                for r in c.chunks(o) {
-                    for (a, &v) in acc.iter_mut().zip(r) {
-                        *a += v;
-                    }
-                }
-                acc
+                k::simd(
+                    #[inline(always)]
+                    || {
+                        let mut acc = vec![0f32; o];
+                        for r in c.chunks(o) {
+                            for (a, &v) in acc.iter_mut().zip(r) {
+                                *a += v;
+                            }
+                        }
+                        acc
+                    },
+                )
             })
             .collect();
         let mut db = vec![0f32; o];

@@ -50,11 +50,16 @@ impl InplaceOp1 for Update<'_> {
             .zip(v.par_chunks_mut(CHUNK))
             .zip(self.grad.par_chunks(CHUNK))
             .for_each(|(((p, m), v), g)| {
-                for (((p, m), v), &g) in p.iter_mut().zip(m.iter_mut()).zip(v.iter_mut()).zip(g) {
-                    *m = *m * b1 + g * (1.0 - b1);
-                    *v = *v * b2 + g * g * (1.0 - b2);
-                    *p = *p * decay - (*m * sm) / ((*v * sv).sqrt() + eps) * lr;
-                }
+                super::kernels::simd(
+                    #[inline(always)]
+                    || {
+                        for (((p, m), v), &g) in p.iter_mut().zip(m.iter_mut()).zip(v.iter_mut()).zip(g) {
+                            *m = *m * b1 + g * (1.0 - b1);
+                            *v = *v * b2 + g * g * (1.0 - b2);
+                            *p = *p * decay - (*m * sm) / ((*v * sv).sqrt() + eps) * lr;
+                        }
+                    },
+                )
             });
         Ok(())
     }
