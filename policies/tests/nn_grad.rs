@@ -9,7 +9,7 @@
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
 use candle_core::{DType, Device, Result, Tensor, Var};
-use h2r_policies::nn::{ops, Kernels, ParamStore, Rng, UNet};
+use h2r_policies::nn::{ops, Kernels, Linear, ParamStore, Rng, UNet};
 
 type OpFn = dyn Fn(&[Tensor], Kernels) -> Result<Tensor>;
 
@@ -178,8 +178,13 @@ fn attention_linear_upsample_match_reference_and_finite_differences() {
     check("attention", &[qkv], &|t: &[Tensor], k| ops::attention(&t[0], 3, k), TOL, 401);
     let inputs = [randn(&mut rng, &[2, 5, 7]), randn(&mut rng, &[11, 7]), randn(&mut rng, &[11])];
     check("linear", &inputs, &|t: &[Tensor], k| ops::linear(&t[0], &t[1], &t[2], k), TOL, 402);
+    // 600 rows: each thread's rows go through the GELU in blocks of 256, the last one partial.
+    let inputs = [randn(&mut rng, &[2, 300, 7]), randn(&mut rng, &[11, 7]), randn(&mut rng, &[11])];
+    check("linear_gelu", &inputs, &|t: &[Tensor], k| ops::linear_gelu(&t[0], &t[1], &t[2], k), TOL, 405);
     let x = randn(&mut rng, &[2, 3, 5, 7]);
     check("upsample2", &[x], &|t: &[Tensor], k| ops::upsample_nearest2x(&t[0], k), TOL, 403);
+    let inputs = [randn(&mut rng, &[2, 3, 5, 7]), randn(&mut rng, &[2, 4, 10, 14])];
+    check("upsample_cat", &inputs, &|t: &[Tensor], k| ops::upsample_cat(&t[0], &t[1], k), TOL, 404);
 }
 
 #[test]
@@ -197,6 +202,8 @@ fn bad_inputs_are_errors_not_panics() {
         assert!(ops::attention(&randn(&mut rng, &[2, 4, 10]), 2, k).is_err(), "qkv not divisible by 3");
         assert!(ops::linear(&x, &randn(&mut rng, &[4, 4]), &b, k).is_err(), "linear width mismatch");
         assert!(ops::softmax_last_dim(&x, -1.0, k).is_err(), "negative scale");
+        assert!(ops::upsample_cat(&x, &randn(&mut rng, &[2, 3, 10, 9]), k).is_err(), "skip not twice the size");
+        assert!(ops::upsample_cat(&x, &randn(&mut rng, &[1, 3, 10, 10]), k).is_err(), "batch mismatch");
     }
     let mut p = ParamStore::new(0, &Device::Cpu);
     assert!(UNet::new(&mut p, 12, 3, Kernels::Fast).is_err(), "width not a multiple of 8");
@@ -277,13 +284,21 @@ fn gradients_are_bit_identical_for_any_thread_count() {
             let dev = Device::Cpu;
             let mut p = ParamStore::new(5, &dev);
             let unet = UNet::new(&mut p, 16, 3, Kernels::Fast).unwrap();
+            let l2 = Linear::new(&mut p, "l2", 40, 17).unwrap();
             let mut rng = Rng::new(9);
             // Large enough that the gemm crate splits single gemms among threads, too.
             let x = rng.randn(&[batch, 3, 48, 64], &dev).unwrap();
             let qkv = Var::from_tensor(&rng.randn(&[batch, 130, 96], &dev).unwrap()).unwrap();
             let y = unet.forward(&x).unwrap();
             let a = ops::attention(qkv.as_tensor(), 2, Kernels::Fast).unwrap();
-            let loss = (y.sqr().unwrap().mean_all().unwrap() + a.sqr().unwrap().mean_all().unwrap()).unwrap();
+            // The linears split their rows among the threads.
+            let l = Linear::new(&mut p, "l", 96, 40).unwrap();
+            let f = ops::linear_gelu(qkv.as_tensor(), &l.weight, &l.bias, Kernels::Fast).unwrap();
+            let f = l2.forward(&f, Kernels::Fast).unwrap();
+            let loss = (y.sqr().unwrap().mean_all().unwrap()
+                + a.sqr().unwrap().mean_all().unwrap()
+                + f.sqr().unwrap().mean_all().unwrap())
+            .unwrap();
             let grads = loss.backward().unwrap();
             let mut out = vec![y.flatten_all().unwrap().to_vec1::<f32>().unwrap()];
             for v in p.vars().iter().chain([&qkv]) {

@@ -178,7 +178,7 @@ pub(crate) fn im2col(x: &[f32], g: &ConvGeom, rows: std::ops::Range<usize>, cols
                     dst[hi..].fill(0.0);
                     if g.stride == 1 {
                         let start = lo + kj - g.pad;
-                        dst[lo..hi].copy_from_slice(&src[start..start + hi - lo]);
+                        copy_short(&mut dst[lo..hi], &src[start..start + hi - lo]);
                     } else {
                         for (ow, d) in (lo..hi).zip(&mut dst[lo..hi]) {
                             *d = src[ow * g.stride + kj - g.pad];
@@ -188,6 +188,20 @@ pub(crate) fn im2col(x: &[f32], g: &ConvGeom, rows: std::ops::Range<usize>, cols
             }
         },
     )
+}
+
+/// `dst.copy_from_slice(src)` for the short rows of im2col (tens of floats): inline vector moves
+/// instead of a call to `memcpy` per row.
+#[inline(always)]
+fn copy_short(dst: &mut [f32], src: &[f32]) {
+    let mut d = dst.chunks_exact_mut(LANES);
+    let mut s = src.chunks_exact(LANES);
+    for (d, s) in (&mut d).zip(&mut s) {
+        d.copy_from_slice(s);
+    }
+    for (d, &s) in d.into_remainder().iter_mut().zip(s.remainder()) {
+        *d = s;
+    }
 }
 
 /// The adjoint of [`im2col`]: adds every column entry of output rows `rows` back onto the input
@@ -540,16 +554,30 @@ fn fast_tanh(u: f32) -> f32 {
     1.0 - 2.0 / (fast_exp(2.0 * u) + 1.0)
 }
 
+/// GELU (tanh approximation) of one slice, on the calling thread.
+#[inline(always)]
+pub(crate) fn gelu_slice(x: &[f32], y: &mut [f32]) {
+    for (o, &v) in y.iter_mut().zip(x) {
+        *o = 0.5 * v * (1.0 + fast_tanh(SQRT_2_OVER_PI * (v + GELU_C * v * v * v)));
+    }
+}
+
+/// `dx = dy · GELU'(x)` of one slice, on the calling thread.
+#[inline(always)]
+pub(crate) fn gelu_bwd_slice(x: &[f32], dy: &[f32], dx: &mut [f32]) {
+    for ((o, &v), &g) in dx.iter_mut().zip(x).zip(dy) {
+        let t = fast_tanh(SQRT_2_OVER_PI * (v + GELU_C * v * v * v));
+        let du = SQRT_2_OVER_PI * (1.0 + 3.0 * GELU_C * v * v);
+        *o = g * (0.5 * (1.0 + t) + 0.5 * v * (1.0 - t * t) * du);
+    }
+}
+
 /// GELU, tanh approximation (PyTorch's `approximate="tanh"`, candle's `gelu`).
 pub(crate) fn gelu_fwd(x: &[f32], y: &mut [f32]) {
     y.par_chunks_mut(16384).zip(x.par_chunks(16384)).for_each(|(yc, xc)| {
         simd(
             #[inline(always)]
-            || {
-                for (o, &v) in yc.iter_mut().zip(xc) {
-                    *o = 0.5 * v * (1.0 + fast_tanh(SQRT_2_OVER_PI * (v + GELU_C * v * v * v)));
-                }
-            },
+            || gelu_slice(xc, yc),
         )
     });
 }
@@ -558,15 +586,34 @@ pub(crate) fn gelu_bwd(x: &[f32], dy: &[f32], dx: &mut [f32]) {
     dx.par_chunks_mut(16384).zip(x.par_chunks(16384).zip(dy.par_chunks(16384))).for_each(|(dc, (xc, gc))| {
         simd(
             #[inline(always)]
-            || {
-                for ((o, &v), &g) in dc.iter_mut().zip(xc).zip(gc) {
-                    let t = fast_tanh(SQRT_2_OVER_PI * (v + GELU_C * v * v * v));
-                    let du = SQRT_2_OVER_PI * (1.0 + 3.0 * GELU_C * v * v);
-                    *o = g * (0.5 * (1.0 + t) + 0.5 * v * (1.0 - t * t) * du);
-                }
-            },
+            || gelu_bwd_slice(xc, gc, dc),
         )
     });
+}
+
+/// One plane of nearest ×2 upsampling: `xp` is `h × w`, `yp` is `2h × 2w`.
+#[inline(always)]
+fn upsample2_plane(xp: &[f32], w: usize, yp: &mut [f32]) {
+    for (i, xr) in xp.chunks(w).enumerate() {
+        let (top, bottom) = yp[2 * i * 2 * w..(2 * i + 2) * 2 * w].split_at_mut(2 * w);
+        for (j, &v) in xr.iter().enumerate() {
+            top[2 * j] = v;
+            top[2 * j + 1] = v;
+        }
+        bottom.copy_from_slice(top);
+    }
+}
+
+/// The adjoint of [`upsample2_plane`]: each input pixel gathers the four it was copied to.
+#[inline(always)]
+fn upsample2_plane_bwd(yp: &[f32], w: usize, xp: &mut [f32]) {
+    for (i, xr) in xp.chunks_mut(w).enumerate() {
+        let top = &yp[2 * i * 2 * w..][..2 * w];
+        let bottom = &yp[(2 * i + 1) * 2 * w..][..2 * w];
+        for (j, o) in xr.iter_mut().enumerate() {
+            *o = top[2 * j] + top[2 * j + 1] + bottom[2 * j] + bottom[2 * j + 1];
+        }
+    }
 }
 
 /// Nearest ×2 upsampling of planes of `h × w`.
@@ -574,35 +621,60 @@ pub(crate) fn upsample2_fwd(x: &[f32], h: usize, w: usize, y: &mut [f32]) {
     y.par_chunks_mut(4 * h * w).zip(x.par_chunks(h * w)).for_each(|(yp, xp)| {
         simd(
             #[inline(always)]
-            || {
-                for (i, xr) in xp.chunks(w).enumerate() {
-                    let (top, bottom) = yp[2 * i * 2 * w..(2 * i + 2) * 2 * w].split_at_mut(2 * w);
-                    for (j, &v) in xr.iter().enumerate() {
-                        top[2 * j] = v;
-                        top[2 * j + 1] = v;
-                    }
-                    bottom.copy_from_slice(top);
-                }
-            },
+            || upsample2_plane(xp, w, yp),
         )
     });
 }
 
-/// Backward of [`upsample2_fwd`]: each input pixel gathers the four it was copied to.
+/// Backward of [`upsample2_fwd`].
 pub(crate) fn upsample2_bwd(dy: &[f32], h: usize, w: usize, dx: &mut [f32]) {
     dx.par_chunks_mut(h * w).zip(dy.par_chunks(4 * h * w)).for_each(|(xp, yp)| {
         simd(
             #[inline(always)]
-            || {
-                for (i, xr) in xp.chunks_mut(w).enumerate() {
-                    let top = &yp[2 * i * 2 * w..][..2 * w];
-                    let bottom = &yp[(2 * i + 1) * 2 * w..][..2 * w];
-                    for (j, o) in xr.iter_mut().enumerate() {
-                        *o = top[2 * j] + top[2 * j + 1] + bottom[2 * j] + bottom[2 * j + 1];
-                    }
-                }
-            },
+            || upsample2_plane_bwd(yp, w, xp),
         )
+    });
+}
+
+/// Channel counts and the small side of [`upsample2_cat_fwd`]: `a` has `ca` planes of `h × w`,
+/// `b` and the output planes are `2h × 2w`, `b` has `cb` of them.
+#[derive(Clone, Copy, Debug)]
+pub(crate) struct UpCatGeom {
+    pub ca: usize,
+    pub cb: usize,
+    pub h: usize,
+    pub w: usize,
+}
+
+/// `y = cat([upsample2(a), b], channels)`, per image.
+pub(crate) fn upsample2_cat_fwd(a: &[f32], b: &[f32], g: &UpCatGeom, y: &mut [f32]) {
+    let (hw, c) = (g.h * g.w, g.ca + g.cb);
+    y.par_chunks_mut(4 * hw).enumerate().for_each(|(p, yp)| {
+        let (bi, ci) = (p / c, p % c);
+        if ci < g.ca {
+            let xp = &a[(bi * g.ca + ci) * hw..][..hw];
+            simd(
+                #[inline(always)]
+                || upsample2_plane(xp, g.w, yp),
+            )
+        } else {
+            yp.copy_from_slice(&b[(bi * g.cb + ci - g.ca) * 4 * hw..][..4 * hw]);
+        }
+    });
+}
+
+/// Backward of [`upsample2_cat_fwd`]: the gradients of `a` and of `b` from the output's.
+pub(crate) fn upsample2_cat_bwd(dy: &[f32], g: &UpCatGeom, da: &mut [f32], db: &mut [f32]) {
+    let (hw, c) = (g.h * g.w, g.ca + g.cb);
+    da.par_chunks_mut(hw).enumerate().for_each(|(p, xp)| {
+        let yp = &dy[((p / g.ca) * c + p % g.ca) * 4 * hw..][..4 * hw];
+        simd(
+            #[inline(always)]
+            || upsample2_plane_bwd(yp, g.w, xp),
+        )
+    });
+    db.par_chunks_mut(4 * hw).enumerate().for_each(|(p, bp)| {
+        bp.copy_from_slice(&dy[((p / g.cb) * c + g.ca + p % g.cb) * 4 * hw..][..4 * hw]);
     });
 }
 

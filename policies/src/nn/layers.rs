@@ -252,8 +252,8 @@ impl UNet {
         let h0 = self.d0.forward(&self.inp.forward(x, k)?, k)?;
         let h1 = self.d1.forward(&self.down0.forward(&h0, k)?, k)?;
         let h2 = self.mid.forward(&self.down1.forward(&h1, k)?, k)?;
-        let g1 = self.u1.forward(&Tensor::cat(&[&ops::upsample_nearest2x(&h2, k)?, &h1], 1)?, k)?;
-        let g0 = self.u0.forward(&Tensor::cat(&[&ops::upsample_nearest2x(&g1, k)?, &h0], 1)?, k)?;
+        let g1 = self.u1.forward(&ops::upsample_cat(&h2, &h1, k)?, k)?;
+        let g0 = self.u0.forward(&ops::upsample_cat(&g1, &h0, k)?, k)?;
         self.out.forward(&g0, k)
     }
 }
@@ -288,7 +288,8 @@ impl TransformerLayer {
         let k = kernels;
         let qkv = self.qkv.forward(&ops::layer_norm(y, 1e-5, k)?, k)?;
         let y = (y + self.o.forward(&ops::attention(&qkv, self.heads, k)?, k)?)?;
-        let f = self.f2.forward(&ops::gelu(&self.f1.forward(&ops::layer_norm(&y, 1e-5, k)?, k)?, k)?, k)?;
+        let h = ops::linear_gelu(&ops::layer_norm(&y, 1e-5, k)?, &self.f1.weight, &self.f1.bias, k)?;
+        let f = self.f2.forward(&h, k)?;
         y + f
     }
 }

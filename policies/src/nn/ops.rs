@@ -14,13 +14,13 @@
 
 use candle_core::backend::BackendStorage;
 use candle_core::{
-    bail, CpuStorage, CustomOp1, CustomOp3, DType, Layout, Result, Shape, Storage, StorageRef, Tensor, D,
+    bail, CpuStorage, CustomOp1, CustomOp2, CustomOp3, DType, Layout, Result, Shape, Storage, StorageRef, Tensor, D,
 };
 use serde::{Deserialize, Serialize};
 
 use rayon::prelude::*;
 
-use super::kernels::{self as k, ConvGeom, GnGeom};
+use super::kernels::{self as k, ConvGeom, GnGeom, UpCatGeom};
 
 /// Which implementation of the ops to run.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
@@ -485,9 +485,16 @@ pub fn softmax_last_dim(x: &Tensor, scale: f32, kernels: Kernels) -> Result<Tens
 
 struct AttentionOp {
     heads: usize,
+    /// The attention probabilities of the forward pass, one `N × N` matrix per (image, head), kept
+    /// for the backward pass (which would otherwise recompute `Q Kᵀ` and the softmax).
+    probs: std::sync::Mutex<Vec<Vec<f32>>>,
 }
 
 impl AttentionOp {
+    fn new(heads: usize) -> Self {
+        AttentionOp { heads, probs: std::sync::Mutex::new(Vec::new()) }
+    }
+
     fn dims(&self, d: &[usize]) -> Result<(usize, usize, usize, usize)> {
         let &[b, n, d3] = d else { bail!("attention: expects qkv [B, N, 3·D], got {d:?}") };
         if d3 % 3 != 0 || self.heads == 0 || (d3 / 3) % self.heads != 0 || n == 0 {
@@ -496,6 +503,18 @@ impl AttentionOp {
         let dm = d3 / 3;
         Ok((b, n, dm, dm / self.heads))
     }
+}
+
+/// `P = softmax(Q Kᵀ · scale)` of one (image, head) of a packed qkv, `N × N`.
+#[inline(always)]
+fn attention_probs(x: &[f32], base: usize, (n, dm, dh): (usize, usize, usize), scale: f32, t: usize) -> Vec<f32> {
+    let row = 3 * dm;
+    let mut p = vec![0f32; n * n];
+    k::sgemm((n, n, dh), &mut p, n, false, (&x[base..], row, 1), (&x[base + dm..], 1, row), t);
+    for r in p.chunks_mut(n) {
+        k::softmax_row(r, scale);
+    }
+    p
 }
 
 impl CustomOp1 for AttentionOp {
@@ -508,34 +527,33 @@ impl CustomOp1 for AttentionOp {
         let x = cpu_slice(s, l, self.name())?;
         let scale = 1.0 / (dh as f32).sqrt();
         let (h, row) = (self.heads, 3 * dm);
-        // One (image, head) per task.
+        // One (image, head) per task: P = softmax(Q Kᵀ · scale); O = P V.
         let t = k::gemm_threads(b * h);
-        let outs: Vec<Vec<f32>> = (0..b * h)
+        let parts: Vec<(Vec<f32>, Vec<f32>)> = (0..b * h)
             .into_par_iter()
             .map(|bh| {
                 k::simd(
                     #[inline(always)]
                     || {
                         let base = (bh / h) * n * row + (bh % h) * dh;
-                        let mut p = vec![0f32; n * n];
-                        // P = softmax(Q Kᵀ · scale); O = P V.
-                        k::sgemm((n, n, dh), &mut p, n, false, (&x[base..], row, 1), (&x[base + dm..], 1, row), t);
-                        for r in p.chunks_mut(n) {
-                            k::softmax_row(r, scale);
-                        }
+                        let p = attention_probs(x, base, (n, dm, dh), scale, t);
                         let mut o = vec![0f32; n * dh];
                         k::sgemm((n, dh, n), &mut o, dh, false, (&p, n, 1), (&x[base + 2 * dm..], row, 1), t);
-                        o
+                        (p, o)
                     },
                 )
             })
             .collect();
         let mut out = vec![0f32; b * n * dm];
-        for (bh, o) in outs.iter().enumerate() {
-            let (bi, hi) = (bh / h, bh % h);
-            for (t, src) in o.chunks(dh).enumerate() {
-                out[(bi * n + t) * dm + hi * dh..][..dh].copy_from_slice(src);
+        out.par_chunks_mut(n * dm).zip(parts.par_chunks(h)).for_each(|(ob, heads)| {
+            for (hi, (_, o)) in heads.iter().enumerate() {
+                for (dst, src) in ob.chunks_mut(dm).zip(o.chunks(dh)) {
+                    dst[hi * dh..][..dh].copy_from_slice(src);
+                }
             }
+        });
+        if let Ok(mut probs) = self.probs.lock() {
+            *probs = parts.into_iter().map(|(p, _)| p).collect();
         }
         Ok((CpuStorage::F32(out), Shape::from((b, n, dm))))
     }
@@ -549,6 +567,10 @@ impl CustomOp1 for AttentionOp {
         let scale = 1.0 / (dh as f32).sqrt();
         let (h, row) = (self.heads, 3 * dm);
         let t = k::gemm_threads(b * h);
+        let probs = self.probs.lock().map_err(|_| candle_core::Error::Msg(format!("{name}: poisoned state")))?;
+        if probs.len() != b * h || probs.iter().any(|p| p.len() != n * n) {
+            bail!("{name}: backward without the forward pass's attention probabilities");
+        }
         let parts: Vec<[Vec<f32>; 3]> = (0..b * h)
             .into_par_iter()
             .map(|bh| {
@@ -559,13 +581,9 @@ impl CustomOp1 for AttentionOp {
                         let base = bi * n * row + hi * dh;
                         let (q, kk, v, go) =
                             (&x[base..], &x[base + dm..], &x[base + 2 * dm..], &g[bi * n * dm + hi * dh..]);
-                        let mut p = vec![0f32; n * n];
-                        k::sgemm((n, n, dh), &mut p, n, false, (q, row, 1), (kk, 1, row), t);
-                        for r in p.chunks_mut(n) {
-                            k::softmax_row(r, scale);
-                        }
+                        let p = &probs[bh];
                         let mut dv = vec![0f32; n * dh];
-                        k::sgemm((n, dh, n), &mut dv, dh, false, (&p, 1, n), (go, dm, 1), t); // Pᵀ dO
+                        k::sgemm((n, dh, n), &mut dv, dh, false, (p, 1, n), (go, dm, 1), t); // Pᵀ dO
                         let mut dp = vec![0f32; n * n];
                         k::sgemm((n, n, dh), &mut dp, n, false, (go, dm, 1), (v, 1, row), t); // dO Vᵀ
                         for (dr, pr) in dp.chunks_mut(n).zip(p.chunks(n)) {
@@ -579,15 +597,17 @@ impl CustomOp1 for AttentionOp {
                 )
             })
             .collect();
+        drop(probs);
         let mut dqkv = vec![0f32; b * n * row];
-        for (bh, part) in parts.iter().enumerate() {
-            let (bi, hi) = (bh / h, bh % h);
-            for (which, m) in part.iter().enumerate() {
-                for (t, src) in m.chunks(dh).enumerate() {
-                    dqkv[(bi * n + t) * row + which * dm + hi * dh..][..dh].copy_from_slice(src);
+        dqkv.par_chunks_mut(n * row).zip(parts.par_chunks(h)).for_each(|(db, heads)| {
+            for (hi, part) in heads.iter().enumerate() {
+                for (which, m) in part.iter().enumerate() {
+                    for (dst, src) in db.chunks_mut(row).zip(m.chunks(dh)) {
+                        dst[which * dm + hi * dh..][..dh].copy_from_slice(src);
+                    }
                 }
             }
-        }
+        });
         Ok(Some(f32_tensor(dqkv, qkv.dims(), qkv)?))
     }
 }
@@ -596,7 +616,7 @@ impl CustomOp1 for AttentionOp {
 /// `D = heads · d_h` wide, heads interleaved as in PyTorch's `reshape(b, n, 3, h, d_h)`); returns
 /// the heads' outputs concatenated, `[B, N, D]`.
 pub fn attention(qkv: &Tensor, heads: usize, kernels: Kernels) -> Result<Tensor> {
-    let op = AttentionOp { heads };
+    let op = AttentionOp::new(heads);
     let (b, n, dm, dh) = op.dims(qkv.dims())?;
     if kernels.fast_for(qkv) {
         return qkv.contiguous()?.apply_op1(op);
@@ -610,7 +630,20 @@ pub fn attention(qkv: &Tensor, heads: usize, kernels: Kernels) -> Result<Tensor>
 // ---------------------------------------------------------------------------------------------
 // linear
 
-struct LinearOp;
+/// `y = x Wᵀ + b`, or `y = GELU(x Wᵀ + b)` with `gelu` (the transformer's MLP input layer, one
+/// op instead of two: the pre-activation stays in cache for the GELU and is kept for the backward
+/// pass instead of being a graph node of its own).
+struct LinearOp {
+    gelu: bool,
+    /// With `gelu`: the pre-activation `x Wᵀ + b` of the forward pass, for the backward pass.
+    pre: std::sync::Mutex<Vec<f32>>,
+}
+
+impl LinearOp {
+    fn new(gelu: bool) -> Self {
+        LinearOp { gelu, pre: std::sync::Mutex::new(Vec::new()) }
+    }
+}
 
 fn linear_dims(xd: &[usize], wd: &[usize], bd: &[usize]) -> Result<(usize, usize, usize)> {
     let (Some(&fin), &[o, wi], &[bo]) = (xd.last(), wd, bd) else {
@@ -622,9 +655,63 @@ fn linear_dims(xd: &[usize], wd: &[usize], bd: &[usize]) -> Result<(usize, usize
     Ok((xd.iter().product::<usize>() / fin.max(1), fin, o))
 }
 
+/// Rows of `x Wᵀ + b` per gemm when the GELU follows: the block's outputs stay in cache.
+const GELU_BLOCK_ROWS: usize = 256;
+
+/// `z = x Wᵀ + b` for `m` rows of `x` (`fin` wide) into `z` (`o` wide), each of `threads`
+/// contiguous blocks of rows on a thread of its own (single-threaded gemms: no synchronisation
+/// inside a gemm); with `y`, also `y = GELU(z)`, block by block while `z` is in cache.
+#[allow(clippy::too_many_arguments)]
+fn linear_rows(
+    x: &[f32],
+    w: &[f32],
+    bias: &[f32],
+    (m, fin, o): (usize, usize, usize),
+    z: &mut [f32],
+    y: Option<&mut [f32]>,
+) {
+    if m == 0 || o == 0 {
+        return;
+    }
+    let per = m.div_ceil(rayon::current_num_threads()).max(1);
+    let block = |(bi, zb): (usize, &mut [f32]), yb: Option<&mut [f32]>| {
+        let rows = zb.len() / o;
+        for r in zb.chunks_mut(o) {
+            r.copy_from_slice(bias);
+        }
+        let xb = &x[bi * per * fin..][..rows * fin];
+        match yb {
+            None => k::sgemm((rows, o, fin), zb, o, true, (xb, fin, 1), (w, 1, fin), 1),
+            Some(yb) => {
+                for ((zc, yc), xc) in zb
+                    .chunks_mut(GELU_BLOCK_ROWS * o)
+                    .zip(yb.chunks_mut(GELU_BLOCK_ROWS * o))
+                    .zip(xb.chunks(GELU_BLOCK_ROWS * fin))
+                {
+                    k::sgemm((zc.len() / o, o, fin), zc, o, true, (xc, fin, 1), (w, 1, fin), 1);
+                    k::simd(
+                        #[inline(always)]
+                        || k::gelu_slice(zc, yc),
+                    );
+                }
+            }
+        }
+    };
+    match y {
+        None => z.par_chunks_mut(per * o).enumerate().for_each(|c| block(c, None)),
+        Some(y) => {
+            z.par_chunks_mut(per * o).enumerate().zip(y.par_chunks_mut(per * o)).for_each(|(c, yb)| block(c, Some(yb)))
+        }
+    }
+}
+
 impl CustomOp3 for LinearOp {
     fn name(&self) -> &'static str {
-        "h2r-linear"
+        if self.gelu {
+            "h2r-linear-gelu"
+        } else {
+            "h2r-linear"
+        }
     }
 
     fn cpu_fwd(
@@ -639,10 +726,19 @@ impl CustomOp3 for LinearOp {
         let (m, fin, o) = linear_dims(xl.dims(), wl.dims(), bl.dims())?;
         let (x, w) = (cpu_slice(xs, xl, self.name())?, cpu_slice(ws, wl, self.name())?);
         let bias = cpu_slice(bs, bl, self.name())?;
-        // y [M, O] = bias + x [M, in] · Wᵀ [in, O].
-        let mut y = vec![0f32; m * o];
-        y.par_chunks_mut(o * 64).for_each(|c| c.chunks_mut(o).for_each(|r| r.copy_from_slice(bias)));
-        k::sgemm((m, o, fin), &mut y, o, true, (x, fin, 1), (w, 1, fin), rayon::current_num_threads());
+        // z [M, O] = bias + x [M, in] · Wᵀ [in, O]; y = z or GELU(z).
+        let mut z = vec![0f32; m * o];
+        let y = if self.gelu {
+            let mut y = vec![0f32; m * o];
+            linear_rows(x, w, bias, (m, fin, o), &mut z, Some(&mut y));
+            if let Ok(mut pre) = self.pre.lock() {
+                *pre = z;
+            }
+            y
+        } else {
+            linear_rows(x, w, bias, (m, fin, o), &mut z, None);
+            z
+        };
         let mut dims = xl.dims().to_vec();
         if let Some(last) = dims.last_mut() {
             *last = o;
@@ -662,9 +758,32 @@ impl CustomOp3 for LinearOp {
         let (m, fin, o) = linear_dims(x.dims(), w.dims(), bias.dims())?;
         let grad = grad.contiguous()?;
         let (xv, wv, gv) = (View::new(x, name)?, View::new(w, name)?, View::new(&grad, name)?);
-        let (xs, ws, gs) = (xv.slice()?, wv.slice()?, gv.slice()?);
+        let (xs, ws) = (xv.slice()?, wv.slice()?);
         let t = rayon::current_num_threads();
-        // dx [M, in] = dY [M, O] · W [O, in]; dW [O, in] = dYᵀ [O, M] · x [M, in].
+        // Through the GELU first: dz = dy · GELU'(z), with z kept from the forward pass.
+        let dz = if self.gelu {
+            let z = self.pre.lock().map_err(|_| candle_core::Error::Msg(format!("{name}: poisoned state")))?;
+            if z.len() != m * o {
+                bail!("{name}: backward without the forward pass's pre-activation");
+            }
+            let mut dz = vec![0f32; m * o];
+            dz.par_chunks_mut(16384).zip(z.par_chunks(16384).zip(gv.slice()?.par_chunks(16384))).for_each(
+                |(dc, (zc, gc))| {
+                    k::simd(
+                        #[inline(always)]
+                        || k::gelu_bwd_slice(zc, gc, dc),
+                    )
+                },
+            );
+            Some(dz)
+        } else {
+            None
+        };
+        let gs: &[f32] = match &dz {
+            Some(d) => d,
+            None => gv.slice()?,
+        };
+        // dx [M, in] = dZ [M, O] · W [O, in]; dW [O, in] = dZᵀ [O, M] · x [M, in].
         let dx = if x.track_op() {
             let mut dx = vec![0f32; m * fin];
             k::sgemm((m, fin, o), &mut dx, fin, false, (gs, o, 1), (ws, fin, 1), t);
@@ -706,9 +825,18 @@ impl CustomOp3 for LinearOp {
 pub fn linear(x: &Tensor, w: &Tensor, bias: &Tensor, kernels: Kernels) -> Result<Tensor> {
     linear_dims(x.dims(), w.dims(), bias.dims())?;
     if kernels.fast_for(x) {
-        return x.contiguous()?.apply_op3(&w.contiguous()?, &bias.contiguous()?, LinearOp);
+        return x.contiguous()?.apply_op3(&w.contiguous()?, &bias.contiguous()?, LinearOp::new(false));
     }
     x.broadcast_matmul(&w.t()?)?.broadcast_add(bias)
+}
+
+/// `gelu(linear(x, w, bias))` (GELU's tanh approximation), one op on the fast path.
+pub fn linear_gelu(x: &Tensor, w: &Tensor, bias: &Tensor, kernels: Kernels) -> Result<Tensor> {
+    linear_dims(x.dims(), w.dims(), bias.dims())?;
+    if kernels.fast_for(x) {
+        return x.contiguous()?.apply_op3(&w.contiguous()?, &bias.contiguous()?, LinearOp::new(true));
+    }
+    gelu(&linear(x, w, bias, kernels)?, kernels)
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -782,4 +910,52 @@ pub fn upsample_nearest2x(x: &Tensor, kernels: Kernels) -> Result<Tensor> {
         return x.contiguous()?.apply_op1(Upsample2Op);
     }
     x.upsample_nearest2d(2 * h, 2 * w)
+}
+
+// ---------------------------------------------------------------------------------------------
+// nearest ×2 upsampling concatenated with a skip connection
+
+struct UpCatOp;
+
+fn upcat_geom(ad: &[usize], bd: &[usize]) -> Result<(usize, UpCatGeom)> {
+    let (&[n, ca, h, w], &[nb, cb, hb, wb]) = (ad, bd) else {
+        bail!("upsample_cat: expects a [B, Ca, H, W] and b [B, Cb, 2H, 2W], got {ad:?} and {bd:?}")
+    };
+    if nb != n || hb != 2 * h || wb != 2 * w {
+        bail!("upsample_cat: b {bd:?} must be a {ad:?} upsampled ×2 in size (batch {n}, {}×{})", 2 * h, 2 * w);
+    }
+    Ok((n, UpCatGeom { ca, cb, h, w }))
+}
+
+impl CustomOp2 for UpCatOp {
+    fn name(&self) -> &'static str {
+        "h2r-upsample2-cat"
+    }
+
+    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
+        let (n, g) = upcat_geom(l1.dims(), l2.dims())?;
+        let (a, b) = (cpu_slice(s1, l1, self.name())?, cpu_slice(s2, l2, self.name())?);
+        let mut y = vec![0f32; n * (g.ca + g.cb) * 4 * g.h * g.w];
+        k::upsample2_cat_fwd(a, b, &g, &mut y);
+        Ok((CpuStorage::F32(y), Shape::from((n, g.ca + g.cb, 2 * g.h, 2 * g.w))))
+    }
+
+    fn bwd(&self, a: &Tensor, b: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<(Option<Tensor>, Option<Tensor>)> {
+        let (_, g) = upcat_geom(a.dims(), b.dims())?;
+        let grad = grad.contiguous()?;
+        let gv = View::new(&grad, self.name())?;
+        let (mut da, mut db) = (vec![0f32; a.elem_count()], vec![0f32; b.elem_count()]);
+        k::upsample2_cat_bwd(gv.slice()?, &g, &mut da, &mut db);
+        Ok((Some(f32_tensor(da, a.dims(), a)?), Some(f32_tensor(db, b.dims(), b)?)))
+    }
+}
+
+/// `cat([upsample_nearest2x(a), b], 1)` for `a [B, Ca, H, W]` and `b [B, Cb, 2H, 2W]` (the UNet's
+/// decoder input: the coarser level upsampled beside the skip connection), one op on the fast path.
+pub fn upsample_cat(a: &Tensor, b: &Tensor, kernels: Kernels) -> Result<Tensor> {
+    upcat_geom(a.dims(), b.dims())?;
+    if kernels.fast_for(a) && kernels.fast_for(b) {
+        return a.contiguous()?.apply_op2(&b.contiguous()?, UpCatOp);
+    }
+    Tensor::cat(&[&upsample_nearest2x(a, kernels)?, b], 1)
 }
