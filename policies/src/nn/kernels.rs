@@ -142,6 +142,11 @@ impl ConvGeom {
     pub fn l(&self) -> usize {
         self.ho * self.wo
     }
+    /// Stride 1 and an output as wide as the input (`2·pad = kw − 1`): the columns of a tap are
+    /// the input shifted in its flattened plane ([`im2col`]'s contiguous path).
+    pub fn same_stride1(&self) -> bool {
+        self.stride == 1 && self.wo == self.w && !self.direct()
+    }
     /// A 1×1 convolution with stride 1 and no padding: the input already is its column matrix.
     pub fn direct(&self) -> bool {
         self.kh == 1 && self.kw == 1 && self.stride == 1 && self.pad == 0
@@ -159,6 +164,15 @@ fn valid_range(k: usize, pad: usize, stride: usize, n_in: usize, n_out: usize) -
 /// x[c, oh·s + ki − p, ow·s + kj − p]` (0 outside the image); `cols` holds `k()` rows of
 /// `rows.len()·wo` values.
 pub(crate) fn im2col(x: &[f32], g: &ConvGeom, rows: std::ops::Range<usize>, cols: &mut [f32]) {
+    if g.same_stride1() {
+        im2col_same(x, g, rows, cols)
+    } else {
+        im2col_rows(x, g, rows, cols)
+    }
+}
+
+/// [`im2col`] row by row, for any geometry.
+fn im2col_rows(x: &[f32], g: &ConvGeom, rows: std::ops::Range<usize>, cols: &mut [f32]) {
     let (n, taps) = (rows.len() * g.wo, g.kh * g.kw);
     simd(
         #[inline(always)]
@@ -205,8 +219,18 @@ fn copy_short(dst: &mut [f32], src: &[f32]) {
 }
 
 /// The adjoint of [`im2col`]: adds every column entry of output rows `rows` back onto the input
-/// pixel it was read from. `dx` (one image, `c·h·w`) is accumulated into, not overwritten.
-pub(crate) fn col2im(cols: &[f32], g: &ConvGeom, rows: std::ops::Range<usize>, dx: &mut [f32]) {
+/// pixel it was read from. `dx` (one image, `c·h·w`) is accumulated into, not overwritten; the
+/// entries of `cols` that were read from the zero padding may be overwritten with zeros.
+pub(crate) fn col2im(cols: &mut [f32], g: &ConvGeom, rows: std::ops::Range<usize>, dx: &mut [f32]) {
+    if g.same_stride1() {
+        col2im_same(cols, g, rows, dx)
+    } else {
+        col2im_rows(cols, g, rows, dx)
+    }
+}
+
+/// [`col2im`] row by row, for any geometry.
+fn col2im_rows(cols: &[f32], g: &ConvGeom, rows: std::ops::Range<usize>, dx: &mut [f32]) {
     let (n, taps) = (rows.len() * g.wo, g.kh * g.kw);
     simd(
         #[inline(always)]
@@ -232,6 +256,99 @@ pub(crate) fn col2im(cols: &[f32], g: &ConvGeom, rows: std::ops::Range<usize>, d
                                     dst[ow * g.stride + kj - g.pad] += v;
                                 }
                             }
+                        }
+                    }
+                }
+            }
+        },
+    )
+}
+
+/// For a stride-1 convolution whose output is as wide as its input, one tap's columns over a
+/// tile are the input's rows shifted by a constant offset in the flattened plane, except at the
+/// padding: `(valid output rows, row shift, column shift)` of tap `(ki, kj)` over output rows `rows`.
+#[inline(always)]
+fn same_tap(
+    g: &ConvGeom,
+    rows: &std::ops::Range<usize>,
+    ki: usize,
+    kj: usize,
+) -> (std::ops::Range<usize>, isize, isize) {
+    let (dr, dc) = (ki as isize - g.pad as isize, kj as isize - g.pad as isize);
+    let a = (rows.start as isize).max(-dr).min(rows.end as isize) as usize;
+    let b = (rows.end as isize).min(g.h as isize - dr).max(a as isize) as usize;
+    (a..b, dr, dc)
+}
+
+/// Output columns `ow` of a row whose input column `ow + dc` lies in the padding.
+#[inline(always)]
+fn padded_columns(w: usize, dc: isize) -> std::ops::Range<usize> {
+    if dc < 0 {
+        0..(-dc as usize).min(w)
+    } else {
+        w - (dc as usize).min(w)..w
+    }
+}
+
+/// [`im2col`] for a stride-1 convolution with `wo == w`: per tap, one contiguous copy of the
+/// shifted input rows, then zeros where the tap reads the padding.
+fn im2col_same(x: &[f32], g: &ConvGeom, rows: std::ops::Range<usize>, cols: &mut [f32]) {
+    let (w, hw, n, taps) = (g.w, g.h * g.w, rows.len() * g.w, g.kh * g.kw);
+    simd(
+        #[inline(always)]
+        || {
+            for (r, row) in cols.chunks_mut(n).take(g.k()).enumerate() {
+                let (c, ki, kj) = (r / taps, (r % taps) / g.kw, r % g.kw);
+                let plane = &x[c * hw..][..hw];
+                let (valid, dr, dc) = same_tap(g, &rows, ki, kj);
+                let (d0, d1) = ((valid.start - rows.start) * w, (valid.end - rows.start) * w);
+                row[..d0].fill(0.0);
+                row[d1..].fill(0.0);
+                if valid.is_empty() {
+                    continue;
+                }
+                // dst[d0 + j] = plane[s0 + j], clipped to the plane (what falls outside is padding).
+                let s0 = (valid.start as isize + dr) * w as isize + dc;
+                let skip = (-s0).max(0) as usize;
+                let end = ((d1 - d0) as isize).min(hw as isize - s0) as usize;
+                row[d0 + skip..d0 + end]
+                    .copy_from_slice(&plane[(s0 + skip as isize) as usize..(s0 + end as isize) as usize]);
+                let pc = padded_columns(w, dc);
+                for dst in row[d0..d1].chunks_mut(w) {
+                    dst[pc.clone()].fill(0.0);
+                }
+            }
+        },
+    )
+}
+
+/// [`col2im`] for a stride-1 convolution with `wo == w`: per tap, the padding's entries of the
+/// columns are zeroed and the rest added onto the shifted input rows in one contiguous pass (the
+/// zeros land on neighbouring pixels and change nothing).
+fn col2im_same(cols: &mut [f32], g: &ConvGeom, rows: std::ops::Range<usize>, dx: &mut [f32]) {
+    let (w, hw, n, taps) = (g.w, g.h * g.w, rows.len() * g.w, g.kh * g.kw);
+    simd(
+        #[inline(always)]
+        || {
+            for (c, plane) in dx.chunks_mut(hw).enumerate() {
+                for ki in 0..g.kh {
+                    for kj in 0..g.kw {
+                        let row = &mut cols[(c * taps + ki * g.kw + kj) * n..][..n];
+                        let (valid, dr, dc) = same_tap(g, &rows, ki, kj);
+                        if valid.is_empty() {
+                            continue;
+                        }
+                        let (d0, d1) = ((valid.start - rows.start) * w, (valid.end - rows.start) * w);
+                        let pc = padded_columns(w, dc);
+                        for src in row[d0..d1].chunks_mut(w) {
+                            src[pc.clone()].fill(0.0);
+                        }
+                        let s0 = (valid.start as isize + dr) * w as isize + dc;
+                        let skip = (-s0).max(0) as usize;
+                        let end = ((d1 - d0) as isize).min(hw as isize - s0) as usize;
+                        let dst = &mut plane[(s0 + skip as isize) as usize..(s0 + end as isize) as usize];
+                        for (d, &v) in dst.iter_mut().zip(&row[d0 + skip..d0 + end]) {
+                            *d += v;
                         }
                     }
                 }
@@ -737,6 +854,34 @@ mod tests {
         }
         assert!(worst < 3e-7, "relative error {worst}");
         assert_eq!(fast_exp(-1000.0), (-87f32).exp());
+    }
+
+    /// The contiguous stride-1 paths of im2col and col2im give exactly the row-by-row results, for
+    /// every tile of odd sizes, 1×1 to 5×5 kernels and images narrower than the kernel.
+    #[test]
+    fn same_convolution_columns_match_the_row_by_row_path() {
+        for &(c, h, w, k) in &[(2, 5, 7, 3), (3, 9, 4, 5), (1, 2, 2, 3), (2, 6, 1, 3), (1, 4, 3, 1)] {
+            let pad = (k - 1) / 2;
+            let g = ConvGeom { c, h, w, o: 1, kh: k, kw: k, stride: 1, pad, ho: h, wo: w };
+            if k == 1 {
+                assert!(!g.same_stride1(), "a 1×1 convolution is direct");
+                continue;
+            }
+            assert!(g.same_stride1());
+            let x: Vec<f32> = (0..c * h * w).map(|i| i as f32 + 1.0).collect();
+            for rows in [0..h, 0..1, 1..h.min(3).max(2), h - 1..h] {
+                let n = g.k() * rows.len() * w;
+                let (mut a, mut b) = (vec![f32::NAN; n], vec![f32::NAN; n]);
+                im2col_same(&x, &g, rows.clone(), &mut a);
+                im2col_rows(&x, &g, rows.clone(), &mut b);
+                assert_eq!(a, b, "im2col {g:?} rows {rows:?}");
+                let dcols: Vec<f32> = (0..n).map(|i| (i % 13) as f32 - 6.0).collect();
+                let (mut da, mut db) = (vec![0.5f32; c * h * w], vec![0.5f32; c * h * w]);
+                col2im_same(&mut dcols.clone(), &g, rows.clone(), &mut da);
+                col2im_rows(&dcols, &g, rows.clone(), &mut db);
+                assert_eq!(da, db, "col2im {g:?} rows {rows:?}");
+            }
+        }
     }
 
     #[test]
