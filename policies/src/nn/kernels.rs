@@ -869,7 +869,7 @@ mod tests {
             }
             assert!(g.same_stride1());
             let x: Vec<f32> = (0..c * h * w).map(|i| i as f32 + 1.0).collect();
-            for rows in [0..h, 0..1, 1..h.min(3).max(2), h - 1..h] {
+            for rows in [0..h, 0..1, 1..h.clamp(2, 3), h - 1..h] {
                 let n = g.k() * rows.len() * w;
                 let (mut a, mut b) = (vec![f32::NAN; n], vec![f32::NAN; n]);
                 im2col_same(&x, &g, rows.clone(), &mut a);
