@@ -101,8 +101,8 @@ const TOL: f64 = 2e-5;
 fn conv2d_matches_reference_and_finite_differences() {
     let mut rng = Rng::new(11);
     // (B, C, H, W, O, K, stride, pad): odd sizes, 1×1 (direct and strided), stride 2, padding 0–2;
-    // the last two have several column tiles (see `ConvGeom::tile_rows`), the last tile partial,
-    // one image (its tiles shared among threads) and two (each image on a thread).
+    // (1, 40, …) and (2, 64, …) have several column tiles (see `ConvGeom::tile_rows`), the last
+    // tile partial, one image (its tiles shared among threads) and two (each image on a thread).
     let cases = [
         (2, 3, 7, 9, 5, 3, 1, 1),
         (2, 3, 7, 9, 4, 3, 2, 1),
@@ -113,6 +113,9 @@ fn conv2d_matches_reference_and_finite_differences() {
         (2, 3, 5, 5, 2, 3, 2, 2),
         (1, 40, 23, 33, 3, 3, 1, 1),
         (2, 64, 30, 30, 4, 3, 2, 1),
+        // Many channels, stride-1 "same" 3×3 and 5×5 (im2col's contiguous path).
+        (1, 64, 9, 11, 5, 3, 1, 1),
+        (2, 70, 6, 7, 3, 5, 1, 2),
     ];
     for (i, &(b, c, h, w, o, k, s, p)) in cases.iter().enumerate() {
         let inputs = [randn(&mut rng, &[b, c, h, w]), randn(&mut rng, &[o, c, k, k]), randn(&mut rng, &[o])];
