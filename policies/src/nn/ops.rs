@@ -157,13 +157,14 @@ impl CustomOp3 for Conv2dOp {
         // tiles of each image are shared out (each into a buffer of its own, then copied).
         let threads = rayon::current_num_threads();
         let tile_cols = g.tile_rows() * g.wo * kk;
-        let image = |bi: usize, ob: &mut [f32]| {
+        // One whole image, its gemms on `t` threads.
+        let image = |bi: usize, ob: &mut [f32], t: usize| {
             for (row, bv) in ob.chunks_mut(l).zip(bias) {
                 row.fill(*bv);
             }
             let xb = &x[bi * img..][..img];
             if g.direct() {
-                k::sgemm((g.o, l, kk), ob, l, true, (w, kk, 1), (xb, l, 1), 1);
+                k::sgemm((g.o, l, kk), ob, l, true, (w, kk, 1), (xb, l, 1), t);
                 return;
             }
             with_cols(tile_cols, |c| {
@@ -171,19 +172,15 @@ impl CustomOp3 for Conv2dOp {
                     let n = rows.len() * g.wo;
                     let c = &mut c[..kk * n];
                     k::im2col(xb, &g, rows.clone(), c);
-                    k::sgemm((g.o, n, kk), &mut ob[rows.start * g.wo..], l, true, (w, kk, 1), (c, n, 1), 1);
+                    k::sgemm((g.o, n, kk), &mut ob[rows.start * g.wo..], l, true, (w, kk, 1), (c, n, 1), t);
                 }
             });
         };
         if b >= threads {
-            out.par_chunks_mut(g.o * l).enumerate().for_each(|(bi, ob)| image(bi, ob));
+            out.par_chunks_mut(g.o * l).enumerate().for_each(|(bi, ob)| image(bi, ob, 1));
         } else if g.direct() {
-            for (bi, ob) in out.chunks_mut(g.o * l).enumerate() {
-                for (row, bv) in ob.chunks_mut(l).zip(bias) {
-                    row.fill(*bv);
-                }
-                k::sgemm((g.o, l, kk), ob, l, true, (w, kk, 1), (&x[bi * img..][..img], l, 1), threads);
-            }
+            // No columns to tile: the images one by one, every thread inside each gemm.
+            out.chunks_mut(g.o * l).enumerate().for_each(|(bi, ob)| image(bi, ob, threads));
         } else {
             let tiles: Vec<std::ops::Range<usize>> = g.tiles().collect();
             for (bi, ob) in out.chunks_mut(g.o * l).enumerate() {
@@ -661,7 +658,6 @@ const GELU_BLOCK_ROWS: usize = 256;
 /// `z = x Wᵀ + b` for `m` rows of `x` (`fin` wide) into `z` (`o` wide), each of `threads`
 /// contiguous blocks of rows on a thread of its own (single-threaded gemms: no synchronisation
 /// inside a gemm); with `y`, also `y = GELU(z)`, block by block while `z` is in cache.
-#[allow(clippy::too_many_arguments)]
 fn linear_rows(
     x: &[f32],
     w: &[f32],
@@ -767,14 +763,7 @@ impl CustomOp3 for LinearOp {
                 bail!("{name}: backward without the forward pass's pre-activation");
             }
             let mut dz = vec![0f32; m * o];
-            dz.par_chunks_mut(16384).zip(z.par_chunks(16384).zip(gv.slice()?.par_chunks(16384))).for_each(
-                |(dc, (zc, gc))| {
-                    k::simd(
-                        #[inline(always)]
-                        || k::gelu_bwd_slice(zc, gc, dc),
-                    )
-                },
-            );
+            k::gelu_bwd(&z, gv.slice()?, &mut dz);
             Some(dz)
         } else {
             None
