@@ -116,6 +116,11 @@ fn conv2d_matches_reference_and_finite_differences() {
         // Many channels, stride-1 "same" 3×3 and 5×5 (im2col's contiguous path).
         (1, 64, 9, 11, 5, 3, 1, 1),
         (2, 70, 6, 7, 3, 5, 1, 2),
+        // The direct kernel's tiles (`nn::direct`): rows of exactly two 16-pixel vectors, output
+        // channels in three blocks of 4 (the last partial) split between threads at batch 1, and
+        // a 64-pixel row whose input-gradient convolution has 6 channels in and 5 out.
+        (1, 6, 5, 32, 9, 3, 1, 1),
+        (2, 5, 3, 64, 6, 3, 1, 1),
     ];
     for (i, &(b, c, h, w, o, k, s, p)) in cases.iter().enumerate() {
         let inputs = [randn(&mut rng, &[b, c, h, w]), randn(&mut rng, &[o, c, k, k]), randn(&mut rng, &[o])];

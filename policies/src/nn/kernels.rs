@@ -29,6 +29,14 @@ pub(crate) fn simd<R>(f: impl FnOnce() -> R) -> R {
     f()
 }
 
+/// Whether the CPU has the AVX-512 features [`simd`] and the direct convolution use.
+pub(crate) fn has_avx512() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    return x86::has_avx512();
+    #[cfg(not(target_arch = "x86_64"))]
+    false
+}
+
 #[cfg(target_arch = "x86_64")]
 #[allow(unsafe_code)]
 mod x86 {
@@ -152,10 +160,10 @@ impl ConvGeom {
     /// Stride 1 and an output as wide as the input (`2·pad = kw − 1`): the columns of a tap are
     /// the input shifted in its flattened plane ([`im2col`]'s contiguous path).
     pub fn same_stride1(&self) -> bool {
-        self.stride == 1 && self.wo == self.w && !self.direct()
+        self.stride == 1 && self.wo == self.w && !self.pointwise()
     }
     /// A 1×1 convolution with stride 1 and no padding: the input already is its column matrix.
-    pub fn direct(&self) -> bool {
+    pub fn pointwise(&self) -> bool {
         self.kh == 1 && self.kw == 1 && self.stride == 1 && self.pad == 0
     }
 }

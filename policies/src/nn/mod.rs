@@ -8,6 +8,7 @@
 //! - [`bench`]: the training benchmark of `shared/bench/peer_torch_train.py` (`h2r bench train`).
 
 pub mod bench;
+pub(crate) mod direct;
 pub(crate) mod kernels;
 pub mod layers;
 pub mod ops;

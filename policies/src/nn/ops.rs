@@ -20,6 +20,9 @@ use serde::{Deserialize, Serialize};
 
 use rayon::prelude::*;
 
+use std::mem::MaybeUninit;
+
+use super::direct::{self, Direct};
 use super::kernels::{self as k, ConvGeom, GnGeom, UpCatGeom};
 
 /// Which implementation of the ops to run.
@@ -82,24 +85,123 @@ thread_local! {
     /// The column buffer of the convolutions, kept between calls on the calling thread: no
     /// allocation, page faults or zero fill per convolution once it has grown to the largest tile.
     static COLS: std::cell::RefCell<Vec<f32>> = const { std::cell::RefCell::new(Vec::new()) };
+    /// The zero-bordered image of the direct convolutions, kept the same way.
+    static PADDED: std::cell::RefCell<Vec<f32>> = const { std::cell::RefCell::new(Vec::new()) };
 }
 
-/// Runs `f` on this thread's column buffer, `n` floats long (contents unspecified: im2col and
-/// the gemms overwrite what they use). A nested call on the same thread (a rayon task run while
-/// waiting inside `f`) gets a buffer of its own.
-fn with_cols<R>(n: usize, f: impl FnOnce(&mut [f32]) -> R) -> R {
-    let mut v = COLS.with(|c| std::mem::take(&mut *c.borrow_mut()));
+type Scratch = std::thread::LocalKey<std::cell::RefCell<Vec<f32>>>;
+
+/// Runs `f` on this thread's buffer `key`, `n` floats long (contents unspecified: the callers
+/// overwrite what they use). A nested call on the same thread (a rayon task run while waiting
+/// inside `f`) gets a buffer of its own.
+fn with_scratch<R>(key: &'static Scratch, n: usize, f: impl FnOnce(&mut [f32]) -> R) -> R {
+    let mut v = key.with(|c| std::mem::take(&mut *c.borrow_mut()));
     if v.len() < n {
         v.resize(n, 0.0);
     }
     let r = f(&mut v[..n]);
-    COLS.with(|c| {
+    key.with(|c| {
         let mut c = c.borrow_mut();
         if v.len() >= c.len() {
             *c = v;
         }
     });
     r
+}
+
+/// [`with_scratch`] on the column buffer.
+fn with_cols<R>(n: usize, f: impl FnOnce(&mut [f32]) -> R) -> R {
+    with_scratch(&COLS, n, f)
+}
+
+/// One image's direct convolution (`direct::conv_image` on its padded copy), the output-channel
+/// blocks shared out among `threads` threads.
+fn direct_image(
+    d: &Direct,
+    packed: &[f32],
+    bias: Option<&[f32]>,
+    x: &[f32],
+    out: &mut [MaybeUninit<f32>],
+    threads: usize,
+) {
+    with_scratch(&PADDED, d.padded_len(), |xp| {
+        direct::pad(d, x, xp);
+        let xp = &*xp;
+        let blocks = d.blocks();
+        if threads <= 1 || blocks < 2 {
+            direct::conv_image(d, xp, packed, bias, 0..blocks, out);
+            return;
+        }
+        let per = blocks.div_ceil(threads);
+        out[..d.o * d.h * d.w]
+            .par_chunks_mut(per * direct::OB * d.h * d.w)
+            .enumerate()
+            .for_each(|(i, part)| direct::conv_image(d, xp, packed, bias, i * per..((i + 1) * per).min(blocks), part));
+    })
+}
+
+/// The backward pass of a convolution the direct kernels take (`b` images `x`, weights `w`,
+/// output gradient `dy`): `(dx, dW, db)`. Per image, db_b = Σ dy_b and dx_b = dy_b convolved with
+/// the flipped, transposed kernel; dW is summed over groups of images (`Direct::dw_group`, fixed
+/// by the geometry), each group's rows of output channels shared out among the threads when there
+/// are fewer groups than threads. Per-image and per-group partial sums are added in order, so no
+/// sum depends on the thread count.
+fn direct_conv_bwd(
+    d: &Direct,
+    b: usize,
+    x: &[f32],
+    w: &[f32],
+    dy: &[f32],
+    need_dx: bool,
+) -> (Option<Vec<f32>>, Vec<f32>, Vec<f32>) {
+    let (img, hw, kk) = (d.c * d.h * d.w, d.h * d.w, d.c * d.k * d.k);
+    let threads = rayon::current_num_threads();
+    let t = k::gemm_threads(b);
+    let db_image =
+        |bi: usize| -> Vec<f32> { dy[bi * d.o * hw..][..d.o * hw].chunks(hw).map(|r| k::sum_map(r, |v| v)).collect() };
+    let dbs: Vec<Vec<f32>> = (0..b).into_par_iter().map(db_image).collect();
+    let dx = need_dx.then(|| {
+        let (dt, packed) = (d.transposed(), direct::pack_input_grad(d, w));
+        let image = |bi: usize, dxb: &mut [MaybeUninit<f32>], t: usize| {
+            direct_image(&dt, &packed, None, &dy[bi * d.o * hw..][..d.o * hw], dxb, t)
+        };
+        // SAFETY: every image's every channel is written (`direct::conv_image` over all blocks).
+        #[allow(unsafe_code)]
+        unsafe {
+            direct::filled(b * img, |dx| {
+                if t == 1 {
+                    dx.par_chunks_mut(img).enumerate().for_each(|(bi, dxb)| image(bi, dxb, 1));
+                } else {
+                    dx.chunks_mut(img).enumerate().for_each(|(bi, dxb)| image(bi, dxb, t));
+                }
+            })
+        }
+    });
+    let per = d.dw_group();
+    let groups = b.div_ceil(per);
+    let rows = direct::weight_grad_rows(d, if groups >= threads { 1 } else { threads });
+    let mut parts = vec![vec![0f32; d.o * kk]; groups];
+    parts.par_iter_mut().enumerate().for_each(|(gi, part)| {
+        let imgs = gi * per..((gi + 1) * per).min(b);
+        let n = imgs.len();
+        with_scratch(&PADDED, n * d.padded_len(), |xp| {
+            for (i, bi) in imgs.clone().enumerate() {
+                direct::pad(d, &x[bi * img..][..img], &mut xp[i * d.padded_len()..]);
+            }
+            let (xp, dyg) = (&*xp, &dy[imgs.start * d.o * hw..][..n * d.o * hw]);
+            part.par_chunks_mut(rows[0].len() * kk)
+                .zip(rows.par_iter())
+                .for_each(|(p, r)| direct::weight_grad_images(d, n, xp, dyg, r.clone(), p));
+        });
+    });
+    let (mut dw, mut db) = (vec![0f32; d.o * kk], vec![0f32; d.o]);
+    for p in parts {
+        dw.iter_mut().zip(p).for_each(|(a, v)| *a += v);
+    }
+    for p in dbs {
+        db.iter_mut().zip(p).for_each(|(a, v)| *a += v);
+    }
+    (dx, dw, db)
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -150,12 +252,32 @@ impl CustomOp3 for Conv2dOp {
         let w = cpu_slice(ws, wl, self.name())?;
         let bias = cpu_slice(bs, bl, self.name())?;
         let (kk, l, img) = (g.k(), g.l(), g.c * g.h * g.w);
-        let mut out = vec![0f32; b * g.o * l];
+        let threads = rayon::current_num_threads();
+        // Stride-1 "same" 3×3 and 5×5 convolutions on the direct kernel: whole images on each
+        // thread, or with fewer images than threads each image's output channels shared out.
+        if let Some(d) = Direct::new(&g) {
+            let packed = direct::pack_forward(&d, w);
+            let image = |bi: usize, ob: &mut [MaybeUninit<f32>], t: usize| {
+                direct_image(&d, &packed, Some(bias), &x[bi * img..][..img], ob, t)
+            };
+            // SAFETY: every image's every channel is written (`direct::conv_image` over all blocks).
+            #[allow(unsafe_code)]
+            let out = unsafe {
+                direct::filled(b * g.o * l, |out| {
+                    if b >= threads {
+                        out.par_chunks_mut(g.o * l).enumerate().for_each(|(bi, ob)| image(bi, ob, 1));
+                    } else {
+                        out.chunks_mut(g.o * l).enumerate().for_each(|(bi, ob)| image(bi, ob, threads));
+                    }
+                })
+            };
+            return Ok((CpuStorage::F32(out), Shape::from((b, g.o, g.ho, g.wo))));
+        }
         // out_b [O, L] = bias + W [O, K] · cols_b [K, L], straight into the NCHW output, one tile
         // of output rows at a time (its columns stay in cache between im2col and the gemm). With
         // at least as many images as threads each thread takes whole images; with fewer, the
         // tiles of each image are shared out (each into a buffer of its own, then copied).
-        let threads = rayon::current_num_threads();
+        let mut out = vec![0f32; b * g.o * l];
         let tile_cols = g.tile_rows() * g.wo * kk;
         // One whole image, its gemms on `t` threads.
         let image = |bi: usize, ob: &mut [f32], t: usize| {
@@ -163,7 +285,7 @@ impl CustomOp3 for Conv2dOp {
                 row.fill(*bv);
             }
             let xb = &x[bi * img..][..img];
-            if g.direct() {
+            if g.pointwise() {
                 k::sgemm((g.o, l, kk), ob, l, true, (w, kk, 1), (xb, l, 1), t);
                 return;
             }
@@ -178,7 +300,7 @@ impl CustomOp3 for Conv2dOp {
         };
         if b >= threads {
             out.par_chunks_mut(g.o * l).enumerate().for_each(|(bi, ob)| image(bi, ob, 1));
-        } else if g.direct() {
+        } else if g.pointwise() {
             // No columns to tile: the images one by one, every thread inside each gemm.
             out.chunks_mut(g.o * l).enumerate().for_each(|(bi, ob)| image(bi, ob, threads));
         } else {
@@ -226,6 +348,11 @@ impl CustomOp3 for Conv2dOp {
         let (x_sl, w_sl, g_sl) = (xv.slice()?, wv.slice()?, gv.slice()?);
         let (kk, l, img) = (g.k(), g.l(), g.c * g.h * g.w);
         let need_dx = x.track_op();
+        if let Some(d) = Direct::new(&g) {
+            let (dx, dw, db) = direct_conv_bwd(&d, b, x_sl, w_sl, g_sl, need_dx);
+            let dx = dx.map(|v| f32_tensor(v, x.dims(), x)).transpose()?;
+            return Ok((dx, Some(f32_tensor(dw, w.dims(), w)?), Some(f32_tensor(db, bias.dims(), bias)?)));
+        }
         let t = k::gemm_threads(b);
         let per_image = t == 1 && b > 1;
         let mut dx = if need_dx { vec![0f32; b * img] } else { Vec::new() };
@@ -238,7 +365,7 @@ impl CustomOp3 for Conv2dOp {
             let db: Vec<f32> = gb.chunks(l).map(|row| k::sum_map(row, |v| v)).collect();
             let mut dw = vec![0f32; g.o * kk];
             let xb = &x_sl[bi * img..][..img];
-            if g.direct() {
+            if g.pointwise() {
                 k::sgemm((g.o, kk, l), &mut dw, kk, false, (gb, l, 1), (xb, 1, l), t);
                 if let Some(dxb) = dxb {
                     k::sgemm((kk, l, g.o), dxb, l, false, (w_sl, 1, kk), (gb, l, 1), t);
