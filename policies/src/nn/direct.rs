@@ -404,3 +404,115 @@ mod x86 {
     const _: () = assert!(PV == 6, "image's dispatch covers tiles of 1 to 6 vectors");
     const _: () = assert!(dw_block(3) == 2 && dw_block(5) == 1, "weight_grad's dispatch covers these blocks");
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Plain f64 loops: the convolution `[o, h, w]` of one image, and the weight gradient
+    /// `[o, c, k, k]` of `dy` against it.
+    fn naive(d: &Direct, x: &[f32], w: &[f32], dy: &[f32]) -> (Vec<f64>, Vec<f64>) {
+        let (p, k) = (d.p() as isize, d.k);
+        let at = |c: usize, y: isize, xx: isize| -> f64 {
+            if y < 0 || xx < 0 || y >= d.h as isize || xx >= d.w as isize {
+                0.0
+            } else {
+                f64::from(x[(c * d.h + y as usize) * d.w + xx as usize])
+            }
+        };
+        let (mut out, mut dw) = (vec![0f64; d.o * d.h * d.w], vec![0f64; d.o * d.c * k * k]);
+        for o in 0..d.o {
+            for c in 0..d.c {
+                for t in 0..k * k {
+                    let wv = f64::from(w[(o * d.c + c) * k * k + t]);
+                    for y in 0..d.h {
+                        for xx in 0..d.w {
+                            let v = at(c, (y + t / k) as isize - p, (xx + t % k) as isize - p);
+                            out[(o * d.h + y) * d.w + xx] += wv * v;
+                            dw[(o * d.c + c) * k * k + t] += f64::from(dy[(o * d.h + y) * d.w + xx]) * v;
+                        }
+                    }
+                }
+            }
+        }
+        (out, dw)
+    }
+
+    /// The direct forward, input-gradient packing and weight gradient agree with plain loops on
+    /// odd sizes (partial vectors and blocks), and a group's weight gradient is the sum of its
+    /// images'.
+    #[test]
+    fn direct_kernels_match_plain_loops() {
+        let g = |c, h, w, o, k| ConvGeom { c, h, w, o, kh: k, kw: k, stride: 1, pad: k / 2, ho: h, wo: w };
+        if Direct::new(&g(1, 3, 3, 1, 3)).is_none() {
+            eprintln!("no AVX-512 here: the direct kernels are not used, nothing to test");
+            return;
+        }
+        assert!(Direct::new(&ConvGeom { stride: 2, ..g(1, 3, 3, 1, 3) }).is_none());
+        assert!(Direct::new(&g(1, 9, 9, 1, 7)).is_none(), "7x7 is left to im2col");
+        let mut seed = 7u32;
+        let mut rnd = |n: usize| -> Vec<f32> {
+            (0..n)
+                .map(|_| {
+                    seed = seed.wrapping_mul(1_664_525).wrapping_add(1_013_904_223);
+                    (seed >> 8) as f32 / (1u32 << 24) as f32 - 0.5
+                })
+                .collect()
+        };
+        for (c, h, w, o, k) in [(3, 5, 7, 5, 3), (2, 4, 33, 9, 3), (5, 6, 17, 3, 5), (4, 3, 16, 6, 3)] {
+            let d = Direct::new(&g(c, h, w, o, k)).unwrap();
+            let (x, wt, bias) = (rnd(2 * c * h * w), rnd(o * c * k * k), rnd(o));
+            let dy = rnd(2 * o * h * w);
+            let hw = h * w;
+            let mut xp = vec![0f32; 2 * d.padded_len()];
+            for i in 0..2 {
+                pad(&d, &x[i * c * hw..], &mut xp[i * d.padded_len()..]);
+            }
+            let packed = pack_forward(&d, &wt);
+            let mut dw_sum = vec![0f64; o * c * k * k];
+            for i in 0..2 {
+                let (want, want_dw) = naive(&d, &x[i * c * hw..], &wt, &dy[i * o * hw..]);
+                // SAFETY: conv_image writes every channel of every block it is given.
+                #[allow(unsafe_code)]
+                let out = unsafe {
+                    filled(o * hw, |out| {
+                        conv_image(&d, &xp[i * d.padded_len()..], &packed, Some(&bias), 0..d.blocks(), out)
+                    })
+                };
+                for (j, (a, b)) in out.iter().zip(&want).enumerate() {
+                    let b = b + f64::from(bias[j / hw]);
+                    assert!((f64::from(*a) - b).abs() < 1e-4, "{:?} forward [{j}]: {a} vs {b}", (c, h, w, o, k));
+                }
+                let mut dw = vec![0f32; o * c * k * k];
+                weight_grad_images(&d, 1, &xp[i * d.padded_len()..], &dy[i * o * hw..], 0..o, &mut dw);
+                for (j, (a, b)) in dw.iter().zip(&want_dw).enumerate() {
+                    assert!((f64::from(*a) - b).abs() < 1e-4, "{:?} weight grad [{j}]: {a} vs {b}", (c, h, w, o, k));
+                }
+                dw_sum.iter_mut().zip(&want_dw).for_each(|(s, v)| *s += v);
+            }
+            // Both images in one group, the output channels in two row ranges.
+            let mut dw = vec![0f32; o * c * k * k];
+            let rows = weight_grad_rows(&d, 2);
+            let per = rows[0].len() * c * k * k;
+            for (part, r) in dw.chunks_mut(per).zip(rows) {
+                weight_grad_images(&d, 2, &xp, &dy, r, part);
+            }
+            for (j, (a, b)) in dw.iter().zip(&dw_sum).enumerate() {
+                assert!((f64::from(*a) - b).abs() < 2e-4, "{:?} group weight grad [{j}]: {a} vs {b}", (c, h, w, o, k));
+            }
+            // The input gradient's packing: conv of dy with it is the adjoint of the forward.
+            let t = d.transposed();
+            let pt = pack_input_grad(&d, &wt);
+            let mut dyp = vec![0f32; t.padded_len()];
+            pad(&t, &dy, &mut dyp);
+            // SAFETY: as above.
+            #[allow(unsafe_code)]
+            let dx = unsafe { filled(c * hw, |out| conv_image(&t, &dyp, &pt, None, 0..t.blocks(), out)) };
+            // <conv(x), dy> = <x, dx> for the first image (bias left out).
+            let (fwd, _) = naive(&d, &x, &wt, &dy);
+            let lhs: f64 = fwd.iter().zip(&dy).map(|(a, b)| a * f64::from(*b)).sum();
+            let rhs: f64 = x[..c * hw].iter().zip(&dx).map(|(a, b)| f64::from(*a) * f64::from(*b)).sum();
+            assert!((lhs - rhs).abs() < 1e-3 * lhs.abs().max(1.0), "{:?} adjoint: {lhs} vs {rhs}", (c, h, w, o, k));
+        }
+    }
+}
