@@ -2,8 +2,9 @@
 //!
 //! - [`Kernels::Fast`]: candle custom ops with CPU forward and backward written here (one graph
 //!   node each, so candle's backward pass allocates one gradient per op rather than one per
-//!   elementary op): conv2d by im2col + gemm (input gradient by gemm + col2im, weight gradient by
-//!   gemm), fused group norm + SiLU, layer norm, scaled softmax, fused multi-head attention,
+//!   elementary op): conv2d by the direct AVX-512 kernels of `nn::direct` for stride-1
+//!   "same" 3×3 and 5×5 convolutions, else by im2col + gemm (input gradient by gemm + col2im,
+//!   weight gradient by gemm), fused group norm + SiLU, layer norm, scaled softmax, fused multi-head attention,
 //!   linear, GELU and nearest ×2 upsampling.
 //! - [`Kernels::Reference`]: compositions of candle's own differentiable ops (candle's conv2d,
 //!   `candle_nn::ops::softmax`, …). The fast path falls back to it on any device other than the
@@ -19,7 +20,6 @@ use candle_core::{
 use serde::{Deserialize, Serialize};
 
 use rayon::prelude::*;
-
 use std::mem::MaybeUninit;
 
 use super::direct::{self, Direct};
