@@ -165,6 +165,12 @@ fn group_norm_matches_reference_and_finite_differences() {
         let inputs = [randn(&mut rng, &shape).affine(2.0, 0.5).unwrap(), gamma, randn(&mut rng, &[c])];
         let f = move |t: &[Tensor], k: Kernels| ops::group_norm(&t[0], &t[1], &t[2], groups, 1e-5, silu, k);
         check(&format!("group_norm case {i}"), &inputs, &f, TOL, 200 + i as u64);
+        // With a residual added (the ResBlock's fused tail).
+        let mut inputs = inputs.to_vec();
+        inputs.push(randn(&mut rng, &shape));
+        let f =
+            move |t: &[Tensor], k: Kernels| ops::group_norm_residual(&t[0], &t[1], &t[2], groups, 1e-5, silu, &t[3], k);
+        check(&format!("group_norm_residual case {i}"), &inputs, &f, TOL, 210 + i as u64);
     }
 }
 
@@ -207,6 +213,8 @@ fn bad_inputs_are_errors_not_panics() {
         assert!(ops::conv2d(&x, &randn(&mut rng, &[4, 3, 3, 3]), &b, 0, 1, k).is_err(), "stride 0");
         let c = randn(&mut rng, &[3]);
         assert!(ops::group_norm(&x, &c, &c, 2, 1e-5, true, k).is_err(), "3 channels in 2 groups");
+        let r = randn(&mut rng, &[2, 3, 5, 4]);
+        assert!(ops::group_norm_residual(&x, &c, &c, 3, 1e-5, true, &r, k).is_err(), "residual shape");
         assert!(ops::attention(&randn(&mut rng, &[2, 4, 10]), 2, k).is_err(), "qkv not divisible by 3");
         assert!(ops::linear(&x, &randn(&mut rng, &[4, 4]), &b, k).is_err(), "linear width mismatch");
         assert!(ops::softmax_last_dim(&x, -1.0, k).is_err(), "negative scale");

@@ -475,11 +475,13 @@ fn mean_rstd(x: &[f32], eps: f32) -> (f32, f32) {
     (mean, 1.0 / (var + eps).sqrt())
 }
 
-/// `y = act((x − μ_g)/σ_g · γ_c + β_c)` per (image, group); `act` is SiLU or the identity.
-pub(crate) fn group_norm_fwd(x: &[f32], gamma: &[f32], beta: &[f32], g: &GnGeom, y: &mut [f32]) {
+/// `y = act((x − μ_g)/σ_g · γ_c + β_c)` per (image, group), plus `res` when given (added to each
+/// channel while it is in cache); `act` is SiLU or the identity.
+pub(crate) fn group_norm_fwd(x: &[f32], gamma: &[f32], beta: &[f32], g: &GnGeom, res: Option<&[f32]>, y: &mut [f32]) {
     let cpg = g.c / g.groups;
     let block = cpg * g.s;
     y.par_chunks_mut(block).zip(x.par_chunks(block)).enumerate().for_each(|(bi, (yb, xb))| {
+        let rb = res.map(|r| &r[bi * block..][..block]);
         simd(
             #[inline(always)]
             || {
@@ -496,6 +498,11 @@ pub(crate) fn group_norm_fwd(x: &[f32], gamma: &[f32], beta: &[f32], g: &GnGeom,
                     } else {
                         for (o, &v) in yc.iter_mut().zip(xc) {
                             *o = v * scale + shift;
+                        }
+                    }
+                    if let Some(rb) = rb {
+                        for (o, &r) in yc.iter_mut().zip(&rb[ci * g.s..][..g.s]) {
+                            *o += r;
                         }
                     }
                 }

@@ -150,6 +150,10 @@ impl GroupNorm {
     pub fn forward(&self, x: &Tensor, silu: bool, kernels: Kernels) -> Result<Tensor> {
         ops::group_norm(x, &self.gamma, &self.beta, self.groups, self.eps, silu, kernels)
     }
+    /// `forward(x, silu) + r`, in one op on the fast path.
+    pub fn forward_residual(&self, x: &Tensor, silu: bool, r: &Tensor, kernels: Kernels) -> Result<Tensor> {
+        ops::group_norm_residual(x, &self.gamma, &self.beta, self.groups, self.eps, silu, r, kernels)
+    }
 }
 
 /// `nn.Linear(fin, fout)` with bias.
@@ -197,11 +201,11 @@ impl ResBlock {
     }
     pub fn forward(&self, x: &Tensor, kernels: Kernels) -> Result<Tensor> {
         let h = self.n1.forward(&self.c1.forward(x, kernels)?, true, kernels)?;
-        let h = self.n2.forward(&self.c2.forward(&h, kernels)?, true, kernels)?;
-        match &self.skip {
-            Some(s) => h + s.forward(x, kernels)?,
-            None => h + x,
-        }
+        let r = match &self.skip {
+            Some(s) => s.forward(x, kernels)?,
+            None => x.clone(),
+        };
+        self.n2.forward_residual(&self.c2.forward(&h, kernels)?, true, &r, kernels)
     }
 }
 

@@ -458,7 +458,7 @@ impl CustomOp3 for GroupNormOp {
         let x = cpu_slice(xs, xl, self.name())?;
         let (gamma, beta) = (cpu_slice(gs, gl, self.name())?, cpu_slice(bs, bl, self.name())?);
         let mut y = vec![0f32; x.len()];
-        k::group_norm_fwd(x, gamma, beta, &self.0, &mut y);
+        k::group_norm_fwd(x, gamma, beta, &self.0, None, &mut y);
         Ok((CpuStorage::F32(y), xl.shape().clone()))
     }
 
@@ -483,6 +483,76 @@ impl CustomOp3 for GroupNormOp {
             Some(f32_tensor(db, beta.dims(), beta)?),
         ))
     }
+}
+
+/// Group norm (+ SiLU) plus a residual, `act(gn(x)) + r`, as one op: the residual is added while
+/// each channel is in cache, and the backward pass hands the output gradient to `r` as it is
+/// (no candle add node and its zero-and-add gradients). Its second argument is `[γ; β]` (`[2C]`).
+struct GroupNormResOp(GnGeom);
+
+impl CustomOp3 for GroupNormResOp {
+    fn name(&self) -> &'static str {
+        "h2r-group-norm-residual"
+    }
+
+    fn cpu_fwd(
+        &self,
+        xs: &CpuStorage,
+        xl: &Layout,
+        ps: &CpuStorage,
+        pl: &Layout,
+        rs: &CpuStorage,
+        rl: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let x = cpu_slice(xs, xl, self.name())?;
+        let (gb, r) = (cpu_slice(ps, pl, self.name())?, cpu_slice(rs, rl, self.name())?);
+        let (gamma, beta) = gb.split_at(self.0.c);
+        let mut y = vec![0f32; x.len()];
+        k::group_norm_fwd(x, gamma, beta, &self.0, Some(r), &mut y);
+        Ok((CpuStorage::F32(y), xl.shape().clone()))
+    }
+
+    fn bwd(
+        &self,
+        x: &Tensor,
+        gb: &Tensor,
+        _r: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let name = self.name();
+        let grad = grad.contiguous()?;
+        let (xv, pv, dv) = (View::new(x, name)?, View::new(gb, name)?, View::new(&grad, name)?);
+        let (xs, (gamma, beta)) = (xv.slice()?, pv.slice()?.split_at(self.0.c));
+        let mut dx = vec![0f32; xs.len()];
+        let (mut dgb, db) = k::group_norm_bwd(xs, gamma, beta, dv.slice()?, &self.0, &mut dx);
+        dgb.extend(db);
+        Ok((Some(f32_tensor(dx, x.dims(), x)?), Some(f32_tensor(dgb, gb.dims(), gb)?), Some(grad.clone())))
+    }
+}
+
+/// `group_norm(x, …) + r` (`r` shaped as `x`): the residual of a ResBlock, fused into the norm's
+/// op on the fast path.
+#[allow(clippy::too_many_arguments)]
+pub fn group_norm_residual(
+    x: &Tensor,
+    gamma: &Tensor,
+    beta: &Tensor,
+    groups: usize,
+    eps: f32,
+    silu: bool,
+    r: &Tensor,
+    kernels: Kernels,
+) -> Result<Tensor> {
+    let (_, g) = gn_geom(x, gamma, beta, groups, eps, silu)?;
+    if r.dims() != x.dims() {
+        bail!("group_norm_residual: residual {:?} must be shaped as x {:?}", r.dims(), x.dims());
+    }
+    if kernels.fast_for(x) {
+        let gb = Tensor::cat(&[gamma, beta], 0)?;
+        return x.contiguous()?.apply_op3(&gb, &r.contiguous()?, GroupNormResOp(g));
+    }
+    group_norm(x, gamma, beta, groups, eps, silu, kernels)? + r
 }
 
 /// Group norm over `groups` groups of channels of `x [B, C, ...]` with per-channel `gamma`, `beta`,
