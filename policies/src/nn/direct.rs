@@ -154,11 +154,11 @@ pub(crate) fn conv_image(
 }
 
 /// Output channels per block of the weight gradient: its accumulators are `dw_block · k²`
-/// vector registers (18 for 3×3, 25 for 5×5), few enough that the compiler keeps them and the
+/// vector registers (27 for 3×3, 25 for 5×5), few enough that the compiler keeps them and the
 /// loads it hoists in registers.
 const fn dw_block(k: usize) -> usize {
     if k == 3 {
-        2
+        3
     } else {
         1
     }
@@ -392,6 +392,7 @@ mod x86 {
                 let xc = xp.as_ptr().add(c * d.plane());
                 let out = dw.as_mut_ptr().add((o - rows.start) * ostride + c * k * k);
                 match (k, b) {
+                    (3, 3) => dw_tile::<3, 3>(xc, wp, dyo, hw, &vecs, out, ostride),
                     (3, 2) => dw_tile::<3, 2>(xc, wp, dyo, hw, &vecs, out, ostride),
                     (3, _) => dw_tile::<3, 1>(xc, wp, dyo, hw, &vecs, out, ostride),
                     _ => dw_tile::<5, 1>(xc, wp, dyo, hw, &vecs, out, ostride),
@@ -402,7 +403,7 @@ mod x86 {
     }
 
     const _: () = assert!(PV == 6, "image's dispatch covers tiles of 1 to 6 vectors");
-    const _: () = assert!(dw_block(3) == 2 && dw_block(5) == 1, "weight_grad's dispatch covers these blocks");
+    const _: () = assert!(dw_block(3) == 3 && dw_block(5) == 1, "weight_grad's dispatch covers these blocks");
 }
 
 #[cfg(test)]
