@@ -5,13 +5,13 @@
 //! image's sum of output gradient times shifted input, in vector lanes then reduced).
 //!
 //! The image is first copied into a zero-bordered buffer ([`pad`]); the weights into blocks of
-//! [`OB`] output channels with those channels innermost ([`pack`]). A tile of up to [`PV`] vectors
-//! of 16 output pixels (taken in row-major order, so a tile may span image rows) and one block of
-//! output channels is then summed in 24 vector registers: per input channel and tap, `PV`
-//! unaligned loads of the shifted padded rows, `OB` broadcast weights, `OB·PV` fused
-//! multiply-adds. Each output value is summed by one tile in a fixed order (bias, then channels
-//! and taps in order), whatever the thread count. [`Direct::new`] says when the CPU and the
-//! geometry allow it; elsewhere the callers use im2col and gemm.
+//! [`OB`] output channels with those channels innermost ([`pack_forward`]). A tile of up to
+//! [`PV`] vectors of 16 output pixels (taken in row-major order, so a tile may span image rows)
+//! and one block of output channels is then summed in 24 vector registers: per input channel
+//! and tap, `PV` unaligned loads of the shifted padded rows, `OB` broadcast weights, `OB·PV`
+//! fused multiply-adds. Each output value is summed by one tile in a fixed order (bias, then
+//! channels and taps in order), whatever the thread count. [`Direct::new`] says when the CPU and
+//! the geometry allow it; elsewhere the callers use im2col and gemm.
 
 use std::mem::MaybeUninit;
 
@@ -26,7 +26,7 @@ const V: usize = 16;
 const GROUP_VECTORS: usize = 256;
 
 /// One image's geometry for the direct convolution: `c` input channels, `o` output channels,
-/// `h × w` pixels, an odd `k × k` kernel.
+/// `h × w` pixels, a `k × k` kernel (3 or 5).
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub(crate) struct Direct {
     pub c: usize,
