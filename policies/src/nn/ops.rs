@@ -2,10 +2,11 @@
 //!
 //! - [`Kernels::Fast`]: candle custom ops with CPU forward and backward written here (one graph
 //!   node each, so candle's backward pass allocates one gradient per op rather than one per
-//!   elementary op): conv2d by the direct AVX-512 kernels of `nn::direct` for stride-1
-//!   "same" 3×3 and 5×5 convolutions, else by im2col + gemm (input gradient by gemm + col2im,
-//!   weight gradient by gemm), fused group norm + SiLU, layer norm, scaled softmax, fused multi-head attention,
-//!   linear, GELU and nearest ×2 upsampling.
+//!   elementary op): conv2d by the direct AVX-512 kernels of `nn::direct` for stride-1 "same"
+//!   3×3 and 5×5 convolutions, else by im2col + gemm (input gradient by gemm + col2im, weight
+//!   gradient by gemm), group norm fused with SiLU (and with a residual add), layer norm, scaled
+//!   softmax, fused multi-head attention, linear, linear fused with GELU, GELU, nearest ×2
+//!   upsampling and nearest ×2 upsampling fused with a skip concatenation.
 //! - [`Kernels::Reference`]: compositions of candle's own differentiable ops (candle's conv2d,
 //!   `candle_nn::ops::softmax`, …). The fast path falls back to it on any device other than the
 //!   CPU and for any dtype other than f32, so candle's CUDA path keeps working.
@@ -470,19 +471,28 @@ impl CustomOp3 for GroupNormOp {
         _res: &Tensor,
         grad: &Tensor,
     ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
-        let name = self.name();
-        let grad = grad.contiguous()?;
-        let (xv, gv, bv, dv) =
-            (View::new(x, name)?, View::new(gamma, name)?, View::new(beta, name)?, View::new(&grad, name)?);
-        let xs = xv.slice()?;
-        let mut dx = vec![0f32; xs.len()];
-        let (dg, db) = k::group_norm_bwd(xs, gv.slice()?, bv.slice()?, dv.slice()?, &self.0, &mut dx);
-        Ok((
-            Some(f32_tensor(dx, x.dims(), x)?),
-            Some(f32_tensor(dg, gamma.dims(), gamma)?),
-            Some(f32_tensor(db, beta.dims(), beta)?),
-        ))
+        let (gv, bv) = (View::new(gamma, self.name())?, View::new(beta, self.name())?);
+        let (dx, dg, db) = group_norm_grads(&self.0, self.name(), x, gv.slice()?, bv.slice()?, grad)?;
+        Ok((Some(dx), Some(f32_tensor(dg, gamma.dims(), gamma)?), Some(f32_tensor(db, beta.dims(), beta)?)))
     }
+}
+
+/// The gradients of group norm (+ SiLU) at `x` with `gamma`, `beta` for the output gradient
+/// `grad`: `(dx, dγ, dβ)`.
+fn group_norm_grads(
+    g: &GnGeom,
+    name: &'static str,
+    x: &Tensor,
+    gamma: &[f32],
+    beta: &[f32],
+    grad: &Tensor,
+) -> Result<(Tensor, Vec<f32>, Vec<f32>)> {
+    let grad = grad.contiguous()?;
+    let (xv, dv) = (View::new(x, name)?, View::new(&grad, name)?);
+    let xs = xv.slice()?;
+    let mut dx = vec![0f32; xs.len()];
+    let (dg, db) = k::group_norm_bwd(xs, gamma, beta, dv.slice()?, g, &mut dx);
+    Ok((f32_tensor(dx, x.dims(), x)?, dg, db))
 }
 
 /// Group norm (+ SiLU) plus a residual, `act(gn(x)) + r`, as one op: the residual is added while
@@ -520,14 +530,11 @@ impl CustomOp3 for GroupNormResOp {
         _res: &Tensor,
         grad: &Tensor,
     ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
-        let name = self.name();
-        let grad = grad.contiguous()?;
-        let (xv, pv, dv) = (View::new(x, name)?, View::new(gb, name)?, View::new(&grad, name)?);
-        let (xs, (gamma, beta)) = (xv.slice()?, pv.slice()?.split_at(self.0.c));
-        let mut dx = vec![0f32; xs.len()];
-        let (mut dgb, db) = k::group_norm_bwd(xs, gamma, beta, dv.slice()?, &self.0, &mut dx);
+        let pv = View::new(gb, self.name())?;
+        let (gamma, beta) = pv.slice()?.split_at(self.0.c);
+        let (dx, mut dgb, db) = group_norm_grads(&self.0, self.name(), x, gamma, beta, grad)?;
         dgb.extend(db);
-        Ok((Some(f32_tensor(dx, x.dims(), x)?), Some(f32_tensor(dgb, gb.dims(), gb)?), Some(grad.clone())))
+        Ok((Some(dx), Some(f32_tensor(dgb, gb.dims(), gb)?), Some(grad.clone())))
     }
 }
 
