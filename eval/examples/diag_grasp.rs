@@ -2,12 +2,9 @@
 //! `cargo run --release -p h2r-eval --example diag_grasp -- TASK OBJECT [EPISODES] [SEED]`.
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
-use std::sync::Arc;
-
 use h2r_eval::paired::run_paired;
+use h2r_eval::Env;
 use h2r_scenes::{load_task, tasks_dir, Axis, EpisodeSpec};
-use h2r_sim::physics::SimConfig;
-use h2r_sim::robot::load_urdf;
 
 fn main() {
     let a: Vec<String> = std::env::args().collect();
@@ -15,14 +12,15 @@ fn main() {
     let object = a[2].clone();
     let n: u32 = a.get(3).map_or(20, |s| s.parse().unwrap());
     let seed: u64 = a.get(4).map_or(0, |s| s.parse().unwrap());
-    let model = Arc::new(load_urdf(&h2r_sim::xarm7_urdf()).unwrap());
+    let mut env = Env::bundled(false).unwrap();
     for i in 0..n {
         let spec = EpisodeSpec::sample(&task, Axis::Seen, i, seed).unwrap();
         let mut closed_at: Option<String> = None;
         let mut prev_cmd = 0.0;
         let mut min_rel_z = f64::INFINITY;
         let mut max_obj_z: f64 = 0.0;
-        let ep = run_paired(&task, &spec, model.clone(), &SimConfig::default(), |_, robot, f| {
+        let ep = run_paired(&mut env, &task, &spec, |_, env, f| {
+            let robot = env.world()?;
             let o = robot.object(&object).unwrap().pose(&robot.physics);
             let tcp = robot.tcp_pose();
             let rel = o.inverse() * nalgebra::Point3::from(tcp.translation.vector);

@@ -1,7 +1,8 @@
-//! A horizontal bar chart of success rates with interval whiskers, as SVG and as PNG (drawn here:
-//! rectangles, lines and an 8×8 bitmap font).
+//! A horizontal bar chart of success rates with interval whiskers. It is drawn once, as SVG; the PNG
+//! is that SVG rasterised by resvg with the bundled DejaVu Sans Mono (`assets/fonts/`), so the two
+//! files always show the same chart and the PNG's bytes depend on no system font.
 
-use anyhow::Result;
+use anyhow::{Context, Result};
 
 /// One policy's bars: `values[i]` is (rate, 95 % interval) for label `i`, or `None` where the run
 /// has no such row.
@@ -32,6 +33,10 @@ const PALETTE: [[u8; 3]; 8] = [
     [0, 0, 0],
 ];
 
+/// The bundled font (in `assets/fonts/`), named in the SVG.
+const FONT_FILE: &str = "DejaVuSansMono.ttf";
+const FONT_FAMILY: &str = "DejaVu Sans Mono";
+/// Advance of a 12 px DejaVu Sans Mono character, rounded up.
 const CHAR_W: u32 = 8;
 const BAR_H: u32 = 12;
 const ROW_GAP: u32 = 10;
@@ -72,7 +77,7 @@ impl BarChart {
         let rgb = |c: [u8; 3]| format!("rgb({},{},{})", c[0], c[1], c[2]);
         let mut s = format!(
             "<svg xmlns=\"http://www.w3.org/2000/svg\" width=\"{w}\" height=\"{h}\" viewBox=\"0 0 {w} {h}\" \
-             font-family=\"monospace\" font-size=\"12\">\n<rect width=\"{w}\" height=\"{h}\" fill=\"white\"/>\n",
+             font-family=\"{FONT_FAMILY}, monospace\" font-size=\"12\">\n<rect width=\"{w}\" height=\"{h}\" fill=\"white\"/>\n",
             w = l.width,
             h = l.height
         );
@@ -133,101 +138,18 @@ impl BarChart {
         s
     }
 
-    /// The chart as a PNG image.
+    /// The chart as a PNG image: [`Self::svg`] rasterised.
     pub fn png(&self) -> Result<Vec<u8>> {
-        let l = self.layout();
-        let mut c = Canvas::new(l.width, l.height);
-        c.text(MARGIN, MARGIN + 2, &self.title, [0, 0, 0]);
-        for (k, ser) in self.series.iter().enumerate() {
-            let y = MARGIN + 24 + k as u32 * 14;
-            c.rect(MARGIN, y, 10, 10, PALETTE[ser.colour % PALETTE.len()]);
-            c.text(MARGIN + 16, y + 1, &ser.name, [0, 0, 0]);
-        }
-        let bottom = l.top + l.row_h * self.labels.len() as u32;
-        for t in [0.0, 0.25, 0.5, 0.75, 1.0] {
-            let x = Self::x_of(&l, t).round() as u32;
-            c.rect(x, l.top, 1, bottom - l.top, [221, 221, 221]);
-            let label = format!("{:.0}%", t * 100.0);
-            let w = label.len() as u32 * CHAR_W;
-            c.text(x.saturating_sub(w / 2), bottom + 6, &label, [0, 0, 0]);
-            c.text(x.saturating_sub(w / 2), l.top - 12, &label, [0, 0, 0]);
-        }
-        for (i, label) in self.labels.iter().enumerate() {
-            let y0 = l.top + i as u32 * l.row_h;
-            let mid = y0 + (l.row_h - ROW_GAP) / 2;
-            let w = label.chars().count() as u32 * CHAR_W;
-            c.text(l.plot_x.saturating_sub(6 + w), mid.saturating_sub(4), label, [0, 0, 0]);
-            for (k, ser) in self.series.iter().enumerate() {
-                let Some((v, ci)) = ser.values.get(i).copied().flatten() else { continue };
-                let y = y0 + k as u32 * BAR_H;
-                let x1 = Self::x_of(&l, v).round() as u32;
-                c.rect(l.plot_x, y + 1, x1 - l.plot_x, BAR_H - 2, PALETTE[ser.colour % PALETTE.len()]);
-                let (a, b) = (Self::x_of(&l, ci[0]).round() as u32, Self::x_of(&l, ci[1]).round() as u32);
-                let ym = y + BAR_H / 2;
-                c.rect(a, ym, b.saturating_sub(a).max(1), 1, [0, 0, 0]);
-                c.rect(a, ym - 3, 1, 7, [0, 0, 0]);
-                c.rect(b, ym - 3, 1, 7, [0, 0, 0]);
-                c.text(b + 4, ym.saturating_sub(4), &format!("{:.0}", v * 100.0), [60, 60, 60]);
-            }
-        }
-        c.rect(l.plot_x, l.top, 1, bottom - l.top, [0, 0, 0]);
-        c.encode()
-    }
-}
-
-/// An RGB raster.
-struct Canvas {
-    w: u32,
-    h: u32,
-    px: Vec<u8>,
-}
-
-impl Canvas {
-    fn new(w: u32, h: u32) -> Self {
-        Self { w, h, px: vec![255; (w * h * 3) as usize] }
-    }
-
-    fn set(&mut self, x: u32, y: u32, c: [u8; 3]) {
-        if x < self.w && y < self.h {
-            let i = ((y * self.w + x) * 3) as usize;
-            self.px[i..i + 3].copy_from_slice(&c);
-        }
-    }
-
-    fn rect(&mut self, x: u32, y: u32, w: u32, h: u32, c: [u8; 3]) {
-        for yy in y..y.saturating_add(h).min(self.h) {
-            for xx in x..x.saturating_add(w).min(self.w) {
-                self.set(xx, yy, c);
-            }
-        }
-    }
-
-    /// ASCII text with its top-left corner at (x, y); other characters are drawn as `?`.
-    fn text(&mut self, x: u32, y: u32, s: &str, c: [u8; 3]) {
-        for (k, ch) in s.chars().enumerate() {
-            let code = if ch.is_ascii() { ch as usize } else { '?' as usize };
-            let glyph = font8x8::legacy::BASIC_LEGACY[code];
-            let x0 = x + k as u32 * CHAR_W;
-            for (row, bits) in glyph.iter().enumerate() {
-                for col in 0..8u32 {
-                    if bits >> col & 1 == 1 {
-                        self.set(x0 + col, y + row as u32, c);
-                    }
-                }
-            }
-        }
-    }
-
-    fn encode(&self) -> Result<Vec<u8>> {
-        let mut out = Vec::new();
-        {
-            let mut enc = png::Encoder::new(&mut out, self.w, self.h);
-            enc.set_color(png::ColorType::Rgb);
-            enc.set_depth(png::BitDepth::Eight);
-            let mut w = enc.write_header()?;
-            w.write_image_data(&self.px)?;
-        }
-        Ok(out)
+        let mut opts = resvg::usvg::Options::default();
+        let font = h2r_sim::assets_dir().join("fonts").join(FONT_FILE);
+        let bytes = std::fs::read(&font).with_context(|| format!("chart font {}", font.display()))?;
+        opts.fontdb_mut().load_font_data(bytes);
+        let tree = resvg::usvg::Tree::from_str(&self.svg(), &opts).context("chart: the SVG does not parse")?;
+        let size = tree.size().to_int_size();
+        let mut pixmap = resvg::tiny_skia::Pixmap::new(size.width(), size.height())
+            .ok_or_else(|| anyhow::anyhow!("chart: empty image"))?;
+        resvg::render(&tree, resvg::tiny_skia::Transform::identity(), &mut pixmap.as_mut());
+        pixmap.encode_png().context("chart: PNG encoding")
     }
 }
 
@@ -252,11 +174,19 @@ mod tests {
         let info = r.next_frame(&mut buf).unwrap();
         let l = chart.layout();
         // Mid-bar of the first row is the palette colour; the second row (no value) is white there.
+        let bpp = info.color_type.samples();
         let at = |x: u32, y: u32| {
-            let i = ((y * info.width + x) * 3) as usize;
+            let i = (y * info.width + x) as usize * bpp;
             [buf[i], buf[i + 1], buf[i + 2]]
         };
         assert_eq!(at(l.plot_x + PLOT_W / 3, l.top + 3), PALETTE[0]);
         assert_eq!(at(l.plot_x + PLOT_W / 3, l.top + l.row_h + 3), [255, 255, 255]);
+        assert_eq!((info.width, info.height), (l.width, l.height));
+        // The labels are drawn (dark pixels left of the plot, where the first row's label ends).
+        let label_dark = (l.plot_x.saturating_sub(60)..l.plot_x - 6)
+            .flat_map(|x| (l.top..l.top + BAR_H).map(move |y| (x, y)))
+            .filter(|&(x, y)| at(x, y)[0] < 128)
+            .count();
+        assert!(label_dark > 20, "label pixels: {label_dark}");
     }
 }

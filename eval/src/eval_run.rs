@@ -10,7 +10,7 @@ use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::{mpsc, Arc};
 
-use crate::retarget::make_policy;
+use h2r_policies::make_policy;
 use anyhow::{anyhow, bail, Context, Result};
 use h2r_scenes::suite::episode_set_file;
 use h2r_scenes::{
@@ -18,13 +18,17 @@ use h2r_scenes::{
 };
 use h2r_sim::physics::SimConfig;
 use h2r_sim::render::{CameraSpec, MaterialLibrary, Renderer};
-use h2r_sim::robot::load_urdf;
+use h2r_sim::robot::{load_urdf, XARM7_HOME};
 use h2r_sim::scene_fill::SceneLook;
 use serde::{Deserialize, Serialize};
 
 use crate::record::{RerunRecorder, RerunSelection, Target};
-use crate::results::{fnv64, write_atomic, EpisodeSetInfo, Results, RunMeta, GIT_COMMIT};
-use crate::runner::{run_episode_recorded, EpisodeEnv, EpisodeResult, NoRecorder};
+use h2r_types::fnv1a;
+
+use crate::results::{write_atomic, EpisodeSetInfo, Results, RunMeta, GIT_COMMIT};
+use crate::env::Env;
+use crate::frames::FrameFiles;
+use crate::runner::{run_episode_recorded, EpisodeResult, Failure};
 
 #[derive(Clone, Debug)]
 pub struct EvalOptions {
@@ -181,11 +185,19 @@ impl RunManifest {
             "shard",
             "harness_version",
         ];
-        ORDER.iter().find_map(|k| {
-            let (x, y) = (a.get(*k), b.get(*k));
+        // Every other field counts too (after these), so a field added to the manifest and not to
+        // this list still stops a resume; only the git commit is skipped.
+        let rest: Vec<&str> = [&a, &b]
+            .iter()
+            .filter_map(|v| v.as_object())
+            .flat_map(|o| o.keys().map(String::as_str))
+            .filter(|k| !ORDER.contains(k) && *k != "git_commit")
+            .collect();
+        ORDER.iter().copied().chain(rest).find_map(|k| {
+            let (x, y) = (a.get(k), b.get(k));
             (x != y).then(|| {
                 let show = |v: Option<&serde_json::Value>| v.map_or_else(|| "absent".to_string(), ToString::to_string);
-                ((*k).to_string(), show(x), show(y))
+                (k.to_string(), show(x), show(y))
             })
         })
     }
@@ -275,7 +287,7 @@ fn suite_jobs(
     tasks_dir: &Path,
     variants: &Variants,
     glyph_set: &GlyphSet,
-) -> Result<(Vec<Job>, bool, Vec<String>)> {
+) -> Result<(Vec<Job>, bool, Vec<String>, u32)> {
     let sdir = opts.suites_dir.clone().unwrap_or_else(suites_dir);
     let name = opts.suite.as_deref().unwrap_or_default();
     let suite = load_suite(&sdir, name, tasks_dir)?;
@@ -301,7 +313,7 @@ fn suite_jobs(
         .into_iter()
         .map(|e| Job { task: tasks[e.row].clone(), spec: e.spec, group: Some(suite.rows[e.row].group.clone()) })
         .collect();
-    Ok((jobs, use_committed, glyphs))
+    Ok((jobs, use_committed, glyphs, episodes))
 }
 
 /// Hash of a list of episode specs (their JSON lines, in order).
@@ -311,7 +323,7 @@ fn episode_set_hash(jobs: &[Job]) -> Result<String> {
         serde_json::to_writer(&mut bytes, &j.spec)?;
         bytes.push(b'\n');
     }
-    Ok(format!("{:016x}", fnv64(&bytes)))
+    Ok(format!("{:016x}", fnv1a(&bytes)))
 }
 
 /// Checks what `out` holds before anything is written there. Returns the finished episodes to keep
@@ -371,9 +383,10 @@ fn prepare_out(opts: &EvalOptions, manifest: &RunManifest, mine: &[&Job]) -> Res
 }
 
 pub fn run_eval(opts: &EvalOptions) -> Result<Results> {
-    let episodes = opts.episodes.unwrap_or(if opts.suite.is_some() { 20 } else { 50 });
-    if episodes == 0 || episodes > 100_000 {
-        bail!("--episodes {episodes} is out of range: use 1 to 100000");
+    if let Some(episodes) = opts.episodes {
+        if episodes == 0 || episodes > 100_000 {
+            bail!("--episodes {episodes} is out of range: use 1 to 100000");
+        }
     }
     if opts.workers == 0 || opts.workers > 64 {
         bail!("--workers {} is out of range: use 1 to 64", opts.workers);
@@ -384,11 +397,13 @@ pub fn run_eval(opts: &EvalOptions) -> Result<Results> {
     let dir = opts.tasks_dir.clone().unwrap_or_else(tasks_dir);
     let variants = Variants::bundled()?;
     let glyph_set = GlyphSet::bundled()?;
-    let (jobs, set_name, glyphs): (Vec<Job>, String, Vec<String>) = if opts.suite.is_some() {
-        let (jobs, committed, glyphs) = suite_jobs(opts, &dir, &variants, &glyph_set)?;
+    // Episodes per row: --episodes, else the suite file's count, else 50 for a single task.
+    let (jobs, set_name, glyphs, episodes): (Vec<Job>, String, Vec<String>, u32) = if opts.suite.is_some() {
+        let (jobs, committed, glyphs, per_row) = suite_jobs(opts, &dir, &variants, &glyph_set)?;
         let name = if committed { opts.suite.clone().unwrap_or_default() } else { "sampled".into() };
-        (jobs, name, glyphs)
+        (jobs, name, glyphs, per_row)
     } else {
+        let episodes = opts.episodes.unwrap_or(50);
         let task = Arc::new(load_task(&dir, &opts.task)?);
         let glyphs: Vec<Option<String>> = if task.writes_glyph() {
             let list =
@@ -404,7 +419,7 @@ pub fn run_eval(opts: &EvalOptions) -> Result<Results> {
                 jobs.push(Job { task: task.clone(), spec, group: None });
             }
         }
-        (jobs, "sampled".into(), glyphs.into_iter().flatten().collect())
+        (jobs, "sampled".into(), glyphs.into_iter().flatten().collect(), episodes)
     };
     if let Some(sh) = opts.shard {
         if sh.count as usize > jobs.len() {
@@ -412,8 +427,12 @@ pub fn run_eval(opts: &EvalOptions) -> Result<Results> {
         }
     }
     let model = Arc::new(load_urdf(&opts.urdf)?);
-    if model.dof() != 7 {
-        bail!("URDF {}: expected a 7-DoF arm, found {} movable joints on the chain", opts.urdf.display(), model.dof());
+    if model.dof() != XARM7_HOME.len() {
+        bail!("URDF {}: expected a {}-DoF arm (the xArm 7), found {} movable joints on the chain",
+            opts.urdf.display(),
+            XARM7_HOME.len(),
+            model.dof()
+        );
     }
     // The policy name is checked before any work starts.
     let probe_policy = make_policy(&opts.policy, &model)?;
@@ -430,7 +449,7 @@ pub fn run_eval(opts: &EvalOptions) -> Result<Results> {
     if let Some(r) = &opts.rerun {
         check_writable(&r.dir, "--rerun")?;
     }
-    let render = inputs.robot_rgb || opts.frames.is_some() || opts.video.is_some() || !opts.no_render;
+    let render = inputs.robot_rgb || inputs.human_video || opts.frames.is_some() || opts.video.is_some() || !opts.no_render;
     // Every material an episode names (task objects, variant overrides, background table and wall)
     // must exist before any work starts.
     let materials = Arc::new(MaterialLibrary::load_default()?);
@@ -462,7 +481,7 @@ pub fn run_eval(opts: &EvalOptions) -> Result<Results> {
         seed: opts.seed,
         episodes_per_row: episodes,
         episode_set: episode_set.clone(),
-        setup_hash: format!("{:016x}", fnv64(&setup)),
+        setup_hash: format!("{:016x}", fnv1a(&setup)),
         shard: opts.shard,
     };
     // This shard's jobs, as (index in the set, job).
@@ -522,24 +541,17 @@ pub fn run_eval(opts: &EvalOptions) -> Result<Results> {
             let rerun = opts.rerun.clone();
             let (materials, look, camera) = (materials.clone(), look.clone(), opts.camera.clone());
             scope.spawn(move || {
-                let setup = || -> Result<(Box<dyn h2r_policies::Policy>, EpisodeEnv)> {
+                let setup = || -> Result<(Box<dyn h2r_policies::Policy>, Env)> {
                     let policy = make_policy(&policy_name, &model)?;
                     let renderer = if render { Some(Renderer::new()?) } else { None };
                     if let (Some(r), Ok(mut a)) = (&renderer, adapter.lock()) {
                         a.get_or_insert_with(|| r.adapter().to_string());
                     }
-                    let env = EpisodeEnv {
-                        model,
-                        sim: SimConfig::default(),
-                        camera: camera.clone(),
-                        renderer,
-                        frames_dir: frames,
-                        video_dir: video,
-                        materials: materials.clone(),
-                        look: look.clone(),
-                    };
+                    let env =
+                        Env::new(model, SimConfig::default(), camera.clone(), renderer, materials.clone(), look.clone());
                     Ok((policy, env))
                 };
+                let mut files = FrameFiles::new(frames, video);
                 let (mut policy, mut env) = match setup() {
                     Ok(x) => x,
                     Err(e) => {
@@ -560,10 +572,16 @@ pub fn run_eval(opts: &EvalOptions) -> Result<Results> {
                                     rerun.as_ref().map(|r| r.dir.clone()).unwrap_or_default(),
                                 ))),
                             };
-                            let r = run_episode_recorded(&job.task, &job.spec, policy.as_mut(), &mut env, rec);
+                            let r = run_episode_recorded(
+                                &job.task,
+                                &job.spec,
+                                policy.as_mut(),
+                                &mut env,
+                                &mut (&mut files, &mut *rec),
+                            );
                             rec.take_error().map_or(Ok(r), Err)
                         } else {
-                            Ok(run_episode_recorded(&job.task, &job.spec, policy.as_mut(), &mut env, &mut NoRecorder))
+                            Ok(run_episode_recorded(&job.task, &job.spec, policy.as_mut(), &mut env, &mut files))
                         }
                     }));
                     let msg = match outcome {
@@ -580,11 +598,11 @@ pub fn run_eval(opts: &EvalOptions) -> Result<Results> {
                             match make_policy(&policy_name, &env.model) {
                                 Ok(p) => policy = p,
                                 Err(e) => {
-                                    let _ = tx.send(Err(e));
+                                    let _ = tx.send(Err(e.into()));
                                     return;
                                 }
                             }
-                            Ok((k, EpisodeResult::failed(&job.spec, format!("panic: {text}"))))
+                            Ok((k, EpisodeResult::failed(&job.spec, Failure::Panic(text))))
                         }
                     };
                     if tx.send(msg).is_err() {
@@ -648,4 +666,85 @@ pub fn run_eval(opts: &EvalOptions) -> Result<Results> {
     let results = Results::from_episodes(&meta, &done, &groups);
     crate::report::write_run_outputs(&opts.out, &results)?;
     Ok(results)
+}
+
+#[cfg(test)]
+#[allow(clippy::unwrap_used)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn shards_parse_one_based_and_split_jobs_round_robin() {
+        let s: Shard = "2/3".parse().unwrap();
+        assert_eq!(s, Shard { index: 1, count: 3 });
+        assert_eq!(s.to_string(), "2/3");
+        assert_eq!((0..7).filter(|j| s.contains(*j)).collect::<Vec<_>>(), vec![1, 4]);
+        for bad in ["0/3", "4/3", "1/0", "x/2", "2", "1/10001"] {
+            assert!(bad.parse::<Shard>().is_err(), "{bad}");
+        }
+    }
+
+    fn manifest() -> RunManifest {
+        RunManifest {
+            schema: RUN_SCHEMA.into(),
+            harness_version: "0.1.0".into(),
+            git_commit: "abc".into(),
+            policy: "scripted".into(),
+            suite: "basic".into(),
+            task: None,
+            axis: None,
+            glyphs: vec![],
+            seed: 0,
+            episodes_per_row: 20,
+            episode_set: EpisodeSetInfo { name: "basic".into(), episodes: 280, hash: "00".into() },
+            setup_hash: "11".into(),
+            shard: None,
+        }
+    }
+
+    #[test]
+    fn a_resume_is_refused_on_any_difference_but_the_commit() {
+        let a = manifest();
+        let mut b = a.clone();
+        b.git_commit = "def".into();
+        assert_eq!(a.first_difference(&b), None);
+        b.seed = 3;
+        b.policy = "retarget".into();
+        // The first difference in reading order.
+        assert_eq!(a.first_difference(&b), Some(("policy".into(), "\"scripted\"".into(), "\"retarget\"".into())));
+        let mut c = a.clone();
+        c.shard = Some(Shard { index: 0, count: 2 });
+        assert_eq!(a.first_difference(&c).map(|d| d.0), Some("shard".into()));
+        let mut d = a.clone();
+        d.episode_set.hash = "01".into();
+        assert_eq!(a.first_difference(&d).map(|d| d.0), Some("episode_set".into()));
+    }
+
+    #[test]
+    fn a_torn_last_line_is_dropped_and_a_foreign_line_refused() {
+        let task = Arc::new(load_task(&tasks_dir(), "push_box").unwrap());
+        let jobs: Vec<Job> = (0..3)
+            .map(|i| Job { task: task.clone(), spec: EpisodeSpec::sample(&task, Axis::Seen, i, 0).unwrap(), group: None })
+            .collect();
+        let refs: Vec<&Job> = jobs.iter().collect();
+        let line = |j: &Job| {
+            let r = EpisodeResult::failed(&j.spec, Failure::Timeout);
+            format!("{}\n", serde_json::to_string(&r).unwrap())
+        };
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("episodes.jsonl");
+        assert!(read_finished(&p, &refs).unwrap().is_empty(), "no file: nothing finished");
+        let whole = line(&jobs[0]) + &line(&jobs[1]);
+        let torn = &line(&jobs[2])[..40];
+        std::fs::write(&p, format!("{whole}{torn}")).unwrap();
+        let done = read_finished(&p, &refs).unwrap();
+        assert_eq!(done.len(), 2);
+        assert_eq!(std::fs::read_to_string(&p).unwrap(), whole, "cut back to the whole lines");
+        // Another run's episode: an error naming the line, and the file is left as it was.
+        let other = line(&jobs[1]) + &line(&jobs[0]);
+        std::fs::write(&p, &other).unwrap();
+        let e = read_finished(&p, &refs).unwrap_err().to_string();
+        assert!(e.contains("line 1") && e.contains("is not this run's episode"), "{e}");
+        assert_eq!(std::fs::read_to_string(&p).unwrap(), other);
+    }
 }

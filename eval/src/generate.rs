@@ -1,22 +1,20 @@
 //! `h2r generate`: paired human/robot episodes (scripted demonstrations, live retargeting, both
-//! cameras at 30 Hz) into a LeRobot v3.0 dataset, one committed episode at a time, resumable;
+//! cameras at the control rate, 30 Hz) into a LeRobot v3.0 dataset, one committed episode at a time, resumable;
 //! optionally also one HDF5 file per episode in the layout of the Human2Robot authors' training
 //! code (`--hdf5`), and one shard of the episodes (`--shard i/N`, joined by `h2r merge`).
 
 use std::path::{Path, PathBuf};
-use std::sync::Arc;
-
 use anyhow::{bail, Context, Result};
 use h2r_policies::dataset::{DatasetReader, DatasetWriter, EpisodeRecord, FrameRow};
 use h2r_policies::hdf5::{check_complete, Dtype, Hdf5Writer};
 use h2r_scenes::{load_task, tasks_dir, Axis, EpisodeSpec, TaskSpec};
-use h2r_sim::physics::SimConfig;
-use h2r_sim::render::{CameraSpec, MaterialLibrary, Outputs, Renderer};
-use h2r_sim::rng::Rng;
-use h2r_sim::scene_fill::{human_scene, robot_scene, SceneLook};
+use h2r_sim::render::{CameraSpec, Outputs, Renderer};
+use h2r_sim::scene_fill::{human_scene, robot_scene};
 use h2r_sim::video::Mp4Writer;
+use h2r_types::CONTROL_HZ;
 use serde_json::json;
 
+use crate::env::{episode_rng, Env};
 use crate::eval_run::Shard;
 use crate::paired::{run_paired, PairedFrame};
 
@@ -59,7 +57,7 @@ fn row(f: &PairedFrame) -> FrameRow {
     FrameRow {
         // Frame f's images are rendered after the step, at t = (f + 1) / fps; the dataset's time
         // axis starts at 0 with the first recorded frame.
-        timestamp: (f.frame as f32) / 30.0,
+        timestamp: (f.frame as f32) / CONTROL_HZ as f32,
         vectors: vec![
             state,
             action,
@@ -75,7 +73,7 @@ fn row(f: &PairedFrame) -> FrameRow {
 /// The parameters that fix a dataset's contents; a resume must repeat them and a merge checks
 /// that its shards share them.
 fn generation(opts: &GenerateOptions) -> serde_json::Value {
-    let mut g = json!({"tasks": opts.tasks, "episodes_per_task": opts.episodes, "seed": opts.seed, "fps": 30, "width": 424, "height": 240});
+    let mut g = json!({"tasks": opts.tasks, "episodes_per_task": opts.episodes, "seed": opts.seed, "fps": CONTROL_HZ, "width": 424, "height": 240});
     if opts.hdf5 {
         g["hdf5"] = json!(true);
     }
@@ -146,7 +144,7 @@ fn hdf5_episode(frames: &[PairedFrame], human_bgr: Vec<u8>, robot_bgr: Vec<u8>, 
     f.f64("/qpos", &[t, 7], &flat(&|x| x.joint_positions.clone()))?;
     f.f64("/qvel", &[t, 7], &flat(&|x| x.joint_velocities.clone()))?;
     f.i64("/step", &[t], &frames.iter().map(|x| i64::from(x.frame)).collect::<Vec<_>>())?;
-    f.f64("/timestamp", &[t], &flat(&|x| vec![f64::from(x.frame) / 30.0]))?;
+    f.f64("/timestamp", &[t], &flat(&|x| vec![f64::from(x.frame) / f64::from(CONTROL_HZ)]))?;
     f.f64("/hand_keypoints", &[t, 21, 3], &flat(&|x| x.hand_keypoints.iter().flatten().copied().collect()))?;
     f.f64(
         "/hand_pose",
@@ -181,21 +179,14 @@ pub fn run_generate(opts: &GenerateOptions) -> Result<GenerateSummary> {
     }
     let camera = CameraSpec::default();
     let (width, height) = (camera.intrinsics.width, camera.intrinsics.height);
-    let mut writer = DatasetWriter::open(&opts.out, 30, width, height, &generation(opts))
+    let mut writer = DatasetWriter::open(&opts.out, CONTROL_HZ, width, height, &generation(opts))
         .with_context(|| format!("--out {}", opts.out.display()))?;
     if opts.hdf5 {
         check_hdf5_files(&opts.out, &tasks, &jobs, |e| writer.has(e)).context("--out")?;
     }
-    let model = Arc::new(h2r_sim::robot::load_urdf(&h2r_sim::xarm7_urdf())?);
-    let sim = SimConfig::default();
-    let materials = MaterialLibrary::load_default()?;
-    let looks = tasks
-        .iter()
-        .map(|t| {
-            let specs: Vec<_> = t.objects.iter().map(|o| o.object_spec()).collect();
-            SceneLook::default().resolve(&materials, &specs)
-        })
-        .collect::<Result<Vec<_>, _>>()?;
+    // The robot side runs in the environment (no renderer of its own: both sides are rendered
+    // here, from the episode's camera, in its look).
+    let mut env = Env::bundled(false)?;
     let mut renderer = Renderer::new()?;
     let total = jobs.len() as u32;
     let resumed = writer.committed() as u32;
@@ -217,10 +208,9 @@ pub fn run_generate(opts: &GenerateOptions) -> Result<GenerateSummary> {
         if writer.has(e) {
             continue;
         }
-        let (task, look) = (&tasks[ti], &looks[ti]);
+        let task = &tasks[ti];
         let spec = EpisodeSpec::sample(task, Axis::Seen, i, opts.seed)?;
-        let cam =
-            camera.camera(&mut Rng::derive(spec.seed, &["camera", &spec.task.0, spec.axis.as_str(), &i.to_string()]));
+        let cam = camera.camera(&mut episode_rng(&spec, "camera"));
         let [th, tr] = writer.video_tmp_paths(e);
         for p in [&th, &tr] {
             if let Some(d) = p.parent() {
@@ -228,13 +218,15 @@ pub fn run_generate(opts: &GenerateOptions) -> Result<GenerateSummary> {
             }
         }
         let k = cam.intrinsics;
-        let mut wh = Mp4Writer::create(&th, k.width, k.height, 30.0)?;
-        let mut wr = Mp4Writer::create(&tr, k.width, k.height, 30.0)?;
+        let fps = f64::from(CONTROL_HZ);
+        let mut wh = Mp4Writer::create(&th, k.width, k.height, fps)?;
+        let mut wr = Mp4Writer::create(&tr, k.width, k.height, fps)?;
         let (mut human_bgr, mut robot_bgr) = (Vec::new(), Vec::new());
-        let ep = run_paired(task, &spec, model.clone(), &sim, |human, robot, _| {
+        let ep = run_paired(&mut env, task, &spec, |human, env, _| {
+            let look = env.episode_look()?;
             let h = renderer.render_cameras(&human_scene(human, look), &[cam], Outputs::RGB)?;
             wh.push(&h[0].rgb)?;
-            let r = renderer.render_cameras(&robot_scene(robot, look), &[cam], Outputs::RGB)?;
+            let r = renderer.render_cameras(&robot_scene(env.world()?, look), &[cam], Outputs::RGB)?;
             wr.push(&r[0].rgb)?;
             if opts.hdf5 {
                 push_bgr(&mut human_bgr, &h[0].rgb.data);

@@ -3,7 +3,10 @@
 
 pub mod bench;
 pub mod chart;
+pub mod env;
 pub mod eval_run;
+pub mod failure;
+pub mod frames;
 pub mod generate;
 pub mod merge;
 pub mod metrics;
@@ -12,10 +15,11 @@ pub mod record;
 pub mod render_cmd;
 pub mod report;
 pub mod results;
-pub mod retarget;
 pub mod runner;
 pub mod view;
 
 pub use eval_run::{run_eval, EvalOptions};
 pub use results::{Results, Row};
-pub use runner::{run_episode, EpisodeEnv, EpisodeResult};
+pub use env::Env;
+pub use failure::Failure;
+pub use runner::{run_episode, EpisodeResult};

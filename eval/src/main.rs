@@ -287,10 +287,7 @@ enum BenchWhat {
 }
 
 fn load_camera(path: &std::path::Path) -> anyhow::Result<CameraSpec> {
-    let text =
-        std::fs::read_to_string(path).map_err(|e| anyhow::anyhow!("cannot read --camera {}: {e}", path.display()))?;
-    let spec: CameraSpec = toml::from_str(&text)
-        .map_err(|e| anyhow::anyhow!("--camera {}: {}", path.display(), h2r_sim::toml_message(&text, &e)))?;
+    let spec: CameraSpec = h2r_types::tomlfile::load(path).map_err(|e| anyhow::anyhow!("--camera {e}"))?;
     spec.validate().map_err(|e| anyhow::anyhow!("--camera {}: {e}", path.display()))?;
     Ok(spec)
 }

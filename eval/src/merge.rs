@@ -8,7 +8,9 @@ use anyhow::{bail, Context, Result};
 
 use crate::eval_run::{check_writable, read_manifest, RunManifest};
 use crate::report::read_results;
-use crate::results::{fnv64, write_atomic, Results, RunMeta};
+use h2r_types::fnv1a;
+
+use crate::results::{write_atomic, Results, RunMeta};
 use crate::runner::EpisodeResult;
 
 struct ShardData {
@@ -106,7 +108,7 @@ pub fn run_merge(dirs: &[PathBuf], out: &Path) -> Result<Results> {
         specs.push(b'\n');
         episodes.push(r.clone());
     }
-    let hash = format!("{:016x}", fnv64(&specs));
+    let hash = format!("{:016x}", fnv1a(&specs));
     if hash != first.manifest.episode_set.hash {
         bail!(
             "the merged episodes hash to {hash}, not the run's episode set {}; nothing was written",

@@ -12,17 +12,15 @@
 //!   `plots/predicates/p<path>_<name>` — scalars; `episode` — a text summary.
 
 use std::path::{Path, PathBuf};
-use std::sync::Arc;
 
 use anyhow::{anyhow, Context, Result};
 use h2r_sim::math::Iso;
 use h2r_sim::render::{mesh_for, Camera, Outputs, Renderer, RgbImage};
-use h2r_sim::robot::RobotModel;
 use h2r_sim::scene_fill::{human_scene, robot_scene, ResolvedLook, ID_BACKDROP, ID_FIRST_OBJECT, ID_ROBOT, ID_TABLE};
 use rerun::blueprint::{Blueprint, Horizontal, Spatial2DView, Spatial3DView, TimeSeriesView, Vertical};
 use rerun::{RecordingStream, RecordingStreamBuilder};
 
-use crate::runner::{episode_name, EpisodeResult, EpisodeStart, FrameRecord, Recorder};
+use crate::runner::{episode_name, EpisodeResult, EpisodeStart, Failure, FrameRecord, Recorder};
 
 /// Where a recording goes.
 #[derive(Clone, Debug)]
@@ -254,11 +252,11 @@ impl RerunRecorder {
         let camera: Camera = *s.camera;
         let look: &ResolvedLook = s.look;
         let rec = &c.rec;
-        let model: Arc<RobotModel> = s.world.model.clone();
-        let outcome = crate::paired::run_paired(s.task, s.spec, model, s.sim, |human, _robot, frame| {
+        let dt = 1.0 / f64::from(s.sim.control_hz);
+        let outcome = h2r_scenes::demo::play_demonstration(s.task, s.spec, s.world, s.sim, |f, human| -> Result<()> {
             let img = renderer.render_cameras(&human_scene(human, look), &[camera], Outputs::RGB)?;
-            rec.set_time_sequence("frame", i64::from(frame.frame) + 1);
-            rec.set_duration_secs("time", frame.time_s);
+            rec.set_time_sequence("frame", i64::from(f) + 1);
+            rec.set_duration_secs("time", f64::from(f + 1) * dt);
             if let Some(f) = img.first() {
                 rec.log("cameras/human", &image(&f.rgb)?)?;
             }
@@ -323,7 +321,7 @@ impl RerunRecorder {
     fn finish(&mut self, r: &EpisodeResult) -> Result<()> {
         let Some(c) = self.current.take() else { return Ok(()) };
         let verdict =
-            if r.success { "success".to_string() } else { format!("failure: {}", r.failure.as_deref().unwrap_or("")) };
+            if r.success { "success".to_string() } else { format!("failure: {}", r.failure.as_ref().map(ToString::to_string).unwrap_or_default()) };
         c.rec.log_static(
             "episode/result",
             &rerun::TextDocument::new(format!(
@@ -341,10 +339,11 @@ impl RerunRecorder {
 }
 
 impl Recorder for RerunRecorder {
-    fn begin(&mut self, start: &EpisodeStart<'_>) {
+    fn begin(&mut self, start: &EpisodeStart<'_>) -> Result<(), Failure> {
         if let Err(e) = self.start(start) {
             self.fail(e);
         }
+        Ok(())
     }
 
     fn frame(&mut self, frame: &FrameRecord<'_>) {

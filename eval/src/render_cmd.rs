@@ -140,11 +140,7 @@ pub fn run_render(opts: &RenderOptions) -> Result<()> {
     let task = load_task(&tasks_dir(), &opts.task)?;
     let materials = MaterialLibrary::load_default()?;
     let mut look = match &opts.look {
-        Some(p) => {
-            let text = std::fs::read_to_string(p).with_context(|| format!("cannot read --look {}", p.display()))?;
-            toml::from_str::<SceneLook>(&text)
-                .map_err(|e| anyhow::anyhow!("--look {}: {}", p.display(), h2r_sim::toml_message(&text, &e)))?
-        }
+        Some(p) => h2r_types::tomlfile::load::<SceneLook>(p).map_err(|e| anyhow::anyhow!("--look {e}"))?,
         None => SceneLook::default(),
     };
     if let Some(t) = &opts.table {

@@ -7,7 +7,7 @@ use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 
 use anyhow::{bail, Context, Result};
-use serde::Deserialize;
+use serde::{Deserialize, Serialize};
 
 use crate::chart::{BarChart, Series};
 use crate::results::{write_atomic, Results, Row, SCHEMA};
@@ -57,9 +57,7 @@ pub struct PaperFigures {
 
 impl PaperFigures {
     pub fn load(path: &Path) -> Result<Self> {
-        let text = std::fs::read_to_string(path).with_context(|| format!("cannot read {}", path.display()))?;
-        let p: Self = toml::from_str(&text)
-            .map_err(|e| anyhow::anyhow!("{}: {}", path.display(), h2r_sim::toml_message(&text, &e)))?;
+        let p: Self = h2r_types::tomlfile::load(path)?;
         if p.table1.groups.len() != p.table1.labels.len()
             || p.table1.rows.iter().any(|r| r.values.len() != p.table1.groups.len())
         {
@@ -246,9 +244,7 @@ pub fn build_report(runs: &[Results], sources: &[String], paper: &PaperFigures) 
     md += "## Rows\n\n![success per row](chart.png)\n\n";
     md += "| policy | suite | group | task / axis | episodes | successes | success [95 % CI] | success once | paper H2R |\n";
     md += "|---|---|---|---|---|---|---|---|---|\n";
-    let mut csv = String::from(
-        "policy,privileged,suite,level,group,task,axis,glyph,episodes,successes,success_rate,ci95_low,ci95_high,successes_once,paper_h2r\n",
-    );
+    let mut csv_rows: Vec<CsvRow> = Vec::new();
     for r in runs {
         for row in &r.rows {
             let group = row.group.clone().unwrap_or_default();
@@ -266,49 +262,63 @@ pub fn build_report(runs: &[Results], sources: &[String], paper: &PaperFigures) 
                 row.successes_once,
                 paper_v.map_or_else(|| "–".to_string(), |v| format!("{v:.0}")),
             );
-            let _ = writeln!(
-                csv,
-                "{},{},{},row,{},{},{},{},{},{},{},{},{},{},{}",
-                r.policy,
-                r.privileged,
-                r.suite,
-                group,
-                row.task,
-                row.axis,
-                row.glyph.clone().unwrap_or_default(),
-                row.episodes,
-                row.successes,
-                row.success_rate,
-                row.ci95[0],
-                row.ci95[1],
-                row.successes_once,
-                paper_v.map(|v| v.to_string()).unwrap_or_default()
-            );
+            csv_rows.push(CsvRow {
+                policy: &r.policy,
+                privileged: r.privileged,
+                suite: &r.suite,
+                level: "row",
+                group: row.group.as_deref(),
+                task: Some(&row.task),
+                axis: Some(&row.axis),
+                glyph: row.glyph.as_deref(),
+                episodes: row.episodes,
+                successes: row.successes,
+                success_rate: row.success_rate,
+                ci95_low: row.ci95[0],
+                ci95_high: row.ci95[1],
+                successes_once: Some(row.successes_once),
+                paper_h2r: paper_v,
+            });
         }
         for g in &r.groups {
-            let paper_v = paper.h2r(&g.group);
-            let _ = writeln!(
-                csv,
-                "{},{},{},group,{},,,,{},{},{},{},{},,{}",
-                r.policy,
-                r.privileged,
-                r.suite,
-                g.group,
-                g.episodes,
-                g.successes,
-                g.success_rate,
-                g.ci95[0],
-                g.ci95[1],
-                paper_v.map(|v| v.to_string()).unwrap_or_default()
-            );
+            csv_rows.push(CsvRow {
+                policy: &r.policy,
+                privileged: r.privileged,
+                suite: &r.suite,
+                level: "group",
+                group: Some(&g.group),
+                task: None,
+                axis: None,
+                glyph: None,
+                episodes: g.episodes,
+                successes: g.successes,
+                success_rate: g.success_rate,
+                ci95_low: g.ci95[0],
+                ci95_high: g.ci95[1],
+                successes_once: None,
+                paper_h2r: paper.h2r(&g.group),
+            });
         }
         let o = &r.overall;
-        let _ = writeln!(
-            csv,
-            "{},{},{},overall,,,,,{},{},{},{},{},,",
-            r.policy, r.privileged, r.suite, o.episodes, o.successes, o.success_rate, o.ci95[0], o.ci95[1]
-        );
+        csv_rows.push(CsvRow {
+            policy: &r.policy,
+            privileged: r.privileged,
+            suite: &r.suite,
+            level: "overall",
+            group: None,
+            task: None,
+            axis: None,
+            glyph: None,
+            episodes: o.episodes,
+            successes: o.successes,
+            success_rate: o.success_rate,
+            ci95_low: o.ci95[0],
+            ci95_high: o.ci95[1],
+            successes_once: None,
+            paper_h2r: None,
+        });
     }
+    let csv = write_csv(&csv_rows)?;
     md += "\n";
     let failing: Vec<&Results> = runs.iter().filter(|r| !r.failures.is_empty()).collect();
     if !failing.is_empty() {
@@ -351,6 +361,35 @@ pub fn build_report(runs: &[Results], sources: &[String], paper: &PaperFigures) 
     }
     let chart = BarChart { title: "success per row (95 % Wilson interval)".into(), labels, series };
     Ok(Report { markdown: md, csv, svg: chart.svg(), png: chart.png()? })
+}
+
+/// One line of `report.csv`: a row, a group or a run's overall figure (empty cells where a level has
+/// no such value). Written with the `csv` crate, so a comma or quote in a name is quoted.
+#[derive(Debug, Serialize)]
+struct CsvRow<'a> {
+    policy: &'a str,
+    privileged: bool,
+    suite: &'a str,
+    level: &'static str,
+    group: Option<&'a str>,
+    task: Option<&'a str>,
+    axis: Option<&'a str>,
+    glyph: Option<&'a str>,
+    episodes: u32,
+    successes: u32,
+    success_rate: f64,
+    ci95_low: f64,
+    ci95_high: f64,
+    successes_once: Option<u32>,
+    paper_h2r: Option<f64>,
+}
+
+fn write_csv(rows: &[CsvRow<'_>]) -> Result<String> {
+    let mut w = csv::Writer::from_writer(Vec::new());
+    for r in rows {
+        w.serialize(r)?;
+    }
+    Ok(String::from_utf8(w.into_inner().map_err(|e| anyhow::anyhow!("report.csv: {e}"))?)?)
 }
 
 /// Writes a report's four files into `dir`, each atomically.
@@ -399,4 +438,64 @@ pub fn run_report(dirs: &[PathBuf], out: Option<&Path>) -> Result<PathBuf> {
     let report = build_report(&runs, &sources, &PaperFigures::bundled()?)?;
     write_report(&out, &report)?;
     Ok(out)
+}
+
+#[cfg(test)]
+#[allow(clippy::unwrap_used)]
+mod tests {
+    use super::*;
+    use crate::results::{EpisodeSetInfo, GroupRow, Overall};
+
+    fn run(policy: &str, privileged: bool, rate: f64) -> Results {
+        let mut row = Row::new("push_box", "seen", 20, (rate * 20.0) as u32);
+        row.group = Some("push_pull".into());
+        Results {
+            schema: SCHEMA.into(),
+            harness_version: "0".into(),
+            git_commit: "abc".into(),
+            policy: policy.into(),
+            privileged,
+            suite: "basic".into(),
+            seed: 0,
+            episode_set: EpisodeSetInfo { name: "basic".into(), episodes: 20, hash: "0".into() },
+            adapter: "none".into(),
+            policy_checkpoint: None,
+            shard: None,
+            groups: vec![GroupRow {
+                group: "push_pull".into(),
+                episodes: 20,
+                successes: row.successes,
+                success_rate: row.success_rate,
+                ci95: row.ci95,
+            }],
+            overall: Overall { episodes: 20, successes: row.successes, success_rate: row.success_rate, ci95: row.ci95 },
+            rows: vec![row],
+            failures: vec![("timeout".into(), 20 - (rate * 20.0) as u32)],
+        }
+    }
+
+    #[test]
+    fn reports_mark_privileged_runs_and_quote_csv_names() {
+        let runs = [run("scripted", true, 1.0), run("h2r@ckpt,ema", false, 0.5)];
+        let paper = PaperFigures::bundled().unwrap();
+        let r = build_report(&runs, &["a".into(), "b".into()], &paper).unwrap();
+        assert!(r.markdown.contains("scripted (privileged)"), "{}", r.markdown);
+        assert!(!r.markdown.contains("h2r@ckpt,ema (privileged)"));
+        assert!(r.markdown.contains("## Failures"));
+        // The CSV reads back with one record per row, group and overall line of each run, and the
+        // comma in the policy's name does not shift the columns.
+        let mut rd = csv::Reader::from_reader(r.csv.as_bytes());
+        let header: Vec<String> = rd.headers().unwrap().iter().map(String::from).collect();
+        assert_eq!(header[..4], ["policy", "privileged", "suite", "level"]);
+        let recs: Vec<csv::StringRecord> = rd.records().map(Result::unwrap).collect();
+        assert_eq!(recs.len(), 6);
+        assert!(recs.iter().all(|x| x.len() == header.len()));
+        assert_eq!(&recs[3][0], "h2r@ckpt,ema");
+        assert_eq!(&recs[3][1], "false");
+        assert_eq!(&recs[3][3], "row");
+        assert_eq!(&recs[5][3], "overall");
+        assert_eq!(recs[3][10].parse::<f64>().unwrap(), 0.5);
+        // One chart, two encodings.
+        assert!(r.svg.contains("h2r@ckpt,ema") && r.png.starts_with(b"\x89PNG"));
+    }
 }

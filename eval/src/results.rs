@@ -1,7 +1,5 @@
 //! `results.json` (schema `h2r.results.v1`, DESIGN.md §4) and atomic file writes.
 
-use std::io::Write;
-use std::path::Path;
 
 use serde::{Deserialize, Serialize};
 
@@ -122,16 +120,6 @@ pub struct Results {
     pub failures: Vec<(String, u32)>,
 }
 
-/// FNV-1a, 64 bit: a stable content hash for episode sets and checkpoints (not cryptographic).
-#[must_use]
-pub fn fnv64(bytes: &[u8]) -> u64 {
-    let mut h: u64 = 0xcbf2_9ce4_8422_2325;
-    for b in bytes {
-        h ^= u64::from(*b);
-        h = h.wrapping_mul(0x0100_0000_01b3);
-    }
-    h
-}
 
 /// The git commit this binary was built from.
 pub const GIT_COMMIT: &str = env!("H2R_GIT_COMMIT");
@@ -196,7 +184,7 @@ impl Results {
         let r = Row::new("", "", n, s);
         let mut reasons: Vec<String> = episodes
             .iter()
-            .filter_map(|e| e.failure.as_ref().map(|f| f.split(':').next().unwrap_or(f).to_string()))
+            .filter_map(|e| e.failure.as_ref().map(|f| f.category().to_string()))
             .collect();
         reasons.sort();
         let mut failures: Vec<(String, u32)> = Vec::new();
@@ -280,15 +268,97 @@ impl Results {
     }
 }
 
-/// Writes `bytes` to `path` through a temporary file in the same folder and a rename.
-pub fn write_atomic(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
-    let dir = path.parent().unwrap_or_else(|| Path::new("."));
-    let name = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
-    let tmp = dir.join(format!(".{name}.tmp"));
-    {
-        let mut f = std::fs::File::create(&tmp)?;
-        f.write_all(bytes)?;
-        f.sync_all()?;
+pub use h2r_types::fsutil::write_atomic;
+
+#[cfg(test)]
+#[allow(clippy::unwrap_used)]
+mod tests {
+    use super::*;
+    use crate::failure::Failure;
+    use h2r_scenes::{load_task, tasks_dir, Axis, EpisodeSpec};
+
+    fn episode(task: &str, axis: Axis, index: u32, failure: Option<Failure>, once: bool) -> EpisodeResult {
+        let t = load_task(&tasks_dir(), task).unwrap();
+        let spec = EpisodeSpec::sample(&t, axis, index, 0).unwrap();
+        EpisodeResult {
+            index,
+            spec,
+            success: failure.is_none(),
+            success_once: once || failure.is_none(),
+            predicates: Vec::new(),
+            frames: 10,
+            duration_s: 1.0 / 3.0,
+            failure,
+        }
     }
-    std::fs::rename(&tmp, path)
+
+    fn meta() -> RunMeta {
+        RunMeta {
+            policy: "scripted".into(),
+            privileged: true,
+            suite: "single_task".into(),
+            seed: 0,
+            episode_set: EpisodeSetInfo { name: "sampled".into(), episodes: 5, hash: "0".into() },
+            adapter: "none".into(),
+            policy_checkpoint: None,
+            shard: None,
+        }
+    }
+
+    #[test]
+    fn rows_count_successes_per_task_and_axis_with_wilson_intervals() {
+        let eps = vec![
+            episode("push_box", Axis::Seen, 0, None, false),
+            episode("pick_place_cube", Axis::Seen, 0, Some(Failure::Timeout), true),
+            episode("push_box", Axis::Seen, 1, Some(Failure::GoalNotMet), false),
+            episode("push_box", Axis::Position, 0, None, false),
+            episode("pick_place_cube", Axis::Seen, 1, Some(Failure::Timeout), false),
+        ];
+        let r = Results::from_episodes(&meta(), &eps, &[None, None, None, None, None]);
+        // Ungrouped rows are sorted by (task, axis).
+        let keys: Vec<(&str, &str, u32, u32, u32)> = r
+            .rows
+            .iter()
+            .map(|x| (x.task.as_str(), x.axis.as_str(), x.episodes, x.successes, x.successes_once))
+            .collect();
+        assert_eq!(
+            keys,
+            vec![("pick_place_cube", "seen", 2, 0, 1), ("push_box", "position", 1, 1, 1), ("push_box", "seen", 2, 1, 1)]
+        );
+        assert_eq!(r.rows[2].ci95, wilson95(1, 2).map(round4));
+        assert_eq!((r.overall.episodes, r.overall.successes), (5, 2));
+        assert!((r.overall.success_rate - 0.4).abs() < 1e-12);
+        // Failures by category, sorted, counted.
+        assert_eq!(r.failures, vec![("goal_not_met".to_string(), 1), ("timeout".to_string(), 2)]);
+        assert!(r.table().contains("failures: goal_not_met ×1, timeout ×2"), "{}", r.table());
+        assert!(r.groups.is_empty());
+    }
+
+    #[test]
+    fn grouped_rows_keep_their_order_and_pool_into_groups() {
+        let eps = vec![
+            episode("push_box", Axis::Seen, 0, None, false),
+            episode("pick_place_cube", Axis::Seen, 0, Some(Failure::Timeout), false),
+            episode("push_box", Axis::Seen, 1, None, false),
+        ];
+        let g = |s: &str| Some(s.to_string());
+        let r = Results::from_episodes(&meta(), &eps, &[g("push_pull"), g("pick_place"), g("push_pull")]);
+        let order: Vec<&str> = r.rows.iter().map(|x| x.task.as_str()).collect();
+        assert_eq!(order, vec!["push_box", "pick_place_cube"]);
+        let groups: Vec<(&str, u32, u32)> = r.groups.iter().map(|x| (x.group.as_str(), x.episodes, x.successes)).collect();
+        assert_eq!(groups, vec![("push_pull", 2, 2), ("pick_place", 1, 0)]);
+        assert_eq!(r.groups[0].ci95, wilson95(2, 2).map(round4));
+    }
+
+    #[test]
+    fn results_round_trip_through_json() {
+        let eps = vec![episode("push_box", Axis::Seen, 0, Some(Failure::Policy("x: y".into())), false)];
+        let r = Results::from_episodes(&meta(), &eps, &[None]);
+        let back: Results = serde_json::from_str(&serde_json::to_string(&r).unwrap()).unwrap();
+        assert_eq!(back, r);
+        assert_eq!(r.failures, vec![("policy_error".to_string(), 1)]);
+        let line = serde_json::to_string(&eps[0]).unwrap();
+        assert!(line.contains("\"failure\":\"policy_error: x: y\""), "{line}");
+        assert_eq!(serde_json::from_str::<EpisodeResult>(&line).unwrap(), eps[0]);
+    }
 }

@@ -1,42 +1,19 @@
-//! One episode: build the world from its spec, then at 30 Hz render → observe → act → step →
-//! evaluate, until the policy is done or the time limit passes. Everything else (workers, output)
+//! The closed loop, the one place an episode runs under a policy: [`Env::reset`], then per control
+//! frame observe → act → step → evaluate, until the policy is done or the time limit passes. The
+//! policy is handed exactly the inputs it declares. Everything else (workers, output, recordings)
 //! composes this function.
 
 use std::collections::VecDeque;
-use std::path::PathBuf;
-use std::sync::Arc;
 
-use h2r_policies::{Action, EpisodeContext, Observation, Policy, PrivilegedState, Proprio};
-use h2r_scenes::{EpisodeSpec, GlyphSet, GoalMonitor, TaskSpec};
-use h2r_sim::math::Pose;
-use h2r_sim::physics::{FrameCommand, SimConfig, SimWorld};
-use h2r_sim::render::MaterialLibrary;
-use h2r_sim::render::{Camera, CameraSpec, Outputs, Renderer, RgbImage};
-use h2r_sim::rng::Rng;
-use h2r_sim::robot::RobotModel;
-use h2r_sim::scene_fill::{robot_scene, ResolvedLook, SceneLook};
-use h2r_sim::video::Mp4Writer;
+use h2r_policies::{Action, EpisodeContext, Observation, Policy, PrivilegedEpisode, Proprio};
+use h2r_scenes::{EpisodeFacts, EpisodeSpec, TaskSpec};
+use h2r_sim::physics::{SimConfig, SimWorld};
+use h2r_sim::render::{Camera, RgbImage};
+use h2r_sim::scene_fill::ResolvedLook;
 use serde::{Deserialize, Serialize};
 
-/// What an episode needs besides its spec and policy.
-pub struct EpisodeEnv {
-    pub model: Arc<RobotModel>,
-    pub sim: SimConfig,
-    /// The robot camera; its jitter (if any) is drawn per episode from (seed, task, axis, index).
-    pub camera: CameraSpec,
-    /// Renders the robot camera every frame into the observation; `None` runs without images (only
-    /// for policies that do not read them).
-    pub renderer: Option<Renderer>,
-    /// Save every robot-camera frame as PNG under `DIR/<task>-<axis>[-<glyph>]-NNNN/`.
-    pub frames_dir: Option<PathBuf>,
-    /// Write the robot camera of every episode as `DIR/<task>-<axis>[-<glyph>]-NNNN-robot.mp4`
-    /// (H.264, 30 fps).
-    pub video_dir: Option<PathBuf>,
-    /// Materials by name, for the scene's look and the objects' materials.
-    pub materials: Arc<MaterialLibrary>,
-    /// Table, backdrop and lights of the rendered scene.
-    pub look: SceneLook,
-}
+use crate::env::Env;
+pub use crate::failure::Failure;
 
 /// One finished episode, as written to `episodes.jsonl`.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -53,7 +30,7 @@ pub struct EpisodeResult {
     /// Simulated seconds.
     pub duration_s: f64,
     /// Why the episode failed; `None` on success.
-    pub failure: Option<String>,
+    pub failure: Option<Failure>,
 }
 
 pub use h2r_scenes::PredicateValue;
@@ -61,7 +38,7 @@ pub use h2r_scenes::PredicateValue;
 impl EpisodeResult {
     /// An episode that failed before or outside the episode loop (e.g. a panic), with its reason.
     #[must_use]
-    pub fn failed(spec: &EpisodeSpec, reason: String) -> Self {
+    pub fn failed(spec: &EpisodeSpec, reason: Failure) -> Self {
         Self {
             index: spec.index,
             spec: spec.clone(),
@@ -101,15 +78,27 @@ pub struct FrameRecord<'a> {
     pub predicates: &'a [PredicateValue],
 }
 
-/// Receives an episode as it runs (rerun recordings). Recording never changes the episode; a
-/// recorder keeps its own errors for the caller to collect.
+/// Receives an episode as it runs (frame files, rerun recordings). Recording never changes the
+/// episode. A recorder whose files are part of the run (PNG frames, MP4) reports its errors, which
+/// end the episode with that failure; one that is not (rerun) keeps its errors for the caller.
 pub trait Recorder {
-    /// Whether [`Recorder::frame`] is wanted (the runner skips gathering a frame's values if not).
+    /// Whether [`Recorder::frame`] is wanted (the loop skips gathering a frame's values if not).
     fn wants_frames(&self) -> bool {
         true
     }
-    fn begin(&mut self, start: &EpisodeStart<'_>);
+    /// Once the world is built and the policy reset, before the first frame.
+    fn begin(&mut self, start: &EpisodeStart<'_>) -> Result<(), Failure>;
+    /// The robot camera's image of frame `frame`, as the policy is about to see it.
+    fn observed(&mut self, _frame: u32, _image: &RgbImage) -> Result<(), Failure> {
+        Ok(())
+    }
+    /// After each executed frame.
     fn frame(&mut self, frame: &FrameRecord<'_>);
+    /// After the last frame, before the verdict.
+    fn close(&mut self) -> Result<(), Failure> {
+        Ok(())
+    }
+    /// With the finished result.
     fn end(&mut self, result: &EpisodeResult);
 }
 
@@ -121,29 +110,63 @@ impl Recorder for NoRecorder {
     fn wants_frames(&self) -> bool {
         false
     }
-    fn begin(&mut self, _: &EpisodeStart<'_>) {}
+    fn begin(&mut self, _: &EpisodeStart<'_>) -> Result<(), Failure> {
+        Ok(())
+    }
     fn frame(&mut self, _: &FrameRecord<'_>) {}
     fn end(&mut self, _: &EpisodeResult) {}
 }
 
-fn proprio(world: &SimWorld) -> Proprio {
-    let (open, closed) = world.arm.finger_range();
-    let span = (closed - open).max(1e-9);
-    Proprio {
-        joint_positions: world.arm.arm_positions(&world.physics),
-        joint_velocities: world.arm.arm_velocities(&world.physics),
-        tcp: Pose::from_iso(&(world.base.inverse() * world.tcp_pose())),
-        gripper: ((world.arm.finger_position(&world.physics) - open) / span).clamp(0.0, 1.0),
+impl<R: Recorder + ?Sized> Recorder for &mut R {
+    fn wants_frames(&self) -> bool {
+        (**self).wants_frames()
+    }
+    fn begin(&mut self, start: &EpisodeStart<'_>) -> Result<(), Failure> {
+        (**self).begin(start)
+    }
+    fn observed(&mut self, frame: u32, image: &RgbImage) -> Result<(), Failure> {
+        (**self).observed(frame, image)
+    }
+    fn frame(&mut self, frame: &FrameRecord<'_>) {
+        (**self).frame(frame);
+    }
+    fn close(&mut self) -> Result<(), Failure> {
+        (**self).close()
+    }
+    fn end(&mut self, result: &EpisodeResult) {
+        (**self).end(result);
     }
 }
 
-fn privileged(world: &SimWorld) -> PrivilegedState {
-    PrivilegedState {
-        objects: world
-            .objects
-            .iter()
-            .map(|o| (o.spec.name.clone(), Pose::from_iso(&(world.base.inverse() * o.pose(&world.physics)))))
-            .collect(),
+/// Two recorders, the first told first.
+impl<A: Recorder, B: Recorder> Recorder for (A, B) {
+    fn wants_frames(&self) -> bool {
+        self.0.wants_frames() || self.1.wants_frames()
+    }
+    fn begin(&mut self, start: &EpisodeStart<'_>) -> Result<(), Failure> {
+        self.0.begin(start)?;
+        self.1.begin(start)
+    }
+    fn observed(&mut self, frame: u32, image: &RgbImage) -> Result<(), Failure> {
+        self.0.observed(frame, image)?;
+        self.1.observed(frame, image)
+    }
+    fn frame(&mut self, frame: &FrameRecord<'_>) {
+        if self.0.wants_frames() {
+            self.0.frame(frame);
+        }
+        if self.1.wants_frames() {
+            self.1.frame(frame);
+        }
+    }
+    fn close(&mut self) -> Result<(), Failure> {
+        let a = self.0.close();
+        let b = self.1.close();
+        a.and(b)
+    }
+    fn end(&mut self, result: &EpisodeResult) {
+        self.0.end(result);
+        self.1.end(result);
     }
 }
 
@@ -155,13 +178,14 @@ pub fn episode_name(spec: &EpisodeSpec) -> String {
 }
 
 /// Runs one episode to the end. Failures of any part are recorded in the result, not raised.
-pub fn run_episode(
-    task: &TaskSpec,
-    spec: &EpisodeSpec,
-    policy: &mut dyn Policy,
-    env: &mut EpisodeEnv,
-) -> EpisodeResult {
+pub fn run_episode(task: &TaskSpec, spec: &EpisodeSpec, policy: &mut dyn Policy, env: &mut Env) -> EpisodeResult {
     run_episode_recorded(task, spec, policy, env, &mut NoRecorder)
+}
+
+/// How the frame loop ended, when it ended without a failure.
+enum LoopEnd {
+    Policy,
+    TimeLimit,
 }
 
 /// [`run_episode`], telling `rec` about every frame.
@@ -169,181 +193,115 @@ pub fn run_episode_recorded(
     task: &TaskSpec,
     spec: &EpisodeSpec,
     policy: &mut dyn Policy,
-    env: &mut EpisodeEnv,
+    env: &mut Env,
     rec: &mut dyn Recorder,
 ) -> EpisodeResult {
-    let mut result = EpisodeResult { failure: None, ..EpisodeResult::failed(spec, String::new()) };
-    let mut world = match spec.build_world(task, env.model.clone(), &env.sim) {
-        Ok(w) => w,
-        Err(e) => {
-            result.failure = Some(format!("setup: {e}"));
-            return result;
-        }
-    };
-    let object_specs: Vec<_> = world.objects.iter().map(|o| o.spec.clone()).collect();
-    // The background axis names its own table and wall materials.
-    let mut look_spec = env.look.clone();
-    if let Some(t) = &spec.table_material {
-        look_spec.table = t.clone();
-    }
-    if let Some(w) = &spec.wall_material {
-        look_spec.wall = w.clone();
-    }
-    let look = match look_spec.resolve(&env.materials, &object_specs) {
-        Ok(l) => l,
-        Err(e) => {
-            result.failure = Some(format!("setup: {e}"));
-            return result;
-        }
-    };
-    let glyph = match &spec.glyph {
-        None => None,
-        Some(g) => match GlyphSet::bundled() {
-            Ok(set) => match set.get(g) {
-                Some(strokes) => Some(strokes.clone()),
-                None => {
-                    result.failure = Some(format!("setup: no glyph `{g}` in {}", set.path.display()));
-                    return result;
-                }
-            },
-            Err(e) => {
-                result.failure = Some(format!("setup: {e}"));
-                return result;
-            }
-        },
-    };
-    let mut monitor = GoalMonitor::new(&task.goal, &world, glyph);
-    result.predicates = monitor.values();
-    let ctx = EpisodeContext { task, spec, instruction: &task.instruction };
-    if let Err(e) = policy.reset(&ctx) {
-        result.failure = Some(format!("policy_error: {e}"));
+    let mut result = EpisodeResult { failure: None, ..EpisodeResult::failed(spec, Failure::Timeout) };
+    // Setup: a failure here ends the episode before its first frame, with no verdict.
+    if let Err(f) = start_episode(task, spec, policy, env, rec, &mut result) {
+        result.failure = Some(f);
         return result;
     }
+    let end = frame_loop(policy, env, rec);
+    let closed = rec.close();
+    let verdict = env.evaluate();
+    if let Ok(v) = &verdict {
+        // Frames executed, counting one the physics blew up in, not an action refused before it.
+        result.frames = v.frames;
+        result.duration_s = v.time_s;
+        result.success_once = v.success_once;
+        result.predicates.clone_from(&v.predicates);
+    }
+    result.failure = match (end, closed, verdict) {
+        (Err(f), _, _) | (Ok(_), Err(f), _) | (Ok(_), Ok(()), Err(f)) => Some(f),
+        (Ok(end), Ok(()), Ok(v)) => {
+            result.success = v.success;
+            (!v.success).then_some(match end {
+                LoopEnd::Policy => Failure::GoalNotMet,
+                LoopEnd::TimeLimit => Failure::Timeout,
+            })
+        }
+    };
+    rec.end(&result);
+    result
+}
+
+/// Builds the episode, hands the policy its declared inputs, and starts the recorders.
+fn start_episode(
+    task: &TaskSpec,
+    spec: &EpisodeSpec,
+    policy: &mut dyn Policy,
+    env: &mut Env,
+    rec: &mut dyn Recorder,
+    result: &mut EpisodeResult,
+) -> Result<(), Failure> {
     let inputs = policy.inputs();
-    let max_frames = (task.time_limit_s * f64::from(env.sim.control_hz)).ceil() as u32;
-    let episode_name = episode_name(spec);
-    let episode_dir = env.frames_dir.as_ref().map(|d| d.join(&episode_name));
-    if let Some(d) = &episode_dir {
-        if let Err(e) = std::fs::create_dir_all(d) {
-            result.failure = Some(format!("frames: cannot create {}: {e}", d.display()));
-            return result;
-        }
-    }
-    let camera = env
-        .camera
-        .camera(&mut Rng::derive(spec.seed, &["camera", &spec.task.0, spec.axis.as_str(), &spec.index.to_string()]));
-    let mut video = None;
-    if let (Some(d), Some(_)) = (&env.video_dir, &env.renderer) {
-        let k = camera.intrinsics;
-        let path = d.join(format!("{episode_name}-robot.mp4"));
-        match Mp4Writer::create(&path, k.width, k.height, f64::from(env.sim.control_hz)) {
-            Ok(w) => video = Some(w),
-            Err(e) => {
-                result.failure = Some(format!("video: {e}"));
-                return result;
-            }
-        }
-    }
-    rec.begin(&EpisodeStart { task, spec, world: &world, look: &look, camera: &camera, sim: &env.sim });
+    env.observe_for(&inputs);
+    env.reset(task, spec)?;
+    result.predicates = env.predicates()?;
+    let human_video = if inputs.human_video { Some(env.human_video()?) } else { None };
+    let ctx = EpisodeContext {
+        instruction: inputs.instruction.then_some(task.instruction.as_str()),
+        human_video: human_video.as_ref(),
+        noise_seed: env.noise_seed()?,
+    };
+    let facts = inputs.privileged_state.then(|| EpisodeFacts { task: task.clone(), spec: spec.clone() });
+    let privileged = facts.as_ref().map(PrivilegedEpisode::new);
+    policy.reset(&ctx, privileged.as_ref()).map_err(|e| Failure::Policy(e.to_string()))?;
+    rec.begin(&EpisodeStart {
+        task,
+        spec,
+        world: env.world()?,
+        look: env.episode_look()?,
+        camera: env.episode_camera()?,
+        sim: &env.sim,
+    })
+}
+
+/// Observe → act → step → evaluate, one control frame at a time.
+fn frame_loop(policy: &mut dyn Policy, env: &mut Env, rec: &mut dyn Recorder) -> Result<LoopEnd, Failure> {
+    let inputs = policy.inputs();
     let mut queue: VecDeque<Action> = VecDeque::new();
-    let mut ended_by_policy = false;
-    for frame in 0..max_frames {
-        let want_image = env.renderer.is_some();
-        let image = match (&mut env.renderer, want_image) {
-            (Some(r), true) => {
-                match r.render_cameras(&robot_scene(&world, &look), std::slice::from_ref(&camera), Outputs::RGB) {
-                    Ok(mut f) => f.pop().map(|f| f.rgb),
-                    Err(e) => {
-                        result.failure = Some(format!("render: {e}"));
-                        break;
-                    }
-                }
-            }
-            _ => None,
-        };
-        if let (Some(d), Some(img)) = (&episode_dir, &image) {
-            if let Err(e) = img.save_png(&d.join(format!("frame_{frame:04}.png"))) {
-                result.failure = Some(format!("frames: {e}"));
-                break;
-            }
+    for frame in 0..env.max_frames()? {
+        let obs = env.observe()?;
+        if let Some(img) = &obs.robot_rgb {
+            rec.observed(frame, img)?;
         }
-        if let (Some(v), Some(img)) = (&mut video, &image) {
-            if let Err(e) = v.push(img) {
-                result.failure = Some(format!("video: {e}"));
-                break;
-            }
+        if inputs.robot_rgb && obs.robot_rgb.is_none() {
+            return Err(Failure::Policy("the policy reads images but rendering is off".into()));
         }
-        if inputs.robot_rgb && image.is_none() {
-            result.failure = Some("policy_error: the policy reads images but rendering is off".into());
-            break;
-        }
-        let prop = proprio(&world);
-        let priv_state = inputs.privileged_state.then(|| privileged(&world));
         if queue.is_empty() {
-            let obs = Observation {
+            let seen = Observation {
                 frame,
-                time_s: world.time(),
-                robot_rgb: image.as_ref(),
-                proprio: &prop,
-                privileged: priv_state.as_ref(),
+                time_s: obs.time_s,
+                robot_rgb: obs.robot_rgb.as_ref().filter(|_| inputs.robot_rgb),
+                proprio: inputs.proprio.then_some(&obs.proprio),
+                privileged: obs.privileged.as_ref().filter(|_| inputs.privileged_state),
             };
-            match policy.act(&obs) {
-                Ok(actions) if !actions.is_empty() => queue.extend(actions),
-                Ok(_) => {
-                    result.failure = Some("policy_error: the policy returned no action".into());
-                    break;
-                }
-                Err(e) => {
-                    result.failure = Some(format!("policy_error: {e}"));
-                    break;
-                }
+            let actions = policy.act(&seen).map_err(|e| Failure::Policy(e.to_string()))?;
+            if actions.is_empty() {
+                return Err(Failure::Policy("the policy returned no action".into()));
             }
+            queue.extend(actions);
         }
         let Some(a) = queue.pop_front() else { break };
-        let tcp = world.base * a.tcp.to_iso();
-        if !tcp.translation.vector.iter().all(|v| v.is_finite()) || !a.gripper.is_finite() {
-            result.failure = Some("policy_error: non-finite action".into());
-            break;
-        }
-        world.step_frame(&FrameCommand { tcp, gripper: f64::from(a.gripper) });
-        result.frames = frame + 1;
-        if !world.is_healthy() {
-            result.failure = Some("physics_unstable: a body went non-finite or exploded".into());
-            break;
-        }
-        monitor.update(&world);
+        env.step(&a)?;
         if rec.wants_frames() {
-            let values = monitor.values();
+            let values = env.predicates()?;
             rec.frame(&FrameRecord {
                 frame,
-                time_s: world.time(),
-                world: &world,
-                look: &look,
-                image: image.as_ref(),
+                time_s: env.world()?.time(),
+                world: env.world()?,
+                look: env.episode_look()?,
+                image: obs.robot_rgb.as_ref(),
                 action: &a,
-                proprio: &prop,
+                proprio: &obs.proprio,
                 predicates: &values,
             });
         }
         if policy.done() {
-            ended_by_policy = true;
-            break;
+            return Ok(LoopEnd::Policy);
         }
     }
-    if let Some(v) = video {
-        if let Err(e) = v.finish() {
-            result.failure.get_or_insert(format!("video: {e}"));
-        }
-    }
-    result.duration_s = world.time();
-    result.success_once = monitor.success_once();
-    result.predicates = monitor.values();
-    if result.failure.is_none() {
-        result.success = result.predicates.iter().filter(|p| !p.path.contains('.')).all(|p| p.value);
-        if !result.success {
-            result.failure = Some(if ended_by_policy { "goal_not_met".into() } else { "timeout".into() });
-        }
-    }
-    rec.end(&result);
-    result
+    Ok(LoopEnd::TimeLimit)
 }

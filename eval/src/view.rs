@@ -11,7 +11,8 @@ use h2r_sim::robot::load_urdf;
 use h2r_sim::scene_fill::SceneLook;
 
 use crate::record::{RerunRecorder, Target};
-use crate::runner::{episode_name, run_episode_recorded, EpisodeEnv};
+use crate::env::Env;
+use crate::runner::{episode_name, run_episode_recorded};
 
 /// Reads an episode spec from `FILE` (a spec, or an episode result with a `spec` field) or
 /// `FILE:N` (line N, 1-based, of an episodes.jsonl).
@@ -42,7 +43,7 @@ pub fn run_view(arg: &str, policy: &str, connect: Option<&str>, out: Option<&Pat
     let spec = read_episode(arg)?;
     let task = load_task(&tasks_dir(), &spec.task.0)?;
     let model = Arc::new(load_urdf(&h2r_sim::xarm7_urdf())?);
-    let mut policy = crate::retarget::make_policy(policy, &model)?;
+    let mut policy = h2r_policies::make_policy(policy, &model)?;
     let (target, said) = match (connect, out) {
         (Some(_), Some(_)) => bail!("--connect and --out: pass one"),
         (Some(url), None) => (Target::Connect(url.to_string()), format!("streamed {} to {url}", episode_name(&spec))),
@@ -58,21 +59,19 @@ pub fn run_view(arg: &str, policy: &str, connect: Option<&str>, out: Option<&Pat
             )
         }
     };
-    let mut env = EpisodeEnv {
+    let mut env = Env::new(
         model,
-        sim: SimConfig::default(),
-        camera: CameraSpec::default(),
-        renderer: Some(Renderer::new()?),
-        frames_dir: None,
-        video_dir: None,
-        materials: Arc::new(MaterialLibrary::load_default()?),
-        look: SceneLook::default(),
-    };
+        SimConfig::default(),
+        CameraSpec::default(),
+        Some(Renderer::new()?),
+        Arc::new(MaterialLibrary::load_default()?),
+        SceneLook::default(),
+    );
     let mut rec = RerunRecorder::new(target);
     let r = run_episode_recorded(&task, &spec, policy.as_mut(), &mut env, &mut rec);
     if let Some(e) = rec.take_error() {
         return Err(e);
     }
-    let verdict = if r.success { "success".to_string() } else { format!("failed: {}", r.failure.unwrap_or_default()) };
+    let verdict = if r.success { "success".to_string() } else { format!("failed: {}", r.failure.map(|f| f.to_string()).unwrap_or_default()) };
     Ok(format!("{said}; episode {verdict} after {} frames", r.frames))
 }

@@ -2,21 +2,18 @@
 //! robot task by friction grasps, and the two views stay aligned.
 #![allow(clippy::unwrap_used)]
 
-use std::sync::Arc;
-
 use h2r_eval::paired::run_paired;
+use h2r_eval::Env;
 use h2r_scenes::{load_task, tasks_dir, Axis, EpisodeSpec};
 use h2r_sim::hand::INDEX_MCP;
-use h2r_sim::physics::SimConfig;
 use h2r_sim::render::{Camera, MaterialLibrary, Outputs, Renderer};
-use h2r_sim::robot::load_urdf;
 use h2r_sim::scene_fill::{human_scene, robot_scene, SceneLook};
 use nalgebra::Point3;
 
 #[test]
 fn live_retargeting_solves_pick_place_and_the_views_align() {
     let task = load_task(&tasks_dir(), "pick_place_cube").unwrap();
-    let model = Arc::new(load_urdf(&h2r_sim::xarm7_urdf()).unwrap());
+    let mut env = Env::bundled(false).unwrap();
     let cam = Camera::default_third_person();
     let n = 10;
     let mut ok = 0;
@@ -24,7 +21,8 @@ fn live_retargeting_solves_pick_place_and_the_views_align() {
     for i in 0..n {
         let spec = EpisodeSpec::sample(&task, Axis::Seen, i, 21).unwrap();
         let mut px_max: f64 = 0.0;
-        let ep = run_paired(&task, &spec, model.clone(), &SimConfig::default(), |human, robot, _| {
+        let ep = run_paired(&mut env, &task, &spec, |human, env, _| {
+            let robot = env.world()?;
             // The hand's index MCP in the human view vs the TCP in the robot view (same camera).
             let mcp = human.hand_model.keypoints(&human.hand)[INDEX_MCP];
             let tcp = robot.tcp_pose().translation.vector;
@@ -53,11 +51,11 @@ fn live_retargeting_writes_play_strokes_with_the_held_pen() {
     // The hand grips the standing pen, lifts it and draws the episode's random strokes; the robot's
     // pen, gripped by friction, must trace at least 12 cm on the desk.
     let task = load_task(&tasks_dir(), "handwriting_play").unwrap();
-    let model = Arc::new(load_urdf(&h2r_sim::xarm7_urdf()).unwrap());
+    let mut env = Env::bundled(false).unwrap();
     for i in 0..3 {
         let spec = EpisodeSpec::sample(&task, Axis::Seen, i, 5).unwrap();
         let mut pen_down_frames = 0;
-        let ep = run_paired(&task, &spec, model.clone(), &SimConfig::default(), |human, _, _| {
+        let ep = run_paired(&mut env, &task, &spec, |human, _, _| {
             // The human's pen is held by the pinch while it writes.
             pen_down_frames += u32::from(human.held().is_some());
             Ok(())
@@ -72,13 +70,14 @@ fn live_retargeting_writes_play_strokes_with_the_held_pen() {
 #[test]
 fn a_paired_frame_renders_both_views() {
     let task = load_task(&tasks_dir(), "pick_place_cube").unwrap();
-    let model = Arc::new(load_urdf(&h2r_sim::xarm7_urdf()).unwrap());
+    let mut env = Env::bundled(false).unwrap();
     let spec = EpisodeSpec::sample(&task, Axis::Seen, 0, 3).unwrap();
     let lib = MaterialLibrary::load_default().unwrap();
     let mut r = Renderer::new().unwrap();
     let cam = Camera::default_third_person();
     let out = std::env::var("H2R_TEST_OUT").ok();
-    run_paired(&task, &spec, model, &SimConfig::default(), |human, robot, rec| {
+    run_paired(&mut env, &task, &spec, |human, env, rec| {
+        let robot = env.world()?;
         if rec.frame % 40 == 0 {
             let specs: Vec<_> = robot.objects.iter().map(|o| o.spec.clone()).collect();
             let look = SceneLook::default().resolve(&lib, &specs).unwrap();

@@ -244,8 +244,8 @@ fn report_lays_runs_side_by_side_in_the_papers_layout() {
 #[test]
 fn failing_policies_are_recorded_with_their_reason_and_the_run_goes_on() {
     use h2r_eval::results::{EpisodeSetInfo, Results, RunMeta};
-    use h2r_eval::{run_episode, EpisodeEnv};
-    use h2r_policies::{Action, EpisodeContext, Observation, Policy, PolicyError, PolicyInputs};
+    use h2r_eval::{run_episode, Env};
+    use h2r_policies::{Action, EpisodeContext, Observation, Policy, PolicyError, PolicyInputs, PrivilegedEpisode};
 
     struct Failing {
         nan: bool,
@@ -257,30 +257,21 @@ fn failing_policies_are_recorded_with_their_reason_and_the_run_goes_on() {
         fn inputs(&self) -> PolicyInputs {
             PolicyInputs { proprio: true, ..PolicyInputs::default() }
         }
-        fn reset(&mut self, _: &EpisodeContext<'_>) -> Result<(), PolicyError> {
+        fn reset(&mut self, _: &EpisodeContext<'_>, _: Option<&PrivilegedEpisode<'_>>) -> Result<(), PolicyError> {
             Ok(())
         }
         fn act(&mut self, obs: &Observation<'_>) -> Result<Vec<Action>, PolicyError> {
             if obs.frame < 5 {
-                return Ok(vec![Action { tcp: obs.proprio.tcp, gripper: 0.0 }]);
+                return Ok(vec![Action { tcp: obs.proprio.unwrap().tcp, gripper: 0.0 }]);
             }
             if self.nan {
-                return Ok(vec![Action { tcp: obs.proprio.tcp, gripper: f32::NAN }]);
+                return Ok(vec![Action { tcp: obs.proprio.unwrap().tcp, gripper: f32::NAN }]);
             }
             Err(PolicyError::Failed { policy: "failing".into(), message: "the network ran out of memory".into() })
         }
     }
     let task = h2r_scenes::load_task(&h2r_scenes::tasks_dir(), "push_box").unwrap();
-    let mut env = EpisodeEnv {
-        model: std::sync::Arc::new(h2r_sim::robot::load_urdf(&h2r_sim::xarm7_urdf()).unwrap()),
-        sim: h2r_sim::physics::SimConfig::default(),
-        camera: h2r_sim::render::CameraSpec::default(),
-        renderer: None,
-        frames_dir: None,
-        video_dir: None,
-        materials: std::sync::Arc::new(h2r_sim::render::MaterialLibrary::load_default().unwrap()),
-        look: h2r_sim::scene_fill::SceneLook::default(),
-    };
+    let mut env = Env::bundled(false).unwrap();
     let mut eps = Vec::new();
     for (i, nan) in [false, true].into_iter().enumerate() {
         let spec = h2r_scenes::EpisodeSpec::sample(&task, h2r_scenes::Axis::Seen, i as u32, 0).unwrap();
@@ -289,8 +280,11 @@ fn failing_policies_are_recorded_with_their_reason_and_the_run_goes_on() {
         assert_eq!(r.frames, 5, "the episode should stop at the failing frame");
         eps.push(r);
     }
-    assert_eq!(eps[0].failure.as_deref(), Some("policy_error: policy `failing`: the network ran out of memory"));
-    assert_eq!(eps[1].failure.as_deref(), Some("policy_error: non-finite action"));
+    assert_eq!(
+        eps[0].failure.as_ref().map(ToString::to_string).as_deref(),
+        Some("policy_error: policy `failing`: the network ran out of memory")
+    );
+    assert_eq!(eps[1].failure.as_ref().map(ToString::to_string).as_deref(), Some("policy_error: non-finite action"));
     let meta = RunMeta {
         policy: "failing".into(),
         privileged: false,

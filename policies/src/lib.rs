@@ -1,14 +1,23 @@
-//! h2r-policies: the [`Policy`] trait with its observations and actions, and the reference policies.
+//! h2r-policies: the policy facade — the one registry of policies by name ([`registry`]) and the
+//! re-exports of the crates behind it:
+//!
+//! - [`h2r_policy`] (`policies/core`): the `Policy` trait, declared inputs, observations, actions;
+//! - [`h2r_policy_reference`] (`policies/reference`): the privileged `scripted` and `retarget`;
+//! - [`h2r_nn`] (`policies/nn`): the fast training ops and layers on candle;
+//! - [`h2r_data`] (`policies/data`): LeRobot v3.0 datasets and the HDF5 export.
+//!
+//! The learning stack (`h2r-nn`, `h2r-data`, `h2r-policy`) builds without the simulator, the
+//! renderer or the task definitions; this facade and the reference policies do not.
 
-pub mod dataset;
-pub mod hdf5;
-pub mod nn;
-pub mod policy;
+#![forbid(unsafe_code)]
+
 pub mod registry;
-pub mod scripted;
 
-pub use policy::{Action, EpisodeContext, Observation, Policy, PolicyError, PolicyInputs, PrivilegedState, Proprio};
-pub use registry::{make_policy, UnknownPolicy, POLICY_NAMES};
-pub use scripted::{
-    pen_runs, push_plan, stroke_yaws, top_grasp, PushPlan, ScriptedConfig, ScriptedPickPlace, ScriptedPolicy,
+pub use h2r_data::{dataset, hdf5};
+pub use h2r_nn as nn;
+pub use h2r_policy::{
+    Action, EpisodeContext, HumanVideo, Observation, Policy, PolicyError, PolicyInputs, PrivilegedEpisode,
+    PrivilegedState, Proprio,
 };
+pub use h2r_policy_reference::{retarget, scripted, RetargetPolicy, ScriptedPolicy};
+pub use registry::{make_policy, UnknownPolicy, POLICY_NAMES};

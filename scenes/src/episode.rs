@@ -221,3 +221,11 @@ impl EpisodeSpec {
         Ok(world)
     }
 }
+
+/// The episode as the simulator knows it — its task (goal, script, regions) and every sampled value
+/// — handed at reset to privileged policies only (wrapped in `h2r_policy::PrivilegedEpisode`).
+#[derive(Clone, Debug, PartialEq)]
+pub struct EpisodeFacts {
+    pub task: crate::TaskSpec,
+    pub spec: EpisodeSpec,
+}

@@ -28,10 +28,7 @@ impl GlyphSet {
     /// Reads and validates a stroke font: every glyph has a stroke, every stroke two points, every
     /// point lies in the unit box.
     pub fn load(path: &Path) -> Result<Self, TaskError> {
-        let text = std::fs::read_to_string(path)
-            .map_err(|e| TaskError::Read { path: path.to_owned(), message: e.to_string() })?;
-        let f: GlyphFile = toml::from_str(&text)
-            .map_err(|e| TaskError::Parse { path: path.to_owned(), message: e.to_string().trim().to_string() })?;
+        let f: GlyphFile = h2r_types::tomlfile::load(path)?;
         let bad = |field: String, message: String| TaskError::Invalid { path: path.to_owned(), field, message };
         for (name, strokes) in &f.glyphs {
             if strokes.is_empty() {

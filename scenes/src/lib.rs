@@ -7,16 +7,18 @@
 //! reproduces the episode. A suite (`assets/suites/<name>.toml`) lists task rows with their axis and
 //! has a fixed episode set committed in `assets/episodes/<name>.jsonl`.
 
+pub mod demo;
 pub mod episode;
 pub mod glyph;
 pub mod library;
 pub mod monitor;
 pub mod predicate;
+pub mod skills;
 pub mod suite;
 pub mod task;
 pub mod variant;
 
-pub use episode::{Axis, EpisodeSpec, ObjectPlacement, ALL_AXES};
+pub use episode::{Axis, EpisodeFacts, EpisodeSpec, ObjectPlacement, ALL_AXES};
 pub use glyph::{glyphs_file, GlyphSet};
 pub use library::{objects_file, LibraryObject, ObjectLibrary};
 pub use monitor::{GoalMonitor, PredicateValue};

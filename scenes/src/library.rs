@@ -50,10 +50,7 @@ pub struct ObjectLibrary {
 impl ObjectLibrary {
     /// Reads and validates a library file.
     pub fn load(path: &Path) -> Result<Self, TaskError> {
-        let text = std::fs::read_to_string(path)
-            .map_err(|e| TaskError::Read { path: path.to_owned(), message: e.to_string() })?;
-        let lib: ObjectLibrary = toml::from_str(&text)
-            .map_err(|e| TaskError::Parse { path: path.to_owned(), message: e.to_string().trim().to_string() })?;
+        let lib: ObjectLibrary = h2r_types::tomlfile::load(path)?;
         for (i, o) in lib.objects.iter().enumerate() {
             let bad = |field: String, message: String| TaskError::Invalid { path: path.to_owned(), field, message };
             if let Some((f, m)) = o.shape.problems().into_iter().next() {

@@ -109,6 +109,17 @@ impl GoalMonitor {
         all
     }
 
+    /// Whether the whole goal (every top-level predicate) holds now, as of the last update.
+    #[must_use]
+    pub fn success(&self) -> bool {
+        let mut i = 0;
+        self.goal.iter().all(|p| {
+            let v = self.now[i];
+            i += count_nodes(p);
+            v
+        })
+    }
+
     /// Whether the whole goal held at some frame.
     #[must_use]
     pub fn success_once(&self) -> bool {

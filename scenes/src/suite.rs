@@ -66,13 +66,21 @@ pub struct SuiteEpisode {
     pub spec: EpisodeSpec,
 }
 
+impl From<h2r_types::tomlfile::TomlError> for SuiteError {
+    fn from(e: h2r_types::tomlfile::TomlError) -> Self {
+        use h2r_types::tomlfile::TomlError as E;
+        match e {
+            E::Read { path, message } => Self::Read { path, message },
+            E::Parse { path, message } => Self::Parse { path, message },
+            E::Invalid { path, field, message } => Self::Invalid { path, field, message },
+        }
+    }
+}
+
 impl Suite {
     /// Reads a suite file and checks that its tasks exist in `tasks_dir`.
     pub fn load(path: &Path, tasks_dir: &Path) -> Result<Self, SuiteError> {
-        let text = std::fs::read_to_string(path)
-            .map_err(|e| SuiteError::Read { path: path.to_owned(), message: e.to_string() })?;
-        let s: Suite = toml::from_str(&text)
-            .map_err(|e| SuiteError::Parse { path: path.to_owned(), message: e.to_string().trim().to_string() })?;
+        let s: Suite = h2r_types::tomlfile::load(path)?;
         let bad = |field: String, message: String| SuiteError::Invalid { path: path.to_owned(), field, message };
         if s.rows.is_empty() {
             return Err(bad("rows".into(), "at least one row is needed".into()));

@@ -160,11 +160,11 @@ fn default_separation() -> f64 {
 
 #[derive(Debug, thiserror::Error)]
 pub enum TaskError {
-    #[error("cannot read task file {path}: {message}")]
+    #[error("cannot read {path}: {message}")]
     Read { path: PathBuf, message: String },
-    #[error("task file {path}: {message}")]
+    #[error("{path}: {message}")]
     Parse { path: PathBuf, message: String },
-    #[error("task file {path}: field `{field}`: {message}")]
+    #[error("{path}: field `{field}`: {message}")]
     Invalid { path: PathBuf, field: String, message: String },
     #[error("unknown task `{name}`; known tasks: {known}")]
     Unknown { name: String, known: String },
@@ -172,13 +172,21 @@ pub enum TaskError {
     Placement { task: String, tries: u32 },
 }
 
+impl From<h2r_types::tomlfile::TomlError> for TaskError {
+    fn from(e: h2r_types::tomlfile::TomlError) -> Self {
+        use h2r_types::tomlfile::TomlError as E;
+        match e {
+            E::Read { path, message } => Self::Read { path, message },
+            E::Parse { path, message } => Self::Parse { path, message },
+            E::Invalid { path, field, message } => Self::Invalid { path, field, message },
+        }
+    }
+}
+
 impl TaskSpec {
     /// Reads and validates a task file.
     pub fn load(path: &Path) -> Result<Self, TaskError> {
-        let text = std::fs::read_to_string(path)
-            .map_err(|e| TaskError::Read { path: path.to_owned(), message: e.to_string() })?;
-        let spec: TaskSpec = toml::from_str(&text)
-            .map_err(|e| TaskError::Parse { path: path.to_owned(), message: e.to_string().trim().to_string() })?;
+        let spec: TaskSpec = h2r_types::tomlfile::load(path)?;
         spec.validate(path)?;
         Ok(spec)
     }

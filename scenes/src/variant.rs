@@ -81,10 +81,7 @@ pub struct Variants {
 impl Variants {
     /// Reads `path` and checks it against `library`.
     pub fn load(path: &Path, library: ObjectLibrary) -> Result<Self, TaskError> {
-        let text = std::fs::read_to_string(path)
-            .map_err(|e| TaskError::Read { path: path.to_owned(), message: e.to_string() })?;
-        let mut v: Variants = toml::from_str(&text)
-            .map_err(|e| TaskError::Parse { path: path.to_owned(), message: e.to_string().trim().to_string() })?;
+        let mut v: Variants = h2r_types::tomlfile::load(path)?;
         let bad = |field: String, message: String| TaskError::Invalid { path: path.to_owned(), field, message };
         for (i, m) in v.appearance.materials.iter().enumerate() {
             if v.seen.object_materials.contains(&m.name) {

@@ -13,35 +13,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::math::Iso;
 
-pub const NUM_KEYPOINTS: usize = 21;
-/// The keypoint the teleop tracks (index finger MCP).
-pub const INDEX_MCP: usize = 5;
-pub const THUMB_TIP: usize = 4;
-pub const INDEX_TIP: usize = 8;
-
-pub const KEYPOINT_NAMES: [&str; NUM_KEYPOINTS] = [
-    "wrist",
-    "thumb_cmc",
-    "thumb_mcp",
-    "thumb_ip",
-    "thumb_tip",
-    "index_mcp",
-    "index_pip",
-    "index_dip",
-    "index_tip",
-    "middle_mcp",
-    "middle_pip",
-    "middle_dip",
-    "middle_tip",
-    "ring_mcp",
-    "ring_pip",
-    "ring_dip",
-    "ring_tip",
-    "pinky_mcp",
-    "pinky_pip",
-    "pinky_dip",
-    "pinky_tip",
-];
+pub use h2r_types::hand::{INDEX_MCP, INDEX_TIP, KEYPOINT_NAMES, NUM_KEYPOINTS, THUMB_TIP};
 
 /// Bone geometry of an adult hand (metres), in the hand frame.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]

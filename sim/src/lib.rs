@@ -15,7 +15,8 @@ pub mod math;
 pub mod mesh_io;
 pub mod physics;
 pub mod render;
-pub mod rng;
+/// The seeded generator and hash (from `h2r-types`).
+pub use h2r_types::rng;
 pub mod robot;
 pub mod scene_fill;
 pub mod teleop;
@@ -50,15 +51,4 @@ pub fn xarm7_urdf() -> std::path::PathBuf {
     assets_dir().join("robots").join("xarm7").join("xarm7.urdf")
 }
 
-/// A TOML parse error as one line: `line N: message` (toml's own text spans several lines).
-#[must_use]
-pub fn toml_message(text: &str, e: &toml::de::Error) -> String {
-    let msg = e.message().trim().replace('\n', " ");
-    match e.span() {
-        Some(span) => {
-            let line = text[..span.start.min(text.len())].matches('\n').count() + 1;
-            format!("line {line}: {msg}")
-        }
-        None => msg,
-    }
-}
+pub use h2r_types::tomlfile::toml_message;

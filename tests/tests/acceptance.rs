@@ -2,13 +2,9 @@
 //! episodes for several seeds, results do not depend on the worker count, and an episode replays.
 #![allow(clippy::unwrap_used)]
 
-use std::sync::Arc;
-
-use h2r_eval::{run_episode, run_eval, EpisodeEnv, EvalOptions};
+use h2r_eval::{run_episode, run_eval, Env, EvalOptions};
 use h2r_policies::make_policy;
 use h2r_scenes::{load_task, tasks_dir, Axis, EpisodeSpec};
-use h2r_sim::physics::SimConfig;
-use h2r_sim::robot::load_urdf;
 
 fn opts(seed: u64, episodes: u32, workers: usize, out: &std::path::Path) -> EvalOptions {
     EvalOptions { episodes: Some(episodes), seed, workers, no_render: true, ..EvalOptions::new("scripted", out) }
@@ -42,17 +38,8 @@ fn worker_count_does_not_change_results_and_episodes_replay() {
     let rec: h2r_eval::EpisodeResult = serde_json::from_str(&line).unwrap();
     let task = load_task(&tasks_dir(), "pick_place_cube").unwrap();
     assert_eq!(rec.spec, EpisodeSpec::sample(&task, Axis::Seen, 3, 11).unwrap());
-    let mut env = EpisodeEnv {
-        model: Arc::new(load_urdf(&h2r_sim::xarm7_urdf()).unwrap()),
-        sim: SimConfig::default(),
-        camera: h2r_sim::render::CameraSpec::default(),
-        renderer: None,
-        frames_dir: None,
-        video_dir: None,
-        materials: Arc::new(h2r_sim::render::MaterialLibrary::load_default().unwrap()),
-        look: h2r_sim::scene_fill::SceneLook::default(),
-    };
-    let mut policy = make_policy("scripted").unwrap();
+    let mut env = Env::bundled(false).unwrap();
+    let mut policy = make_policy("scripted", &env.model).unwrap();
     let again = run_episode(&task, &rec.spec, policy.as_mut(), &mut env);
     assert_eq!(serde_json::to_string(&again).unwrap(), line);
 }

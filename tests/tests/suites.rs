@@ -8,11 +8,10 @@
 
 use std::sync::Arc;
 
-use h2r_eval::{run_episode, run_eval, EpisodeEnv, EpisodeResult, EvalOptions, Results};
+use h2r_eval::{run_episode, run_eval, Env, EpisodeResult, EvalOptions, Results};
 use h2r_policies::make_policy;
 use h2r_scenes::suite::episode_set_file;
 use h2r_scenes::{load_suite, suites_dir, tasks_dir};
-use h2r_sim::physics::SimConfig;
 use h2r_sim::robot::load_urdf;
 
 fn opts(suite: &str, episodes: u32, workers: usize, out: &std::path::Path) -> EvalOptions {
@@ -61,17 +60,7 @@ fn fixed_episode_sets_replay_to_the_same_results() {
         );
     }
     // Each spec of a committed set replays alone to its line: one episode of every row of every suite.
-    let model = Arc::new(load_urdf(&h2r_sim::xarm7_urdf()).unwrap());
-    let mut env = EpisodeEnv {
-        model,
-        sim: SimConfig::default(),
-        camera: h2r_sim::render::CameraSpec::default(),
-        renderer: None,
-        frames_dir: None,
-        video_dir: None,
-        materials: Arc::new(h2r_sim::render::MaterialLibrary::load_default().unwrap()),
-        look: h2r_sim::scene_fill::SceneLook::default(),
-    };
+    let mut env = Env::bundled(false).unwrap();
     for name in ["basic", "generalization", "long_horizon", "writing"] {
         let suite = load_suite(&suites_dir(), name, &tasks_dir()).unwrap();
         let tasks = suite.tasks(&tasks_dir()).unwrap();
@@ -81,8 +70,8 @@ fn fixed_episode_sets_replay_to_the_same_results() {
             if tasks[e.row].writes_glyph() && e.spec.glyph.as_deref() != Some("H") {
                 continue; // one writing episode is enough here (they are the slowest)
             }
-            let mut p1 = make_policy("scripted").unwrap();
-            let mut p2 = make_policy("scripted").unwrap();
+            let mut p1 = make_policy("scripted", &env.model).unwrap();
+            let mut p2 = make_policy("scripted", &env.model).unwrap();
             let r1: EpisodeResult = run_episode(&tasks[e.row], &e.spec, p1.as_mut(), &mut env);
             let r2: EpisodeResult = run_episode(&tasks[e.row], &e.spec, p2.as_mut(), &mut env);
             assert_eq!(serde_json::to_string(&r1).unwrap(), serde_json::to_string(&r2).unwrap(), "{name}");

@@ -11,7 +11,7 @@ use serde::{Deserialize, Serialize};
 use wgpu::util::DeviceExt;
 
 use super::camera::Camera;
-use super::image::RgbImage;
+use h2r_types::image::RgbImage;
 use super::mesh::{mesh_for, MeshData, Vertex};
 use super::scene::{RenderScene, MAX_FILL_LIGHTS};
 use super::texture::{TextureImage, TEXTURE_SIZE};

@@ -4,7 +4,6 @@
 
 mod camera;
 mod gpu;
-mod image;
 mod material;
 mod mesh;
 mod scene;
@@ -12,7 +11,7 @@ mod texture;
 
 pub use camera::{Camera, CameraSpec, Intrinsics};
 pub use gpu::{AdapterSummary, Frame, Outputs, RenderError, RenderSettings, Renderer};
-pub use image::RgbImage;
+pub use h2r_types::image::RgbImage;
 pub use material::{MaterialError, MaterialLibrary};
 pub use mesh::{mesh_for, primitive_mesh, MeshData, Vertex};
 pub use scene::{DirectionalLight, Instance, InstanceId, Lighting, Material, RenderScene, MAX_FILL_LIGHTS};

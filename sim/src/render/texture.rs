@@ -154,7 +154,7 @@ impl TextureImage {
 
     /// Loads an 8-bit RGB or RGBA PNG and resamples it (bilinear) to [`TEXTURE_SIZE`]².
     pub fn from_png(name: &str, path: &Path) -> Result<Self, String> {
-        let img = super::image::RgbImage::load_png(path).map_err(|e| e.to_string())?;
+        let img = h2r_types::image::RgbImage::load_png(path).map_err(|e| e.to_string())?;
         if img.width == 0 || img.height == 0 {
             return Err("the image is empty".into());
         }

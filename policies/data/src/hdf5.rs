@@ -207,18 +207,10 @@ impl Hdf5Writer {
         Ok(())
     }
 
-    /// Writes the file atomically: to `NAME.tmp`, then renamed.
+    /// Writes the file atomically (a temporary file beside it, persisted by rename).
     pub fn write(&self, path: &Path) -> Result<(), Hdf5Error> {
-        let err = |p: &Path, e: std::io::Error| Hdf5Error::Io { path: p.into(), message: e.to_string() };
-        if let Some(d) = path.parent() {
-            std::fs::create_dir_all(d).map_err(|e| err(d, e))?;
-        }
-        let tmp = crate::dataset::tmp_path(path);
-        let f = std::fs::File::create(&tmp).map_err(|e| err(&tmp, e))?;
-        let mut w = std::io::BufWriter::new(f);
-        self.write_to(&mut w).and_then(|()| w.flush()).map_err(|e| err(&tmp, e))?;
-        w.get_ref().sync_all().map_err(|e| err(&tmp, e))?;
-        std::fs::rename(&tmp, path).map_err(|e| err(path, e))
+        h2r_types::fsutil::write_atomic_with(path, |mut w| self.write_to(&mut w))
+            .map_err(|e| Hdf5Error::Io { path: path.into(), message: e.to_string() })
     }
 }
 

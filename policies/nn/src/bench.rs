@@ -9,7 +9,8 @@ use candle_core::{Device, Result, Tensor};
 use candle_nn::{Optimizer, ParamsAdamW};
 use serde::{Deserialize, Serialize};
 
-use super::layers::{ParamStore, Rng, Transformer, UNet};
+use super::layers::{BenchTransformer, BenchTransformerConfig, BenchUNet, BenchUNetConfig, Rng, TensorRng};
+use super::params::VarStore;
 use super::ops::Kernels;
 use super::optim::FusedAdamW;
 
@@ -44,12 +45,12 @@ fn adamw_params(lr: f64) -> ParamsAdamW {
 }
 
 /// AdamW with PyTorch's defaults, fused.
-pub fn adamw(params: &ParamStore, lr: f64) -> Result<FusedAdamW> {
+pub fn adamw(params: &VarStore, lr: f64) -> Result<FusedAdamW> {
     FusedAdamW::new(params.vars(), adamw_params(lr))
 }
 
 fn time_train(
-    params: &ParamStore,
+    params: &VarStore,
     forward: impl Fn() -> Result<Tensor>,
     lr: f64,
     steps: usize,
@@ -65,7 +66,7 @@ fn time_train(
 }
 
 fn time_steps(
-    params: &ParamStore,
+    params: &VarStore,
     forward: impl Fn() -> Result<Tensor>,
     mut opt: impl Optimizer,
     steps: usize,
@@ -96,18 +97,19 @@ pub fn run_train_bench(steps: usize, kernels: Kernels) -> Result<TrainBenchRepor
     let dev = Device::Cpu;
     let mut rng = Rng::new(0);
 
-    let mut p = ParamStore::new(1, &dev);
-    let unet = UNet::new(&mut p, 32, 3, kernels)?;
+    let unet_cfg = BenchUNetConfig { kernels, ..BenchUNetConfig::default() };
+    let p = VarStore::new(1, &dev);
+    let unet = BenchUNet::new(&unet_cfg, p.var_builder())?;
     let (x, y) = (rng.randn(&[8, 3, 64, 64], &dev)?, rng.randn(&[8, 3, 64, 64], &dev)?);
     let unet_t = time_train(&p, || (unet.forward(&x)? - &y)?.sqr()?.mean_all(), 1e-4, steps, 2, kernels)?;
 
-    let mut p = ParamStore::new(2, &dev);
-    let tf = Transformer::new(&mut p, 4, 256, 4, kernels)?;
+    let p = VarStore::new(2, &dev);
+    let tf = BenchTransformer::new(&BenchTransformerConfig { kernels, ..BenchTransformerConfig::default() }, p.var_builder())?;
     let xt = rng.randn(&[8, 256, 256], &dev)?;
     let tf_t = time_train(&p, || tf.forward(&xt)?.sqr()?.mean_all(), 1e-3, steps, 2, kernels)?;
 
-    let mut p = ParamStore::new(3, &dev);
-    let m = UNet::new(&mut p, 32, 3, kernels)?;
+    let p = VarStore::new(3, &dev);
+    let m = BenchUNet::new(&unet_cfg, p.var_builder())?;
     let x1 = rng.randn(&[1, 3, 64, 64], &dev)?.detach();
     for _ in 0..3 {
         m.forward(&x1)?;

@@ -1,15 +1,15 @@
-//! Gradient tests for the fast training ops (`h2r_policies::nn::ops`): each op's forward and
+//! Gradient tests for the fast training ops (`h2r_nn::ops`): each op's forward and
 //! backward (f32, `Kernels::Fast`) against
 //! - central finite differences of candle's reference composition evaluated in f64 (directional
 //!   derivatives along seeded random directions), and
 //! - candle's reference backward in f64,
 //!
 //! on seeded random shapes with odd sizes, stride 2 and padding; plus a short training run of a
-//! small UNet on a denoising task, fast ops against reference ops.
+//! small BenchUNet on a denoising task, fast ops against reference ops.
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
 use candle_core::{DType, Device, Result, Tensor, Var};
-use h2r_policies::nn::{ops, Kernels, Linear, ParamStore, Rng, UNet};
+use h2r_nn::{ops, BenchUNet, BenchUNetConfig, Kernels, Linear, Rng, TensorRng, VarStore};
 
 type OpFn = dyn Fn(&[Tensor], Kernels) -> Result<Tensor>;
 
@@ -221,19 +221,20 @@ fn bad_inputs_are_errors_not_panics() {
         assert!(ops::upsample_cat(&x, &randn(&mut rng, &[2, 3, 10, 9]), k).is_err(), "skip not twice the size");
         assert!(ops::upsample_cat(&x, &randn(&mut rng, &[1, 3, 10, 10]), k).is_err(), "batch mismatch");
     }
-    let mut p = ParamStore::new(0, &Device::Cpu);
-    assert!(UNet::new(&mut p, 12, 3, Kernels::Fast).is_err(), "width not a multiple of 8");
+    let p = VarStore::new(0, &Device::Cpu);
+    let cfg = BenchUNetConfig { width: 12, ..BenchUNetConfig::default() };
+    assert!(BenchUNet::new(&cfg, p.var_builder()).is_err(), "width not a multiple of 8");
 }
 
 /// The benchmark networks have exactly the parameter counts of the PyTorch peer script.
 #[test]
 fn benchmark_networks_have_the_peer_parameter_counts() {
     let dev = Device::Cpu;
-    let mut p = ParamStore::new(0, &dev);
-    UNet::new(&mut p, 32, 3, Kernels::Fast).unwrap();
+    let p = VarStore::new(0, &dev);
+    BenchUNet::new(&BenchUNetConfig::default(), p.var_builder()).unwrap();
     assert_eq!(p.count(), 682_883);
-    let mut p = ParamStore::new(0, &dev);
-    h2r_policies::nn::Transformer::new(&mut p, 4, 256, 4, Kernels::Fast).unwrap();
+    let p = VarStore::new(0, &dev);
+    h2r_nn::BenchTransformer::new(&h2r_nn::BenchTransformerConfig::default(), p.var_builder()).unwrap();
     assert_eq!(p.count(), 3_154_944);
 }
 
@@ -243,7 +244,7 @@ fn clean_images(n: usize, side: usize, rng: &mut Rng) -> Tensor {
     for _ in 0..n {
         for _ in 0..3 {
             let (fx, fy, ph, amp) =
-                (rng.uniform() * 3.0, rng.uniform() * 3.0, rng.uniform() * 6.3, 0.5 + rng.uniform());
+                (rng.unit() * 3.0, rng.unit() * 3.0, rng.unit() * 6.3, 0.5 + rng.unit());
             for i in 0..side {
                 for j in 0..side {
                     let (x, y) = (j as f64 / side as f64, i as f64 / side as f64);
@@ -261,9 +262,9 @@ fn train_denoiser(kernels: Kernels, steps: usize) -> Vec<f32> {
     let mut rng = Rng::new(7);
     let clean = clean_images(6, 16, &mut rng);
     let noisy = (&clean + (rng.randn(clean.dims(), &dev).unwrap() * 0.5).unwrap()).unwrap();
-    let mut p = ParamStore::new(3, &dev);
-    let net = UNet::new(&mut p, 8, 3, kernels).unwrap();
-    let mut opt = h2r_policies::nn::bench::adamw(&p, 3e-3).unwrap();
+    let p = VarStore::new(3, &dev);
+    let net = BenchUNet::new(&BenchUNetConfig { width: 8, channels: 3, kernels }, p.var_builder()).unwrap();
+    let mut opt = h2r_nn::bench::adamw(&p, 3e-3).unwrap();
     (0..steps)
         .map(|_| {
             let loss = (net.forward(&noisy).unwrap() - &clean).unwrap().sqr().unwrap().mean_all().unwrap();
@@ -273,7 +274,7 @@ fn train_denoiser(kernels: Kernels, steps: usize) -> Vec<f32> {
         .collect()
 }
 
-/// The small UNet (width 8, six 16×16 images) learns to denoise: loss falls by ≥ 20× in 60 AdamW
+/// The small BenchUNet (width 8, six 16×16 images) learns to denoise: loss falls by ≥ 20× in 60 AdamW
 /// steps (measured: 0.713 → 0.0105), and the fast ops and candle's reference ops give the same loss
 /// curve (relative difference ≤ 1e-4 at every step; measured 3e-7 at the last).
 #[test]
@@ -298,9 +299,10 @@ fn gradients_are_bit_identical_for_any_thread_count() {
         let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
         pool.install(|| {
             let dev = Device::Cpu;
-            let mut p = ParamStore::new(5, &dev);
-            let unet = UNet::new(&mut p, 16, 3, Kernels::Fast).unwrap();
-            let l2 = Linear::new(&mut p, "l2", 40, 17).unwrap();
+            let p = VarStore::new(5, &dev);
+            let vb = p.var_builder();
+            let unet = BenchUNet::new(&BenchUNetConfig { width: 16, ..BenchUNetConfig::default() }, vb.clone()).unwrap();
+            let l2 = Linear::new(vb.pp("l2"), 40, 17).unwrap();
             let mut rng = Rng::new(9);
             // Large enough that the gemm crate splits single gemms among threads, too.
             let x = rng.randn(&[batch, 3, 48, 64], &dev).unwrap();
@@ -308,7 +310,7 @@ fn gradients_are_bit_identical_for_any_thread_count() {
             let y = unet.forward(&x).unwrap();
             let a = ops::attention(qkv.as_tensor(), 2, Kernels::Fast).unwrap();
             // The linears split their rows among the threads.
-            let l = Linear::new(&mut p, "l", 96, 40).unwrap();
+            let l = Linear::new(vb.pp("l"), 96, 40).unwrap();
             let f = ops::linear_gelu(qkv.as_tensor(), &l.weight, &l.bias, Kernels::Fast).unwrap();
             let f = l2.forward(&f, Kernels::Fast).unwrap();
             let loss = (y.sqr().unwrap().mean_all().unwrap()
@@ -342,7 +344,7 @@ fn fused_adamw_matches_candles_adamw() {
     let run = |fused: bool| -> Vec<Tensor> {
         let vars: Vec<Var> = init.iter().map(|t| Var::from_tensor(&t.copy().unwrap()).unwrap()).collect();
         let mut opt: Box<dyn FnMut(&candle_core::backprop::GradStore)> = if fused {
-            let mut o = h2r_policies::nn::optim::FusedAdamW::new(vars.clone(), cfg.clone()).unwrap();
+            let mut o = h2r_nn::optim::FusedAdamW::new(vars.clone(), cfg.clone()).unwrap();
             Box::new(move |g| o.step(g).unwrap())
         } else {
             let mut o = AdamW::new(vars.clone(), cfg.clone()).unwrap();

@@ -3,8 +3,10 @@
 //! - [`ops`]: differentiable ops (conv2d, group norm + SiLU, layer norm, softmax, attention,
 //!   linear, GELU, nearest ×2 upsampling), each with a fast CPU custom op and a reference made of
 //!   candle's own ops, selected by [`Kernels`];
-//! - [`layers`]: PyTorch-layout layers built on them (Conv2d, GroupNorm, Linear, ResBlock, UNet,
-//!   TransformerLayer) with a seeded [`ParamStore`];
+//! - [`layers`]: PyTorch-layout layers built on them (Conv2d, GroupNorm, Linear, ResBlock,
+//!   TransformerLayer) and the benchmark's networks, each `X::new(&cfg, vb)` on a candle
+//!   `VarBuilder`;
+//! - [`params`]: [`VarStore`], the seeded parameters behind that `VarBuilder` (safetensors by name);
 //! - [`bench`]: the training benchmark of `shared/bench/peer_torch_train.py` (`h2r bench train`).
 
 pub mod bench;
@@ -13,9 +15,14 @@ pub(crate) mod kernels;
 pub mod layers;
 pub mod ops;
 pub mod optim;
+pub mod params;
 
 pub use bench::{run_train_bench, TrainBenchReport};
-pub use layers::{Conv2d, GroupNorm, Linear, ParamStore, ResBlock, Rng, Transformer, TransformerLayer, UNet};
+pub use layers::{
+    BenchTransformer, BenchTransformerConfig, BenchUNet, BenchUNetConfig, Conv2d, GroupNorm, Linear, ResBlock, Rng,
+    TensorRng, TransformerLayer,
+};
+pub use params::VarStore;
 pub use ops::Kernels;
 
 /// Keeps large freed buffers in the process's heap instead of returning them to the kernel

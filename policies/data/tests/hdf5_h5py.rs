@@ -5,7 +5,7 @@
 
 use std::process::Command;
 
-use h2r_policies::hdf5::{Dtype, Hdf5Writer};
+use h2r_data::hdf5::{Dtype, Hdf5Writer};
 
 fn python() -> String {
     std::env::var("H2R_PYTHON").unwrap_or_else(|_| "/usr/bin/python3".into())

@@ -5,28 +5,13 @@
 
 use std::sync::Arc;
 
-use h2r_policies::{Action, EpisodeContext, Observation, Policy, PolicyError, PolicyInputs};
+use h2r_policy::{Action, EpisodeContext, Observation, Policy, PolicyError, PolicyInputs, PrivilegedEpisode};
+use h2r_scenes::EpisodeFacts;
 use h2r_sim::math::Pose;
 use h2r_sim::physics::SimConfig;
 use h2r_sim::robot::RobotModel;
 
-use crate::paired::Teleoperator;
-
-/// Policy names this crate adds to `h2r_policies`' registry.
-pub const EVAL_POLICY_NAMES: &[&str] = &["retarget"];
-
-/// A policy by name: `retarget` (here) or any of `h2r_policies::make_policy`'s. `model` is the robot
-/// the episodes run with (the retargeting calibrates against it).
-pub fn make_policy(name: &str, model: &Arc<RobotModel>) -> anyhow::Result<Box<dyn Policy>> {
-    if name == "retarget" {
-        return Ok(Box::new(RetargetPolicy::new(model.clone(), SimConfig::default())));
-    }
-    h2r_policies::make_policy(name).map_err(|e| {
-        let mut known: Vec<&str> = h2r_policies::POLICY_NAMES.iter().chain(EVAL_POLICY_NAMES).copied().collect();
-        known.sort_unstable();
-        anyhow::anyhow!("unknown policy `{}`; known policies: {}", e.name, known.join(", "))
-    })
-}
+use h2r_scenes::demo::Teleoperator;
 
 pub struct RetargetPolicy {
     model: Arc<RobotModel>,
@@ -56,19 +41,19 @@ impl Policy for RetargetPolicy {
 
     fn inputs(&self) -> PolicyInputs {
         // The human demonstration's keypoints come from the simulator: privileged.
-        PolicyInputs { robot_rgb: false, proprio: true, privileged_state: true }
+        PolicyInputs { proprio: true, privileged_state: true, ..PolicyInputs::default() }
     }
 
-    fn reset(&mut self, ctx: &EpisodeContext<'_>) -> Result<(), PolicyError> {
-        let fail = |message: String| PolicyError::Unsupported {
-            policy: "retarget".into(),
-            task: ctx.task.name.to_string(),
-            message,
+    fn reset(&mut self, _ctx: &EpisodeContext<'_>, privileged: Option<&PrivilegedEpisode<'_>>) -> Result<(), PolicyError> {
+        let Some(EpisodeFacts { task, spec }) = privileged.and_then(PrivilegedEpisode::get::<EpisodeFacts>) else {
+            return Err(PolicyError::MissingInput { policy: "retarget".into(), input: "privileged_state" });
         };
+        let fail =
+            |message: String| PolicyError::Unsupported { policy: "retarget".into(), task: task.name.to_string(), message };
         // The robot's start state, for calibration: the episode spec builds the same world the runner
         // does.
-        let world = ctx.spec.build_world(ctx.task, self.model.clone(), &self.sim).map_err(|e| fail(e.to_string()))?;
-        let op = Teleoperator::new(ctx.task, ctx.spec, &world, &self.sim).map_err(|e| fail(format!("{e:#}")))?;
+        let world = spec.build_world(task, self.model.clone(), &self.sim).map_err(|e| fail(e.to_string()))?;
+        let op = Teleoperator::new(task, spec, &world, &self.sim).map_err(|e| fail(e.to_string()))?;
         self.op = Some(op);
         self.frame = 0;
         self.done = false;

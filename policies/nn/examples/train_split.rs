@@ -5,11 +5,11 @@ use std::time::Instant;
 
 use candle_core::{Device, Result, Tensor};
 use candle_nn::Optimizer;
-use h2r_policies::nn::bench::adamw;
-use h2r_policies::nn::layers::{ParamStore, Rng, Transformer, UNet};
-use h2r_policies::nn::ops::Kernels;
+use h2r_nn::bench::adamw;
+use h2r_nn::layers::{BenchTransformer, BenchTransformerConfig, BenchUNet, BenchUNetConfig, Rng, TensorRng};
+use h2r_nn::VarStore;
 
-fn split(name: &str, p: &ParamStore, f: impl Fn() -> Result<Tensor>, lr: f64, steps: usize) -> Result<()> {
+fn split(name: &str, p: &VarStore, f: impl Fn() -> Result<Tensor>, lr: f64, steps: usize) -> Result<()> {
     let mut opt = adamw(p, lr)?;
     let (mut tf, mut tb, mut to) = (0.0, 0.0, 0.0);
     for i in 0..steps + 2 {
@@ -32,12 +32,12 @@ fn split(name: &str, p: &ParamStore, f: impl Fn() -> Result<Tensor>, lr: f64, st
 }
 
 fn main() -> Result<()> {
-    h2r_policies::nn::keep_large_allocations();
+    h2r_nn::keep_large_allocations();
     let steps: usize = std::env::args().nth(1).and_then(|s| s.parse().ok()).unwrap_or(5);
     let dev = Device::Cpu;
     let mut rng = Rng::new(0);
-    let mut p = ParamStore::new(1, &dev);
-    let unet = UNet::new(&mut p, 32, 3, Kernels::Fast)?;
+    let p = VarStore::new(1, &dev);
+    let unet = BenchUNet::new(&BenchUNetConfig::default(), p.var_builder())?;
     let (x, y) = (rng.randn(&[8, 3, 64, 64], &dev)?, rng.randn(&[8, 3, 64, 64], &dev)?);
     let only = std::env::args().nth(2).unwrap_or_default();
     if let Ok(b) = only.parse::<usize>() {
@@ -59,8 +59,8 @@ fn main() -> Result<()> {
     if only == "unet" {
         return Ok(());
     }
-    let mut p = ParamStore::new(2, &dev);
-    let tf = Transformer::new(&mut p, 4, 256, 4, Kernels::Fast)?;
+    let p = VarStore::new(2, &dev);
+    let tf = BenchTransformer::new(&BenchTransformerConfig::default(), p.var_builder())?;
     let xt = rng.randn(&[8, 256, 256], &dev)?;
     split("transformer", &p, || tf.forward(&xt)?.sqr()?.mean_all(), 1e-3, steps)?;
     Ok(())

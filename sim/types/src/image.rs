@@ -1,6 +1,5 @@
 //! 8-bit RGB images and PNG output.
 
-use std::io::BufWriter;
 use std::path::Path;
 
 #[derive(Clone, Debug, PartialEq, Eq)]
@@ -18,20 +17,17 @@ impl RgbImage {
         [self.data[i], self.data[i + 1], self.data[i + 2]]
     }
 
-    /// Writes a PNG (through a temporary file renamed into place, so a partial file never appears).
+    /// Writes a PNG atomically (a partial file never appears under `path`).
     pub fn save_png(&self, path: &Path) -> std::io::Result<()> {
-        let tmp = path.with_extension("png.tmp");
-        {
-            let file = std::fs::File::create(&tmp)?;
-            let mut enc = png::Encoder::new(BufWriter::new(file), self.width, self.height);
+        crate::fsutil::write_atomic_with(path, |out| {
+            let mut enc = png::Encoder::new(out, self.width, self.height);
             enc.set_color(png::ColorType::Rgb);
             enc.set_depth(png::BitDepth::Eight);
             enc.set_source_srgb(png::SrgbRenderingIntent::Perceptual);
             let mut w = enc.write_header().map_err(std::io::Error::other)?;
             w.write_image_data(&self.data).map_err(std::io::Error::other)?;
-            w.finish().map_err(std::io::Error::other)?;
-        }
-        std::fs::rename(&tmp, path)
+            w.finish().map_err(std::io::Error::other)
+        })
     }
 
     /// Reads an 8-bit RGB or RGBA PNG.

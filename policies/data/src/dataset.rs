@@ -67,7 +67,7 @@ pub fn vector_features() -> Vec<VectorFeature> {
     let s = |v: &[&str]| v.iter().map(|x| (*x).to_string()).collect::<Vec<_>>();
     let pose = ["x", "y", "z", "qw", "qx", "qy", "qz"];
     let mut kp = Vec::new();
-    for n in h2r_sim::hand::KEYPOINT_NAMES {
+    for n in h2r_types::hand::KEYPOINT_NAMES {
         for a in ["x", "y", "z"] {
             kp.push(format!("{n}.{a}"));
         }
@@ -113,12 +113,7 @@ pub fn episode_paths(root: &Path, episode: u32) -> (PathBuf, PathBuf, [PathBuf; 
 }
 
 fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), DatasetError> {
-    if let Some(p) = path.parent() {
-        std::fs::create_dir_all(p).map_err(io(p))?;
-    }
-    let tmp = tmp_path(path);
-    std::fs::write(&tmp, bytes).map_err(io(&tmp))?;
-    std::fs::rename(&tmp, path).map_err(io(path))
+    h2r_types::fsutil::write_atomic(path, bytes).map_err(io(path))
 }
 
 /// `NAME.tmp` beside `path`.
@@ -130,17 +125,14 @@ pub fn tmp_path(path: &Path) -> PathBuf {
 }
 
 fn write_parquet(path: &Path, batch: &RecordBatch) -> Result<(), DatasetError> {
-    if let Some(p) = path.parent() {
-        std::fs::create_dir_all(p).map_err(io(p))?;
-    }
-    let tmp = tmp_path(path);
-    let file = File::create(&tmp).map_err(io(&tmp))?;
     let props = WriterProperties::builder().set_compression(Compression::SNAPPY).build();
-    let err = |e: parquet::errors::ParquetError| DatasetError::Io { path: tmp.clone(), message: e.to_string() };
-    let mut w = ArrowWriter::try_new(file, batch.schema(), Some(props)).map_err(err)?;
-    w.write(batch).map_err(err)?;
-    w.close().map_err(err)?;
-    std::fs::rename(&tmp, path).map_err(io(path))
+    h2r_types::fsutil::write_atomic_with(path, |out| {
+        let mut w = ArrowWriter::try_new(out, batch.schema(), Some(props)).map_err(std::io::Error::other)?;
+        w.write(batch).map_err(std::io::Error::other)?;
+        w.close().map_err(std::io::Error::other)?;
+        Ok(())
+    })
+    .map_err(io(path))
 }
 
 fn read_parquet(path: &Path) -> Result<Vec<RecordBatch>, DatasetError> {

@@ -7,94 +7,16 @@
 
 use std::collections::VecDeque;
 
-use h2r_scenes::{EpisodeSpec, GlyphSet, Predicate, Step, TaskSpec};
+use h2r_scenes::skills::{min_jerk, pen_runs, push_plan, stroke_yaws, top_grasp, wrap, PushPlan, SkillConfig, CRUISE_CLEARANCE};
+use h2r_scenes::{EpisodeSpec, GlyphSet, Step, TaskSpec};
 use h2r_sim::math::{down_rotation, Iso, Pose};
 use h2r_sim::physics::{ObjectSpec, Shape};
-use h2r_sim::rng::Rng;
 use nalgebra::{Translation3, UnitQuaternion, Vector3};
 
-use crate::policy::{Action, EpisodeContext, Observation, Policy, PolicyError, PolicyInputs, PrivilegedState};
-
-/// Planner settings. Every default is documented.
-#[derive(Clone, Debug)]
-pub struct ScriptedConfig {
-    /// Cruise height of the TCP above the table, metres. Default 0.15.
-    pub cruise_z: f64,
-    /// TCP speed for moves, m/s. Default 0.3.
-    pub speed: f64,
-    /// TCP speed while pushing, m/s. Default 0.12.
-    pub push_speed: f64,
-    /// TCP speed while the pen touches the desk, m/s. Default 0.04.
-    pub write_speed: f64,
-    /// Shortest move, seconds. Default 0.5.
-    pub min_move_s: f64,
-    /// Time to close or open the gripper, seconds. Default 0.5.
-    pub gripper_s: f64,
-    /// How far below the object's centre the fingertips go, metres. Default 0.012.
-    pub grasp_depth: f64,
-    /// Lowest fingertip height, metres. Default 0.002.
-    pub min_tcp_z: f64,
-    /// How far below the rim the fingertips grip a cup or a standing pen, metres: the pads (4.5 cm)
-    /// stay below the rim, whose edge near a pad blocked the fingers in rapier. Default 0.055.
-    pub rim_grasp: f64,
-    /// How far below a standing pen's top the fingertips grip it: the palm (the gripper base, 6.2 cm
-    /// above the fingertips) then rests on the pen's top. Default 0.0615.
-    pub palm_grasp: f64,
-    /// Release height of the object's bottom above the support's top, metres. Default 0.01.
-    pub release_gap: f64,
-    /// Fingertip height while pushing, metres. Default 0.004.
-    pub push_z: f64,
-    /// Gap between the pusher and the object before a push, metres. Default 0.03.
-    pub push_gap: f64,
-    /// Extra push distance beyond the script's, metres. Default 0.025.
-    pub push_margin: f64,
-    /// How far the pen is pressed below the desk surface while writing, metres. Default 0.002.
-    pub pen_press: f64,
-    /// Most the TCP follows a pen that slipped up in the grasp while drawing, metres (pressing is
-    /// what makes it slip: following without a limit pushes it through the grasp). Default 0.004.
-    pub max_slip_follow: f64,
-    /// Pen-tip height when moving between strokes, metres. Default 0.015.
-    pub pen_lift: f64,
-    /// Grip the pen again when its tip is this far off the jaws' axis, metres. Default 0.005.
-    pub pen_regrip_offset: f64,
-    /// Grip the pen again when it tilts more than this, degrees. Default 3.
-    pub pen_regrip_tilt_deg: f64,
-    /// A pen tilted more than this has fallen over; the planner gives up, degrees. Default 45.
-    pub pen_fallen_deg: f64,
-    /// Height of the pen's tip above the desk when setting it down, metres. Default 0.002.
-    pub pen_set_gap: f64,
-    /// Hold time at the end of `hold_upright`, seconds. Default 1.0.
-    pub hold_s: f64,
-}
-
-impl Default for ScriptedConfig {
-    fn default() -> Self {
-        Self {
-            cruise_z: 0.15,
-            speed: 0.3,
-            push_speed: 0.12,
-            write_speed: 0.04,
-            min_move_s: 0.5,
-            gripper_s: 0.5,
-            grasp_depth: 0.012,
-            min_tcp_z: 0.002,
-            rim_grasp: 0.055,
-            palm_grasp: 0.0615,
-            release_gap: 0.01,
-            push_z: 0.004,
-            push_gap: 0.03,
-            push_margin: 0.025,
-            pen_press: 0.002,
-            max_slip_follow: 0.002,
-            pen_lift: 0.015,
-            hold_s: 1.0,
-            pen_regrip_offset: 0.005,
-            pen_regrip_tilt_deg: 3.0,
-            pen_set_gap: 0.002,
-            pen_fallen_deg: 45.0,
-        }
-    }
-}
+use h2r_policy::{
+    Action, EpisodeContext, Observation, Policy, PolicyError, PolicyInputs, PrivilegedEpisode, PrivilegedState,
+};
+use h2r_scenes::EpisodeFacts;
 
 #[derive(Clone, Debug)]
 struct Segment {
@@ -143,7 +65,7 @@ enum Skill {
 
 #[derive(Debug)]
 pub struct ScriptedPolicy {
-    cfg: ScriptedConfig,
+    cfg: SkillConfig,
     glyphs: Option<GlyphSet>,
     /// Object specs of the episode by name (instances and materials applied).
     objects: Vec<ObjectSpec>,
@@ -161,54 +83,12 @@ pub struct ScriptedPolicy {
     tcp_actual: Iso,
 }
 
-/// The old name of the pick-and-place planner.
-pub type ScriptedPickPlace = ScriptedPolicy;
-
 fn fail(message: String) -> PolicyError {
     PolicyError::Failed { policy: "scripted".into(), message }
 }
 
 fn at(x: f64, y: f64, z: f64, yaw: f64) -> Iso {
     Iso::from_parts(Translation3::new(x, y, z), down_rotation(yaw))
-}
-
-fn wrap(a: f64, period: f64) -> f64 {
-    a - period * (a / period).round()
-}
-
-fn min_jerk(s: f64) -> f64 {
-    let s = s.clamp(0.0, 1.0);
-    s * s * s * (10.0 - 15.0 * s + 6.0 * s * s)
-}
-
-/// Jaw yaw and TCP height of the planner's top-down grasp of `shape` at `pose` (the human
-/// demonstrations use the same rule, so the retargeted robot grasps as the scripted one does).
-#[must_use]
-pub fn top_grasp(c: &ScriptedConfig, shape: &Shape, pose: &Iso) -> (f64, f64) {
-    let z = pose.translation.vector.z;
-    let (_, _, obj_yaw) = pose.rotation.euler_angles();
-    let q = std::f64::consts::FRAC_PI_2;
-    match shape {
-        // Jaws across the rod: tool x along its axis.
-        Shape::Capsule { .. } | Shape::Chain { .. } => {
-            let a = pose.rotation * Vector3::x();
-            (wrap(a.y.atan2(a.x), std::f64::consts::PI), (z - c.grasp_depth).max(c.min_tcp_z))
-        }
-        Shape::Cup { height, segments, .. } => {
-            let seg = std::f64::consts::TAU / f64::from((*segments).max(6));
-            (wrap(obj_yaw, seg), (z + height / 2.0 - c.rim_grasp).max(c.min_tcp_z))
-        }
-        // A standing cylinder or tall box (a pen) is gripped below its top.
-        Shape::Cylinder { height, radius } if *height > 2.0 * radius => {
-            (0.0, (z + height / 2.0 - c.rim_grasp).max(c.min_tcp_z))
-        }
-        // A standing pen: gripped with its top against the gripper's palm, so pressing on the
-        // desk cannot push it up through the fingers.
-        Shape::Box { size } if size[2] > 2.0 * size[0].max(size[1]) => {
-            (wrap(obj_yaw, q), (z + size[2] / 2.0 - c.palm_grasp).max(c.min_tcp_z))
-        }
-        _ => (wrap(obj_yaw, q), (z - c.grasp_depth).max(c.min_tcp_z)),
-    }
 }
 
 fn norm2(d: [f64; 2]) -> [f64; 2] {
@@ -218,7 +98,7 @@ fn norm2(d: [f64; 2]) -> [f64; 2] {
 
 impl ScriptedPolicy {
     #[must_use]
-    pub fn new(cfg: ScriptedConfig) -> Self {
+    pub fn new(cfg: SkillConfig) -> Self {
         Self {
             cfg,
             glyphs: None,
@@ -228,7 +108,7 @@ impl ScriptedPolicy {
             from: None,
             home: None,
             seg_t: 0.0,
-            frame_dt: 1.0 / 30.0,
+            frame_dt: 1.0 / f64::from(h2r_types::CONTROL_HZ),
             finished: false,
             carry_offset: 0.0,
             tcp_actual: Iso::identity(),
@@ -340,7 +220,7 @@ impl ScriptedPolicy {
                 };
                 let place_center_z = top + shape.half_height() + c.release_gap;
                 let place_z = (place_center_z - self.carry_offset).max(c.min_tcp_z);
-                let cruise = c.cruise_z.max(grasp_z + 0.1);
+                let cruise = c.cruise_z.max(grasp_z + CRUISE_CLEARANCE);
                 self.push_move(&mut prev, at(o.x, o.y, cruise, yaw), 0.0, c.speed);
                 self.push_move(&mut prev, at(o.x, o.y, grasp_z, yaw), 0.0, c.speed);
                 self.push_move(&mut prev, at(o.x, o.y, grasp_z, yaw), 1.0, c.speed);
@@ -475,159 +355,23 @@ impl ScriptedPolicy {
     }
 }
 
-/// The object's extent from its centre along `d` and its half width across `d`, on the table.
-/// A push along the table: the tool's yaw (x along the push), the gripper command that spreads
-/// the pads across the face, and the start and end of the TCP's path at `push_z`.
-#[derive(Clone, Copy, Debug, PartialEq)]
-pub struct PushPlan {
-    pub yaw: f64,
-    pub grip: f32,
-    pub start: [f64; 2],
-    pub end: [f64; 2],
-}
-
-/// The planner's push of `shape` at `pose` by `distance` along the unit direction `d` (the human
-/// demonstrations use the same geometry).
-#[must_use]
-pub fn push_plan(c: &ScriptedConfig, shape: &Shape, pose: &Iso, d: [f64; 2], distance: f64) -> PushPlan {
-    let o = pose.translation.vector;
-    // Tool x along the push; the two pads, spread across it, touch the object's face.
-    let yaw = d[1].atan2(d[0]);
-    let (extent, half_width) = push_extent(shape, pose, d);
-    let spread = (0.6 * half_width).min(0.047);
-    let grip = ((0.047 - spread) / 0.042).clamp(0.0, 1.0) as f32;
-    // Where the pads meet the face: a round face is met off its centre line.
-    let contact = match shape {
-        Shape::Cylinder { radius, .. } | Shape::Cup { radius, .. } if spread < *radius => {
-            (radius * radius - spread * spread).sqrt()
-        }
-        _ => extent,
-    };
-    let pad_front = 0.01;
-    let back = contact + pad_front + c.push_gap;
-    let start = [o.x - d[0] * back, o.y - d[1] * back];
-    let travel = distance + c.push_margin + c.push_gap;
-    let end = [start[0] + d[0] * travel, start[1] + d[1] * travel];
-    PushPlan { yaw, grip, start, end }
-}
-
-fn push_extent(shape: &Shape, pose: &Iso, d: [f64; 2]) -> (f64, f64) {
-    match shape {
-        Shape::Box { size } => {
-            let ax = pose.rotation * Vector3::x();
-            let ay = pose.rotation * Vector3::y();
-            let along = |v: &Vector3<f64>| (v.x * d[0] + v.y * d[1]).abs();
-            let across = |v: &Vector3<f64>| (-v.x * d[1] + v.y * d[0]).abs();
-            (
-                along(&ax) * size[0] / 2.0 + along(&ay) * size[1] / 2.0,
-                across(&ax) * size[0] / 2.0 + across(&ay) * size[1] / 2.0,
-            )
-        }
-        other => (other.footprint_radius(), other.footprint_radius()),
-    }
-}
-
-/// The desk runs (polylines, metres) the pen draws for a writing step of `task`: the episode's glyph
-/// placed in the `trace_matches` square (`write`), or the seeded random strokes of play writing
-/// (`scribble`, derived from the episode's seed and index), each split where it turns sharply.
-/// `glyphs` caches the bundled stroke font. Other steps have no runs (an error).
-pub fn pen_runs(
-    task: &TaskSpec,
-    spec: &EpisodeSpec,
-    step: &Step,
-    glyphs: &mut Option<GlyphSet>,
-) -> Result<Vec<Vec<[f64; 2]>>, String> {
-    let lines = match step {
-        Step::Write { .. } => {
-            let glyph = spec.glyph.as_deref().ok_or(
-                "the episode names no glyph (glyphs are written on the brand_new axis: --axis brand_new --glyphs H,R)",
-            )?;
-            if glyphs.is_none() {
-                *glyphs = Some(GlyphSet::bundled().map_err(|e| e.to_string())?);
-            }
-            let strokes = glyphs.as_ref().and_then(|g| g.get(glyph)).ok_or_else(|| format!("no glyph `{glyph}`"))?;
-            let (center, size) = find_trace_area(&task.goal).ok_or("no trace_matches goal")?;
-            h2r_scenes::predicate::glyph_on_desk(strokes, center, size)
-        }
-        Step::Scribble { center, size, strokes, .. } => {
-            let mut rng = Rng::derive(spec.seed, &[task.name.0.as_str(), "scribble", &spec.index.to_string()]);
-            (0..*strokes)
-                .map(|_| {
-                    (0..3)
-                        .map(|_| [center[0] + rng.uniform(-0.5, 0.5) * size, center[1] + rng.uniform(-0.5, 0.5) * size])
-                        .collect()
-                })
-                .collect()
-        }
-        other => return Err(format!("the step {other:?} draws nothing")),
-    };
-    Ok(lines.iter().flat_map(|l| split_runs(l)).collect())
-}
-
-/// The tool yaw for each segment of a run: the jaws along the segment (the desk's drag then pushes
-/// the pen into a pad instead of pivoting it between the pads). The first is the one (mod a half
-/// turn) nearest the home pose's yaw 0, turned to in the air; starting from the previous run's yaw
-/// instead drifts the wrist towards its limits over a glyph, where the arm lurches with the pen on
-/// the desk (the pen then tilts in the grasp). Each next one is the nearest to its predecessor.
-#[must_use]
-pub fn stroke_yaws(run: &[[f64; 2]]) -> Vec<f64> {
-    let mut yaws = Vec::new();
-    let mut y_prev = 0.0;
-    for w in run.windows(2) {
-        let (dx, dy) = (w[1][0] - w[0][0], w[1][1] - w[0][1]);
-        let y = y_prev + wrap(dx.atan2(-dy) - y_prev, std::f64::consts::PI);
-        yaws.push(y);
-        y_prev = y;
-    }
-    yaws
-}
-
-/// Splits a polyline where it turns by more than 35°: the pen lifts there and the jaws turn in the
-/// air to follow the next run.
-fn split_runs(stroke: &[[f64; 2]]) -> Vec<Vec<[f64; 2]>> {
-    let mut runs = vec![Vec::new()];
-    let mut prev_dir: Option<f64> = None;
-    for w in stroke.windows(2) {
-        let dir = (w[1][1] - w[0][1]).atan2(w[1][0] - w[0][0]);
-        if let Some(pd) = prev_dir {
-            if wrap(dir - pd, std::f64::consts::TAU).abs() > 35f64.to_radians() {
-                runs.push(Vec::new());
-            }
-        }
-        if let Some(r) = runs.last_mut() {
-            if r.is_empty() {
-                r.push(w[0]);
-            }
-            r.push(w[1]);
-        }
-        prev_dir = Some(dir);
-    }
-    runs.retain(|r| r.len() >= 2);
-    runs
-}
-
-/// Centre and size of the first `trace_matches` goal.
-fn find_trace_area(goal: &[Predicate]) -> Option<([f64; 2], f64)> {
-    goal.iter().find_map(|p| match p {
-        Predicate::TraceMatches { center, size, .. } => Some((*center, *size)),
-        other => find_trace_area(other.children()),
-    })
-}
-
 impl Policy for ScriptedPolicy {
     fn name(&self) -> &str {
         "scripted"
     }
 
     fn inputs(&self) -> PolicyInputs {
-        PolicyInputs { robot_rgb: false, proprio: true, privileged_state: true }
+        PolicyInputs { proprio: true, privileged_state: true, ..PolicyInputs::default() }
     }
 
-    fn reset(&mut self, ctx: &EpisodeContext<'_>) -> Result<(), PolicyError> {
-        self.objects = ctx.spec.objects.iter().filter_map(|p| ctx.spec.object_spec(ctx.task, p)).collect();
-        self.skills = self.skills_for(ctx.task, ctx.spec).map_err(|e| match e {
+    fn reset(&mut self, _ctx: &EpisodeContext<'_>, privileged: Option<&PrivilegedEpisode<'_>>) -> Result<(), PolicyError> {
+        let Some(EpisodeFacts { task, spec }) = privileged.and_then(PrivilegedEpisode::get::<EpisodeFacts>) else {
+            return Err(PolicyError::MissingInput { policy: "scripted".into(), input: "privileged_state" });
+        };
+        self.objects = spec.objects.iter().filter_map(|p| spec.object_spec(task, p)).collect();
+        self.skills = self.skills_for(task, spec).map_err(|e| match e {
             PolicyError::Failed { message, .. } => {
-                PolicyError::Unsupported { policy: "scripted".into(), task: ctx.task.name.0.clone(), message }
+                PolicyError::Unsupported { policy: "scripted".into(), task: task.name.0.clone(), message }
             }
             other => other,
         })?;
@@ -643,9 +387,12 @@ impl Policy for ScriptedPolicy {
         let Some(state) = obs.privileged else {
             return Err(PolicyError::MissingInput { policy: "scripted".into(), input: "privileged_state" });
         };
-        self.tcp_actual = obs.proprio.tcp.to_iso();
+        let Some(proprio) = obs.proprio else {
+            return Err(PolicyError::MissingInput { policy: "scripted".into(), input: "proprio" });
+        };
+        self.tcp_actual = proprio.tcp.to_iso();
         if self.from.is_none() {
-            let start = obs.proprio.tcp.to_iso();
+            let start = proprio.tcp.to_iso();
             self.from = Some((start, 0.0));
             self.home = Some(start);
         }

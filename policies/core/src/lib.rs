@@ -1,0 +1,165 @@
+//! h2r-policy: the seam between the harness and a policy — what a policy may see, what it returns.
+//!
+//! A policy declares its inputs ([`PolicyInputs`]) and the harness hands it exactly those, nothing
+//! more. The unprivileged inputs are the robot camera, proprioception, the task instruction and the
+//! human demonstration video of the episode ([`HumanVideo`]); with them comes an opaque noise seed.
+//! The episode's placements, its task script and the simulator's state are privileged: only a
+//! policy that declares `privileged_state` receives them, and reports mark its runs.
+//!
+//! This crate depends on `h2r-types` alone, so learned policies build against it without the
+//! simulator, the renderer or the task definitions.
+
+#![forbid(unsafe_code)]
+
+use std::any::Any;
+
+pub use h2r_types::{Pose, RgbImage};
+
+/// Robot proprioception.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Proprio {
+    /// Arm joint positions, radians.
+    pub joint_positions: Vec<f64>,
+    /// Arm joint velocities, rad/s.
+    pub joint_velocities: Vec<f64>,
+    /// TCP pose in the robot base frame.
+    pub tcp: Pose,
+    /// Measured gripper closure in [0, 1] (0 open).
+    pub gripper: f64,
+}
+
+/// Simulator state a privileged policy may read.
+#[derive(Clone, Debug, PartialEq)]
+pub struct PrivilegedState {
+    /// Object poses by name, in the robot base frame, in the task's object order.
+    pub objects: Vec<(String, Pose)>,
+}
+
+impl PrivilegedState {
+    #[must_use]
+    pub fn object(&self, name: &str) -> Option<&Pose> {
+        self.objects.iter().find(|(n, _)| n == name).map(|(_, p)| p)
+    }
+}
+
+/// The human demonstration of the episode as a video: the human workspace (the same table and
+/// objects, a human hand doing the task) filmed from the robot camera's viewpoint, as the paper's
+/// policy is conditioned on it. Pixels only: no keypoints, no poses.
+#[derive(Clone, Debug, PartialEq)]
+pub struct HumanVideo {
+    /// Frames per second.
+    pub fps: f64,
+    pub frames: Vec<RgbImage>,
+}
+
+/// One control frame's observation. Each input is present only when the policy declared it.
+#[derive(Clone, Copy, Debug)]
+pub struct Observation<'a> {
+    pub frame: u32,
+    pub time_s: f64,
+    /// The robot camera's image this frame (`robot_rgb`).
+    pub robot_rgb: Option<&'a RgbImage>,
+    /// Joint and TCP state (`proprio`).
+    pub proprio: Option<&'a Proprio>,
+    /// Simulator object poses (`privileged_state`).
+    pub privileged: Option<&'a PrivilegedState>,
+}
+
+/// An absolute TCP target in the robot base frame and a gripper command in [0, 1] (0 open, 1 closed).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Action {
+    pub tcp: Pose,
+    pub gripper: f32,
+}
+
+/// Which inputs a policy consumes; the harness hands it these and no others. Privileged inputs are
+/// explicit, and reports mark the runs of policies that declare them.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize)]
+pub struct PolicyInputs {
+    /// The robot camera's RGB image, every frame.
+    pub robot_rgb: bool,
+    /// Joint positions and velocities, TCP pose, gripper closure, every frame.
+    pub proprio: bool,
+    /// The task's instruction text, at reset.
+    pub instruction: bool,
+    /// The episode's human demonstration video, at reset.
+    pub human_video: bool,
+    /// Privileged: the episode's spec and task script at reset, and the simulator's object poses
+    /// every frame.
+    pub privileged_state: bool,
+}
+
+impl PolicyInputs {
+    #[must_use]
+    pub fn is_privileged(&self) -> bool {
+        self.privileged_state
+    }
+}
+
+/// What every policy is told at the start of an episode: its declared unprivileged inputs. It
+/// holds nothing from which the episode's placements could be re-sampled (no spec, task id, seed,
+/// index or axis).
+#[derive(Clone, Copy, Debug)]
+pub struct EpisodeContext<'a> {
+    /// The task's instruction (`instruction`).
+    pub instruction: Option<&'a str>,
+    /// The episode's human demonstration (`human_video`).
+    pub human_video: Option<&'a HumanVideo>,
+    /// A seed for the policy's own randomness (for example diffusion sampling): the same for the
+    /// same episode, different across episodes, and a one-way hash of the episode, so it says
+    /// nothing about the placements.
+    pub noise_seed: u64,
+}
+
+/// The episode as the simulator knows it, handed at reset to privileged policies only. This crate
+/// knows nothing of tasks or scenes, so the value is opaque here: the harness wraps its own type
+/// (`h2r_scenes::EpisodeFacts`) and the reference policies take it out with [`Self::get`].
+#[derive(Clone, Copy)]
+pub struct PrivilegedEpisode<'a> {
+    value: &'a (dyn Any + Send + Sync),
+}
+
+impl std::fmt::Debug for PrivilegedEpisode<'_> {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("PrivilegedEpisode").finish_non_exhaustive()
+    }
+}
+
+impl<'a> PrivilegedEpisode<'a> {
+    #[must_use]
+    pub fn new<T: Any + Send + Sync>(value: &'a T) -> Self {
+        Self { value }
+    }
+
+    /// The wrapped value, if it is a `T`.
+    #[must_use]
+    pub fn get<T: Any>(&self) -> Option<&'a T> {
+        self.value.downcast_ref()
+    }
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum PolicyError {
+    #[error("policy `{policy}` cannot run task `{task}`: {message}")]
+    Unsupported { policy: String, task: String, message: String },
+    #[error("policy `{policy}` is missing input `{input}`")]
+    MissingInput { policy: String, input: &'static str },
+    #[error("policy `{policy}`: {message}")]
+    Failed { policy: String, message: String },
+}
+
+/// A robot policy. One instance runs one episode at a time; workers each own an instance.
+pub trait Policy: Send {
+    fn name(&self) -> &str;
+    fn inputs(&self) -> PolicyInputs;
+    /// Called once per episode before the first `act`. `privileged` is `Some` only for policies
+    /// whose inputs declare `privileged_state`.
+    fn reset(&mut self, ctx: &EpisodeContext<'_>, privileged: Option<&PrivilegedEpisode<'_>>)
+        -> Result<(), PolicyError>;
+    /// One action, or a chunk executed one per frame.
+    fn act(&mut self, obs: &Observation<'_>) -> Result<Vec<Action>, PolicyError>;
+    /// Whether the policy considers the episode finished (the runner then evaluates and stops).
+    fn done(&self) -> bool {
+        false
+    }
+}
