@@ -4,11 +4,9 @@
 //! the end. `run.json`, written first, says what the folder holds, so an interrupted run resumes
 //! (`--resume`) with its finished episodes kept and none repeated.
 
-use std::collections::BTreeMap;
 use std::io::Write;
 use std::path::{Path, PathBuf};
-use std::sync::atomic::{AtomicUsize, Ordering};
-use std::sync::{mpsc, Arc};
+use std::sync::Arc;
 
 use h2r_policies::make_policy;
 use anyhow::{anyhow, bail, Context, Result};
@@ -28,6 +26,7 @@ use h2r_types::fnv1a;
 use crate::results::{write_atomic, EpisodeSetInfo, Results, RunMeta, GIT_COMMIT};
 use crate::env::Env;
 use crate::frames::FrameFiles;
+use crate::pool::run_ordered;
 use crate::runner::{run_episode_recorded, EpisodeResult, Failure};
 
 #[derive(Clone, Debug)]
@@ -382,6 +381,14 @@ fn prepare_out(opts: &EvalOptions, manifest: &RunManifest, mine: &[&Job]) -> Res
     Ok(Vec::new())
 }
 
+/// A worker's own policy, environment and recorders.
+struct Worker {
+    policy: Box<dyn h2r_policies::Policy>,
+    env: Env,
+    files: FrameFiles,
+    rerun: Option<RerunRecorder>,
+}
+
 pub fn run_eval(opts: &EvalOptions) -> Result<Results> {
     if let Some(episodes) = opts.episodes {
         if episodes == 0 || episodes > 100_000 {
@@ -437,6 +444,7 @@ pub fn run_eval(opts: &EvalOptions) -> Result<Results> {
     // The policy name is checked before any work starts.
     let probe_policy = make_policy(&opts.policy, &model)?;
     let inputs = probe_policy.inputs();
+    let checkpoint = probe_policy.checkpoint();
     drop(probe_policy);
     opts.camera.validate().map_err(|e| anyhow!("camera: {e}"))?;
     check_writable(&opts.out, "--out")?;
@@ -493,7 +501,12 @@ pub fn run_eval(opts: &EvalOptions) -> Result<Results> {
     let jsonl_path = opts.out.join("episodes.jsonl");
     let results_path = opts.out.join("results.json");
     // A stale results.json must not survive a failed run; run.json says what the folder holds.
-    let _ = std::fs::remove_file(&results_path);
+    match std::fs::remove_file(&results_path) {
+        Err(e) if e.kind() != std::io::ErrorKind::NotFound => {
+            bail!("--out {}: cannot remove the old results.json: {e}", opts.out.display())
+        }
+        _ => {}
+    }
     let mut manifest_bytes = serde_json::to_vec_pretty(&manifest)?;
     manifest_bytes.push(b'\n');
     let run_path = opts.out.join("run.json");
@@ -526,121 +539,69 @@ pub fn run_eval(opts: &EvalOptions) -> Result<Results> {
     };
 
     let start = kept.len();
-    let next = AtomicUsize::new(start);
-    let (tx, rx) = mpsc::channel::<Result<(usize, EpisodeResult)>>();
-    let workers = opts.workers.min(mine.len() - start);
     let mut done: Vec<EpisodeResult> = kept;
+    let mut successes = done.iter().filter(|r| r.success).count();
     let adapter = std::sync::Mutex::new(if render { None } else { Some("none".to_string()) });
-    std::thread::scope(|scope| -> Result<()> {
-        for _ in 0..workers {
-            let tx = tx.clone();
-            let (model, mine, next, adapter) = (model.clone(), &mine, &next, &adapter);
-            let policy_name = opts.policy.clone();
-            let frames = opts.frames.clone();
-            let video = opts.video.clone();
-            let rerun = opts.rerun.clone();
-            let (materials, look, camera) = (materials.clone(), look.clone(), opts.camera.clone());
-            scope.spawn(move || {
-                let setup = || -> Result<(Box<dyn h2r_policies::Policy>, Env)> {
-                    let policy = make_policy(&policy_name, &model)?;
-                    let renderer = if render { Some(Renderer::new()?) } else { None };
-                    if let (Some(r), Ok(mut a)) = (&renderer, adapter.lock()) {
-                        a.get_or_insert_with(|| r.adapter().to_string());
-                    }
-                    let env =
-                        Env::new(model, SimConfig::default(), camera.clone(), renderer, materials.clone(), look.clone());
-                    Ok((policy, env))
-                };
-                let mut files = FrameFiles::new(frames, video);
-                let (mut policy, mut env) = match setup() {
-                    Ok(x) => x,
-                    Err(e) => {
-                        let _ = tx.send(Err(e));
-                        return;
-                    }
-                };
-                let mut recorder: Option<RerunRecorder> = None;
-                loop {
-                    let k = next.fetch_add(1, Ordering::SeqCst);
-                    let Some(&(j, job)) = mine.get(k) else { break };
-                    let record = rerun.as_ref().is_some_and(|r| r.wants(j));
-                    let outcome = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
-                        if record {
-                            let rec = match recorder.as_mut() {
-                                Some(r) => r,
-                                None => recorder.insert(RerunRecorder::new(Target::Dir(
-                                    rerun.as_ref().map(|r| r.dir.clone()).unwrap_or_default(),
-                                ))),
-                            };
-                            let r = run_episode_recorded(
-                                &job.task,
-                                &job.spec,
-                                policy.as_mut(),
-                                &mut env,
-                                &mut (&mut files, &mut *rec),
-                            );
-                            rec.take_error().map_or(Ok(r), Err)
-                        } else {
-                            Ok(run_episode_recorded(&job.task, &job.spec, policy.as_mut(), &mut env, &mut files))
-                        }
-                    }));
-                    let msg = match outcome {
-                        Ok(Ok(r)) => Ok((k, r)),
-                        Ok(Err(e)) => Err(e.context(format!("recording episode {j}"))),
-                        Err(panic) => {
-                            // A panicking policy (or part of the harness) fails this episode with its
-                            // message; the next episode starts from a fresh policy.
-                            let text = panic
-                                .downcast_ref::<String>()
-                                .cloned()
-                                .or_else(|| panic.downcast_ref::<&str>().map(|s| (*s).to_string()))
-                                .unwrap_or_else(|| "unknown panic".into());
-                            match make_policy(&policy_name, &env.model) {
-                                Ok(p) => policy = p,
-                                Err(e) => {
-                                    let _ = tx.send(Err(e.into()));
-                                    return;
-                                }
-                            }
-                            Ok((k, EpisodeResult::failed(&job.spec, Failure::Panic(text))))
-                        }
-                    };
-                    if tx.send(msg).is_err() {
-                        break;
-                    }
-                }
-            });
+    let make_worker = || -> Result<Worker> {
+        let policy = make_policy(&opts.policy, &model)?;
+        let renderer = if render { Some(Renderer::new()?) } else { None };
+        if let (Some(r), Ok(mut a)) = (&renderer, adapter.lock()) {
+            a.get_or_insert_with(|| r.adapter().to_string());
         }
-        drop(tx);
-        let mut pending: BTreeMap<usize, EpisodeResult> = BTreeMap::new();
-        let mut next_to_write = start;
-        let mut successes = done.iter().filter(|r| r.success).count();
-        for msg in rx.iter() {
-            let (i, r) = match msg {
-                Ok(x) => x,
-                Err(e) => {
-                    // Stop handing out work; the other workers finish their current episode.
-                    next.store(usize::MAX / 2, Ordering::SeqCst);
-                    bar.abandon();
-                    return Err(e);
-                }
-            };
-            successes += usize::from(r.success);
-            pending.insert(i, r);
-            while let Some(r) = pending.remove(&next_to_write) {
-                // One write per line, flushed: a kill leaves at most a torn last line.
-                let mut line = serde_json::to_vec(&r)?;
-                line.push(b'\n');
-                jsonl.write_all(&line)?;
-                jsonl.flush()?;
-                done.push(r);
-                next_to_write += 1;
+        let env = Env::new(model.clone(), SimConfig::default(), opts.camera.clone(), renderer, materials.clone(), look.clone());
+        Ok(Worker { policy, env, files: FrameFiles::new(opts.frames.clone(), opts.video.clone()), rerun: None })
+    };
+    let run_job = |w: &mut Worker, k: usize| -> Result<EpisodeResult> {
+        let (j, job) = mine[k];
+        let record = opts.rerun.as_ref().is_some_and(|r| r.wants(j));
+        let outcome = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+            if record {
+                let dir = opts.rerun.as_ref().map(|r| r.dir.clone()).unwrap_or_default();
+                let rec = w.rerun.get_or_insert_with(|| RerunRecorder::new(Target::Dir(dir)));
+                let r = run_episode_recorded(
+                    &job.task,
+                    &job.spec,
+                    w.policy.as_mut(),
+                    &mut w.env,
+                    &mut (&mut w.files, &mut *rec),
+                );
+                rec.take_error().map_or(Ok(r), Err)
+            } else {
+                Ok(run_episode_recorded(&job.task, &job.spec, w.policy.as_mut(), &mut w.env, &mut w.files))
             }
-            bar.inc(1);
-            bar.set_message(format!("{successes} successes"));
+        }));
+        match outcome {
+            Ok(Ok(r)) => Ok(r),
+            Ok(Err(e)) => Err(e.context(format!("recording episode {j}"))),
+            Err(panic) => {
+                // A panicking policy (or part of the harness) fails this episode with its message;
+                // the next episode starts from a fresh policy.
+                let text = panic
+                    .downcast_ref::<String>()
+                    .cloned()
+                    .or_else(|| panic.downcast_ref::<&str>().map(|s| (*s).to_string()))
+                    .unwrap_or_else(|| "unknown panic".into());
+                w.policy = make_policy(&opts.policy, &w.env.model)?;
+                Ok(EpisodeResult::failed(&job.spec, Failure::Panic(text)))
+            }
         }
+    };
+    let written = run_ordered(start..mine.len(), opts.workers, make_worker, run_job, |_, r| {
+        // One write per line, flushed: a kill leaves at most a torn last line.
+        let mut line = serde_json::to_vec(&r)?;
+        line.push(b'\n');
+        jsonl.write_all(&line)?;
+        jsonl.flush()?;
+        successes += usize::from(r.success);
+        done.push(r);
+        bar.inc(1);
+        bar.set_message(format!("{successes} successes"));
         Ok(())
-    })?;
+    });
+    if let Err(e) = written {
+        bar.abandon();
+        return Err(e);
+    }
     bar.finish_and_clear();
     jsonl.sync_all()?;
     if done.len() != mine.len() {
@@ -660,7 +621,7 @@ pub fn run_eval(opts: &EvalOptions) -> Result<Results> {
         seed: opts.seed,
         episode_set,
         adapter: adapter.unwrap_or_else(|| "none".into()),
-        policy_checkpoint: None,
+        policy_checkpoint: checkpoint,
         shard: opts.shard.map(|s| s.to_string()),
     };
     let results = Results::from_episodes(&meta, &done, &groups);

@@ -11,6 +11,7 @@ pub mod generate;
 pub mod merge;
 pub mod metrics;
 pub mod paired;
+pub mod pool;
 pub mod record;
 pub mod render_cmd;
 pub mod report;

@@ -118,17 +118,15 @@ fn save_depth_png(path: &std::path::Path, width: u32, height: u32, depth: &[f32]
             v.to_be_bytes()
         })
         .collect();
-    let tmp = path.with_extension("png.tmp");
-    {
-        let file = std::fs::File::create(&tmp).with_context(|| format!("cannot create {}", tmp.display()))?;
-        let mut enc = png::Encoder::new(std::io::BufWriter::new(file), width, height);
+    h2r_types::fsutil::write_atomic_with(path, |out| {
+        let mut enc = png::Encoder::new(out, width, height);
         enc.set_color(png::ColorType::Grayscale);
         enc.set_depth(png::BitDepth::Sixteen);
-        let mut w = enc.write_header()?;
-        w.write_image_data(&mm)?;
-        w.finish()?;
-    }
-    std::fs::rename(&tmp, path).with_context(|| format!("cannot write {}", path.display()))?;
+        let mut w = enc.write_header().map_err(std::io::Error::other)?;
+        w.write_image_data(&mm).map_err(std::io::Error::other)?;
+        w.finish().map_err(std::io::Error::other)
+    })
+    .with_context(|| format!("cannot write {}", path.display()))?;
     Ok(())
 }
 

@@ -6,13 +6,11 @@
 //! every row (the sets are sampled per index, so the first `N` of a row are its committed first `N`).
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
-use std::sync::Arc;
 
 use h2r_eval::{run_episode, run_eval, Env, EpisodeResult, EvalOptions, Results};
 use h2r_policies::make_policy;
 use h2r_scenes::suite::episode_set_file;
 use h2r_scenes::{load_suite, suites_dir, tasks_dir};
-use h2r_sim::robot::load_urdf;
 
 fn opts(suite: &str, episodes: u32, workers: usize, out: &std::path::Path) -> EvalOptions {
     EvalOptions {

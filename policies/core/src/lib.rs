@@ -162,4 +162,9 @@ pub trait Policy: Send {
     fn done(&self) -> bool {
         false
     }
+    /// What the policy's weights are (for example the checkpoint's SHA-256), recorded as
+    /// `policy_checkpoint` in `results.json`; `None` for policies without weights.
+    fn checkpoint(&self) -> Option<String> {
+        None
+    }
 }

@@ -35,7 +35,7 @@ pub struct SimConfig {
 impl Default for SimConfig {
     fn default() -> Self {
         Self {
-            control_hz: 30,
+            control_hz: h2r_types::CONTROL_HZ,
             substeps: 8,
             solver_iterations: 4,
             gravity: 9.81,
