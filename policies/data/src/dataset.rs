@@ -29,6 +29,7 @@ use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
 use parquet::arrow::ArrowWriter;
 use parquet::basic::Compression;
 use parquet::file::properties::WriterProperties;
+use serde::{Deserialize, Serialize};
 use serde_json::{json, Value};
 
 /// Episodes per chunk folder (LeRobot's default `chunks_size`).
@@ -112,6 +113,12 @@ pub fn episode_paths(root: &Path, episode: u32) -> (PathBuf, PathBuf, [PathBuf; 
     )
 }
 
+/// `value` as JSON text for the file `path` (an error, not an empty file, if it cannot be).
+fn json_text<T: Serialize>(path: &Path, value: &T, pretty: bool) -> Result<String, DatasetError> {
+    let text = if pretty { serde_json::to_string_pretty(value) } else { serde_json::to_string(value) };
+    text.map_err(|e| DatasetError::Corrupt { path: path.into(), message: e.to_string() })
+}
+
 fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), DatasetError> {
     h2r_types::fsutil::write_atomic(path, bytes).map_err(io(path))
 }
@@ -178,7 +185,7 @@ impl DatasetWriter {
             Self { root: root.into(), fps, width, height, features: vector_features(), committed: BTreeMap::new() };
         if fresh {
             std::fs::create_dir_all(root).map_err(io(root))?;
-            write_atomic(&gen_path, serde_json::to_string_pretty(generation).unwrap_or_default().as_bytes())?;
+            write_atomic(&gen_path, json_text(&gen_path, generation, true)?.as_bytes())?;
             w.write_info()?;
             return Ok(w);
         }
@@ -325,7 +332,7 @@ impl DatasetWriter {
             std::fs::rename(tmp, dst).map_err(io(dst))?;
         }
         let extras = self.root.join("h2r").join(format!("episode_{i:06}.json"));
-        write_atomic(&extras, serde_json::to_string(&rec.extras).unwrap_or_default().as_bytes())?;
+        write_atomic(&extras, json_text(&extras, &rec.extras, false)?.as_bytes())?;
 
         // The episode record last: it commits the episode.
         let duration = n as f64 / f64::from(self.fps);
@@ -393,51 +400,59 @@ impl DatasetWriter {
 
     /// `meta/info.json` with the current totals.
     fn write_info(&self) -> Result<(), DatasetError> {
-        let mut features = serde_json::Map::new();
+        let mut features = BTreeMap::new();
         for k in VIDEO_KEYS {
             features.insert(
-                k.into(),
-                json!({
-                    "dtype": "video",
-                    "shape": [self.height, self.width, 3],
-                    "names": ["height", "width", "channels"],
-                    "info": {
-                        "video.height": self.height, "video.width": self.width, "video.codec": "h264",
-                        "video.pix_fmt": "yuv420p", "video.is_depth_map": false, "video.fps": self.fps,
-                        "video.channels": 3, "has_audio": false
-                    }
-                }),
+                k.to_string(),
+                Feature {
+                    dtype: "video".into(),
+                    info: Some(VideoInfo {
+                        has_audio: false,
+                        channels: 3,
+                        codec: "h264".into(),
+                        fps: self.fps,
+                        height: self.height,
+                        is_depth_map: false,
+                        pix_fmt: "yuv420p".into(),
+                        width: self.width,
+                    }),
+                    names: Some(vec!["height".into(), "width".into(), "channels".into()]),
+                    shape: vec![self.height as usize, self.width as usize, 3],
+                },
             );
         }
         for f in &self.features {
-            features.insert(f.key.into(), json!({"dtype": "float32", "shape": [f.names.len()], "names": f.names}));
+            let feature =
+                Feature { dtype: "float32".into(), info: None, names: Some(f.names.clone()), shape: vec![f.names.len()] };
+            features.insert(f.key.to_string(), feature);
         }
-        features.insert("timestamp".into(), json!({"dtype": "float32", "shape": [1], "names": null}));
+        let scalar = |dtype: &str| Feature { dtype: dtype.into(), info: None, names: None, shape: vec![1] };
+        features.insert("timestamp".into(), scalar("float32"));
         for k in ["frame_index", "episode_index", "index", "task_index"] {
-            features.insert(k.into(), json!({"dtype": "int64", "shape": [1], "names": null}));
+            features.insert(k.into(), scalar("int64"));
         }
         let frames: u64 = self.committed.values().map(|(l, _)| u64::from(*l)).sum();
         let tasks: std::collections::BTreeSet<&String> = self.committed.values().map(|(_, t)| t).collect();
-        let info = json!({
-            "codebase_version": CODEBASE_VERSION,
-            "robot_type": "xarm7",
-            "total_episodes": self.committed.len(),
-            "total_frames": frames,
-            "total_tasks": tasks.len(),
-            "chunks_size": CHUNK_SIZE,
-            "data_files_size_in_mb": 100,
-            "video_files_size_in_mb": 500,
-            "fps": self.fps,
-            "splits": {"train": format!("0:{}", self.committed.len())},
-            "data_path": "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet",
-            "video_path": "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4",
-            "features": features,
-            "h2r": H2R_MARKER,
-        });
-        write_atomic(
-            &self.root.join("meta/info.json"),
-            serde_json::to_string_pretty(&info).unwrap_or_default().as_bytes(),
-        )
+        let info = LeRobotInfo {
+            chunks_size: CHUNK_SIZE,
+            codebase_version: CODEBASE_VERSION.into(),
+            data_files_size_in_mb: 100,
+            data_path: "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet".into(),
+            features,
+            fps: self.fps,
+            h2r: Some(H2R_MARKER.into()),
+            robot_type: "xarm7".into(),
+            splits: [("train".to_string(), format!("0:{}", self.committed.len()))].into_iter().collect(),
+            total_episodes: self.committed.len() as u64,
+            total_frames: frames,
+            total_tasks: tasks.len() as u64,
+            video_files_size_in_mb: 500,
+            video_path: "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4".into(),
+        };
+        let path = self.root.join("meta/info.json");
+        let text = serde_json::to_string_pretty(&info)
+            .map_err(|e| DatasetError::Corrupt { path: path.clone(), message: e.to_string() })?;
+        write_atomic(&path, text.as_bytes())
     }
 
     /// Writes `meta/tasks.parquet` and `meta/stats.json` from the committed episodes.
@@ -495,7 +510,7 @@ impl DatasetWriter {
         }
         write_atomic(
             &self.root.join("meta/stats.json"),
-            serde_json::to_string_pretty(&Value::Object(stats)).unwrap_or_default().as_bytes(),
+            json_text(&self.root.join("meta/stats.json"), &Value::Object(stats), true)?.as_bytes(),
         )
     }
 }
@@ -561,6 +576,59 @@ pub struct EpisodeData {
     pub videos: [PathBuf; 2],
 }
 
+/// `meta/info.json` of a LeRobot v3.0 dataset, as we write it (fields in the order serde_json's
+/// sorted maps put them, so the bytes are what an untyped map gave), and as far as we read it back.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct LeRobotInfo {
+    pub chunks_size: u32,
+    pub codebase_version: String,
+    pub data_files_size_in_mb: u32,
+    pub data_path: String,
+    pub features: BTreeMap<String, Feature>,
+    pub fps: u32,
+    /// Our marker (`h2r_paired_v1`); absent in datasets that others wrote.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub h2r: Option<String>,
+    pub robot_type: String,
+    pub splits: BTreeMap<String, String>,
+    pub total_episodes: u64,
+    pub total_frames: u64,
+    pub total_tasks: u64,
+    pub video_files_size_in_mb: u32,
+    pub video_path: String,
+}
+
+/// One entry of `info.json`'s `features`.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Feature {
+    pub dtype: String,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub info: Option<VideoInfo>,
+    /// Per-element names (`null` for scalars).
+    pub names: Option<Vec<String>>,
+    pub shape: Vec<usize>,
+}
+
+/// A video feature's `info`.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct VideoInfo {
+    pub has_audio: bool,
+    #[serde(rename = "video.channels")]
+    pub channels: u32,
+    #[serde(rename = "video.codec")]
+    pub codec: String,
+    #[serde(rename = "video.fps")]
+    pub fps: u32,
+    #[serde(rename = "video.height")]
+    pub height: u32,
+    #[serde(rename = "video.is_depth_map")]
+    pub is_depth_map: bool,
+    #[serde(rename = "video.pix_fmt")]
+    pub pix_fmt: String,
+    #[serde(rename = "video.width")]
+    pub width: u32,
+}
+
 /// Reads a dataset written by [`DatasetWriter`]: episode by episode, frames as float vectors.
 #[derive(Debug)]
 pub struct DatasetReader {
@@ -573,15 +641,18 @@ impl DatasetReader {
     pub fn open(root: &Path) -> Result<Self, DatasetError> {
         let info_path = root.join("meta/info.json");
         let text = std::fs::read_to_string(&info_path).map_err(io(&info_path))?;
-        let info: Value = serde_json::from_str(&text)
+        let info: LeRobotInfo = serde_json::from_str(&text)
             .map_err(|e| DatasetError::Corrupt { path: info_path.clone(), message: e.to_string() })?;
-        if info.get("codebase_version").and_then(Value::as_str) != Some(CODEBASE_VERSION) {
+        if info.codebase_version != CODEBASE_VERSION {
             return Err(DatasetError::Corrupt {
                 path: info_path,
-                message: format!("codebase_version is not {CODEBASE_VERSION}"),
+                message: format!("codebase_version is {}, not {CODEBASE_VERSION}", info.codebase_version),
             });
         }
-        let total = info.get("total_episodes").and_then(Value::as_u64).unwrap_or(0) as u32;
+        let total = u32::try_from(info.total_episodes).map_err(|_| DatasetError::Corrupt {
+            path: info_path.clone(),
+            message: format!("total_episodes {} is out of range", info.total_episodes),
+        })?;
         Ok(Self { root: root.into(), episodes: (0..total).collect(), features: vector_features() })
     }
 
