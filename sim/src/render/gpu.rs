@@ -4,6 +4,7 @@
 //! depth; all read back together.
 
 use std::collections::HashMap;
+use std::ops::Range;
 use std::sync::Arc;
 
 use nalgebra::{Matrix4, Vector3};
@@ -205,6 +206,17 @@ struct CameraSlot {
     globals_bg: wgpu::BindGroup,
 }
 
+impl CameraSlot {
+    /// The render target `kind` and the buffer it is copied into.
+    fn readback(&self, kind: Readback) -> (&wgpu::Texture, &wgpu::Buffer) {
+        match kind {
+            Readback::Color => (&self.color, &self.color_readback),
+            Readback::Ids => (&self.ids, &self.ids_readback),
+            Readback::Depth => (&self.metric_depth, &self.depth_readback),
+        }
+    }
+}
+
 /// Every texture seen so far, as layers of one array (layer 0 is white, for untextured surfaces).
 struct TextureArray {
     texture: wgpu::Texture,
@@ -234,7 +246,8 @@ pub struct Renderer {
     textures: TextureArray,
     resources_bg: wgpu::BindGroup,
     meshes: HashMap<MeshKey, GpuMesh>,
-    instance_buf: Option<(wgpu::Buffer, usize)>,
+    /// Per-instance data of the frame and its capacity in instances (grown as scenes need).
+    instance_buf: (wgpu::Buffer, usize),
     slots: Vec<CameraSlot>,
 }
 
@@ -494,6 +507,7 @@ impl Renderer {
         if let Some(e) = pollster::block_on(scope.pop()) {
             return Err(RenderError::Device { adapter: summary.to_string(), message: e.to_string() });
         }
+        let instance_buf = (Self::instance_buffer(&device, 64), 64);
         let mut r = Self {
             device,
             queue,
@@ -513,7 +527,7 @@ impl Renderer {
             textures,
             resources_bg,
             meshes: HashMap::new(),
-            instance_buf: None,
+            instance_buf,
             slots: Vec::new(),
         };
         for textured in [false, true] {
@@ -892,12 +906,17 @@ impl Renderer {
         result
     }
 
-    fn render_inner(
-        &mut self,
-        scene: &RenderScene,
-        cameras: &[Camera],
-        outputs: Outputs,
-    ) -> Result<Vec<Frame>, RenderError> {
+    fn instance_buffer(device: &wgpu::Device, capacity: usize) -> wgpu::Buffer {
+        device.create_buffer(&wgpu::BufferDescriptor {
+            label: Some("instances"),
+            size: (capacity * std::mem::size_of::<InstanceRaw>()) as u64,
+            usage: wgpu::BufferUsages::VERTEX | wgpu::BufferUsages::COPY_DST,
+            mapped_at_creation: false,
+        })
+    }
+
+    /// One render target slot per camera, of its size and the current sample count.
+    fn ensure_slots(&mut self, cameras: &[Camera]) {
         let samples = self.settings.msaa;
         for (i, c) in cameras.iter().enumerate() {
             let (w, h) = (c.intrinsics.width, c.intrinsics.height);
@@ -911,13 +930,15 @@ impl Renderer {
                 }
             }
         }
+    }
 
-        // Meshes (cached by geometry) and per-instance data grouped by mesh, in scene order.
-        // Grouped by (textured, mesh, casts shadow) in order of first appearance: scenes list near,
-        // small things first (robot, objects) and the large backdrop last, so early depth testing
-        // rejects hidden background pixels before they are shaded.
-        let mut order: Vec<(bool, MeshKey, bool)> = Vec::new();
-        let mut groups: HashMap<(bool, MeshKey, bool), Vec<InstanceRaw>> = HashMap::new();
+    /// Uploads the scene's instances grouped by (textured, mesh, casts shadow), in order of first
+    /// appearance: scenes list near, small things first (robot, objects) and the large backdrop
+    /// last, so early depth testing rejects hidden background pixels before they are shaded.
+    /// Returns each group's range in the instance buffer.
+    fn upload_instances(&mut self, scene: &RenderScene) -> Result<Vec<(GroupKey, Range<u32>)>, RenderError> {
+        let mut order: Vec<GroupKey> = Vec::new();
+        let mut groups: HashMap<GroupKey, Vec<InstanceRaw>> = HashMap::new();
         for inst in &scene.instances {
             let key = self.ensure_mesh(&inst.geometry)?;
             let layer = match &inst.material.texture {
@@ -939,74 +960,91 @@ impl Renderer {
         }
         let mut all: Vec<InstanceRaw> = Vec::with_capacity(scene.instances.len());
         let mut ranges = Vec::with_capacity(order.len());
-        for key in &order {
+        for key in order {
             let start = all.len() as u32;
-            all.extend_from_slice(&groups[key]);
-            ranges.push((key.clone(), start..all.len() as u32));
+            all.extend_from_slice(&groups[&key]);
+            ranges.push((key, start..all.len() as u32));
         }
-        let needed = all.len().max(1);
-        if self.instance_buf.as_ref().is_none_or(|(_, cap)| *cap < needed) {
-            let cap = needed.next_power_of_two();
-            let buf = self.device.create_buffer(&wgpu::BufferDescriptor {
-                label: Some("instances"),
-                size: (cap * std::mem::size_of::<InstanceRaw>()) as u64,
-                usage: wgpu::BufferUsages::VERTEX | wgpu::BufferUsages::COPY_DST,
-                mapped_at_creation: false,
-            });
-            self.instance_buf = Some((buf, cap));
+        if self.instance_buf.1 < all.len() {
+            let cap = all.len().next_power_of_two();
+            self.instance_buf = (Self::instance_buffer(&self.device, cap), cap);
         }
-        let Some((instance_buf, _)) = &self.instance_buf else {
-            return Err(RenderError::Readback("instance buffer missing".into()));
-        };
         if !all.is_empty() {
-            self.queue.write_buffer(instance_buf, 0, bytemuck::cast_slice(&all));
+            self.queue.write_buffer(&self.instance_buf.0, 0, bytemuck::cast_slice(&all));
         }
+        Ok(ranges)
+    }
 
+    fn render_inner(
+        &mut self,
+        scene: &RenderScene,
+        cameras: &[Camera],
+        outputs: Outputs,
+    ) -> Result<Vec<Frame>, RenderError> {
+        self.ensure_slots(cameras);
+        let ranges = self.upload_instances(scene)?;
         let light_vp = light_view_proj(scene.lighting.key.direction);
         self.queue.write_buffer(&self.shadow_globals, 0, bytemuck::bytes_of(&self.globals_for(scene, None, &light_vp)));
         for (i, c) in cameras.iter().enumerate() {
             let g = self.globals_for(scene, Some(c), &light_vp);
             self.queue.write_buffer(&self.slots[i].globals, 0, bytemuck::bytes_of(&g));
         }
-
-        let want_aux = outputs.depth || outputs.mask;
-        let single_pass_all = samples == 1 && want_aux;
-        let main_kind = if single_pass_all { PassKind::All } else { PassKind::Color };
-        let shadows = self.settings.shadows;
+        let plan = PassPlan::new(self.settings.msaa, self.settings.shadows, outputs);
         for textured in [false, true] {
-            self.ensure_pipeline(PipeKey { kind: main_kind, samples, shadows, textured })?;
-            if want_aux && !single_pass_all {
+            self.ensure_pipeline(PipeKey { kind: plan.main, samples: plan.samples, shadows: plan.shadows, textured })?;
+            if plan.aux_pass {
                 self.ensure_pipeline(PipeKey { kind: PassKind::Aux, samples: 1, shadows: false, textured: false })?;
             }
         }
-        let Some((instance_buf, _)) = &self.instance_buf else {
-            return Err(RenderError::Readback("instance buffer missing".into()));
-        };
-        // `kind` None: the shadow pass (its pipeline is set by the caller, casters only).
-        let draw = |pass: &mut wgpu::RenderPass<'_>, kind: Option<PassKind>| {
-            pass.set_vertex_buffer(1, instance_buf.slice(..));
-            let mut current: Option<bool> = None;
-            for ((textured, key, casts), range) in &ranges {
-                match kind {
-                    None if !casts => continue,
-                    None => {}
-                    Some(k) => {
-                        let textured = *textured && k != PassKind::Aux;
-                        if current != Some(textured) {
-                            let (samples, shadows) = if k == PassKind::Aux { (1, false) } else { (samples, shadows) };
-                            pass.set_pipeline(&self.pipelines[&PipeKey { kind: k, samples, shadows, textured }]);
-                            current = Some(textured);
-                        }
+        let enc = self.encode_frame(scene, cameras.len(), &plan, &ranges)?;
+        self.queue.submit([enc.finish()]);
+        self.read_back(cameras.len(), outputs)
+    }
+
+    /// Draws the instance groups into `pass`: with `kind` None the shadow pass (its pipeline set by
+    /// the caller; casters only), else with that pass kind's pipelines.
+    fn draw_groups(
+        &self,
+        pass: &mut wgpu::RenderPass<'_>,
+        ranges: &[(GroupKey, Range<u32>)],
+        kind: Option<PassKind>,
+        plan: &PassPlan,
+    ) {
+        pass.set_vertex_buffer(1, self.instance_buf.0.slice(..));
+        let mut current: Option<bool> = None;
+        for ((textured, key, casts), range) in ranges {
+            match kind {
+                None if !casts => continue,
+                None => {}
+                Some(k) => {
+                    let textured = *textured && k != PassKind::Aux;
+                    if current != Some(textured) {
+                        let (samples, shadows) =
+                            if k == PassKind::Aux { (1, false) } else { (plan.samples, plan.shadows) };
+                        pass.set_pipeline(&self.pipelines[&PipeKey { kind: k, samples, shadows, textured }]);
+                        current = Some(textured);
                     }
                 }
-                let mesh = &self.meshes[key];
-                pass.set_vertex_buffer(0, mesh.vertices.slice(..));
-                pass.set_index_buffer(mesh.indices.slice(..), wgpu::IndexFormat::Uint32);
-                pass.draw_indexed(0..mesh.count, 0, range.clone());
             }
-        };
+            let mesh = &self.meshes[key];
+            pass.set_vertex_buffer(0, mesh.vertices.slice(..));
+            pass.set_index_buffer(mesh.indices.slice(..), wgpu::IndexFormat::Uint32);
+            pass.draw_indexed(0..mesh.count, 0, range.clone());
+        }
+    }
+
+    /// The frame's passes: the key light's shadow map, then per camera the colour pass (with ids
+    /// and depth when they share it), the ids and depth pass when they do not, and the copies of
+    /// every wanted target into its read-back buffer.
+    fn encode_frame(
+        &self,
+        scene: &RenderScene,
+        cameras: usize,
+        plan: &PassPlan,
+        ranges: &[(GroupKey, Range<u32>)],
+    ) -> Result<wgpu::CommandEncoder, RenderError> {
         let mut enc = self.device.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some("frame") });
-        if self.settings.shadows {
+        if plan.shadows {
             let view = self.shadow_map.create_view(&wgpu::TextureViewDescriptor::default());
             let mut pass = enc.begin_render_pass(&wgpu::RenderPassDescriptor {
                 label: Some("shadow"),
@@ -1020,14 +1058,14 @@ impl Renderer {
             });
             pass.set_pipeline(&self.shadow_pipeline);
             pass.set_bind_group(0, &self.shadow_bg, &[]);
-            draw(&mut pass, None);
+            self.draw_groups(&mut pass, ranges, None, plan);
         }
         let bg = scene.background;
         let clear_color = wgpu::Color { r: f64::from(bg[0]), g: f64::from(bg[1]), b: f64::from(bg[2]), a: 1.0 };
         let clear_ids = wgpu::Color::TRANSPARENT;
         // Background depth: the bits of f32::INFINITY.
         let clear_depth = wgpu::Color { r: f64::from(f32::INFINITY.to_bits()), g: 0.0, b: 0.0, a: 0.0 };
-        for slot in self.slots.iter().take(cameras.len()) {
+        for slot in self.slots.iter().take(cameras) {
             let color_view = slot.color.create_view(&wgpu::TextureViewDescriptor::default());
             let ms_view = slot.color_ms.as_ref().map(|t| t.create_view(&wgpu::TextureViewDescriptor::default()));
             let ids_view = slot.ids.create_view(&wgpu::TextureViewDescriptor::default());
@@ -1054,7 +1092,7 @@ impl Renderer {
                     None => attachment(&color_view, None, clear_color),
                 };
                 let mut atts = vec![color_att];
-                if single_pass_all {
+                if plan.main == PassKind::All {
                     atts.push(attachment(&ids_view, None, clear_ids));
                     atts.push(attachment(&metric_view, None, clear_depth));
                 }
@@ -1066,9 +1104,9 @@ impl Renderer {
                 });
                 pass.set_bind_group(0, &slot.globals_bg, &[]);
                 pass.set_bind_group(1, &self.resources_bg, &[]);
-                draw(&mut pass, Some(main_kind));
+                self.draw_groups(&mut pass, ranges, Some(plan.main), plan);
             }
-            if want_aux && !single_pass_all {
+            if plan.aux_pass {
                 let Some(aux_depth) = &slot.aux_depth else {
                     return Err(RenderError::Readback("aux depth target missing".into()));
                 };
@@ -1084,17 +1122,11 @@ impl Renderer {
                 });
                 pass.set_bind_group(0, &slot.globals_bg, &[]);
                 pass.set_bind_group(1, &self.resources_bg, &[]);
-                draw(&mut pass, Some(PassKind::Aux));
+                self.draw_groups(&mut pass, ranges, Some(PassKind::Aux), plan);
             }
             let size = wgpu::Extent3d { width: slot.width, height: slot.height, depth_or_array_layers: 1 };
-            let mut copies = vec![(&slot.color, &slot.color_readback)];
-            if outputs.mask {
-                copies.push((&slot.ids, &slot.ids_readback));
-            }
-            if outputs.depth {
-                copies.push((&slot.metric_depth, &slot.depth_readback));
-            }
-            for (tex, buf) in copies {
+            for kind in Readback::wanted(plan.outputs) {
+                let (tex, buf) = slot.readback(kind);
                 enc.copy_texture_to_buffer(
                     wgpu::TexelCopyTextureInfo {
                         texture: tex,
@@ -1114,20 +1146,17 @@ impl Renderer {
                 );
             }
         }
-        self.queue.submit([enc.finish()]);
+        Ok(enc)
+    }
 
-        // Map every read-back buffer, wait once, then copy out.
+    /// Maps every wanted read-back buffer of the first `cameras` slots, waits once, and copies the
+    /// images out (rows unpadded; colour RGBA → RGB, ids and depth as 32-bit words).
+    fn read_back(&self, cameras: usize, outputs: Outputs) -> Result<Vec<Frame>, RenderError> {
         let (tx, rx) = std::sync::mpsc::channel();
         let mut mapped = Vec::new();
-        for (i, slot) in self.slots.iter().take(cameras.len()).enumerate() {
-            let mut bufs = vec![(i, 0usize, &slot.color_readback)];
-            if outputs.mask {
-                bufs.push((i, 1, &slot.ids_readback));
-            }
-            if outputs.depth {
-                bufs.push((i, 2, &slot.depth_readback));
-            }
-            for (i, kind, buf) in bufs {
+        for (i, slot) in self.slots.iter().take(cameras).enumerate() {
+            for kind in Readback::wanted(outputs) {
+                let buf = slot.readback(kind).1;
                 let tx = tx.clone();
                 buf.slice(..).map_async(wgpu::MapMode::Read, move |r| {
                     let _ = tx.send(r);
@@ -1142,8 +1171,8 @@ impl Renderer {
         for r in rx.iter() {
             r.map_err(|e| RenderError::Readback(e.to_string()))?;
         }
-        let mut frames: Vec<Frame> = Vec::with_capacity(cameras.len());
-        for slot in self.slots.iter().take(cameras.len()) {
+        let mut frames: Vec<Frame> = Vec::with_capacity(cameras);
+        for slot in self.slots.iter().take(cameras) {
             frames.push(Frame {
                 rgb: RgbImage { width: slot.width, height: slot.height, data: Vec::new() },
                 ids: None,
@@ -1155,15 +1184,17 @@ impl Renderer {
             let (w, h, row) = (slot.width as usize, slot.height as usize, slot.padded_row as usize);
             {
                 let bytes = buf.slice(..).get_mapped_range();
-                let words = |out: &mut Vec<u32>| {
+                let words = || {
+                    let mut out: Vec<u32> = Vec::with_capacity(w * h);
                     for y in 0..h {
                         for p in bytes[y * row..y * row + w * 4].chunks_exact(4) {
                             out.push(u32::from_le_bytes([p[0], p[1], p[2], p[3]]));
                         }
                     }
+                    out
                 };
                 match kind {
-                    0 => {
+                    Readback::Color => {
                         let data = &mut frames[i].rgb.data;
                         data.reserve(w * h * 3);
                         for y in 0..h {
@@ -1172,20 +1203,57 @@ impl Renderer {
                             }
                         }
                     }
-                    1 => {
-                        let mut ids = Vec::with_capacity(w * h);
-                        words(&mut ids);
-                        frames[i].ids = Some(ids);
-                    }
-                    _ => {
-                        let mut bits = Vec::with_capacity(w * h);
-                        words(&mut bits);
-                        frames[i].depth = Some(bits.into_iter().map(f32::from_bits).collect());
-                    }
+                    Readback::Ids => frames[i].ids = Some(words()),
+                    Readback::Depth => frames[i].depth = Some(words().into_iter().map(f32::from_bits).collect()),
                 }
             }
             buf.unmap();
         }
         Ok(frames)
+    }
+}
+
+/// Instances that draw alike: (textured, mesh, casts a shadow).
+type GroupKey = (bool, MeshKey, bool);
+
+/// Which passes a frame needs for its outputs.
+struct PassPlan {
+    samples: u32,
+    shadows: bool,
+    outputs: Outputs,
+    /// The colour pass's kind: `All` (colour, ids and depth in one single-sampled pass) or `Color`.
+    main: PassKind,
+    /// Ids and depth in a pass of their own (MSAA integer targets cannot be resolved).
+    aux_pass: bool,
+}
+
+impl PassPlan {
+    fn new(samples: u32, shadows: bool, outputs: Outputs) -> Self {
+        let want_aux = outputs.depth || outputs.mask;
+        let single_pass_all = samples == 1 && want_aux;
+        Self {
+            samples,
+            shadows,
+            outputs,
+            main: if single_pass_all { PassKind::All } else { PassKind::Color },
+            aux_pass: want_aux && !single_pass_all,
+        }
+    }
+}
+
+/// A render target read back to the CPU.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+enum Readback {
+    Color,
+    Ids,
+    Depth,
+}
+
+impl Readback {
+    /// The targets `outputs` asks for, colour first.
+    fn wanted(outputs: Outputs) -> impl Iterator<Item = Readback> {
+        [Some(Readback::Color), outputs.mask.then_some(Readback::Ids), outputs.depth.then_some(Readback::Depth)]
+            .into_iter()
+            .flatten()
     }
 }
