@@ -1,6 +1,7 @@
 //! The step-wise environment: [`Env::reset`] builds an episode's world from its spec,
 //! [`Env::observe`] renders and reads what a policy may see, [`Env::step`] executes one action for
-//! one control frame and evaluates the goal, [`Env::evaluate`] gives the episode's verdict so far.
+//! one control frame and evaluates the goal ([`Env::step_observe`] also returns the goal's values
+//! and the next observation), [`Env::evaluate`] gives the episode's verdict so far.
 //! Like gymnasium's `Env` and ManiSkill's `BaseEnv` (reset / step / evaluate); the observation is
 //! its own call so that a loop which stops after a step renders nothing more. The closed loop
 //! ([`crate::runner::run_episode`]), paired generation and teleop ([`crate::paired`]), and the trace
@@ -42,6 +43,19 @@ pub struct StepOutcome {
     /// Whether the whole goal holds now (per-predicate values: [`Env::predicates`]).
     pub success: bool,
     /// Whether the time limit is reached: no further step is allowed.
+    pub done: bool,
+}
+
+/// What [`Env::step_observe`] returns: gymnasium's `step` in one call.
+#[derive(Clone, Debug)]
+pub struct Transition {
+    /// The observation after the step; `None` once the time limit is reached.
+    pub observation: Option<EnvObservation>,
+    /// Every predicate's value now and whether it ever held, in pre-order.
+    pub predicates: Vec<PredicateValue>,
+    /// Whether the whole goal holds now.
+    pub success: bool,
+    /// The time limit is reached.
     pub done: bool,
 }
 
@@ -245,6 +259,15 @@ impl Env {
         }
         let success = ep.monitor.update(&ep.world);
         Ok(StepOutcome { frames: ep.frames, success, done: ep.frames >= ep.max_frames })
+    }
+
+    /// [`Env::step`], then the goal's values and, unless the time limit is reached, the next
+    /// observation: what gymnasium's `step` returns, for callers that want it in one call (the
+    /// closed loop observes lazily instead, so an episode its policy ends renders nothing more).
+    pub fn step_observe(&mut self, action: &Action) -> Result<Transition, Failure> {
+        let out = self.step(action)?;
+        let observation = if out.done { None } else { Some(self.observe()?) };
+        Ok(Transition { observation, predicates: self.predicates()?, success: out.success, done: out.done })
     }
 
     /// The episode's verdict so far.

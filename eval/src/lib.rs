@@ -21,6 +21,6 @@ pub mod view;
 
 pub use eval_run::{run_eval, EvalOptions};
 pub use results::{Results, Row};
-pub use env::Env;
+pub use env::{Env, EnvObservation, Evaluation, StepOutcome, Transition};
 pub use failure::Failure;
 pub use runner::{run_episode, EpisodeResult};
