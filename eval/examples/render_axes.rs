@@ -9,9 +9,9 @@ use std::path::PathBuf;
 use h2r_eval::runner::{run_episode_recorded, EpisodeResult, EpisodeStart, Failure, FrameRecord, Recorder};
 use h2r_eval::Env;
 use h2r_scenes::{load_task, sample_episode, tasks_dir, Axis, Variants};
+use h2r_sim::physics::SimWorld;
 use h2r_sim::render::{Camera, Renderer};
 use h2r_sim::scene_fill::{robot_scene, ResolvedLook};
-use h2r_sim::physics::SimWorld;
 
 /// Saves the fixed third-person view of the world after `at` frames (0: at the start).
 struct Picture {

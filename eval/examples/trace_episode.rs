@@ -27,7 +27,16 @@ impl Recorder for Trace {
         let c = (world.base * f.action.tcp.to_iso()).translation.vector;
         let mut line = format!(
             "f{:4} cmd [{:.3} {:.3} {:.3}] tcp [{:.3} {:.3} {:.3}] g {:.2}/{:.2} ik {:.3}",
-            f.frame, c.x, c.y, c.z, t.x, t.y, t.z, f.action.gripper, f.proprio.gripper, world.controller.last_ik_error.0
+            f.frame,
+            c.x,
+            c.y,
+            c.z,
+            t.x,
+            t.y,
+            t.z,
+            f.action.gripper,
+            f.proprio.gripper,
+            world.controller.last_ik_error.0
         );
         for o in &world.objects {
             let p = o.pose(&world.physics);

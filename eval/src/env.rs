@@ -195,17 +195,24 @@ impl Env {
                     self.glyphs = Some(GlyphSet::bundled().map_err(|e| setup(&e))?);
                 }
                 let set = self.glyphs.as_ref().ok_or_else(not_reset)?;
-                let strokes = set
-                    .get(g)
-                    .ok_or_else(|| Failure::Setup(format!("no glyph `{g}` in {}", set.path.display())))?;
+                let strokes =
+                    set.get(g).ok_or_else(|| Failure::Setup(format!("no glyph `{g}` in {}", set.path.display())))?;
                 Some(strokes.clone())
             }
         };
         let monitor = GoalMonitor::new(&task.goal, &world, glyph);
         let camera = self.camera.camera(&mut episode_rng(spec, "camera"));
         let max_frames = (task.time_limit_s * f64::from(self.sim.control_hz)).ceil() as u32;
-        self.episode =
-            Some(Episode { world, monitor, look, camera, frames: 0, max_frames, task: task.clone(), spec: spec.clone() });
+        self.episode = Some(Episode {
+            world,
+            monitor,
+            look,
+            camera,
+            frames: 0,
+            max_frames,
+            task: task.clone(),
+            spec: spec.clone(),
+        });
         Ok(())
     }
 

@@ -8,8 +8,8 @@ use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
-use h2r_policies::make_policy;
 use anyhow::{anyhow, bail, Context, Result};
+use h2r_policies::make_policy;
 use h2r_scenes::suite::episode_set_file;
 use h2r_scenes::{
     load_suite, load_task, sample_episode, suites_dir, tasks_dir, Axis, EpisodeSpec, GlyphSet, TaskSpec, Variants,
@@ -23,10 +23,10 @@ use serde::{Deserialize, Serialize};
 use crate::record::{RerunRecorder, RerunSelection, Target};
 use h2r_types::fnv1a;
 
-use crate::results::{write_atomic, EpisodeSetInfo, Results, RunMeta, GIT_COMMIT};
 use crate::env::Env;
 use crate::frames::FrameFiles;
 use crate::pool::run_ordered;
+use crate::results::{write_atomic, EpisodeSetInfo, Results, RunMeta, GIT_COMMIT};
 use crate::runner::{run_episode_recorded, EpisodeResult, Failure};
 
 #[derive(Clone, Debug)]
@@ -435,7 +435,8 @@ pub fn run_eval(opts: &EvalOptions) -> Result<Results> {
     }
     let model = Arc::new(load_urdf(&opts.urdf)?);
     if model.dof() != XARM7_HOME.len() {
-        bail!("URDF {}: expected a {}-DoF arm (the xArm 7), found {} movable joints on the chain",
+        bail!(
+            "URDF {}: expected a {}-DoF arm (the xArm 7), found {} movable joints on the chain",
             opts.urdf.display(),
             XARM7_HOME.len(),
             model.dof()
@@ -457,7 +458,8 @@ pub fn run_eval(opts: &EvalOptions) -> Result<Results> {
     if let Some(r) = &opts.rerun {
         check_writable(&r.dir, "--rerun")?;
     }
-    let render = inputs.robot_rgb || inputs.human_video || opts.frames.is_some() || opts.video.is_some() || !opts.no_render;
+    let render =
+        inputs.robot_rgb || inputs.human_video || opts.frames.is_some() || opts.video.is_some() || !opts.no_render;
     // Every material an episode names (task objects, variant overrides, background table and wall)
     // must exist before any work starts.
     let materials = Arc::new(MaterialLibrary::load_default()?);
@@ -548,7 +550,14 @@ pub fn run_eval(opts: &EvalOptions) -> Result<Results> {
         if let (Some(r), Ok(mut a)) = (&renderer, adapter.lock()) {
             a.get_or_insert_with(|| r.adapter().to_string());
         }
-        let env = Env::new(model.clone(), SimConfig::default(), opts.camera.clone(), renderer, materials.clone(), look.clone());
+        let env = Env::new(
+            model.clone(),
+            SimConfig::default(),
+            opts.camera.clone(),
+            renderer,
+            materials.clone(),
+            look.clone(),
+        );
         Ok(Worker { policy, env, files: FrameFiles::new(opts.frames.clone(), opts.video.clone()), rerun: None })
     };
     let run_job = |w: &mut Worker, k: usize| -> Result<EpisodeResult> {
@@ -685,7 +694,11 @@ mod tests {
     fn a_torn_last_line_is_dropped_and_a_foreign_line_refused() {
         let task = Arc::new(load_task(&tasks_dir(), "push_box").unwrap());
         let jobs: Vec<Job> = (0..3)
-            .map(|i| Job { task: task.clone(), spec: EpisodeSpec::sample(&task, Axis::Seen, i, 0).unwrap(), group: None })
+            .map(|i| Job {
+                task: task.clone(),
+                spec: EpisodeSpec::sample(&task, Axis::Seen, i, 0).unwrap(),
+                group: None,
+            })
             .collect();
         let refs: Vec<&Job> = jobs.iter().collect();
         let line = |j: &Job| {

@@ -86,7 +86,8 @@ impl FromStr for Failure {
             Some((c, m)) => (c, Some(m.to_string())),
             None => (s, None),
         };
-        let with = |make: fn(String) -> Failure| msg.clone().map(make).ok_or_else(|| format!("failure `{s}`: no message"));
+        let with =
+            |make: fn(String) -> Failure| msg.clone().map(make).ok_or_else(|| format!("failure `{s}`: no message"));
         match cat {
             "setup" => with(Self::Setup),
             "policy_error" => with(Self::Policy),

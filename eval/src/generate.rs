@@ -3,7 +3,6 @@
 //! optionally also one HDF5 file per episode in the layout of the Human2Robot authors' training
 //! code (`--hdf5`), and one shard of the episodes (`--shard i/N`, joined by `h2r merge`).
 
-use std::path::{Path, PathBuf};
 use anyhow::{bail, Context, Result};
 use h2r_policies::dataset::{DatasetReader, DatasetWriter, EpisodeRecord, FrameRow};
 use h2r_policies::hdf5::{check_complete, Dtype, Hdf5Writer};
@@ -13,6 +12,7 @@ use h2r_sim::scene_fill::{human_scene, robot_scene};
 use h2r_sim::video::Mp4Writer;
 use h2r_types::CONTROL_HZ;
 use serde_json::json;
+use std::path::{Path, PathBuf};
 
 use crate::env::{episode_rng, Env};
 use crate::eval_run::Shard;

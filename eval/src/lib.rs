@@ -19,8 +19,8 @@ pub mod results;
 pub mod runner;
 pub mod view;
 
-pub use eval_run::{run_eval, EvalOptions};
-pub use results::{Results, Row};
 pub use env::{Env, EnvObservation, Evaluation, StepOutcome, Transition};
+pub use eval_run::{run_eval, EvalOptions};
 pub use failure::Failure;
+pub use results::{Results, Row};
 pub use runner::{run_episode, EpisodeResult};

@@ -47,7 +47,6 @@ pub struct PairedEpisode {
     pub success_once: bool,
 }
 
-
 /// Runs a paired episode on `env`: resets it to `spec`, runs the demonstration in the human
 /// workspace with live retargeting to the robot (the retargeted command executed as it is sent),
 /// and calls `on_frame` after every control frame with the human world, the environment (its robot

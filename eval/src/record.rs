@@ -320,8 +320,11 @@ impl RerunRecorder {
 
     fn finish(&mut self, r: &EpisodeResult) -> Result<()> {
         let Some(c) = self.current.take() else { return Ok(()) };
-        let verdict =
-            if r.success { "success".to_string() } else { format!("failure: {}", r.failure.as_ref().map(ToString::to_string).unwrap_or_default()) };
+        let verdict = if r.success {
+            "success".to_string()
+        } else {
+            format!("failure: {}", r.failure.as_ref().map(ToString::to_string).unwrap_or_default())
+        };
         c.rec.log_static(
             "episode/result",
             &rerun::TextDocument::new(format!(

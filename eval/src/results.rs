@@ -1,6 +1,5 @@
 //! `results.json` (schema `h2r.results.v1`, DESIGN.md §4) and atomic file writes.
 
-
 use serde::{Deserialize, Serialize};
 
 use crate::metrics::{round4, wilson95};
@@ -120,7 +119,6 @@ pub struct Results {
     pub failures: Vec<(String, u32)>,
 }
 
-
 /// The git commit this binary was built from.
 pub const GIT_COMMIT: &str = env!("H2R_GIT_COMMIT");
 
@@ -182,10 +180,8 @@ impl Results {
         let n = episodes.len() as u32;
         let s = episodes.iter().filter(|e| e.success).count() as u32;
         let r = Row::new("", "", n, s);
-        let mut reasons: Vec<String> = episodes
-            .iter()
-            .filter_map(|e| e.failure.as_ref().map(|f| f.category().to_string()))
-            .collect();
+        let mut reasons: Vec<String> =
+            episodes.iter().filter_map(|e| e.failure.as_ref().map(|f| f.category().to_string())).collect();
         reasons.sort();
         let mut failures: Vec<(String, u32)> = Vec::new();
         for r in reasons {
@@ -323,7 +319,11 @@ mod tests {
             .collect();
         assert_eq!(
             keys,
-            vec![("pick_place_cube", "seen", 2, 0, 1), ("push_box", "position", 1, 1, 1), ("push_box", "seen", 2, 1, 1)]
+            vec![
+                ("pick_place_cube", "seen", 2, 0, 1),
+                ("push_box", "position", 1, 1, 1),
+                ("push_box", "seen", 2, 1, 1)
+            ]
         );
         assert_eq!(r.rows[2].ci95, wilson95(1, 2).map(round4));
         assert_eq!((r.overall.episodes, r.overall.successes), (5, 2));
@@ -345,7 +345,8 @@ mod tests {
         let r = Results::from_episodes(&meta(), &eps, &[g("push_pull"), g("pick_place"), g("push_pull")]);
         let order: Vec<&str> = r.rows.iter().map(|x| x.task.as_str()).collect();
         assert_eq!(order, vec!["push_box", "pick_place_cube"]);
-        let groups: Vec<(&str, u32, u32)> = r.groups.iter().map(|x| (x.group.as_str(), x.episodes, x.successes)).collect();
+        let groups: Vec<(&str, u32, u32)> =
+            r.groups.iter().map(|x| (x.group.as_str(), x.episodes, x.successes)).collect();
         assert_eq!(groups, vec![("push_pull", 2, 2), ("pick_place", 1, 0)]);
         assert_eq!(r.groups[0].ci95, wilson95(2, 2).map(round4));
     }

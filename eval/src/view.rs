@@ -10,8 +10,8 @@ use h2r_sim::render::{CameraSpec, MaterialLibrary, Renderer};
 use h2r_sim::robot::load_urdf;
 use h2r_sim::scene_fill::SceneLook;
 
-use crate::record::{RerunRecorder, Target};
 use crate::env::Env;
+use crate::record::{RerunRecorder, Target};
 use crate::runner::{episode_name, run_episode_recorded};
 
 /// Reads an episode spec from `FILE` (a spec, or an episode result with a `spec` field) or
@@ -72,6 +72,10 @@ pub fn run_view(arg: &str, policy: &str, connect: Option<&str>, out: Option<&Pat
     if let Some(e) = rec.take_error() {
         return Err(e);
     }
-    let verdict = if r.success { "success".to_string() } else { format!("failed: {}", r.failure.map(|f| f.to_string()).unwrap_or_default()) };
+    let verdict = if r.success {
+        "success".to_string()
+    } else {
+        format!("failed: {}", r.failure.map(|f| f.to_string()).unwrap_or_default())
+    };
     Ok(format!("{said}; episode {verdict} after {} frames", r.frames))
 }

@@ -56,7 +56,10 @@ fn driving_the_env_by_hand_gives_the_closed_loops_result() {
 fn stepping_without_an_episode_or_past_the_limit_is_an_error() {
     let mut env = Env::bundled(false).unwrap();
     let task = load_task(&tasks_dir(), "push_box").unwrap();
-    let a = Action { tcp: h2r_sim::math::Pose { position: [0.3, 0.0, 0.3], quat_wxyz: [0.0, 1.0, 0.0, 0.0] }, gripper: 0.0 };
+    let a = Action {
+        tcp: h2r_sim::math::Pose { position: [0.3, 0.0, 0.3], quat_wxyz: [0.0, 1.0, 0.0, 0.0] },
+        gripper: 0.0,
+    };
     assert!(matches!(env.step(&a), Err(Failure::Setup(_))));
     assert!(matches!(env.observe(), Err(Failure::Setup(_))));
     let mut short = task.clone();

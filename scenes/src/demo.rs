@@ -274,8 +274,8 @@ impl Demonstration {
                     // Grip the standing pen as the planner does (its top against the palm), lift it,
                     // and draw each run: in the air to its start, down until the tip presses on the
                     // desk, along it with the jaws along each segment, up again.
-                    let runs = pen_runs(task, spec, step, &mut glyphs)
-                        .map_err(|e| demo_err!("task {}: {e}", task.name))?;
+                    let runs =
+                        pen_runs(task, spec, step, &mut glyphs).map_err(|e| demo_err!("task {}: {e}", task.name))?;
                     let shape = shape_of(object)?;
                     let o = poses[object.as_str()];
                     let (abs_yaw, grasp_z) = top_grasp(&cfg, &shape, &o);
@@ -495,7 +495,8 @@ impl Teleoperator {
             headset.point(&hand_model.keypoints(&pose)[INDEX_MCP])
         };
         let ha = Anchors { origin: mcp_at(&ra.origin), x_end: mcp_at(&ra.x_end), y_end: mcp_at(&ra.y_end) };
-        let align = Alignment::new(&ha, &ra, Alignment::metric_eta(&ha, &ra)).map_err(|e| demo_err!("calibration: {e}"))?;
+        let align =
+            Alignment::new(&ha, &ra, Alignment::metric_eta(&ha, &ra)).map_err(|e| demo_err!("calibration: {e}"))?;
         // Headset units to metres: the metric η is the headset's scale.
         let metric = align.eta;
         let m_h0 = headset.rotation * demo.rotation(0.0);
@@ -574,4 +575,3 @@ pub fn play_demonstration<E: From<DemoError>>(
     }
     Ok(())
 }
-

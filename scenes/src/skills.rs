@@ -290,7 +290,6 @@ fn find_trace_area(goal: &[Predicate]) -> Option<([f64; 2], f64)> {
     })
 }
 
-
 #[cfg(test)]
 #[allow(clippy::unwrap_used)]
 mod tests {

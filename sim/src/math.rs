@@ -35,4 +35,3 @@ pub fn from_rapier(pose: &RPose) -> Iso {
 pub fn vec_to_rapier(v: &Vector3<f64>) -> RVec {
     RVec::new(v.x as f32, v.y as f32, v.z as f32)
 }
-

@@ -43,7 +43,11 @@ impl Policy for Recording {
     fn inputs(&self) -> PolicyInputs {
         self.inputs
     }
-    fn reset(&mut self, ctx: &EpisodeContext<'_>, privileged: Option<&PrivilegedEpisode<'_>>) -> Result<(), PolicyError> {
+    fn reset(
+        &mut self,
+        ctx: &EpisodeContext<'_>,
+        privileged: Option<&PrivilegedEpisode<'_>>,
+    ) -> Result<(), PolicyError> {
         let mut s = self.seen.lock().unwrap();
         s.text += &format!("instruction {:?} noise {} ", ctx.instruction, ctx.noise_seed);
         s.numbers.push(ctx.noise_seed as f64);

@@ -5,7 +5,7 @@
 
 use std::process::Command;
 
-const LEARNING_STACK: &[&str] = &["h2r-types", "h2r-policy", "h2r-nn", "h2r-data"];
+const LEARNING_STACK: &[&str] = &["h2r-types", "h2r-policy", "h2r-nn", "h2r-data", "h2r-models"];
 const FORBIDDEN: &[&str] = &["rapier3d", "parry3d", "wgpu", "rerun", "openh264", "h2r-sim", "h2r-scenes", "h2r-eval"];
 
 fn tree(package: &str) -> Vec<String> {
@@ -18,7 +18,12 @@ fn tree(package: &str) -> Vec<String> {
         .output()
         .expect("cargo tree runs");
     assert!(out.status.success(), "cargo tree -p {package}: {}", String::from_utf8_lossy(&out.stderr));
-    String::from_utf8(out.stdout).unwrap().lines().filter_map(|l| l.split_whitespace().next()).map(String::from).collect()
+    String::from_utf8(out.stdout)
+        .unwrap()
+        .lines()
+        .filter_map(|l| l.split_whitespace().next())
+        .map(String::from)
+        .collect()
 }
 
 #[test]

@@ -6,7 +6,6 @@
 //! every row (the sets are sampled per index, so the first `N` of a row are its committed first `N`).
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
-
 use h2r_eval::{run_episode, run_eval, Env, EpisodeResult, EvalOptions, Results};
 use h2r_policies::make_policy;
 use h2r_scenes::suite::episode_set_file;

@@ -154,8 +154,11 @@ pub trait Policy: Send {
     fn inputs(&self) -> PolicyInputs;
     /// Called once per episode before the first `act`. `privileged` is `Some` only for policies
     /// whose inputs declare `privileged_state`.
-    fn reset(&mut self, ctx: &EpisodeContext<'_>, privileged: Option<&PrivilegedEpisode<'_>>)
-        -> Result<(), PolicyError>;
+    fn reset(
+        &mut self,
+        ctx: &EpisodeContext<'_>,
+        privileged: Option<&PrivilegedEpisode<'_>>,
+    ) -> Result<(), PolicyError>;
     /// One action, or a chunk executed one per frame.
     fn act(&mut self, obs: &Observation<'_>) -> Result<Vec<Action>, PolicyError>;
     /// Whether the policy considers the episode finished (the runner then evaluates and stops).

@@ -422,8 +422,12 @@ impl DatasetWriter {
             );
         }
         for f in &self.features {
-            let feature =
-                Feature { dtype: "float32".into(), info: None, names: Some(f.names.clone()), shape: vec![f.names.len()] };
+            let feature = Feature {
+                dtype: "float32".into(),
+                info: None,
+                names: Some(f.names.clone()),
+                shape: vec![f.names.len()],
+            };
             features.insert(f.key.to_string(), feature);
         }
         let scalar = |dtype: &str| Feature { dtype: dtype.into(), info: None, names: None, shape: vec![1] };

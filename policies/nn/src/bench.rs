@@ -10,9 +10,9 @@ use candle_nn::{Optimizer, ParamsAdamW};
 use serde::{Deserialize, Serialize};
 
 use super::layers::{BenchTransformer, BenchTransformerConfig, BenchUNet, BenchUNetConfig, Rng, TensorRng};
-use super::params::VarStore;
 use super::ops::Kernels;
 use super::optim::FusedAdamW;
+use super::params::VarStore;
 
 /// One training workload: parameter count, forward (with loss) and full step (forward, backward,
 /// optimiser) in milliseconds.
@@ -104,7 +104,10 @@ pub fn run_train_bench(steps: usize, kernels: Kernels) -> Result<TrainBenchRepor
     let unet_t = time_train(&p, || (unet.forward(&x)? - &y)?.sqr()?.mean_all(), 1e-4, steps, 2, kernels)?;
 
     let p = VarStore::new(2, &dev);
-    let tf = BenchTransformer::new(&BenchTransformerConfig { kernels, ..BenchTransformerConfig::default() }, p.var_builder())?;
+    let tf = BenchTransformer::new(
+        &BenchTransformerConfig { kernels, ..BenchTransformerConfig::default() },
+        p.var_builder(),
+    )?;
     let xt = rng.randn(&[8, 256, 256], &dev)?;
     let tf_t = time_train(&p, || tf.forward(&xt)?.sqr()?.mean_all(), 1e-3, steps, 2, kernels)?;
 

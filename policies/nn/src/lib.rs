@@ -22,8 +22,8 @@ pub use layers::{
     BenchTransformer, BenchTransformerConfig, BenchUNet, BenchUNetConfig, Conv2d, GroupNorm, Linear, ResBlock, Rng,
     TensorRng, TransformerLayer,
 };
-pub use params::VarStore;
 pub use ops::Kernels;
+pub use params::VarStore;
 
 /// Keeps large freed buffers in the process's heap instead of returning them to the kernel
 /// (glibc's `M_MMAP_THRESHOLD`, `M_TRIM_THRESHOLD`, `M_TOP_PAD`): a training step allocates and

@@ -88,8 +88,12 @@ impl VarStore {
 
 fn draw(rng: &mut Rng, shape: &Shape, init: Init, dtype: DType, device: &Device) -> Result<Tensor> {
     let n = shape.elem_count();
-    let uniform = |rng: &mut Rng, lo: f64, up: f64| -> Vec<f32> { (0..n).map(|_| (lo + (up - lo) * rng.unit()) as f32).collect() };
-    let normal = |rng: &mut Rng, mean: f64, std: f64| -> Vec<f32> { (0..n).map(|_| (mean + std * rng.normal()) as f32).collect() };
+    let uniform = |rng: &mut Rng, lo: f64, up: f64| -> Vec<f32> {
+        (0..n).map(|_| (lo + (up - lo) * rng.unit()) as f32).collect()
+    };
+    let normal = |rng: &mut Rng, mean: f64, std: f64| -> Vec<f32> {
+        (0..n).map(|_| (mean + std * rng.normal()) as f32).collect()
+    };
     let values = match init {
         Init::Const(c) => vec![c as f32; n],
         Init::Uniform { lo, up } => uniform(rng, lo, up),

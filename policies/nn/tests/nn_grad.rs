@@ -243,8 +243,7 @@ fn clean_images(n: usize, side: usize, rng: &mut Rng) -> Tensor {
     let mut v = Vec::with_capacity(n * 3 * side * side);
     for _ in 0..n {
         for _ in 0..3 {
-            let (fx, fy, ph, amp) =
-                (rng.unit() * 3.0, rng.unit() * 3.0, rng.unit() * 6.3, 0.5 + rng.unit());
+            let (fx, fy, ph, amp) = (rng.unit() * 3.0, rng.unit() * 3.0, rng.unit() * 6.3, 0.5 + rng.unit());
             for i in 0..side {
                 for j in 0..side {
                     let (x, y) = (j as f64 / side as f64, i as f64 / side as f64);
@@ -301,7 +300,8 @@ fn gradients_are_bit_identical_for_any_thread_count() {
             let dev = Device::Cpu;
             let p = VarStore::new(5, &dev);
             let vb = p.var_builder();
-            let unet = BenchUNet::new(&BenchUNetConfig { width: 16, ..BenchUNetConfig::default() }, vb.clone()).unwrap();
+            let unet =
+                BenchUNet::new(&BenchUNetConfig { width: 16, ..BenchUNetConfig::default() }, vb.clone()).unwrap();
             let l2 = Linear::new(vb.pp("l2"), 40, 17).unwrap();
             let mut rng = Rng::new(9);
             // Large enough that the gemm crate splits single gemms among threads, too.

@@ -44,12 +44,19 @@ impl Policy for RetargetPolicy {
         PolicyInputs { proprio: true, privileged_state: true, ..PolicyInputs::default() }
     }
 
-    fn reset(&mut self, _ctx: &EpisodeContext<'_>, privileged: Option<&PrivilegedEpisode<'_>>) -> Result<(), PolicyError> {
+    fn reset(
+        &mut self,
+        _ctx: &EpisodeContext<'_>,
+        privileged: Option<&PrivilegedEpisode<'_>>,
+    ) -> Result<(), PolicyError> {
         let Some(EpisodeFacts { task, spec }) = privileged.and_then(PrivilegedEpisode::get::<EpisodeFacts>) else {
             return Err(PolicyError::MissingInput { policy: "retarget".into(), input: "privileged_state" });
         };
-        let fail =
-            |message: String| PolicyError::Unsupported { policy: "retarget".into(), task: task.name.to_string(), message };
+        let fail = |message: String| PolicyError::Unsupported {
+            policy: "retarget".into(),
+            task: task.name.to_string(),
+            message,
+        };
         // The robot's start state, for calibration: the episode spec builds the same world the runner
         // does.
         let world = spec.build_world(task, self.model.clone(), &self.sim).map_err(|e| fail(e.to_string()))?;

@@ -7,7 +7,9 @@
 
 use std::collections::VecDeque;
 
-use h2r_scenes::skills::{min_jerk, pen_runs, push_plan, stroke_yaws, top_grasp, wrap, PushPlan, SkillConfig, CRUISE_CLEARANCE};
+use h2r_scenes::skills::{
+    min_jerk, pen_runs, push_plan, stroke_yaws, top_grasp, wrap, PushPlan, SkillConfig, CRUISE_CLEARANCE,
+};
 use h2r_scenes::{EpisodeSpec, GlyphSet, Step, TaskSpec};
 use h2r_sim::math::{down_rotation, Iso, Pose};
 use h2r_sim::physics::{ObjectSpec, Shape};
@@ -364,7 +366,11 @@ impl Policy for ScriptedPolicy {
         PolicyInputs { proprio: true, privileged_state: true, ..PolicyInputs::default() }
     }
 
-    fn reset(&mut self, _ctx: &EpisodeContext<'_>, privileged: Option<&PrivilegedEpisode<'_>>) -> Result<(), PolicyError> {
+    fn reset(
+        &mut self,
+        _ctx: &EpisodeContext<'_>,
+        privileged: Option<&PrivilegedEpisode<'_>>,
+    ) -> Result<(), PolicyError> {
         let Some(EpisodeFacts { task, spec }) = privileged.and_then(PrivilegedEpisode::get::<EpisodeFacts>) else {
             return Err(PolicyError::MissingInput { policy: "scripted".into(), input: "privileged_state" });
         };

@@ -12,11 +12,11 @@ use serde::{Deserialize, Serialize};
 use wgpu::util::DeviceExt;
 
 use super::camera::Camera;
-use h2r_types::image::RgbImage;
 use super::mesh::{mesh_for, MeshData, Vertex};
 use super::scene::{RenderScene, MAX_FILL_LIGHTS};
 use super::texture::{TextureImage, TEXTURE_SIZE};
 use crate::robot::Geometry;
+use h2r_types::image::RgbImage;
 
 #[derive(Debug, thiserror::Error)]
 pub enum RenderError {

@@ -9,10 +9,20 @@ use serde::de::DeserializeOwned;
 /// A TOML file that could not be read, parsed or validated; every case names the file.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub enum TomlError {
-    Read { path: PathBuf, message: String },
+    Read {
+        path: PathBuf,
+        message: String,
+    },
     /// `message` is one line: `line N: …`.
-    Parse { path: PathBuf, message: String },
-    Invalid { path: PathBuf, field: String, message: String },
+    Parse {
+        path: PathBuf,
+        message: String,
+    },
+    Invalid {
+        path: PathBuf,
+        field: String,
+        message: String,
+    },
 }
 
 impl TomlError {
@@ -56,8 +66,8 @@ pub fn parse<T: DeserializeOwned>(path: &Path, text: &str) -> Result<T, TomlErro
 
 /// Reads and parses `path` as a `T`.
 pub fn load<T: DeserializeOwned>(path: &Path) -> Result<T, TomlError> {
-    let text = std::fs::read_to_string(path)
-        .map_err(|e| TomlError::Read { path: path.into(), message: e.to_string() })?;
+    let text =
+        std::fs::read_to_string(path).map_err(|e| TomlError::Read { path: path.into(), message: e.to_string() })?;
     parse(path, &text)
 }
 

@@ -1,0 +1,11 @@
+//! h2r-models: the learned policies' pure networks and what they are trained and sampled with,
+//! apart from the simulator (candle only): configs with serde and `Default`, built from a candle
+//! `VarBuilder`, weights by name. Adapters from a network to a `Policy` (preprocessing,
+//! normalisation, chunking, checkpoints) live elsewhere.
+//!
+//! - [`schedulers`]: diffusion noise schedules (DDPM training: noising and the training target for
+//!   ε-, v- or sample-prediction) and DDIM sampling, in diffusers' conventions.
+
+#![forbid(unsafe_code)]
+
+pub mod schedulers;
