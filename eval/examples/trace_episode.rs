@@ -19,7 +19,7 @@ impl Recorder for Trace {
     }
 
     fn frame(&mut self, f: &FrameRecord<'_>) {
-        if f.frame % self.every != 0 {
+        if !f.frame.is_multiple_of(self.every) {
             return;
         }
         let world = f.world;

@@ -1,6 +1,8 @@
 //! h2r-eval: the episode runner, evaluation runs over workers, results files, benchmarks, and the
 //! `h2r` command line (in `main.rs`).
 
+#![forbid(unsafe_code)]
+
 pub mod bench;
 pub mod chart;
 pub mod env;

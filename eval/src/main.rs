@@ -1,5 +1,7 @@
 //! `h2r`: evaluate robot policies on simulated Human2Robot tasks.
 
+#![forbid(unsafe_code)]
+
 use std::path::PathBuf;
 use std::process::ExitCode;
 

@@ -7,6 +7,8 @@
 //! reproduces the episode. A suite (`assets/suites/<name>.toml`) lists task rows with their axis and
 //! has a fixed episode set committed in `assets/episodes/<name>.jsonl`.
 
+#![forbid(unsafe_code)]
+
 pub mod demo;
 pub mod episode;
 pub mod glyph;

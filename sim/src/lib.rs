@@ -8,6 +8,8 @@
 //!
 //! Conventions (DESIGN.md §4): SI units, z up, table top at z = 0, robot base at the origin.
 
+#![forbid(unsafe_code)]
+
 pub mod controller;
 pub mod hand;
 pub mod human;
