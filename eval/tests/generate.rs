@@ -71,6 +71,15 @@ fn check_layout(root: &Path, episodes: u32) {
             let b = std::fs::read(v).unwrap();
             assert_eq!(&b[4..8], b"ftyp", "{}", v.display());
         }
+        // Both videos decode (our MP4 reader, OpenH264) to one 424×240 frame per row at 30 fps.
+        if e == 0 {
+            for v in &ep.videos {
+                let video = h2r_policies::video::decode_mp4(v).unwrap();
+                assert_eq!(video.frames.len(), ep.frames.len(), "{}", v.display());
+                assert_eq!((video.frames[0].width, video.frames[0].height), (424, 240));
+                assert!((video.fps - 30.0).abs() < 1e-6);
+            }
+        }
         total += ep.frames.len();
     }
     assert_eq!(info["total_frames"], total);

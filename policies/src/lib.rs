@@ -13,7 +13,7 @@
 
 pub mod registry;
 
-pub use h2r_data::{dataset, hdf5};
+pub use h2r_data::{dataset, hdf5, video};
 pub use h2r_nn as nn;
 pub use h2r_policy::{
     Action, EpisodeContext, HumanVideo, Observation, Policy, PolicyError, PolicyInputs, PrivilegedEpisode,

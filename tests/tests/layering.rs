@@ -1,12 +1,13 @@
 //! The learning stack builds without the simulator: `cargo tree` of the crates that models,
-//! training, data loading and learned policies build on shows no rapier, parry, wgpu, rerun or
-//! openh264, and none of h2r's simulator or task crates.
+//! training, data loading and learned policies build on shows no rapier, parry, wgpu or rerun, and
+//! none of h2r's simulator or task crates (the H.264 decoder the datasets' videos need may stay).
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
 use std::process::Command;
 
 const LEARNING_STACK: &[&str] = &["h2r-types", "h2r-policy", "h2r-nn", "h2r-data", "h2r-models"];
-const FORBIDDEN: &[&str] = &["rapier3d", "parry3d", "wgpu", "rerun", "openh264", "h2r-sim", "h2r-scenes", "h2r-eval"];
+// The H.264 decoder that training data needs may stay (h2r-data decodes the datasets' videos).
+const FORBIDDEN: &[&str] = &["rapier3d", "parry3d", "wgpu", "rerun", "h2r-sim", "h2r-scenes", "h2r-eval"];
 
 fn tree(package: &str) -> Vec<String> {
     let manifest = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../Cargo.toml");

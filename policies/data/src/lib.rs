@@ -4,9 +4,12 @@
 //!   statistics, the human and robot videos), one commit per episode;
 //! - [`hdf5`]: a small HDF5 1.8 writer (groups, contiguous n-d datasets, lookup3 checksums) for the
 //!   Human2Robot authors' per-episode layout. It is our own so that the files are byte-reproducible
-//!   and the build needs no C library; files are raw (no chunking or compression).
+//!   and the build needs no C library; files are raw (no chunking or compression);
+//! - [`video`]: H.264 MP4s decoded to RGB frames (our own MP4 reader, OpenH264's decoder), for
+//!   training on the datasets' videos.
 
 #![forbid(unsafe_code)]
 
 pub mod dataset;
 pub mod hdf5;
+pub mod video;
