@@ -53,6 +53,8 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let variants = Variants::bundled()?;
     let mut env = Env::bundled(false)?;
     let docs = h2r_sim::assets_dir().join("..").join("docs");
+    // One renderer for every shot.
+    let mut picture = Picture { at: 0, path: docs.clone(), renderer: Renderer::new()?, error: None };
     // (axis, task, episode index, glyph, frames to run the scripted policy before the picture)
     let shots: [(Axis, &str, u32, Option<&str>, u32); 8] = [
         (Axis::Seen, "pick_place_cube", 0, None, 0),
@@ -72,10 +74,10 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
             (Axis::Instance, Some(i)) => format!("axis_instance_{i}.png"),
             _ => format!("axis_{}.png", axis.as_str()),
         };
-        let mut picture = Picture { at: frames, path: docs.join(&name), renderer: Renderer::new()?, error: None };
+        (picture.at, picture.path) = (frames, docs.join(&name));
         let mut policy = h2r_policies::make_policy("scripted", &env.model)?;
         run_episode_recorded(&task, &spec, policy.as_mut(), &mut env, &mut picture);
-        if let Some(e) = picture.error {
+        if let Some(e) = picture.error.take() {
             return Err(format!("docs/{name}: {e}").into());
         }
         println!("docs/{name}: {task_name} episode {index} ({})", serde_json::to_string(&spec)?);

@@ -98,8 +98,8 @@ pub struct Env {
     pub materials: Arc<MaterialLibrary>,
     /// Table, backdrop and lights of the rendered scene.
     pub look: SceneLook,
-    /// Whether observations carry the simulator's object poses (privileged).
-    pub privileged: bool,
+    /// Whether observations carry the simulator's object poses (privileged): [`Env::observe_for`].
+    privileged: bool,
     glyphs: Option<GlyphSet>,
     episode: Option<Episode>,
 }
@@ -241,6 +241,11 @@ impl Env {
         })
     }
 
+    /// Proprioception now, without rendering (what [`Env::observe`] reads besides the image).
+    pub fn proprio(&self) -> Result<Proprio, Failure> {
+        Ok(proprio(&self.episode()?.world))
+    }
+
     /// Executes `action` (TCP target in the robot base frame, gripper in [0, 1]) for one control
     /// frame, then evaluates the goal. A non-finite action is the policy's failure.
     pub fn step(&mut self, action: &Action) -> Result<StepOutcome, Failure> {
@@ -346,7 +351,6 @@ impl Env {
 }
 
 /// The generator of one named draw of an episode: (seed, part, task, axis, index).
-#[must_use]
-pub fn episode_rng(spec: &EpisodeSpec, part: &str) -> Rng {
+fn episode_rng(spec: &EpisodeSpec, part: &str) -> Rng {
     Rng::derive(spec.seed, &[part, &spec.task.0, spec.axis.as_str(), &spec.index.to_string()])
 }

@@ -22,11 +22,12 @@ use serde::{Deserialize, Serialize};
 
 use crate::record::{RerunRecorder, RerunSelection, Target};
 use h2r_types::fnv1a;
+use h2r_types::fsutil::write_atomic;
 
 use crate::env::Env;
 use crate::frames::FrameFiles;
 use crate::pool::run_ordered;
-use crate::results::{write_atomic, EpisodeSetInfo, Results, RunMeta, GIT_COMMIT};
+use crate::results::{EpisodeSetInfo, Results, RunMeta, GIT_COMMIT};
 use crate::runner::{run_episode_recorded, EpisodeResult, Failure};
 
 #[derive(Clone, Debug)]

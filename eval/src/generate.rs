@@ -14,7 +14,7 @@ use h2r_types::CONTROL_HZ;
 use serde_json::json;
 use std::path::{Path, PathBuf};
 
-use crate::env::{episode_rng, Env};
+use crate::env::Env;
 use crate::eval_run::Shard;
 use crate::paired::{run_paired, PairedFrame};
 
@@ -210,20 +210,20 @@ pub fn run_generate(opts: &GenerateOptions) -> Result<GenerateSummary> {
         }
         let task = &tasks[ti];
         let spec = EpisodeSpec::sample(task, Axis::Seen, i, opts.seed)?;
-        let cam = camera.camera(&mut episode_rng(&spec, "camera"));
         let [th, tr] = writer.video_tmp_paths(e);
         for p in [&th, &tr] {
             if let Some(d) = p.parent() {
                 std::fs::create_dir_all(d).with_context(|| format!("cannot create {}", d.display()))?;
             }
         }
-        let k = cam.intrinsics;
+        let k = camera.intrinsics;
         let fps = f64::from(CONTROL_HZ);
         let mut wh = Mp4Writer::create(&th, k.width, k.height, fps)?;
         let mut wr = Mp4Writer::create(&tr, k.width, k.height, fps)?;
         let (mut human_bgr, mut robot_bgr) = (Vec::new(), Vec::new());
         let ep = run_paired(&mut env, task, &spec, |human, env, _| {
-            let look = env.episode_look()?;
+            // The episode's camera (its jitter drawn once, by the environment) for both sides.
+            let (look, cam) = (env.episode_look()?, *env.episode_camera()?);
             let h = renderer.render_cameras(&human_scene(human, look), &[cam], Outputs::RGB)?;
             wh.push(&h[0].rgb)?;
             let r = renderer.render_cameras(&robot_scene(env.world()?, look), &[cam], Outputs::RGB)?;

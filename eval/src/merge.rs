@@ -10,7 +10,9 @@ use crate::eval_run::{check_writable, read_manifest, RunManifest};
 use crate::report::read_results;
 use h2r_types::fnv1a;
 
-use crate::results::{write_atomic, Results, RunMeta};
+use h2r_types::fsutil::write_atomic;
+
+use crate::results::{Results, RunMeta};
 use crate::runner::EpisodeResult;
 
 struct ShardData {

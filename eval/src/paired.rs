@@ -65,7 +65,7 @@ pub fn run_paired(
         let t = op.step(f, true);
         let base = env.world().map_err(fail)?.base;
         env.step_command(&(base * t.tcp), t.gripper).map_err(fail)?;
-        let obs = env.observe().map_err(fail)?;
+        let proprio = env.proprio().map_err(fail)?;
         let rec = PairedFrame {
             frame: f,
             time_s: f64::from(f + 1) * op.dt,
@@ -74,10 +74,10 @@ pub fn run_paired(
             pinch_m: t.pinch_m,
             action_tcp: Pose::from_iso(&t.tcp),
             action_gripper: t.gripper,
-            tcp: obs.proprio.tcp,
-            gripper: obs.proprio.gripper,
-            joint_positions: obs.proprio.joint_positions,
-            joint_velocities: obs.proprio.joint_velocities,
+            tcp: proprio.tcp,
+            gripper: proprio.gripper,
+            joint_positions: proprio.joint_positions,
+            joint_velocities: proprio.joint_velocities,
         };
         on_frame(&op.human, env, &rec)?;
         frames.push(rec);

@@ -10,7 +10,9 @@ use anyhow::{bail, Context, Result};
 use serde::{Deserialize, Serialize};
 
 use crate::chart::{BarChart, Series};
-use crate::results::{write_atomic, Results, Row, SCHEMA};
+use h2r_types::fsutil::write_atomic;
+
+use crate::results::{Results, Row, SCHEMA};
 
 #[derive(Clone, Debug, Deserialize)]
 #[serde(deny_unknown_fields)]

@@ -264,8 +264,6 @@ impl Results {
     }
 }
 
-pub use h2r_types::fsutil::write_atomic;
-
 #[cfg(test)]
 #[allow(clippy::unwrap_used)]
 mod tests {

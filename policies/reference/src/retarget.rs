@@ -49,9 +49,7 @@ impl Policy for RetargetPolicy {
         _ctx: &EpisodeContext<'_>,
         privileged: Option<&PrivilegedEpisode<'_>>,
     ) -> Result<(), PolicyError> {
-        let Some(EpisodeFacts { task, spec }) = privileged.and_then(PrivilegedEpisode::get::<EpisodeFacts>) else {
-            return Err(PolicyError::MissingInput { policy: "retarget".into(), input: "privileged_state" });
-        };
+        let EpisodeFacts { task, spec } = crate::episode_facts("retarget", privileged)?;
         let fail = |message: String| PolicyError::Unsupported {
             policy: "retarget".into(),
             task: task.name.to_string(),

@@ -371,9 +371,7 @@ impl Policy for ScriptedPolicy {
         _ctx: &EpisodeContext<'_>,
         privileged: Option<&PrivilegedEpisode<'_>>,
     ) -> Result<(), PolicyError> {
-        let Some(EpisodeFacts { task, spec }) = privileged.and_then(PrivilegedEpisode::get::<EpisodeFacts>) else {
-            return Err(PolicyError::MissingInput { policy: "scripted".into(), input: "privileged_state" });
-        };
+        let EpisodeFacts { task, spec } = crate::episode_facts("scripted", privileged)?;
         self.objects = spec.objects.iter().filter_map(|p| spec.object_spec(task, p)).collect();
         self.skills = self.skills_for(task, spec).map_err(|e| match e {
             PolicyError::Failed { message, .. } => {
