@@ -73,7 +73,7 @@ impl BarChart {
     #[must_use]
     pub fn svg(&self) -> String {
         let l = self.layout();
-        let esc = |s: &str| s.replace('&', "&amp;").replace('<', "&lt;").replace('>', "&gt;");
+        let esc = xml_escape;
         let rgb = |c: [u8; 3]| format!("rgb({},{},{})", c[0], c[1], c[2]);
         let mut s = format!(
             "<svg xmlns=\"http://www.w3.org/2000/svg\" width=\"{w}\" height=\"{h}\" viewBox=\"0 0 {w} {h}\" \
@@ -140,16 +140,127 @@ impl BarChart {
 
     /// The chart as a PNG image: [`Self::svg`] rasterised.
     pub fn png(&self) -> Result<Vec<u8>> {
+        rasterise(&self.svg())
+    }
+}
+
+fn xml_escape(s: &str) -> String {
+    s.replace('&', "&amp;").replace('<', "&lt;").replace('>', "&gt;")
+}
+
+/// An SVG drawn with the bundled font, as PNG bytes.
+pub fn rasterise(svg: &str) -> Result<Vec<u8>> {
+    {
         let mut opts = resvg::usvg::Options::default();
         let font = h2r_sim::assets_dir().join("fonts").join(FONT_FILE);
         let bytes = std::fs::read(&font).with_context(|| format!("chart font {}", font.display()))?;
         opts.fontdb_mut().load_font_data(bytes);
-        let tree = resvg::usvg::Tree::from_str(&self.svg(), &opts).context("chart: the SVG does not parse")?;
+        let tree = resvg::usvg::Tree::from_str(svg, &opts).context("chart: the SVG does not parse")?;
         let size = tree.size().to_int_size();
         let mut pixmap = resvg::tiny_skia::Pixmap::new(size.width(), size.height())
             .ok_or_else(|| anyhow::anyhow!("chart: empty image"))?;
         resvg::render(&tree, resvg::tiny_skia::Transform::identity(), &mut pixmap.as_mut());
         pixmap.encode_png().context("chart: PNG encoding")
+    }
+}
+
+/// A training curve: loss against step on a log scale, the training loss as a light line with its
+/// running mean over a window, and the validation losses as dots joined by a line.
+#[derive(Clone, Debug)]
+pub struct LossChart {
+    pub title: String,
+    /// (step, loss) of every training step.
+    pub train: Vec<(f64, f64)>,
+    /// (step, loss) of every validation.
+    pub val: Vec<(f64, f64)>,
+}
+
+impl LossChart {
+    pub fn svg(&self) -> String {
+        let (w, h, left, right, top, bottom) = (720.0, 360.0, 70.0, 20.0, 40.0, 40.0);
+        let pts = self.train.iter().chain(&self.val).filter(|p| p.1 > 0.0 && p.1.is_finite());
+        let (mut xmax, mut lo, mut hi) = (1.0f64, f64::INFINITY, f64::NEG_INFINITY);
+        for &(x, y) in pts {
+            xmax = xmax.max(x);
+            lo = lo.min(y);
+            hi = hi.max(y);
+        }
+        if !lo.is_finite() {
+            (lo, hi) = (0.1, 1.0);
+        }
+        let (llo, lhi) = (lo.log10().floor(), hi.log10().ceil().max(lo.log10().floor() + 1.0));
+        let px = |x: f64| left + (w - left - right) * x / xmax;
+        let py = |y: f64| top + (h - top - bottom) * (lhi - y.max(1e-12).log10()) / (lhi - llo);
+        let mut s = format!(
+            "<svg xmlns=\"http://www.w3.org/2000/svg\" width=\"{w}\" height=\"{h}\" font-family=\"{FONT_FAMILY}, monospace\">\n<rect width=\"100%\" height=\"100%\" fill=\"white\"/>\n<text x=\"{left}\" y=\"24\" font-size=\"14\">{}</text>\n",
+            xml_escape(&self.title)
+        );
+        let mut e = llo;
+        while e <= lhi + 1e-9 {
+            let y = py(10f64.powf(e));
+            s += &format!("<line x1=\"{left}\" y1=\"{y:.1}\" x2=\"{:.1}\" y2=\"{y:.1}\" stroke=\"#ddd\"/>\n", w - right);
+            s += &format!("<text x=\"4\" y=\"{:.1}\" font-size=\"11\">1e{e:.0}</text>\n", y + 4.0);
+            e += 1.0;
+        }
+        s += &format!("<text x=\"{:.1}\" y=\"{:.1}\" font-size=\"11\">step {xmax:.0}</text>\n", w - right - 90.0, h - 12.0);
+        let path = |p: &[(f64, f64)]| -> String {
+            p.iter()
+                .filter(|q| q.1 > 0.0 && q.1.is_finite())
+                .enumerate()
+                .map(|(i, &(x, y))| format!("{}{:.1},{:.1}", if i == 0 { "M" } else { " L" }, px(x), py(y)))
+                .collect()
+        };
+        let n = self.train.len();
+        let win = (n / 50).max(1);
+        let mut mean = Vec::with_capacity(n);
+        let mut acc = 0.0;
+        for i in 0..n {
+            acc += self.train[i].1;
+            if i >= win {
+                acc -= self.train[i - win].1;
+            }
+            mean.push((self.train[i].0, acc / (i + 1).min(win) as f64));
+        }
+        let [r, g, b] = PALETTE[0];
+        s += &format!("<path d=\"{}\" fill=\"none\" stroke=\"rgb(170,200,225)\" stroke-width=\"0.6\"/>\n", path(&self.train));
+        s += &format!("<path d=\"{}\" fill=\"none\" stroke=\"rgb({r},{g},{b})\" stroke-width=\"1.6\"/>\n", path(&mean));
+        let [r, g, b] = PALETTE[1];
+        s += &format!("<path d=\"{}\" fill=\"none\" stroke=\"rgb({r},{g},{b})\" stroke-width=\"1.6\"/>\n", path(&self.val));
+        for &(x, y) in self.val.iter().filter(|q| q.1 > 0.0 && q.1.is_finite()) {
+            s += &format!("<circle cx=\"{:.1}\" cy=\"{:.1}\" r=\"3\" fill=\"rgb({r},{g},{b})\"/>\n", px(x), py(y));
+        }
+        s += &format!(
+            "<text x=\"{:.1}\" y=\"24\" font-size=\"11\" fill=\"rgb(0,114,178)\">train (mean of {win})</text>\n<text x=\"{:.1}\" y=\"24\" font-size=\"11\" fill=\"rgb({r},{g},{b})\">validation</text>\n",
+            w - 300.0,
+            w - 110.0
+        );
+        s += &format!(
+            "<line x1=\"{left}\" y1=\"{top}\" x2=\"{left}\" y2=\"{:.1}\" stroke=\"black\"/>\n<line x1=\"{left}\" y1=\"{:.1}\" x2=\"{:.1}\" y2=\"{:.1}\" stroke=\"black\"/>\n</svg>\n",
+            h - bottom,
+            h - bottom,
+            w - right,
+            h - bottom
+        );
+        s
+    }
+
+    pub fn png(&self) -> Result<Vec<u8>> {
+        rasterise(&self.svg())
+    }
+
+    /// The curve of a `losses.jsonl` (`{"step", "loss"}` and `{"step", "val_loss"}` lines).
+    pub fn from_jsonl(title: &str, text: &str) -> Self {
+        let (mut train, mut val) = (Vec::new(), Vec::new());
+        for v in text.lines().filter_map(|l| serde_json::from_str::<serde_json::Value>(l).ok()) {
+            let Some(step) = v.get("step").and_then(serde_json::Value::as_f64) else { continue };
+            if let Some(l) = v.get("loss").and_then(serde_json::Value::as_f64) {
+                train.push((step, l));
+            }
+            if let Some(l) = v.get("val_loss").and_then(serde_json::Value::as_f64) {
+                val.push((step, l));
+            }
+        }
+        Self { title: title.into(), train, val }
     }
 }
 

@@ -19,6 +19,7 @@ pub mod render_cmd;
 pub mod report;
 pub mod results;
 pub mod runner;
+pub mod train_cmd;
 pub mod view;
 
 pub use env::{Env, EnvObservation, Evaluation, StepOutcome, Transition};

@@ -213,11 +213,61 @@ enum Command {
         #[arg(long, default_value_t = 4)]
         msaa: u32,
     },
+    /// Train a learned policy's network on a paired dataset (`h2r generate`), with checkpoints,
+    /// exact resume and an f16 export of the best checkpoint by validation.
+    Train {
+        #[command(subcommand)]
+        what: TrainWhat,
+    },
     /// Throughput on this machine: physics and rendering (wall-clock figures; compare them as
     /// ratios against the MuJoCo reference measured in the same sitting).
     Bench {
         #[command(subcommand)]
         what: BenchWhat,
+    },
+}
+
+#[derive(Subcommand, Debug)]
+enum TrainWhat {
+    /// Human2Robot's video prediction model: stage `image` (S-UNet, ST-UNet without temporal
+    /// layers, behavior extractors) or `video` (the temporal layers on clips, from `--init`).
+    Vpm {
+        /// The training dataset (seen-axis episodes; refused if it holds a committed episode).
+        #[arg(long)]
+        dataset: PathBuf,
+        /// The validation dataset (another seed): checkpoint selection and all tuning.
+        #[arg(long)]
+        validation: PathBuf,
+        /// Model size: cpu.
+        #[arg(long, default_value = "cpu")]
+        preset: String,
+        /// image or video.
+        #[arg(long)]
+        stage: h2r_train::frames::Stage,
+        /// The image stage's run folder (for --stage video).
+        #[arg(long)]
+        init: Option<PathBuf>,
+        /// The run folder (new or empty; with --resume, the interrupted run).
+        #[arg(long)]
+        out: PathBuf,
+        /// Continue the run in --out from its last checkpoint.
+        #[arg(long)]
+        resume: bool,
+        /// Override the preset's step count.
+        #[arg(long)]
+        steps: Option<usize>,
+        /// Override the preset's batch size.
+        #[arg(long)]
+        batch: Option<usize>,
+        /// Override the checkpoint interval (steps).
+        #[arg(long)]
+        checkpoint_every: Option<usize>,
+        /// Override the validation interval (steps).
+        #[arg(long)]
+        val_every: Option<usize>,
+        /// Override the preset's training seed.
+        #[arg(long)]
+        seed: Option<u64>,
     },
 }
 
@@ -548,6 +598,52 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                     s.frames as f64 / s.wall_s
                 );
             }
+            Ok(())
+        }
+        Command::Train {
+            what:
+                TrainWhat::Vpm {
+                    dataset,
+                    validation,
+                    preset,
+                    stage,
+                    init,
+                    out,
+                    resume,
+                    steps,
+                    batch,
+                    checkpoint_every,
+                    val_every,
+                    seed,
+                },
+        } => {
+            let args = h2r_train::vpm::TrainArgs {
+                dataset,
+                validation,
+                preset,
+                stage,
+                init,
+                out: out.clone(),
+                resume,
+                steps,
+                batch,
+                checkpoint_every,
+                val_every,
+                seed,
+                assets: h2r_sim::assets_dir(),
+                commit: h2r_eval::results::GIT_COMMIT.into(),
+                progress: true,
+            };
+            let s = h2r_eval::train_cmd::run_train_vpm(&args)?;
+            let best = s.best_val.map_or("none".to_string(), |(l, st)| format!("{l:.5} at step {st}"));
+            eprintln!(
+                "trained {} steps in {:.0} s this session (last loss {:.5}, best validation {best}); export in {}",
+                s.steps,
+                s.wall_s,
+                s.last_loss,
+                s.export.display()
+            );
+            eprintln!("loss curve {}/loss.png, log {}/losses.jsonl", out.display(), out.display());
             Ok(())
         }
         Command::Bench { what: BenchWhat::Train { json, steps, reference } } => {

@@ -6,10 +6,13 @@
 //!   Human2Robot authors' per-episode layout. It is our own so that the files are byte-reproducible
 //!   and the build needs no C library; files are raw (no chunking or compression);
 //! - [`video`]: H.264 MP4s decoded to RGB frames (our own MP4 reader, OpenH264's decoder), for
-//!   training on the datasets' videos.
+//!   training on the datasets' videos;
+//! - [`frames`]: an episode's two videos as training frames at the network's size (area
+//!   resizing), cached on disk.
 
 #![forbid(unsafe_code)]
 
 pub mod dataset;
+pub mod frames;
 pub mod hdf5;
 pub mod video;

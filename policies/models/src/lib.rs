@@ -5,7 +5,15 @@
 //!
 //! - [`schedulers`]: diffusion noise schedules (DDPM training: noising and the training target for
 //!   ε-, v- or sample-prediction) and DDIM sampling, in diffusers' conventions.
+//! - [`vpm`]: Human2Robot's video prediction model, built of [`unet`] (diffusers' UNet layout with
+//!   reference attention and AnimateDiff motion modules, from [`blocks`]), [`behavior_extractor`]
+//!   and a frame [`codec`].
 
 #![forbid(unsafe_code)]
 
+pub mod behavior_extractor;
+pub mod blocks;
+pub mod codec;
 pub mod schedulers;
+pub mod unet;
+pub mod vpm;

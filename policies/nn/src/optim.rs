@@ -65,6 +65,49 @@ impl InplaceOp1 for Update<'_> {
     }
 }
 
+/// The optimiser's state, for checkpoints: the step count and each parameter's first and second
+/// moments, in the order of the parameters it was built with.
+#[derive(Clone, Debug, PartialEq)]
+pub struct AdamWState {
+    pub step: usize,
+    pub moments: Vec<(Vec<f32>, Vec<f32>)>,
+}
+
+impl FusedAdamW {
+    /// A copy of the state (see [`AdamWState`]); an error on the fallback path (off the CPU).
+    pub fn state(&self) -> Result<AdamWState> {
+        if self.fallback.is_some() {
+            bail!("adamw: the state of candle's fallback optimiser cannot be exported");
+        }
+        let moments = self
+            .moments
+            .iter()
+            .map(|m| m.lock().map(|g| g.clone()).map_err(|_| candle_core::Error::Msg("adamw: poisoned state".into())))
+            .collect::<Result<_>>()?;
+        Ok(AdamWState { step: self.step_t, moments })
+    }
+
+    /// Restores a state taken from an optimiser over parameters of the same shapes.
+    pub fn set_state(&mut self, state: AdamWState) -> Result<()> {
+        if self.fallback.is_some() {
+            bail!("adamw: the state of candle's fallback optimiser cannot be restored");
+        }
+        if state.moments.len() != self.vars.len() {
+            bail!("adamw: a state of {} parameters for {}", state.moments.len(), self.vars.len());
+        }
+        for (i, ((m, v), var)) in state.moments.iter().zip(&self.vars).enumerate() {
+            if m.len() != var.elem_count() || v.len() != var.elem_count() {
+                bail!("adamw: parameter {i} has {} values, its saved moments {}", var.elem_count(), m.len());
+            }
+        }
+        for (slot, mv) in self.moments.iter().zip(state.moments) {
+            *slot.lock().map_err(|_| candle_core::Error::Msg("adamw: poisoned state".into()))? = mv;
+        }
+        self.step_t = state.step;
+        Ok(())
+    }
+}
+
 impl Optimizer for FusedAdamW {
     type Config = ParamsAdamW;
 

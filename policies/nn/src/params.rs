@@ -17,6 +17,8 @@ use crate::layers::Rng;
 struct Inner {
     vars: Vec<(String, Var)>,
     rng: Rng,
+    /// Which parameters train; the others reach the network detached (no gradient flows to them).
+    trainable: Option<fn(&str) -> bool>,
 }
 
 /// Named trainable parameters, created on first request from one seed (see the module docs).
@@ -29,7 +31,7 @@ pub struct VarStore {
 impl VarStore {
     #[must_use]
     pub fn new(seed: u64, device: &Device) -> Self {
-        Self { inner: Arc::new(Mutex::new(Inner { vars: Vec::new(), rng: Rng::new(seed) })), device: device.clone() }
+        Self { inner: Arc::new(Mutex::new(Inner { vars: Vec::new(), rng: Rng::new(seed), trainable: None })), device: device.clone() }
     }
 
     /// A builder (f32) whose requests create parameters here.
@@ -44,6 +46,20 @@ impl VarStore {
 
     fn lock(&self) -> std::sync::MutexGuard<'_, Inner> {
         self.inner.lock().unwrap_or_else(std::sync::PoisonError::into_inner)
+    }
+
+    /// Freezes every parameter whose name fails `trainable`: networks built after this call get
+    /// those parameters detached, so backpropagation neither reaches nor computes their gradients
+    /// (loading a checkpoint still sets them: a detached tensor shares its parameter's storage).
+    pub fn set_trainable(&self, trainable: fn(&str) -> bool) {
+        self.lock().trainable = Some(trainable);
+    }
+
+    /// The parameters that train, in creation order (what the optimiser takes).
+    #[must_use]
+    pub fn trainable_vars(&self) -> Vec<Var> {
+        let inner = self.lock();
+        inner.vars.iter().filter(|(n, _)| inner.trainable.is_none_or(|f| f(n))).map(|(_, v)| v.clone()).collect()
     }
 
     /// All parameters, in creation order (what the optimiser takes).
@@ -71,18 +87,41 @@ impl VarStore {
         candle_core::safetensors::save(&map, path)
     }
 
+    /// Writes all parameters to a safetensors file, by name, converted to `dtype` (an f16 export).
+    pub fn save_as(&self, path: &std::path::Path, dtype: DType) -> Result<()> {
+        let map = self
+            .lock()
+            .vars
+            .iter()
+            .map(|(n, v)| Ok((n.clone(), v.as_tensor().to_dtype(dtype)?)))
+            .collect::<Result<std::collections::HashMap<String, Tensor>>>()?;
+        candle_core::safetensors::save(&map, path)
+    }
+
     /// Sets every parameter from the tensor of the same name in a safetensors file: each must be
     /// there with the parameter's shape (its dtype is converted).
     pub fn load(&self, path: &std::path::Path) -> Result<()> {
+        self.load_matching(path, |_| true).map(|_| ())
+    }
+
+    /// Sets the parameters whose names pass `select` from the tensors of the same name in a
+    /// safetensors file (each must be there with the parameter's shape; dtypes are converted),
+    /// and returns the names of the file's tensors that no selected parameter took, sorted.
+    pub fn load_matching(&self, path: &std::path::Path, select: impl Fn(&str) -> bool) -> Result<Vec<String>> {
         let file = candle_core::safetensors::load(path, &self.device)?;
-        for (name, var) in &self.lock().vars {
+        let inner = self.lock();
+        let mut used = std::collections::HashSet::new();
+        for (name, var) in inner.vars.iter().filter(|(n, _)| select(n)) {
+            used.insert(name.as_str());
             let Some(t) = file.get(name) else { bail!("{}: no tensor `{name}`", path.display()) };
             if t.dims() != var.dims() {
                 bail!("{}: `{name}` has shape {:?}, the network's is {:?}", path.display(), t.dims(), var.dims());
             }
             var.set(&t.to_dtype(var.dtype())?)?;
         }
-        Ok(())
+        let mut unused: Vec<String> = file.keys().filter(|k| !used.contains(k.as_str())).cloned().collect();
+        unused.sort();
+        Ok(unused)
     }
 }
 
@@ -112,6 +151,14 @@ fn draw(rng: &mut Rng, shape: &Shape, init: Init, dtype: DType, device: &Device)
     Tensor::from_vec(values, shape.clone(), device)?.to_dtype(dtype)
 }
 
+/// The tensor a network gets for a parameter: the parameter itself, or detached when frozen.
+fn expose(v: &Var, trainable: Option<fn(&str) -> bool>, name: &str) -> Tensor {
+    match trainable {
+        Some(f) if !f(name) => v.as_tensor().detach(),
+        _ => v.as_tensor().clone(),
+    }
+}
+
 impl SimpleBackend for VarStore {
     fn get(&self, s: Shape, name: &str, h: Init, dtype: DType, dev: &Device) -> Result<Tensor> {
         let mut inner = self.lock();
@@ -119,11 +166,11 @@ impl SimpleBackend for VarStore {
             if v.shape() != &s {
                 bail!("parameter `{name}` is requested as {s:?} but was created as {:?}", v.shape());
             }
-            return Ok(v.as_tensor().clone());
+            return Ok(expose(v, inner.trainable, name));
         }
         let t = draw(&mut inner.rng, &s, h, dtype, dev)?;
         let v = Var::from_tensor(&t)?;
-        let t = v.as_tensor().clone();
+        let t = expose(&v, inner.trainable, name);
         inner.vars.push((name.to_string(), v));
         Ok(t)
     }

@@ -1,0 +1,229 @@
+//! Training frames: an episode's two videos decoded, resized to the network's frame size by area
+//! averaging, and kept as packed RGB bytes, with an on-disk cache so that decoding happens once
+//! per dataset and size.
+//!
+//! The cache file (`<cache>/episode_NNNNNN.<W>x<H>.h2rf`) starts with `H2RF1`, the size, the frame
+//! count and the FNV-1a hash of both source MP4s; a file whose hash or size disagrees is rebuilt,
+//! so an edited or regenerated dataset is never read through a stale cache.
+
+use std::path::{Path, PathBuf};
+
+use h2r_types::RgbImage;
+
+use crate::dataset::{DatasetError, DatasetReader};
+use crate::video::{decode_mp4, VideoError};
+
+/// Why frames could not be had.
+#[derive(Debug, thiserror::Error)]
+pub enum FramesError {
+    #[error(transparent)]
+    Dataset(#[from] DatasetError),
+    #[error(transparent)]
+    Video(#[from] VideoError),
+    #[error("{path}: {message}")]
+    Io { path: PathBuf, message: String },
+    #[error("episode {episode}: {message}")]
+    Mismatch { episode: u32, message: String },
+}
+
+/// One episode's paired frames at one size, packed RGB (row-major, 3 bytes a pixel).
+#[derive(Clone, Debug, PartialEq)]
+pub struct EpisodeFrames {
+    pub episode: u32,
+    pub width: usize,
+    pub height: usize,
+    /// Frames of each video (both have the same count).
+    pub len: usize,
+    /// FNV-1a of the two source MP4s' hashes: identifies the videos the frames came from.
+    pub source_hash: u64,
+    pub robot: Vec<u8>,
+    pub human: Vec<u8>,
+}
+
+impl EpisodeFrames {
+    /// Bytes of one frame.
+    #[must_use]
+    pub fn frame_bytes(&self) -> usize {
+        self.width * self.height * 3
+    }
+    /// Robot frame `i`.
+    #[must_use]
+    pub fn robot_frame(&self, i: usize) -> &[u8] {
+        let n = self.frame_bytes();
+        &self.robot[i * n..(i + 1) * n]
+    }
+    /// Human frame `i`.
+    #[must_use]
+    pub fn human_frame(&self, i: usize) -> &[u8] {
+        let n = self.frame_bytes();
+        &self.human[i * n..(i + 1) * n]
+    }
+}
+
+/// Resizes by area averaging (each output pixel is the mean of the source area it covers, with
+/// fractional edge pixels weighted by their coverage): the right filter for shrinking, with no
+/// aliasing of thin edges such as the gripper's fingers.
+#[must_use]
+pub fn resize_area(img: &RgbImage, width: usize, height: usize) -> Vec<u8> {
+    let (sw, sh) = (img.width as usize, img.height as usize);
+    if sw == width && sh == height {
+        return img.data.clone();
+    }
+    // Per output column (row): the source columns it covers and their weights.
+    let spans = |src: usize, dst: usize| -> Vec<Vec<(usize, f32)>> {
+        let scale = src as f64 / dst as f64;
+        (0..dst)
+            .map(|o| {
+                let (a, b) = (o as f64 * scale, (o + 1) as f64 * scale);
+                let mut v = Vec::new();
+                let mut s = a.floor() as usize;
+                while (s as f64) < b && s < src {
+                    let lo = a.max(s as f64);
+                    let hi = b.min((s + 1) as f64);
+                    if hi > lo {
+                        v.push((s, ((hi - lo) / scale) as f32));
+                    }
+                    s += 1;
+                }
+                v
+            })
+            .collect()
+    };
+    let (cx, cy) = (spans(sw, width), spans(sh, height));
+    // Rows first into floats, then columns.
+    let mut rows = vec![0f32; height * sw * 3];
+    for (oy, ys) in cy.iter().enumerate() {
+        let out = &mut rows[oy * sw * 3..(oy + 1) * sw * 3];
+        for &(y, wy) in ys {
+            let src = &img.data[y * sw * 3..(y + 1) * sw * 3];
+            for (o, &s) in out.iter_mut().zip(src) {
+                *o += wy * f32::from(s);
+            }
+        }
+    }
+    let mut out = vec![0u8; width * height * 3];
+    for oy in 0..height {
+        let row = &rows[oy * sw * 3..(oy + 1) * sw * 3];
+        for (ox, xs) in cx.iter().enumerate() {
+            let mut acc = [0f32; 3];
+            for &(x, wx) in xs {
+                for c in 0..3 {
+                    acc[c] += wx * row[x * 3 + c];
+                }
+            }
+            for c in 0..3 {
+                out[(oy * width + ox) * 3 + c] = acc[c].round().clamp(0.0, 255.0) as u8;
+            }
+        }
+    }
+    out
+}
+
+const MAGIC: &[u8; 5] = b"H2RF1";
+
+fn cache_path(dir: &Path, episode: u32, width: usize, height: usize) -> PathBuf {
+    dir.join(format!("episode_{episode:06}.{width}x{height}.h2rf"))
+}
+
+fn header(width: usize, height: usize, len: usize, hash: u64) -> Vec<u8> {
+    let mut h = MAGIC.to_vec();
+    for v in [width as u64, height as u64, len as u64, hash] {
+        h.extend_from_slice(&v.to_le_bytes());
+    }
+    h
+}
+
+fn read_cache(path: &Path, episode: u32, width: usize, height: usize, hash: u64) -> Option<EpisodeFrames> {
+    let bytes = std::fs::read(path).ok()?;
+    let hl = MAGIC.len() + 32;
+    if bytes.len() < hl || &bytes[..MAGIC.len()] != MAGIC {
+        return None;
+    }
+    let word = |i: usize| u64::from_le_bytes(bytes[MAGIC.len() + 8 * i..MAGIC.len() + 8 * i + 8].try_into().unwrap_or([0; 8]));
+    let (w, h, len, hh) = (word(0) as usize, word(1) as usize, word(2) as usize, word(3));
+    let fb = width * height * 3;
+    if w != width || h != height || hh != hash || bytes.len() != hl + 2 * len * fb {
+        return None;
+    }
+    let body = &bytes[hl..];
+    Some(EpisodeFrames {
+        episode,
+        width,
+        height,
+        len,
+        source_hash: hash,
+        robot: body[..len * fb].to_vec(),
+        human: body[len * fb..].to_vec(),
+    })
+}
+
+/// An episode's robot and human frames at `width`×`height`: from the cache in `cache` when it is
+/// there and current, else decoded from the MP4s (and then cached). Both videos must have one
+/// frame per parquet row.
+pub fn episode_frames(
+    reader: &DatasetReader,
+    episode: u32,
+    width: usize,
+    height: usize,
+    cache: Option<&Path>,
+) -> Result<EpisodeFrames, FramesError> {
+    let data = reader.episode(episode)?;
+    let [human_mp4, robot_mp4] = &data.videos;
+    let read = |p: &Path| std::fs::read(p).map_err(|e| FramesError::Io { path: p.into(), message: e.to_string() });
+    let (hb, rb) = (read(human_mp4)?, read(robot_mp4)?);
+    let hash = h2r_types::fnv1a(&[h2r_types::fnv1a(&hb).to_le_bytes(), h2r_types::fnv1a(&rb).to_le_bytes()].concat());
+    let path = cache.map(|d| cache_path(d, episode, width, height));
+    if let Some(p) = &path {
+        if let Some(f) = read_cache(p, episode, width, height, hash) {
+            if f.len == data.frames.len() {
+                return Ok(f);
+            }
+        }
+    }
+    drop((hb, rb));
+    let decode = |p: &Path| -> Result<Vec<u8>, FramesError> {
+        let v = decode_mp4(p)?;
+        if v.frames.len() != data.frames.len() {
+            return Err(FramesError::Mismatch {
+                episode,
+                message: format!("{} has {} frames, the parquet {} rows", p.display(), v.frames.len(), data.frames.len()),
+            });
+        }
+        Ok(v.frames.iter().flat_map(|f| resize_area(f, width, height)).collect())
+    };
+    let frames = EpisodeFrames {
+        episode,
+        width,
+        height,
+        len: data.frames.len(),
+        source_hash: hash,
+        robot: decode(robot_mp4)?,
+        human: decode(human_mp4)?,
+    };
+    if let Some(p) = &path {
+        let mut bytes = header(width, height, frames.len, hash);
+        bytes.extend_from_slice(&frames.robot);
+        bytes.extend_from_slice(&frames.human);
+        if let Some(d) = p.parent() {
+            std::fs::create_dir_all(d).map_err(|e| FramesError::Io { path: d.into(), message: e.to_string() })?;
+        }
+        h2r_types::fsutil::write_atomic(p, &bytes).map_err(|e| FramesError::Io { path: p.clone(), message: e.to_string() })?;
+    }
+    Ok(frames)
+}
+
+#[cfg(test)]
+#[allow(clippy::unwrap_used)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn area_resize_averages_and_keeps_constants() {
+        let img = RgbImage { width: 4, height: 2, data: vec![10, 20, 30, 10, 20, 30, 50, 60, 70, 50, 60, 70, 10, 20, 30, 10, 20, 30, 50, 60, 70, 50, 60, 70] };
+        assert_eq!(resize_area(&img, 2, 1), vec![10, 20, 30, 50, 60, 70]);
+        assert_eq!(resize_area(&img, 1, 1), vec![30, 40, 50]);
+        // A non-integer ratio keeps a flat image flat.
+        let flat = RgbImage { width: 424, height: 240, data: vec![77; 424 * 240 * 3] };
+        assert!(resize_area(&flat, 112, 64).iter().all(|&v| v == 77));
+    }
+}

@@ -1,0 +1,426 @@
+//! Human2Robot's video prediction model (VPM), stage 1 of the policy: from the first robot frame
+//! and the human video it predicts the robot's video.
+//!
+//! - The **S-UNet** (`reference_unet`) encodes the reference robot frame once, at timestep 0,
+//!   recording the input of each of its transformer blocks.
+//! - The **ST-UNet** (`denoising_unet`) denoises the robot frames. Its spatial self-attention
+//!   attends to its own tokens and to the S-UNet's record of the same block (reference attention);
+//!   its cross-attention reads one token that encodes the reference frame (`image_encoder`, in
+//!   place of the authors' frozen CLIP embedding); its motion modules (video stage only) attend
+//!   across the frames of a clip.
+//! - Two **behavior extractors** (`pose_guider` on the human frame at each time step,
+//!   `pose_guider2` on the clip's first human frame) are summed and added after `conv_in`.
+//! - The diffusion runs on the codec's grid ([`crate::codec`]) with the authors' objective:
+//!   v-prediction on a zero-terminal-SNR scaled-linear schedule ([`NoiseScheduleConfig`]'s
+//!   default), DDIM sampling with trailing spacing.
+
+use candle_core::{bail, DType, Device, Result, Tensor};
+use candle_nn::VarBuilder;
+use h2r_nn::{Kernels, Rng, TensorRng};
+use serde::{Deserialize, Serialize};
+
+use crate::behavior_extractor::{BehaviorExtractor, BehaviorExtractorConfig, ReferenceEncoder, ReferenceEncoderConfig};
+use crate::blocks::{Bank, TemporalConfig};
+use crate::codec::CodecConfig;
+use crate::schedulers::{Ddim, NoiseSchedule, NoiseScheduleConfig, PredictionType};
+use crate::unet::{Stop, UNet, UNetConfig, UNetInput};
+
+/// The VPM's settings: one preset per machine class.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct VpmConfig {
+    /// Network frame width and height (camera frames are resized or padded to this).
+    pub width: usize,
+    pub height: usize,
+    pub codec: CodecConfig,
+    /// The ST-UNet (its `temporal` settings are used in the video stage); the S-UNet is the same
+    /// without motion modules.
+    pub unet: UNetConfig,
+    pub behavior: BehaviorExtractorConfig,
+    pub reference: ReferenceEncoderConfig,
+    pub schedule: NoiseScheduleConfig,
+    /// Frames per training clip and the camera frames between them (the authors': 30 and 4).
+    pub clip_frames: usize,
+    pub clip_stride: usize,
+    /// Image stage: the target frame is at most this many camera frames after the reference (the
+    /// authors' `sample_margin`: 64).
+    pub sample_margin: usize,
+    /// Probability that a training step drops the reference (zero context, no reference
+    /// attention), for classifier-free guidance (the authors': 0.1).
+    pub uncond_ratio: f64,
+    /// Min-SNR loss weighting γ (the authors': 5); `None` weighs every timestep alike.
+    pub snr_gamma: Option<f64>,
+    /// Offset noise: this times one normal draw per frame and channel is added to the noise (the
+    /// authors': 0.05).
+    pub noise_offset: f64,
+    /// Which up block's output is the action decoder's feature F_VPM (the authors': 0).
+    pub feature_block: usize,
+    /// Fast custom ops or candle's reference ops.
+    #[serde(default)]
+    pub kernels: Kernels,
+}
+
+impl Default for VpmConfig {
+    fn default() -> Self {
+        Self::cpu()
+    }
+}
+
+impl VpmConfig {
+    /// The `cpu` preset: 112×64 frames, pixel-unshuffle ×4 to a 28×16×48 grid, a three-level UNet
+    /// (48, 96, 128) with transformers at 14×8, 7×4 and in the middle, so F_VPM (up block 0) is
+    /// 128 channels on the paper's 14×8 grid.
+    #[must_use]
+    pub fn cpu() -> Self {
+        let codec = CodecConfig::PixelUnshuffle { factor: 4 };
+        Self {
+            width: 112,
+            height: 64,
+            unet: UNetConfig {
+                in_channels: codec.channels(),
+                out_channels: codec.channels(),
+                block_out_channels: vec![48, 96, 128],
+                layers_per_block: 1,
+                attention: vec![false, true, true],
+                heads: vec![1, 3, 4],
+                cross_attention_dim: 128,
+                norm_groups: 8,
+                ff_mult: 2,
+                temporal: Some(TemporalConfig { head_dim: 32, attention_blocks: 1, ff_mult: 2, max_frames: 32 }),
+            },
+            codec,
+            behavior: BehaviorExtractorConfig { block_out_channels: vec![16, 32, 64], conditioning_channels: 48 },
+            reference: ReferenceEncoderConfig { channels: vec![16, 32, 64, 128], embed_dim: 128 },
+            schedule: NoiseScheduleConfig::default(),
+            clip_frames: 8,
+            clip_stride: 4,
+            sample_margin: 64,
+            uncond_ratio: 0.0,
+            snr_gamma: None,
+            noise_offset: 0.05,
+            feature_block: 0,
+            kernels: Kernels::Fast,
+        }
+    }
+
+    /// The `tiny` preset: the `cpu` topology at 56×32 frames and widths (16, 32), for tests and
+    /// smoke runs (seconds per hundred steps; it learns little).
+    #[must_use]
+    pub fn tiny() -> Self {
+        let codec = CodecConfig::PixelUnshuffle { factor: 4 };
+        Self {
+            width: 56,
+            height: 32,
+            unet: UNetConfig {
+                in_channels: codec.channels(),
+                out_channels: codec.channels(),
+                block_out_channels: vec![16, 32],
+                layers_per_block: 1,
+                attention: vec![false, true],
+                heads: vec![1, 2],
+                cross_attention_dim: 32,
+                norm_groups: 8,
+                ff_mult: 2,
+                temporal: Some(TemporalConfig { head_dim: 16, attention_blocks: 1, ff_mult: 2, max_frames: 32 }),
+            },
+            codec,
+            behavior: BehaviorExtractorConfig { block_out_channels: vec![8, 16, 16], conditioning_channels: 16 },
+            reference: ReferenceEncoderConfig { channels: vec![8, 16, 32], embed_dim: 32 },
+            ..Self::cpu()
+        }
+    }
+
+    /// The preset names [`VpmConfig::preset`] knows.
+    pub const PRESETS: [&'static str; 2] = ["cpu", "tiny"];
+
+    /// A preset by name.
+    pub fn preset(name: &str) -> Result<Self> {
+        match name {
+            "cpu" => Ok(Self::cpu()),
+            "tiny" => Ok(Self::tiny()),
+            other => bail!("unknown VPM preset `{other}`: the presets are {}", Self::PRESETS.join(", ")),
+        }
+    }
+
+    /// Checks that the parts fit together (grids, widths).
+    pub fn check(&self) -> Result<()> {
+        let f = self.codec.factor();
+        let (gw, gh) = (self.width / f.max(1), self.height / f.max(1));
+        let down = self.unet.downsampling();
+        if f == 0 || self.width % f != 0 || self.height % f != 0 || gw % down != 0 || gh % down != 0 {
+            bail!(
+                "vpm config: {}x{} frames coded ×{f} give a {gw}x{gh} grid, which the UNet's {down}× downsampling does not divide",
+                self.width,
+                self.height
+            );
+        }
+        if self.unet.in_channels != self.codec.channels() || self.unet.out_channels != self.codec.channels() {
+            bail!("vpm config: the UNet's in/out channels must be the codec's {}", self.codec.channels());
+        }
+        if self.behavior.conditioning_channels != self.unet.block_out_channels[0] {
+            bail!("vpm config: the behavior extractor must output the UNet's first width");
+        }
+        if (1usize << (self.behavior.block_out_channels.len() - 1)) != f {
+            bail!("vpm config: the behavior extractor must downsample ×{f}, as the codec does");
+        }
+        if self.reference.embed_dim != self.unet.cross_attention_dim {
+            bail!("vpm config: the reference token must be cross_attention_dim wide");
+        }
+        if self.feature_block >= self.unet.block_out_channels.len() {
+            bail!("vpm config: feature_block {} is past the last up block", self.feature_block);
+        }
+        if self.clip_frames == 0 || self.clip_stride == 0 {
+            bail!("vpm config: clip_frames and clip_stride must be positive");
+        }
+        if let Some(t) = &self.unet.temporal {
+            if self.clip_frames > t.max_frames {
+                bail!("vpm config: clips of {} frames, the temporal positions stop at {}", self.clip_frames, t.max_frames);
+            }
+        }
+        Ok(())
+    }
+}
+
+/// The reference frame as both UNets' conditions see it.
+#[derive(Clone, Debug)]
+pub struct Reference {
+    /// The S-UNet's transformer-block inputs, `[clips, L, C]` each; empty when dropped.
+    pub bank: Vec<Tensor>,
+    /// The one cross-attention token per clip, `[clips, 1, D]`.
+    pub context: Tensor,
+}
+
+/// A training batch: `clips` clips of `frames` frames, RGB in [0, 1].
+#[derive(Clone, Debug)]
+pub struct VpmBatch {
+    /// `[clips, 3, H, W]`: the robot frame the prediction starts from.
+    pub reference: Tensor,
+    /// `[clips·frames, 3, H, W]`: the human frame at each predicted time.
+    pub human: Tensor,
+    /// `[clips, 3, H, W]`: the clip's first human frame.
+    pub human_first: Tensor,
+    /// `[clips·frames, 3, H, W]`: the robot frames to predict.
+    pub target: Tensor,
+    pub frames: usize,
+}
+
+/// The VPM (see the module docs).
+#[derive(Debug)]
+pub struct Vpm {
+    pub cfg: VpmConfig,
+    pub reference_unet: UNet,
+    pub denoising_unet: UNet,
+    pub pose_guider: BehaviorExtractor,
+    pub pose_guider2: BehaviorExtractor,
+    pub image_encoder: ReferenceEncoder,
+    pub schedule: NoiseSchedule,
+    /// Whether the ST-UNet has its motion modules (the video stage).
+    pub temporal: bool,
+}
+
+/// `[B, ...]` → `[B·frames, ...]`, each row repeated `frames` times in place.
+fn repeat_frames(x: &Tensor, frames: usize) -> Result<Tensor> {
+    if frames == 1 {
+        return Ok(x.clone());
+    }
+    let dims = x.dims().to_vec();
+    let mut b = vec![dims[0], frames];
+    b.extend_from_slice(&dims[1..]);
+    let mut out = vec![dims[0] * frames];
+    out.extend_from_slice(&dims[1..]);
+    x.unsqueeze(1)?.broadcast_as(b)?.contiguous()?.reshape(out)
+}
+
+impl Vpm {
+    /// The VPM; `temporal` builds the ST-UNet's motion modules (the video stage).
+    pub fn new(cfg: &VpmConfig, temporal: bool, vb: VarBuilder) -> Result<Self> {
+        cfg.check()?;
+        let k = cfg.kernels;
+        let st = if temporal { cfg.unet.clone() } else { cfg.unet.spatial() };
+        if temporal && st.temporal.is_none() {
+            bail!("vpm: the video stage needs the UNet's temporal settings");
+        }
+        Ok(Self {
+            cfg: cfg.clone(),
+            reference_unet: UNet::new(&cfg.unet.spatial(), k, vb.pp("reference_unet"))?,
+            denoising_unet: UNet::new(&st, k, vb.pp("denoising_unet"))?,
+            pose_guider: BehaviorExtractor::new(&cfg.behavior, k, vb.pp("pose_guider"))?,
+            pose_guider2: BehaviorExtractor::new(&cfg.behavior, k, vb.pp("pose_guider2"))?,
+            image_encoder: ReferenceEncoder::new(&cfg.reference, k, vb.pp("image_encoder"))?,
+            schedule: NoiseSchedule::new(&cfg.schedule)?,
+            temporal,
+        })
+    }
+
+    fn check_frames(&self, x: &Tensor, what: &str) -> Result<()> {
+        let (_, c, h, w) = x.dims4()?;
+        if c != 3 || h != self.cfg.height || w != self.cfg.width {
+            bail!("vpm: {what} frames are {c}x{w}x{h}, the preset's are 3x{}x{}", self.cfg.width, self.cfg.height);
+        }
+        Ok(())
+    }
+
+    /// Encodes reference robot frames `[clips, 3, H, W]`: the S-UNet's record and the condition token.
+    pub fn reference(&self, rgb: &Tensor) -> Result<Reference> {
+        self.check_frames(rgb, "reference")?;
+        let context = self.image_encoder.forward(rgb)?;
+        let z = self.cfg.codec.encode(rgb)?;
+        let n = z.dim(0)?;
+        let mut bank = Vec::new();
+        let t = vec![0f32; n];
+        let inp = UNetInput { timesteps: &t, context: &context, added: None, frames: 1 };
+        self.reference_unet.forward(&z, &inp, &mut Bank::Write(&mut bank), Stop::LastAttention)?;
+        Ok(Reference { bank, context })
+    }
+
+    /// The reference dropped (unconditional): a zero token and no reference attention.
+    pub fn null_reference(&self, clips: usize, device: &Device) -> Result<Reference> {
+        Ok(Reference { bank: Vec::new(), context: self.denoising_unet.zero_context(clips, device)? })
+    }
+
+    /// The behavior features `[clips·frames, C₀, h, w]` of the human frames and each clip's first
+    /// human frame.
+    pub fn behavior(&self, human: &Tensor, human_first: &Tensor, frames: usize) -> Result<Tensor> {
+        self.check_frames(human, "human")?;
+        self.check_frames(human_first, "first human")?;
+        if human.dim(0)? != human_first.dim(0)? * frames {
+            bail!("vpm: {} human frames for {} clips of {frames}", human.dim(0)?, human_first.dim(0)?);
+        }
+        let a = self.pose_guider.forward(human)?;
+        let b = repeat_frames(&self.pose_guider2.forward(human_first)?, frames)?;
+        a + b
+    }
+
+    /// One ST-UNet call on noisy grids `z [clips·frames, C, h, w]` at one timestep per frame.
+    pub fn denoise(
+        &self,
+        z: &Tensor,
+        timesteps: &[f32],
+        reference: &Reference,
+        behavior: &Tensor,
+        frames: usize,
+        stop: Stop,
+    ) -> Result<crate::unet::UNetOutput> {
+        if frames > 1 && !self.temporal {
+            bail!("vpm: clips of {frames} frames need the video stage's motion modules (an image-stage model predicts single frames)");
+        }
+        let context = repeat_frames(&reference.context, frames)?;
+        let inp = UNetInput { timesteps, context: &context, added: Some(behavior), frames };
+        let mut bank =
+            if reference.bank.is_empty() { Bank::Off } else { Bank::Read { banks: &reference.bank, next: 0, frames } };
+        self.denoising_unet.forward(z, &inp, &mut bank, stop)
+    }
+
+    /// The training loss of one batch: a timestep per clip uniform over the schedule, offset
+    /// noise, the schedule's target (v), mean squared error with optional min-SNR weights.
+    pub fn loss(&self, batch: &VpmBatch, rng: &mut Rng) -> Result<Tensor> {
+        let frames = batch.frames;
+        let x0 = self.cfg.codec.encode(&batch.target)?;
+        let (n, c, h, w) = x0.dims4()?;
+        if frames == 0 || n % frames != 0 {
+            bail!("vpm: {n} target frames do not split into clips of {frames}");
+        }
+        let clips = n / frames;
+        let dev = x0.device();
+        let steps = self.schedule.len() as u64;
+        let t_clip: Vec<usize> = (0..clips).map(|_| rng.below(steps) as usize).collect();
+        let t: Vec<usize> = t_clip.iter().flat_map(|&t| std::iter::repeat_n(t, frames)).collect();
+        let mut noise = rng.randn(&[n, c, h, w], dev)?;
+        if self.cfg.noise_offset > 0.0 {
+            noise = noise.broadcast_add(&(rng.randn(&[n, c, 1, 1], dev)? * self.cfg.noise_offset)?)?;
+        }
+        let xt = self.schedule.add_noise(&x0, &noise, &t)?;
+        let target = self.schedule.target(&x0, &noise, &t)?;
+        let reference = if self.cfg.uncond_ratio > 0.0 && rng.unit() < self.cfg.uncond_ratio {
+            self.null_reference(clips, dev)?
+        } else {
+            self.reference(&batch.reference)?
+        };
+        let behavior = self.behavior(&batch.human, &batch.human_first, frames)?;
+        let tf: Vec<f32> = t.iter().map(|&t| t as f32).collect();
+        let out = self.denoise(&xt, &tf, &reference, &behavior, frames, Stop::Output)?;
+        let Some(out) = out.output else { bail!("vpm: the UNet stopped early") };
+        let err = (out - target)?.sqr()?.flatten_from(1)?.mean(1)?;
+        match self.cfg.snr_gamma {
+            None => err.mean_all(),
+            Some(g) => {
+                let wts: Vec<f32> = t
+                    .iter()
+                    .map(|&t| {
+                        let snr = self.schedule.snr(t)?;
+                        let m = snr.min(g);
+                        Ok(match self.cfg.schedule.prediction_type {
+                            PredictionType::VPrediction => m / (snr + 1.0),
+                            PredictionType::Epsilon => m / snr.max(1e-12),
+                            PredictionType::Sample => m,
+                        } as f32)
+                    })
+                    .collect::<Result<_>>()?;
+                (err * Tensor::from_vec(wts, n, dev)?)?.mean_all()
+            }
+        }
+    }
+
+    /// Predicts the robot frames `[clips·frames, 3, H, W]` for the human frames, starting from
+    /// the reference robot frames, by DDIM from seeded noise: returns the one-step prediction (x₀
+    /// at the noisiest visited timestep) and the fully sampled frames.
+    pub fn predict(
+        &self,
+        reference_rgb: &Tensor,
+        human: &Tensor,
+        human_first: &Tensor,
+        frames: usize,
+        steps: usize,
+        rng: &mut Rng,
+    ) -> Result<(Tensor, Tensor)> {
+        let reference = self.reference(reference_rgb)?;
+        let behavior = self.behavior(human, human_first, frames)?;
+        let n = human.dim(0)?;
+        let f = self.cfg.codec.factor();
+        let shape = [n, self.cfg.codec.channels(), self.cfg.height / f, self.cfg.width / f];
+        let ddim = Ddim::new(&self.schedule, steps)?;
+        let mut z = rng.randn(&shape, human.device())?;
+        let mut one_step = None;
+        for (i, &t) in ddim.timesteps().iter().enumerate() {
+            let ts = vec![t as f32; n];
+            let out = self.denoise(&z, &ts, &reference, &behavior, frames, Stop::Output)?;
+            let Some(out) = out.output else { bail!("vpm: the UNet stopped early") };
+            if i == 0 {
+                let (x0, _) = self.schedule.split(&z, &out, t)?;
+                one_step = Some(self.cfg.codec.decode(&x0)?);
+            }
+            z = ddim.step(i, &z, &out)?.detach();
+        }
+        let Some(one_step) = one_step else { bail!("vpm: no sampling step ran") };
+        Ok((one_step, self.cfg.codec.decode(&z)?))
+    }
+
+    /// F_VPM: the output of up block `feature_block` after one ST-UNet call at the noisiest
+    /// timestep on the given noise (seed it per episode for reproducible features), truncated
+    /// there: `[clips·frames, C, h, w]`.
+    pub fn features(&self, reference: &Reference, behavior: &Tensor, noise: &Tensor, frames: usize) -> Result<Tensor> {
+        let n = noise.dim(0)?;
+        let t = (self.schedule.len() - 1) as f32;
+        let ts = vec![t; n];
+        let out = self.denoise(noise, &ts, reference, behavior, frames, Stop::AfterUpBlock(self.cfg.feature_block))?;
+        out.up_features.into_iter().last().ok_or_else(|| candle_core::Error::Msg("vpm: no up block ran".into()))
+    }
+
+    /// A seeded noise grid for `n` frames.
+    pub fn noise(&self, n: usize, rng: &mut Rng, device: &Device) -> Result<Tensor> {
+        let f = self.cfg.codec.factor();
+        rng.randn(&[n, self.cfg.codec.channels(), self.cfg.height / f, self.cfg.width / f], device)
+    }
+
+    /// Whether a parameter belongs to the motion modules (the video stage trains only those).
+    #[must_use]
+    pub fn is_temporal_param(name: &str) -> bool {
+        UNet::is_temporal_param(name)
+    }
+}
+
+/// A batch of zeros of the preset's frame size (for shape tests and benchmarks).
+pub fn zeros_batch(cfg: &VpmConfig, clips: usize, frames: usize, device: &Device) -> Result<VpmBatch> {
+    let f = |n: usize| Tensor::zeros((n, 3, cfg.height, cfg.width), DType::F32, device);
+    Ok(VpmBatch { reference: f(clips)?, human: f(clips * frames)?, human_first: f(clips)?, target: f(clips * frames)?, frames })
+}
