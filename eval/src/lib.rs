@@ -14,6 +14,7 @@ pub mod merge;
 pub mod metrics;
 pub mod paired;
 pub mod pool;
+pub mod predict;
 pub mod record;
 pub mod render_cmd;
 pub mod report;

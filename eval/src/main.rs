@@ -219,6 +219,32 @@ enum Command {
         #[command(subcommand)]
         what: TrainWhat,
     },
+    /// A trained video prediction model's robot clips for held-out episodes (first robot frame and
+    /// the human clip in, robot clip out), scored by PSNR/SSIM over the frame and the robot's pixels
+    /// against "repeat the first frame" and the same model given a mismatched human video.
+    Predict {
+        /// The model's export (or checkpoint) folder: config.toml, meta.json, weights.
+        #[arg(long)]
+        checkpoint: PathBuf,
+        /// A held-out dataset (a seed the model was neither trained nor validated on).
+        #[arg(long)]
+        dataset: PathBuf,
+        /// Comma-separated episode indices (default: all).
+        #[arg(long, value_delimiter = ',')]
+        episodes: Vec<u32>,
+        #[arg(long)]
+        out: PathBuf,
+        /// DDIM sampling steps.
+        #[arg(long, default_value_t = 20)]
+        steps: usize,
+        /// The clip rule: clips whose ground-truth robot mask changes in at least this many pixels
+        /// (at the model's frame size) between their first and last frame.
+        #[arg(long, default_value_t = 40)]
+        min_mask_change: usize,
+        /// Clips shown in grid.png (human, ground truth, one-step, DDIM rows per clip).
+        #[arg(long, default_value_t = 3)]
+        grid_clips: usize,
+    },
     /// Throughput on this machine: physics and rendering (wall-clock figures; compare them as
     /// ratios against the MuJoCo reference measured in the same sitting).
     Bench {
@@ -644,6 +670,30 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 s.export.display()
             );
             eprintln!("loss curve {}/loss.png, log {}/losses.jsonl", out.display(), out.display());
+            Ok(())
+        }
+        Command::Predict { checkpoint, dataset, episodes, out, steps, min_mask_change, grid_clips } => {
+            if steps == 0 || steps > 1000 {
+                anyhow::bail!("--steps {steps} is out of range: use 1 to 1000");
+            }
+            let opts = h2r_eval::predict::PredictOptions {
+                checkpoint,
+                dataset,
+                episodes,
+                out: out.clone(),
+                steps,
+                min_mask_change,
+                grid_clips,
+                tasks_dir: h2r_scenes::tasks_dir(),
+                progress: true,
+            };
+            let m = h2r_eval::predict::run_predict(&opts)?;
+            let g = |k: &str, f: &str| m[k][f]["mean"].as_f64().unwrap_or(f64::NAN);
+            println!("{} clips of {} episodes (robot-mask PSNR dB / SSIM):", m["clips"], m["episodes"]);
+            for k in ["ddim", "one_step", "repeat_first_frame", "mismatched_human_video"] {
+                println!("  {k:<24} {:6.2} / {:.3}   (whole frame {:6.2} / {:.3})", g(k, "robot_psnr"), g(k, "robot_ssim"), g(k, "psnr"), g(k, "ssim"));
+            }
+            eprintln!("wrote {0}/metrics.json, {0}/grid.png and {0}/clips/", out.display());
             Ok(())
         }
         Command::Bench { what: BenchWhat::Train { json, steps, reference } } => {

@@ -103,7 +103,7 @@ impl VpmConfig {
         }
     }
 
-    /// The `tiny` preset: the `cpu` topology at 56×32 frames and widths (16, 32), for tests and
+    /// The `tiny` preset: the `cpu` topology at 56×32 frames and widths (48, 64), for tests and
     /// smoke runs (seconds per hundred steps; it learns little).
     #[must_use]
     pub fn tiny() -> Self {
@@ -114,7 +114,9 @@ impl VpmConfig {
             unet: UNetConfig {
                 in_channels: codec.channels(),
                 out_channels: codec.channels(),
-                block_out_channels: vec![16, 32],
+                // The first level as wide as the grid's 48 channels: a narrower one cannot carry
+                // the noise through (the v target at small t is nearly the noise itself).
+                block_out_channels: vec![48, 64],
                 layers_per_block: 1,
                 attention: vec![false, true],
                 heads: vec![1, 2],
@@ -124,7 +126,7 @@ impl VpmConfig {
                 temporal: Some(TemporalConfig { head_dim: 16, attention_blocks: 1, ff_mult: 2, max_frames: 32 }),
             },
             codec,
-            behavior: BehaviorExtractorConfig { block_out_channels: vec![8, 16, 16], conditioning_channels: 16 },
+            behavior: BehaviorExtractorConfig { block_out_channels: vec![8, 16, 16], conditioning_channels: 48 },
             reference: ReferenceEncoderConfig { channels: vec![8, 16, 32], embed_dim: 32 },
             ..Self::cpu()
         }

@@ -1,0 +1,173 @@
+//! The video prediction model's behaviour: shapes of the presets, the zero-initialised layers'
+//! gradients, overfitting a tiny set, and the same losses on 1 and 2 threads.
+
+use candle_core::{DType, Device, Tensor};
+use candle_nn::Optimizer;
+use h2r_models::vpm::{zeros_batch, Vpm, VpmBatch, VpmConfig};
+use h2r_nn::optim::FusedAdamW;
+use h2r_nn::{Rng, VarStore};
+
+/// Smooth, distinct frames (a moving blob on a gradient) so that the task has structure.
+fn frames(cfg: &VpmConfig, n: usize, phase: f32) -> Tensor {
+    let (w, h) = (cfg.width, cfg.height);
+    let mut v = vec![0f32; n * 3 * w * h];
+    for i in 0..n {
+        let (cx, cy) = ((0.2 + 0.15 * (i as f32 + phase)) * w as f32, 0.5 * h as f32);
+        for c in 0..3 {
+            for y in 0..h {
+                for x in 0..w {
+                    let d = ((x as f32 - cx).powi(2) + (y as f32 - cy).powi(2)) / 30.0;
+                    v[((i * 3 + c) * h + y) * w + x] = (0.2 + 0.1 * c as f32 + 0.6 * (-d).exp() + 0.1 * x as f32 / w as f32).min(1.0);
+                }
+            }
+        }
+    }
+    Tensor::from_vec(v, (n, 3, h, w), &Device::Cpu).unwrap_or_else(|e| panic!("{e}"))
+}
+
+fn batch(cfg: &VpmConfig, clips: usize, frames_per_clip: usize) -> VpmBatch {
+    let n = clips * frames_per_clip;
+    VpmBatch {
+        reference: frames(cfg, clips, 0.0),
+        human: frames(cfg, n, 0.5),
+        human_first: frames(cfg, clips, 0.5),
+        target: frames(cfg, n, 0.0),
+        frames: frames_per_clip,
+    }
+}
+
+#[test]
+#[allow(clippy::unwrap_used)]
+fn presets_have_the_stated_shapes() {
+    let dev = Device::Cpu;
+    // cpu: 112x64 frames, a 28x16x48 grid, F_VPM 128 x 8 x 14 (112 tokens, the paper's grid).
+    let cfg = VpmConfig::cpu();
+    let vs = VarStore::new(0, &dev);
+    let vpm = Vpm::new(&cfg, true, vs.var_builder()).unwrap();
+    let b = zeros_batch(&cfg, 1, 8, &dev).unwrap();
+    let r = vpm.reference(&b.reference).unwrap();
+    assert_eq!(r.context.dims(), &[1, 1, 128]);
+    assert_eq!(r.bank.len(), 1 + 1 + 1 + 2 + 2, "one record per transformer block: down 1, 2, mid, up 0 (x2), up 1 (x2)");
+    let beh = vpm.behavior(&b.human, &b.human_first, 8).unwrap();
+    assert_eq!(beh.dims(), &[8, 48, 16, 28]);
+    let noise = vpm.noise(8, &mut Rng::new(1), &dev).unwrap();
+    let f = vpm.features(&r, &beh, &noise, 8).unwrap();
+    assert_eq!(f.dims(), &[8, 128, 8, 14]);
+    let loss = vpm.loss(&b, &mut Rng::new(2)).unwrap().to_scalar::<f32>().unwrap();
+    assert!(loss.is_finite() && loss > 0.0);
+    // An image-stage model refuses clips; a frame of the wrong size is named.
+    let img = Vpm::new(&cfg, false, VarStore::new(0, &dev).var_builder()).unwrap();
+    assert!(img.loss(&b, &mut Rng::new(2)).unwrap_err().to_string().contains("motion modules"));
+    let small = Tensor::zeros((1, 3, 32, 56), DType::F32, &dev).unwrap();
+    assert!(vpm.reference(&small).unwrap_err().to_string().contains("3x112x64"));
+    // tiny: predictions come back as frames of the preset's size, in [0, 1].
+    let cfg = VpmConfig::tiny();
+    let vpm = Vpm::new(&cfg, true, VarStore::new(0, &dev).var_builder()).unwrap();
+    let b = batch(&cfg, 2, 3);
+    let (one, full) = vpm.predict(&b.reference, &b.human, &b.human_first, 3, 4, &mut Rng::new(3)).unwrap();
+    assert_eq!(one.dims(), &[6, 3, 32, 56]);
+    assert_eq!(full.dims(), &[6, 3, 32, 56]);
+    let (lo, hi) = (full.min_all().unwrap().to_scalar::<f32>().unwrap(), full.max_all().unwrap().to_scalar::<f32>().unwrap());
+    assert!((0.0..=1.0).contains(&lo) && (0.0..=1.0).contains(&hi));
+    assert!(VpmConfig::preset("huge").unwrap_err().to_string().contains("cpu, tiny"));
+}
+
+#[test]
+#[allow(clippy::unwrap_used)]
+fn zero_initialised_layers_get_gradients_and_the_first_step_moves_them() {
+    let dev = Device::Cpu;
+    let cfg = VpmConfig::tiny();
+    let vs = VarStore::new(0, &dev);
+    let vpm = Vpm::new(&cfg, true, vs.var_builder()).unwrap();
+    let zero_init = ["pose_guider.conv_out.weight", "pose_guider2.conv_out.weight", "denoising_unet.mid_block.motion_modules.0.temporal_transformer.proj_out.weight"];
+    let named = vs.named();
+    let get = |name: &str| named.iter().find(|(n, _)| n == name).map(|(_, v)| v.clone()).unwrap_or_else(|| panic!("no {name}"));
+    for n in zero_init {
+        assert_eq!(get(n).as_tensor().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap(), 0.0, "{n} starts at zero");
+    }
+    let loss = vpm.loss(&batch(&cfg, 2, 3), &mut Rng::new(5)).unwrap();
+    let grads = loss.backward().unwrap();
+    for n in zero_init {
+        let g = grads.get(get(n).as_tensor()).unwrap_or_else(|| panic!("{n} has no gradient"));
+        assert!(g.abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap() > 0.0, "{n}'s gradient is zero");
+    }
+    let mut opt = FusedAdamW::new(vs.vars(), candle_nn::ParamsAdamW { lr: 1e-3, ..Default::default() }).unwrap();
+    opt.step(&grads).unwrap();
+    for n in zero_init {
+        assert!(get(n).as_tensor().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap() > 0.0, "{n} moved");
+    }
+}
+
+/// The first losses of a tiny training run with a given seed, as bits.
+fn first_losses(steps: usize) -> Vec<u32> {
+    let dev = Device::Cpu;
+    let cfg = VpmConfig::tiny();
+    let vs = VarStore::new(11, &dev);
+    let vpm = Vpm::new(&cfg, true, vs.var_builder()).unwrap_or_else(|e| panic!("{e}"));
+    let mut opt = FusedAdamW::new(vs.vars(), candle_nn::ParamsAdamW { lr: 1e-3, ..Default::default() }).unwrap_or_else(|e| panic!("{e}"));
+    let b = batch(&cfg, 2, 4);
+    (0..steps)
+        .map(|s| {
+            let loss = vpm.loss(&b, &mut Rng::derive(11, &[&s.to_string()])).unwrap_or_else(|e| panic!("{e}"));
+            opt.backward_step(&loss).unwrap_or_else(|e| panic!("{e}"));
+            loss.to_scalar::<f32>().unwrap_or_else(|e| panic!("{e}")).to_bits()
+        })
+        .collect()
+}
+
+/// Run in a child process with a given thread count; prints the losses.
+#[test]
+fn child_print_first_losses() {
+    if std::env::var("H2R_VPM_CHILD").is_ok() {
+        println!("LOSSES {:?}", first_losses(3));
+    }
+}
+
+#[test]
+#[allow(clippy::unwrap_used)]
+fn same_seed_same_losses_on_one_and_two_threads() {
+    let run = |threads: &str| {
+        let out = std::process::Command::new(std::env::current_exe().unwrap())
+            .args(["--exact", "child_print_first_losses", "--nocapture", "--test-threads", "1"])
+            .env("H2R_VPM_CHILD", "1")
+            .env("RAYON_NUM_THREADS", threads)
+            .output()
+            .unwrap();
+        let text = String::from_utf8_lossy(&out.stdout).to_string();
+        text.lines().find_map(|l| l.find("LOSSES").map(|i| l[i..].to_string())).unwrap_or_else(|| panic!("no losses in {text}"))
+    };
+    let (a, b) = (run("1"), run("2"));
+    assert_eq!(a, b, "1 thread vs 2 threads");
+    assert_eq!(format!("LOSSES {:?}", first_losses(3)), a, "and the same in this process");
+}
+
+#[test]
+#[allow(clippy::unwrap_used)]
+fn a_tiny_set_is_overfit() {
+    // 4 samples, the same timesteps and noise every step: the loss must fall to 5 % of its start
+    // within 300 steps.
+    let dev = Device::Cpu;
+    let cfg = VpmConfig::tiny();
+    let vs = VarStore::new(3, &dev);
+    let vpm = Vpm::new(&cfg, false, vs.var_builder()).unwrap();
+    let b = batch(&cfg, 4, 1);
+    let mut opt = FusedAdamW::new(vs.vars(), candle_nn::ParamsAdamW { lr: 5e-3, ..Default::default() }).unwrap();
+    let mut first = None;
+    let mut reached = None;
+    for s in 0..300 {
+        let loss = vpm.loss(&b, &mut Rng::new(99)).unwrap();
+        opt.backward_step(&loss).unwrap();
+        let l = loss.to_scalar::<f32>().unwrap();
+        if s % 25 == 0 {
+            eprintln!("step {s}: {l}");
+        }
+        let f = *first.get_or_insert(l);
+        if l <= 0.05 * f {
+            reached = Some((s, l));
+            break;
+        }
+    }
+    let f = first.unwrap();
+    assert!(reached.is_some(), "the loss did not fall to 5 % of {f} in 300 steps");
+    eprintln!("overfit: {f:.4} -> {:?}", reached);
+}
