@@ -441,8 +441,10 @@ mod tests {
         assert_eq!(d, 0.0, "zero-initialised proj_out: the layer is the identity at start");
         tt.proj_out.weight = h2r_nn::Rng::new(5).randn(&[16, 16], &dev).unwrap();
         let y = tt.forward(&x, 3, Kernels::Fast).unwrap();
-        // Changing frame 0 of clip 0 changes frame 2 of clip 0, not clip 1.
-        let bump = Tensor::cat(&[(x.narrow(0, 0, 1).unwrap() + 1.0).unwrap(), x.narrow(0, 1, 5).unwrap()], 0).unwrap();
+        // Changing frame 0 of clip 0 changes frame 2 of clip 0, not clip 1 (frames 3-5).
+        // (A random new frame 0: a constant shift would vanish in the group norm.)
+        let other = h2r_nn::Rng::new(6).randn(&[1, 16, 2, 3], &dev).unwrap();
+        let bump = Tensor::cat(&[other, x.narrow(0, 1, 5).unwrap()], 0).unwrap();
         let y2 = tt.forward(&bump, 3, Kernels::Fast).unwrap();
         let diff = |i: usize| {
             (y.narrow(0, i, 1).unwrap() - y2.narrow(0, i, 1).unwrap())

@@ -857,11 +857,16 @@ fn linear_dims(xd: &[usize], wd: &[usize], bd: &[usize]) -> Result<(usize, usize
 }
 
 /// Rows of `x Wᵀ + b` per gemm when the GELU follows: the block's outputs stay in cache.
-const GELU_BLOCK_ROWS: usize = 256;
+const GELU_BLOCK_ROWS: usize = 64;
 
-/// `z = x Wᵀ + b` for `m` rows of `x` (`fin` wide) into `z` (`o` wide), each of `threads`
-/// contiguous blocks of rows on a thread of its own (single-threaded gemms: no synchronisation
-/// inside a gemm); with `y`, also `y = GELU(z)`, block by block while `z` is in cache.
+/// Rows of `x Wᵀ + b` per single-threaded gemm. Fixed, not a share of the thread count: the gemm
+/// crate's result for a row depends on how many rows its call has (one row takes a gemv path), so
+/// blocks that depended on the thread count would make the outputs depend on it too.
+const LINEAR_BLOCK_ROWS: usize = 64;
+
+/// `z = x Wᵀ + b` for `m` rows of `x` (`fin` wide) into `z` (`o` wide), in blocks of
+/// [`LINEAR_BLOCK_ROWS`] rows shared out among the threads (single-threaded gemms: no
+/// synchronisation inside a gemm); with `y`, also `y = GELU(z)`, block by block while `z` is in cache.
 fn linear_rows(
     x: &[f32],
     w: &[f32],
@@ -873,7 +878,7 @@ fn linear_rows(
     if m == 0 || o == 0 {
         return;
     }
-    let per = m.div_ceil(rayon::current_num_threads()).max(1);
+    let per = LINEAR_BLOCK_ROWS;
     let block = |(bi, zb): (usize, &mut [f32]), yb: Option<&mut [f32]>| {
         let rows = zb.len() / o;
         for r in zb.chunks_mut(o) {
