@@ -294,6 +294,9 @@ enum TrainWhat {
         /// Override the preset's training seed.
         #[arg(long)]
         seed: Option<u64>,
+        /// Stop after this many steps, as an interrupted run would (for trying --resume).
+        #[arg(long, hide = true)]
+        stop_after: Option<usize>,
     },
 }
 
@@ -641,6 +644,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                     checkpoint_every,
                     val_every,
                     seed,
+                    stop_after,
                 },
         } => {
             let args = h2r_train::vpm::TrainArgs {
@@ -659,8 +663,13 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 assets: h2r_sim::assets_dir(),
                 commit: h2r_eval::results::GIT_COMMIT.into(),
                 progress: true,
+                stop_after,
             };
             let s = h2r_eval::train_cmd::run_train_vpm(&args)?;
+            if s.export.as_os_str().is_empty() {
+                eprintln!("stopped at step {} (--stop-after); continue with --resume", s.steps);
+                return Ok(());
+            }
             let best = s.best_val.map_or("none".to_string(), |(l, st)| format!("{l:.5} at step {st}"));
             eprintln!(
                 "trained {} steps in {:.0} s this session (last loss {:.5}, best validation {best}); export in {}",

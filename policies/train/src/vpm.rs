@@ -149,6 +149,9 @@ pub struct TrainArgs {
     /// The commit the binary was built from, for `meta.json`.
     pub commit: String,
     pub progress: bool,
+    /// Stop after this many steps of this call (at a checkpoint boundary or not), as an
+    /// interrupted run would: no export. For testing resume.
+    pub stop_after: Option<usize>,
 }
 
 /// Called after every checkpoint with the run folder (the CLI draws the loss curve).
@@ -354,7 +357,8 @@ pub fn train_vpm(args: &TrainArgs, on_checkpoint: OnCheckpoint) -> Result<TrainS
     bar.set_position(state.step as u64);
     let mut last_loss = f64::NAN;
     let vars = params.trainable_vars();
-    while state.step < cfg.train.steps {
+    let stop_at = args.stop_after.map_or(cfg.train.steps, |n| (state.step + n).min(cfg.train.steps));
+    while state.step < stop_at {
         let s = state.step;
         let lr = cfg.train.lr_at(s);
         opt.set_learning_rate(lr);
@@ -398,6 +402,16 @@ pub fn train_vpm(args: &TrainArgs, on_checkpoint: OnCheckpoint) -> Result<TrainS
         }
     }
     bar.finish_and_clear();
+    if state.step < cfg.train.steps {
+        log_file.flush()?;
+        return Ok(TrainSummary {
+            steps: state.step,
+            last_loss,
+            best_val: state.best_val,
+            export: PathBuf::new(),
+            wall_s: started.elapsed().as_secs_f64(),
+        });
+    }
     // Export the best checkpoint by validation (the last one when there was no validation).
     let best_step = state.best_val.map_or(state.step, |(_, s)| s);
     let from = checkpoint::step_dir(&args.out, best_step);
