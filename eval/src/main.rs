@@ -264,7 +264,7 @@ enum TrainWhat {
         /// The validation dataset (another seed): checkpoint selection and all tuning.
         #[arg(long)]
         validation: PathBuf,
-        /// Model size: cpu.
+        /// Model size: cpu (this machine), paper (the authors' dimensions, for a GPU) or tiny (tests).
         #[arg(long, default_value = "cpu")]
         preset: String,
         /// image or video.
@@ -273,6 +273,10 @@ enum TrainWhat {
         /// The image stage's run folder (for --stage video).
         #[arg(long)]
         init: Option<PathBuf>,
+        /// A diffusers Stable Diffusion 1.5 folder (unet/, vae/) to start the image stage from
+        /// (`paper` preset; none can be downloaded here).
+        #[arg(long)]
+        sd15: Option<PathBuf>,
         /// The run folder (new or empty; with --resume, the interrupted run).
         #[arg(long)]
         out: PathBuf,
@@ -637,6 +641,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                     preset,
                     stage,
                     init,
+                    sd15,
                     out,
                     resume,
                     steps,
@@ -653,6 +658,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 preset,
                 stage,
                 init,
+                sd15,
                 out: out.clone(),
                 resume,
                 steps,

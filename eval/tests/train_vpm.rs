@@ -145,7 +145,7 @@ fn bad_inputs_get_one_clear_error_and_nothing_is_overwritten() {
     assert!(e.contains("/no/such/dataset") && e.contains("no dataset here"), "{e}");
     // An unknown preset.
     let e = fails(&train_preset("huge", &tmp.path().join("r1"), &[]));
-    assert!(e.contains("--preset") && e.contains("cpu, tiny"), "{e}");
+    assert!(e.contains("--preset") && e.contains("cpu, paper, tiny"), "{e}");
     // A dataset without its human videos.
     let broken = tmp.path().join("nohuman");
     copy_dir(tr, &broken);

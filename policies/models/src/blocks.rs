@@ -93,13 +93,17 @@ pub struct Attention {
 impl Attention {
     /// Queries of width `dim` (the inner width too), keys and values from a context `ctx_dim` wide.
     pub fn new(vb: VarBuilder, dim: usize, ctx_dim: usize, heads: usize) -> Result<Self> {
+        Self::with_bias(vb, dim, ctx_dim, heads, false)
+    }
+    /// The same, with biases on `to_q`, `to_k`, `to_v` when `qkv_bias` (the VAE's attention).
+    pub fn with_bias(vb: VarBuilder, dim: usize, ctx_dim: usize, heads: usize, qkv_bias: bool) -> Result<Self> {
         if heads == 0 || !dim.is_multiple_of(heads) {
             bail!("attention {}: width {dim} does not split into {heads} heads", vb.prefix());
         }
         Ok(Self {
-            to_q: Proj::new(vb.pp("to_q"), dim, dim, false)?,
-            to_k: Proj::new(vb.pp("to_k"), ctx_dim, dim, false)?,
-            to_v: Proj::new(vb.pp("to_v"), ctx_dim, dim, false)?,
+            to_q: Proj::new(vb.pp("to_q"), dim, dim, qkv_bias)?,
+            to_k: Proj::new(vb.pp("to_k"), ctx_dim, dim, qkv_bias)?,
+            to_v: Proj::new(vb.pp("to_v"), ctx_dim, dim, qkv_bias)?,
             to_out: Proj::new(vb.pp("to_out").pp("0"), dim, dim, true)?,
             heads,
         })
@@ -284,8 +288,7 @@ pub struct TemporalTransformer {
 }
 
 impl TemporalTransformer {
-    pub fn new(vb: VarBuilder, dim: usize, cfg: &TemporalConfig, groups: usize) -> Result<Self> {
-        let heads = (dim / cfg.head_dim).max(1);
+    pub fn new(vb: VarBuilder, dim: usize, heads: usize, cfg: &TemporalConfig, groups: usize) -> Result<Self> {
         let vb = vb.pp("temporal_transformer");
         let blk = vb.pp("transformer_blocks").pp("0");
         let mut norm = GroupNorm::new(vb.pp("norm"), groups, dim)?;
@@ -336,8 +339,8 @@ impl TemporalTransformer {
 #[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct TemporalConfig {
-    /// Channels per attention head.
-    pub head_dim: usize,
+    /// Attention heads at each level, finest first (the middle block uses the last; AnimateDiff: 8).
+    pub heads: Vec<usize>,
     /// Temporal self-attentions per block (AnimateDiff's `Temporal_Self, Temporal_Self`: 2).
     pub attention_blocks: usize,
     /// GEGLU feed-forward width multiplier.
@@ -352,7 +355,8 @@ pub struct TemporalConfig {
 pub struct ResnetBlock {
     pub norm1: GroupNorm,
     pub conv1: Conv2d,
-    pub time_emb_proj: Linear,
+    /// `None` in the VAE's blocks (no time embedding).
+    pub time_emb_proj: Option<Linear>,
     pub norm2: GroupNorm,
     pub conv2: Conv2d,
     pub conv_shortcut: Option<Conv2d>,
@@ -360,20 +364,32 @@ pub struct ResnetBlock {
 
 impl ResnetBlock {
     pub fn new(vb: VarBuilder, cin: usize, cout: usize, temb: usize, groups: usize) -> Result<Self> {
+        let mut r = Self::without_time(vb.clone(), cin, cout, groups, 1e-5)?;
+        r.time_emb_proj = Some(Linear::new(vb.pp("time_emb_proj"), temb, cout)?);
+        Ok(r)
+    }
+    /// The block without a time embedding (the VAE's), with its norms' `eps`.
+    pub fn without_time(vb: VarBuilder, cin: usize, cout: usize, groups: usize, eps: f32) -> Result<Self> {
+        let mut norm1 = GroupNorm::new(vb.pp("norm1"), groups, cin)?;
+        let conv1 = Conv2d::new(vb.pp("conv1"), cin, cout, 3, 1, 1)?;
+        let mut norm2 = GroupNorm::new(vb.pp("norm2"), groups, cout)?;
+        (norm1.eps, norm2.eps) = (eps, eps);
         Ok(Self {
-            norm1: GroupNorm::new(vb.pp("norm1"), groups, cin)?,
-            conv1: Conv2d::new(vb.pp("conv1"), cin, cout, 3, 1, 1)?,
-            time_emb_proj: Linear::new(vb.pp("time_emb_proj"), temb, cout)?,
-            norm2: GroupNorm::new(vb.pp("norm2"), groups, cout)?,
+            norm1,
+            conv1,
+            time_emb_proj: None,
+            norm2,
             conv2: Conv2d::new(vb.pp("conv2"), cout, cout, 3, 1, 1)?,
             conv_shortcut: if cin != cout { Some(Conv2d::new(vb.pp("conv_shortcut"), cin, cout, 1, 1, 0)?) } else { None },
         })
     }
-    /// `x [N, Cin, H, W]`, `temb [N, T]` already through SiLU.
-    pub fn forward(&self, x: &Tensor, temb: &Tensor, k: Kernels) -> Result<Tensor> {
-        let h = self.conv1.forward(&self.norm1.forward(x, true, k)?, k)?;
-        let t = self.time_emb_proj.forward(temb, k)?.unsqueeze(2)?.unsqueeze(3)?;
-        let h = h.broadcast_add(&t)?;
+    /// `x [N, Cin, H, W]`, `temb [N, T]` already through SiLU (ignored by a block without one).
+    pub fn forward(&self, x: &Tensor, temb: Option<&Tensor>, k: Kernels) -> Result<Tensor> {
+        let mut h = self.conv1.forward(&self.norm1.forward(x, true, k)?, k)?;
+        if let (Some(p), Some(temb)) = (&self.time_emb_proj, temb) {
+            let t = p.forward(temb, k)?.unsqueeze(2)?.unsqueeze(3)?;
+            h = h.broadcast_add(&t)?;
+        }
         let h = self.conv2.forward(&self.norm2.forward(&h, true, k)?, k)?;
         let r = match &self.conv_shortcut {
             Some(s) => s.forward(x, k)?,
@@ -433,8 +449,8 @@ mod tests {
     fn temporal_layer_starts_as_identity_and_mixes_frames_once_trained() {
         let dev = Device::Cpu;
         let vs = VarStore::new(2, &dev);
-        let cfg = TemporalConfig { head_dim: 8, attention_blocks: 1, ff_mult: 2, max_frames: 8 };
-        let mut tt = TemporalTransformer::new(vs.var_builder().pp("m"), 16, &cfg, 8).unwrap();
+        let cfg = TemporalConfig { heads: vec![2], attention_blocks: 1, ff_mult: 2, max_frames: 8 };
+        let mut tt = TemporalTransformer::new(vs.var_builder().pp("m"), 16, 2, &cfg, 8).unwrap();
         let x = h2r_nn::Rng::new(4).randn(&[6, 16, 2, 3], &dev).unwrap();
         let y = tt.forward(&x, 3, Kernels::Fast).unwrap();
         let d = (&y - &x).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();

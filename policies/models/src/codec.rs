@@ -6,9 +6,15 @@
 //! channels per grid cell than SD's VAE (48 vs 4), which only the first and last convolutions see.
 //! A small trained autoencoder would compress further but adds its own reconstruction error to
 //! every prediction and a stage to train here; at 112×64 the grid is already small.
+//!
+//! The `paper` preset uses Stable Diffusion's VAE ([`crate::vae`]), frozen, as the authors do.
 
 use candle_core::{bail, Result, Tensor};
+use candle_nn::VarBuilder;
+use h2r_nn::Kernels;
 use serde::{Deserialize, Serialize};
+
+use crate::vae::{AutoencoderKl, VaeConfig};
 
 /// Which codec.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -16,6 +22,8 @@ use serde::{Deserialize, Serialize};
 pub enum CodecConfig {
     /// PyTorch's `pixel_unshuffle(2x − 1, factor)`: exact, `3·factor²` channels.
     PixelUnshuffle { factor: usize },
+    /// SD's VAE (its weights under `vae.`), latents scaled by its `scaling_factor`.
+    SdVae(VaeConfig),
 }
 
 impl CodecConfig {
@@ -24,6 +32,7 @@ impl CodecConfig {
     pub fn channels(&self) -> usize {
         match self {
             CodecConfig::PixelUnshuffle { factor } => 3 * factor * factor,
+            CodecConfig::SdVae(v) => v.latent_channels,
         }
     }
     /// How many pixels of a side one grid cell covers.
@@ -31,29 +40,59 @@ impl CodecConfig {
     pub fn factor(&self) -> usize {
         match self {
             CodecConfig::PixelUnshuffle { factor } => *factor,
+            CodecConfig::SdVae(v) => v.downsampling(),
         }
+    }
+}
+
+/// A codec ready to run.
+#[derive(Clone, Debug)]
+pub enum Codec {
+    PixelUnshuffle(usize),
+    SdVae(Box<AutoencoderKl>),
+}
+
+impl Codec {
+    pub fn new(cfg: &CodecConfig, kernels: Kernels, vb: VarBuilder) -> Result<Self> {
+        Ok(match cfg {
+            CodecConfig::PixelUnshuffle { factor } => Codec::PixelUnshuffle(*factor),
+            CodecConfig::SdVae(v) => Codec::SdVae(Box::new(AutoencoderKl::new(v, kernels, vb.pp("vae"))?)),
+        })
     }
 
     /// RGB `[N, 3, H, W]` in [0, 1] → `[N, C, H/f, W/f]`.
     pub fn encode(&self, x: &Tensor) -> Result<Tensor> {
-        let CodecConfig::PixelUnshuffle { factor: r } = *self;
-        let (n, c, h, w) = x.dims4()?;
-        if r == 0 || h % r != 0 || w % r != 0 {
-            bail!("pixel unshuffle: a {w}x{h} frame does not split into {r}x{r} cells");
-        }
         let y = ((x * 2.0)? - 1.0)?;
-        y.reshape((n, c, h / r, r, w / r, r))?.permute((0, 1, 3, 5, 2, 4))?.contiguous()?.reshape((n, c * r * r, h / r, w / r))
+        match self {
+            Codec::PixelUnshuffle(r) => {
+                let r = *r;
+                let (n, c, h, w) = x.dims4()?;
+                if r == 0 || h % r != 0 || w % r != 0 {
+                    bail!("pixel unshuffle: a {w}x{h} frame does not split into {r}x{r} cells");
+                }
+                y.reshape((n, c, h / r, r, w / r, r))?
+                    .permute((0, 1, 3, 5, 2, 4))?
+                    .contiguous()?
+                    .reshape((n, c * r * r, h / r, w / r))
+            }
+            Codec::SdVae(v) => (v.encode_mean(&y)? * v.cfg.scaling_factor)?.detach().contiguous(),
+        }
     }
 
-    /// The inverse of [`CodecConfig::encode`], clamped to [0, 1].
+    /// The inverse of [`Codec::encode`], clamped to [0, 1].
     pub fn decode(&self, z: &Tensor) -> Result<Tensor> {
-        let CodecConfig::PixelUnshuffle { factor: r } = *self;
-        let (n, cc, h, w) = z.dims4()?;
-        if r == 0 || cc % (r * r) != 0 {
-            bail!("pixel shuffle: {cc} channels do not split into {r}x{r} cells");
-        }
-        let c = cc / (r * r);
-        let y = z.reshape((n, c, r, r, h, w))?.permute((0, 1, 4, 2, 5, 3))?.contiguous()?.reshape((n, c, h * r, w * r))?;
+        let y = match self {
+            Codec::PixelUnshuffle(r) => {
+                let r = *r;
+                let (n, cc, h, w) = z.dims4()?;
+                if r == 0 || cc % (r * r) != 0 {
+                    bail!("pixel shuffle: {cc} channels do not split into {r}x{r} cells");
+                }
+                let c = cc / (r * r);
+                z.reshape((n, c, r, r, h, w))?.permute((0, 1, 4, 2, 5, 3))?.contiguous()?.reshape((n, c, h * r, w * r))?
+            }
+            Codec::SdVae(v) => v.decode(&(z / v.cfg.scaling_factor)?)?,
+        };
         ((y + 1.0)? / 2.0)?.clamp(0f32, 1f32)
     }
 }
@@ -69,7 +108,7 @@ mod tests {
         let dev = Device::Cpu;
         let v: Vec<f32> = (0..2 * 3 * 8 * 12).map(|i| (i % 97) as f32 / 96.0).collect();
         let x = Tensor::from_vec(v, (2, 3, 8, 12), &dev).unwrap();
-        let c = CodecConfig::PixelUnshuffle { factor: 4 };
+        let c = Codec::PixelUnshuffle(4);
         let z = c.encode(&x).unwrap();
         assert_eq!(z.dims(), &[2, 48, 2, 3]);
         // PyTorch: out[n, c·r² + i·r + j, y, x] = in[n, c, y·r + i, x·r + j].

@@ -7,7 +7,7 @@
 //!   ε-, v- or sample-prediction) and DDIM sampling, in diffusers' conventions.
 //! - [`vpm`]: Human2Robot's video prediction model, built of [`unet`] (diffusers' UNet layout with
 //!   reference attention and AnimateDiff motion modules, from [`blocks`]), [`behavior_extractor`]
-//!   and a frame [`codec`].
+//!   and a frame [`codec`] (exact pixel-unshuffle, or SD's VAE from [`vae`]).
 
 #![forbid(unsafe_code)]
 
@@ -16,4 +16,5 @@ pub mod blocks;
 pub mod codec;
 pub mod schedulers;
 pub mod unet;
+pub mod vae;
 pub mod vpm;

@@ -68,6 +68,11 @@ impl UNetConfig {
         if self.layers_per_block == 0 || self.in_channels == 0 || self.out_channels == 0 {
             bail!("unet: layers_per_block, in_channels and out_channels must be positive");
         }
+        if let Some(t) = &self.temporal {
+            if t.heads.len() != n {
+                bail!("unet: temporal heads must have one entry per level ({} for {n})", t.heads.len());
+            }
+        }
         for &c in &self.block_out_channels {
             if self.norm_groups == 0 || !c.is_multiple_of(self.norm_groups) {
                 bail!("unet: {c} channels do not split into {} norm groups", self.norm_groups);
@@ -166,8 +171,8 @@ impl UNet {
         let transformer = |vb: VarBuilder, level: usize, c: usize| {
             Transformer2D::new(vb, c, cfg.cross_attention_dim, cfg.heads[level], g, cfg.ff_mult)
         };
-        let motion = |vb: VarBuilder, c: usize| -> Result<Option<TemporalTransformer>> {
-            cfg.temporal.as_ref().map(|t| TemporalTransformer::new(vb, c, t, g)).transpose()
+        let motion = |vb: VarBuilder, level: usize, c: usize| -> Result<Option<TemporalTransformer>> {
+            cfg.temporal.as_ref().map(|t| TemporalTransformer::new(vb, c, t.heads[level], t, g)).transpose()
         };
         let mut skips = vec![c0];
         let mut down = Vec::with_capacity(n);
@@ -180,7 +185,7 @@ impl UNet {
                 if cfg.attention[i] {
                     block.attentions.push(transformer(b.pp("attentions").pp(j), i, c)?);
                 }
-                if let Some(m) = motion(b.pp("motion_modules").pp(j), c)? {
+                if let Some(m) = motion(b.pp("motion_modules").pp(j), i, c)? {
                     block.motion_modules.push(m);
                 }
                 cin = c;
@@ -200,7 +205,7 @@ impl UNet {
                 ResnetBlock::new(m.pp("resnets").pp(1), cl, cl, temb, g)?,
             ],
             attention: transformer(m.pp("attentions").pp(0), n - 1, cl)?,
-            motion_module: motion(m.pp("motion_modules").pp(0), cl)?,
+            motion_module: motion(m.pp("motion_modules").pp(0), n - 1, cl)?,
         };
         let mut up = Vec::with_capacity(n);
         let mut prev = cl;
@@ -216,7 +221,7 @@ impl UNet {
                 if cfg.attention[level] {
                     block.attentions.push(transformer(b.pp("attentions").pp(j), level, c)?);
                 }
-                if let Some(m) = motion(b.pp("motion_modules").pp(j), c)? {
+                if let Some(m) = motion(b.pp("motion_modules").pp(j), level, c)? {
                     block.motion_modules.push(m);
                 }
             }
@@ -255,7 +260,7 @@ impl UNet {
         bank: &mut Bank,
     ) -> Result<Tensor> {
         let k = self.kernels;
-        let mut h = block.resnets[j].forward(&h, temb, k)?;
+        let mut h = block.resnets[j].forward(&h, Some(temb), k)?;
         if let Some(a) = block.attentions.get(j) {
             h = a.forward(&h, inp.context, bank, k)?;
         }
@@ -294,12 +299,12 @@ impl UNet {
             }
         }
         let m = &self.mid;
-        h = m.resnets[0].forward(&h, &temb, k)?;
+        h = m.resnets[0].forward(&h, Some(&temb), k)?;
         h = m.attention.forward(&h, inp.context, bank, k)?;
         if let Some(mm) = &m.motion_module {
             h = mm.forward(&h, inp.frames, k)?;
         }
-        h = m.resnets[1].forward(&h, &temb, k)?;
+        h = m.resnets[1].forward(&h, Some(&temb), k)?;
         let last = match stop {
             Stop::Output => self.up.len(),
             Stop::AfterUpBlock(i) => i + 1,

@@ -21,7 +21,8 @@ use serde::{Deserialize, Serialize};
 
 use crate::behavior_extractor::{BehaviorExtractor, BehaviorExtractorConfig, ReferenceEncoder, ReferenceEncoderConfig};
 use crate::blocks::{Bank, TemporalConfig};
-use crate::codec::CodecConfig;
+use crate::codec::{Codec, CodecConfig};
+use crate::vae::VaeConfig;
 use crate::schedulers::{Ddim, NoiseSchedule, NoiseScheduleConfig, PredictionType};
 use crate::unet::{Stop, UNet, UNetConfig, UNetInput};
 
@@ -86,7 +87,7 @@ impl VpmConfig {
                 cross_attention_dim: 128,
                 norm_groups: 8,
                 ff_mult: 2,
-                temporal: Some(TemporalConfig { head_dim: 32, attention_blocks: 1, ff_mult: 2, max_frames: 32 }),
+                temporal: Some(TemporalConfig { heads: vec![1, 3, 4], attention_blocks: 1, ff_mult: 2, max_frames: 32 }),
             },
             codec,
             behavior: BehaviorExtractorConfig { block_out_channels: vec![16, 32, 64], conditioning_channels: 48 },
@@ -123,7 +124,7 @@ impl VpmConfig {
                 cross_attention_dim: 32,
                 norm_groups: 8,
                 ff_mult: 2,
-                temporal: Some(TemporalConfig { head_dim: 16, attention_blocks: 1, ff_mult: 2, max_frames: 32 }),
+                temporal: Some(TemporalConfig { heads: vec![1, 2], attention_blocks: 1, ff_mult: 2, max_frames: 32 }),
             },
             codec,
             behavior: BehaviorExtractorConfig { block_out_channels: vec![8, 16, 16], conditioning_channels: 48 },
@@ -132,13 +133,48 @@ impl VpmConfig {
         }
     }
 
+    /// The `paper` preset: the authors' dimensions, for a GPU. SD 1.5's UNet (320, 640, 1280, 1280;
+    /// 2 ResNets a block; transformers at all levels but the coarsest; 8 heads; GEGLU ×4; a
+    /// 768-wide condition token) for both UNets, AnimateDiff's motion modules (8 heads, two temporal
+    /// self-attentions, positions to 32), the authors' behavior extractor (16, 32, 96, 256 → 320,
+    /// ×8), SD's VAE as the codec, 30-frame clips 4 frames apart, min-SNR γ 5, 10 % dropped
+    /// references. Frames are 448×256 (the camera's 424×240 resized: the UNet's three halvings
+    /// need a latent grid divisible by 8; F_VPM is then 14×8, the authors' grid). The condition token
+    /// comes from a trained conv encoder: CLIP's weights cannot be had here. Nothing is pretrained:
+    /// SD weights load by name with [`Vpm::load_sd15`] where a user has them.
+    #[must_use]
+    pub fn paper() -> Self {
+        let vae = VaeConfig::sd();
+        Self {
+            width: 448,
+            height: 256,
+            unet: UNetConfig {
+                temporal: Some(TemporalConfig { heads: vec![8; 4], attention_blocks: 2, ff_mult: 4, max_frames: 32 }),
+                ..UNetConfig::sd15()
+            },
+            codec: CodecConfig::SdVae(vae),
+            behavior: BehaviorExtractorConfig { block_out_channels: vec![16, 32, 96, 256], conditioning_channels: 320 },
+            reference: ReferenceEncoderConfig { channels: vec![32, 64, 128, 256, 512], embed_dim: 768 },
+            schedule: NoiseScheduleConfig::default(),
+            clip_frames: 30,
+            clip_stride: 4,
+            sample_margin: 64,
+            uncond_ratio: 0.1,
+            snr_gamma: Some(5.0),
+            noise_offset: 0.05,
+            feature_block: 0,
+            kernels: Kernels::Fast,
+        }
+    }
+
     /// The preset names [`VpmConfig::preset`] knows.
-    pub const PRESETS: [&'static str; 2] = ["cpu", "tiny"];
+    pub const PRESETS: [&'static str; 3] = ["cpu", "paper", "tiny"];
 
     /// A preset by name.
     pub fn preset(name: &str) -> Result<Self> {
         match name {
             "cpu" => Ok(Self::cpu()),
+            "paper" => Ok(Self::paper()),
             "tiny" => Ok(Self::tiny()),
             other => bail!("unknown VPM preset `{other}`: the presets are {}", Self::PRESETS.join(", ")),
         }
@@ -210,6 +246,7 @@ pub struct VpmBatch {
 #[derive(Debug)]
 pub struct Vpm {
     pub cfg: VpmConfig,
+    pub codec: Codec,
     pub reference_unet: UNet,
     pub denoising_unet: UNet,
     pub pose_guider: BehaviorExtractor,
@@ -244,6 +281,7 @@ impl Vpm {
         }
         Ok(Self {
             cfg: cfg.clone(),
+            codec: Codec::new(&cfg.codec, k, vb.clone())?,
             reference_unet: UNet::new(&cfg.unet.spatial(), k, vb.pp("reference_unet"))?,
             denoising_unet: UNet::new(&st, k, vb.pp("denoising_unet"))?,
             pose_guider: BehaviorExtractor::new(&cfg.behavior, k, vb.pp("pose_guider"))?,
@@ -266,7 +304,7 @@ impl Vpm {
     pub fn reference(&self, rgb: &Tensor) -> Result<Reference> {
         self.check_frames(rgb, "reference")?;
         let context = self.image_encoder.forward(rgb)?;
-        let z = self.cfg.codec.encode(rgb)?;
+        let z = self.codec.encode(rgb)?;
         let n = z.dim(0)?;
         let mut bank = Vec::new();
         let t = vec![0f32; n];
@@ -317,7 +355,7 @@ impl Vpm {
     /// noise, the schedule's target (v), mean squared error with optional min-SNR weights.
     pub fn loss(&self, batch: &VpmBatch, rng: &mut Rng) -> Result<Tensor> {
         let frames = batch.frames;
-        let x0 = self.cfg.codec.encode(&batch.target)?;
+        let x0 = self.codec.encode(&batch.target)?;
         let (n, c, h, w) = x0.dims4()?;
         if frames == 0 || n % frames != 0 {
             bail!("vpm: {n} target frames do not split into clips of {frames}");
@@ -389,12 +427,12 @@ impl Vpm {
             let Some(out) = out.output else { bail!("vpm: the UNet stopped early") };
             if i == 0 {
                 let (x0, _) = self.schedule.split(&z, &out, t)?;
-                one_step = Some(self.cfg.codec.decode(&x0)?);
+                one_step = Some(self.codec.decode(&x0)?);
             }
             z = ddim.step(i, &z, &out)?.detach();
         }
         let Some(one_step) = one_step else { bail!("vpm: no sampling step ran") };
-        Ok((one_step, self.cfg.codec.decode(&z)?))
+        Ok((one_step, self.codec.decode(&z)?))
     }
 
     /// F_VPM: the output of up block `feature_block` after one ST-UNet call at the noisiest
@@ -418,6 +456,33 @@ impl Vpm {
     #[must_use]
     pub fn is_temporal_param(name: &str) -> bool {
         UNet::is_temporal_param(name)
+    }
+
+    /// Loads Stable Diffusion 1.5's weights by name, as the authors initialise: the diffusers UNet
+    /// file into both UNets (the S-UNet whole, the ST-UNet's spatial layers; the motion modules,
+    /// behavior extractors and condition encoder keep their initialisation) and the VAE file into
+    /// the codec. Every tensor of each file must be used and every parameter of those parts must
+    /// be in its file; the first offender is named.
+    pub fn load_sd15(params: &h2r_nn::VarStore, unet: &std::path::Path, vae: Option<&std::path::Path>) -> Result<()> {
+        for prefix in ["reference_unet.", "denoising_unet."] {
+            let unused = params.load_prefixed(unet, prefix, |n| !Self::is_temporal_param(n))?;
+            if let Some(k) = unused.first() {
+                bail!("{}: tensor `{k}` (and {} more) has no place in the {prefix} network", unet.display(), unused.len() - 1);
+            }
+        }
+        if let Some(vae) = vae {
+            let unused = params.load_prefixed(vae, "vae.", |_| true)?;
+            if let Some(k) = unused.first() {
+                bail!("{}: tensor `{k}` (and {} more) has no place in the VAE", vae.display(), unused.len() - 1);
+            }
+        }
+        Ok(())
+    }
+
+    /// Whether a parameter trains in the image stage: all but the frozen VAE.
+    #[must_use]
+    pub fn trains_in_image_stage(name: &str) -> bool {
+        !name.starts_with("vae.")
     }
 }
 

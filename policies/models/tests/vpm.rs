@@ -69,7 +69,7 @@ fn presets_have_the_stated_shapes() {
     assert_eq!(full.dims(), &[6, 3, 32, 56]);
     let (lo, hi) = (full.min_all().unwrap().to_scalar::<f32>().unwrap(), full.max_all().unwrap().to_scalar::<f32>().unwrap());
     assert!((0.0..=1.0).contains(&lo) && (0.0..=1.0).contains(&hi));
-    assert!(VpmConfig::preset("huge").unwrap_err().to_string().contains("cpu, tiny"));
+    assert!(VpmConfig::preset("huge").unwrap_err().to_string().contains("cpu, paper, tiny"));
 }
 
 #[test]
@@ -170,4 +170,52 @@ fn a_tiny_set_is_overfit() {
     let f = first.unwrap();
     assert!(reached.is_some(), "the loss did not fall to 5 % of {f} in 300 steps");
     eprintln!("overfit: {f:.4} -> {:?}", reached);
+}
+
+#[test]
+#[allow(clippy::unwrap_used)]
+fn the_paper_topology_runs_forward_and_backward_at_reduced_width() {
+    // The paper preset with every width divided (4 levels, 2 ResNets a block, transformers at all
+    // but the coarsest level, 8 heads, GEGLU x4, AnimateDiff's two temporal attentions, the SD VAE
+    // codec, the 4-level behavior extractor), on 64x64 frames and a 3-frame clip.
+    let dev = Device::Cpu;
+    let mut cfg = VpmConfig::paper();
+    let full = cfg.clone();
+    cfg.unet.block_out_channels = vec![32, 32, 64, 64];
+    cfg.unet.cross_attention_dim = 32;
+    cfg.reference.embed_dim = 32;
+    cfg.reference.channels = vec![8, 16, 32];
+    cfg.behavior.block_out_channels = vec![8, 8, 16, 16];
+    cfg.behavior.conditioning_channels = 32;
+    if let h2r_models::codec::CodecConfig::SdVae(v) = &mut cfg.codec {
+        v.block_out_channels = vec![32, 32, 32, 32];
+    }
+    (cfg.width, cfg.height) = (64, 64);
+    // The topology is the paper's: only widths and the frame size changed.
+    assert_eq!(cfg.unet.layers_per_block, full.unet.layers_per_block);
+    assert_eq!(cfg.unet.attention, vec![true, true, true, false]);
+    assert_eq!(cfg.unet.heads, vec![8; 4]);
+    let vs = VarStore::new(0, &dev);
+    let vpm = Vpm::new(&cfg, true, vs.var_builder()).unwrap();
+    let b = batch(&cfg, 1, 3);
+    let loss = vpm.loss(&b, &mut Rng::new(4)).unwrap();
+    let grads = loss.backward().unwrap();
+    let trained = vs.named().into_iter().filter(|(n, _)| !n.starts_with("vae.")).filter(|(_, v)| grads.get(v.as_tensor()).is_some()).count();
+    assert!(trained > 100, "gradients reach the network's parameters ({trained})");
+    let f = vpm.features(&vpm.reference(&b.reference).unwrap(), &vpm.behavior(&b.human, &b.human_first, 3).unwrap(), &vpm.noise(3, &mut Rng::new(1), &dev).unwrap(), 3).unwrap();
+    assert_eq!(f.dims(), &[3, 64, 2, 2], "F_VPM: up block 0 of a 8x8 latent");
+}
+
+#[test]
+#[ignore = "the paper preset at full size: about 2 GB of parameters and minutes per forward pass on a CPU"]
+#[allow(clippy::unwrap_used)]
+fn the_paper_preset_at_full_size_runs_a_forward_pass() {
+    let dev = Device::Cpu;
+    let cfg = VpmConfig::paper();
+    let vs = VarStore::new(0, &dev);
+    let vpm = Vpm::new(&cfg, true, vs.var_builder()).unwrap();
+    eprintln!("paper preset: {} parameters", vs.count());
+    let b = zeros_batch(&cfg, 1, 2, &dev).unwrap();
+    let f = vpm.features(&vpm.reference(&b.reference).unwrap(), &vpm.behavior(&b.human, &b.human_first, 2).unwrap(), &vpm.noise(2, &mut Rng::new(1), &dev).unwrap(), 2).unwrap();
+    assert_eq!(f.dims(), &[2, 1280, 8, 14], "F_VPM: 1280 x 14x8 per frame, the authors' features");
 }

@@ -104,6 +104,28 @@ impl VarStore {
         self.load_matching(path, |_| true).map(|_| ())
     }
 
+    /// Sets the parameters named `prefix` + a name of the file (for those passing `select`) from
+    /// that file's tensor (a network's part saved on its own, e.g. diffusers' UNet file into
+    /// `reference_unet.`); each selected parameter under `prefix` must be in the file with its
+    /// shape. Returns the file's tensors that no parameter took, sorted.
+    pub fn load_prefixed(&self, path: &std::path::Path, prefix: &str, select: impl Fn(&str) -> bool) -> Result<Vec<String>> {
+        let file = candle_core::safetensors::load(path, &self.device)?;
+        let inner = self.lock();
+        let mut used = std::collections::HashSet::new();
+        for (name, var) in inner.vars.iter().filter(|(n, _)| select(n)) {
+            let Some(local) = name.strip_prefix(prefix) else { continue };
+            used.insert(local.to_string());
+            let Some(t) = file.get(local) else { bail!("{}: no tensor `{local}` (for `{name}`)", path.display()) };
+            if t.dims() != var.dims() {
+                bail!("{}: `{local}` has shape {:?}, `{name}` is {:?}", path.display(), t.dims(), var.dims());
+            }
+            var.set(&t.to_dtype(var.dtype())?)?;
+        }
+        let mut unused: Vec<String> = file.keys().filter(|k| !used.contains(k.as_str())).cloned().collect();
+        unused.sort();
+        Ok(unused)
+    }
+
     /// Sets the parameters whose names pass `select` from the tensors of the same name in a
     /// safetensors file (each must be there with the parameter's shape; dtypes are converted),
     /// and returns the names of the file's tensors that no selected parameter took, sorted.

@@ -89,6 +89,18 @@ impl TrainConfig {
         let cpu = Self::cpu(stage);
         match preset {
             "tiny" => Self { steps: 200, batch: 4, lr: 1e-3, warmup: 10, checkpoint_every: 50, val_every: 50, val_batches: 2, ..cpu },
+            // The authors': lr 1e-5 constant after one warm-up step, batch 1 per GPU (4 GPUs),
+            // 30k image steps and 100k video steps, weight decay 1e-2, clip 1.
+            "paper" => Self {
+                steps: if stage == Stage::Image { 30_000 } else { 100_000 },
+                batch: if stage == Stage::Image { 4 } else { 1 },
+                lr: 1e-5,
+                warmup: 1,
+                min_lr_ratio: 1.0,
+                checkpoint_every: 1000,
+                val_every: 1000,
+                ..cpu
+            },
             _ => cpu,
         }
     }
@@ -136,6 +148,9 @@ pub struct TrainArgs {
     pub stage: Stage,
     /// The image stage's run (or export) folder, for the video stage.
     pub init: Option<PathBuf>,
+    /// A diffusers Stable Diffusion 1.5 folder (`unet/` and `vae/` safetensors) to start the
+    /// image stage from, as the authors do (`paper` preset).
+    pub sd15: Option<PathBuf>,
     pub out: PathBuf,
     pub resume: bool,
     /// Overrides of the preset's settings.
@@ -292,9 +307,7 @@ pub fn train_vpm(args: &TrainArgs, on_checkpoint: OnCheckpoint) -> Result<TrainS
 
     let params = VarStore::new(cfg.train.seed, &dev);
     let temporal = cfg.train.stage == Stage::Video;
-    if temporal {
-        params.set_trainable(Vpm::is_temporal_param);
-    }
+    params.set_trainable(if temporal { Vpm::is_temporal_param } else { Vpm::trains_in_image_stage });
     let vpm = Vpm::new(&cfg.vpm, temporal, params.var_builder())?;
     let mut init_from = None;
     if let (Some(init), None) = (&args.init, &resume_from) {
@@ -306,6 +319,13 @@ pub fn train_vpm(args: &TrainArgs, on_checkpoint: OnCheckpoint) -> Result<TrainS
             log::warn!("--init {}: {} tensors not used ({}…)", w.display(), unused.len(), unused[0]);
         }
         init_from = Some(w.display().to_string());
+    }
+    if let (Some(sd), None) = (&args.sd15, &resume_from) {
+        let unet = sd.join("unet/diffusion_pytorch_model.safetensors");
+        let vae = sd.join("vae/diffusion_pytorch_model.safetensors");
+        Vpm::load_sd15(&params, &unet, vae.exists().then_some(vae.as_path()))
+            .with_context(|| format!("--sd15 {}: does not fit the {} preset", sd.display(), cfg.preset))?;
+        init_from = Some(sd.display().to_string());
     }
     let mut opt = FusedAdamW::new(
         params.trainable_vars(),
