@@ -348,6 +348,14 @@ impl Env {
     pub fn max_frames(&self) -> Result<u32, Failure> {
         Ok(self.episode()?.max_frames)
     }
+
+    /// Lets this episode run to at least `frames` frames: a paired episode lasts as long as its
+    /// human demonstration, which may outlast the task's time limit (a long handwriting demo).
+    pub fn extend_time_limit(&mut self, frames: u32) -> Result<(), Failure> {
+        let ep = self.episode.as_mut().ok_or_else(not_reset)?;
+        ep.max_frames = ep.max_frames.max(frames);
+        Ok(())
+    }
 }
 
 /// The generator of one named draw of an episode: (seed, part, task, axis, index).

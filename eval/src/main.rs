@@ -351,6 +351,18 @@ enum BenchWhat {
         #[arg(long)]
         reference: bool,
     },
+    /// The video prediction model's training step (image and video stage) and its one-step
+    /// feature pass at batch 1 (what the action decoder runs per action chunk).
+    Vpm {
+        /// Print one JSON object `{"image_step_ms", "video_step_ms", "features_ms", ...}`.
+        #[arg(long)]
+        json: bool,
+        #[arg(long, default_value = "cpu")]
+        preset: String,
+        /// Timed steps of each (after one warm-up).
+        #[arg(long, default_value_t = 5)]
+        steps: usize,
+    },
     /// Render frames per second for shadows + 4x MSAA, 4x MSAA alone and neither, one and two
     /// cameras per frame.
     Render {
@@ -709,6 +721,20 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 println!("  {k:<24} {:6.2} / {:.3}   (whole frame {:6.2} / {:.3})", g(k, "robot_psnr"), g(k, "robot_ssim"), g(k, "psnr"), g(k, "ssim"));
             }
             eprintln!("wrote {0}/metrics.json, {0}/grid.png and {0}/clips/", out.display());
+            Ok(())
+        }
+        Command::Bench { what: BenchWhat::Vpm { json, preset, steps } } => {
+            let t = h2r_train::vpm::TrainConfig::preset(&preset, h2r_train::frames::Stage::Image);
+            let v = h2r_train::vpm::TrainConfig::preset(&preset, h2r_train::frames::Stage::Video);
+            let r = h2r_models::bench::run_vpm_bench(&preset, t.batch, v.batch, steps).map_err(|e| anyhow::anyhow!("--preset: {e}"))?;
+            if json {
+                println!("{}", serde_json::to_string(&r)?);
+            } else {
+                println!("vpm {} on {} threads ({} timed steps each):", r.preset, r.threads, r.steps);
+                println!("  image step  {:8.1} ms  (batch {})", r.image_step_ms, r.image_batch);
+                println!("  video step  {:8.1} ms  (batch {} clips x {} frames)", r.video_step_ms, r.video_batch, r.clip_frames);
+                println!("  features    {:8.1} ms  (one clip, batch 1)", r.features_ms);
+            }
             Ok(())
         }
         Command::Bench { what: BenchWhat::Train { json, steps, reference } } => {

@@ -60,6 +60,8 @@ pub fn run_paired(
     let fail = |f: Failure| anyhow::anyhow!("episode {}: {f}", spec.index);
     env.reset(task, spec).map_err(fail)?;
     let mut op = Teleoperator::new(task, spec, env.world().map_err(fail)?, &env.sim)?;
+    // The episode lasts as long as the demonstration (which may outlast the task's time limit).
+    env.extend_time_limit(op.max_frames).map_err(fail)?;
     let mut frames = Vec::with_capacity(op.max_frames as usize);
     for f in 0..op.max_frames {
         let t = op.step(f, true);

@@ -5,7 +5,7 @@
 
 use std::process::Command;
 
-const LEARNING_STACK: &[&str] = &["h2r-types", "h2r-policy", "h2r-nn", "h2r-data", "h2r-models"];
+const LEARNING_STACK: &[&str] = &["h2r-types", "h2r-policy", "h2r-nn", "h2r-data", "h2r-models", "h2r-train"];
 // The H.264 decoder that training data needs may stay (h2r-data decodes the datasets' videos).
 const FORBIDDEN: &[&str] = &["rapier3d", "parry3d", "wgpu", "rerun", "h2r-sim", "h2r-scenes", "h2r-eval"];
 

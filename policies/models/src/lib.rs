@@ -7,11 +7,13 @@
 //!   ε-, v- or sample-prediction) and DDIM sampling, in diffusers' conventions.
 //! - [`vpm`]: Human2Robot's video prediction model, built of [`unet`] (diffusers' UNet layout with
 //!   reference attention and AnimateDiff motion modules, from [`blocks`]), [`behavior_extractor`]
-//!   and a frame [`codec`] (exact pixel-unshuffle, or SD's VAE from [`vae`]).
+//!   and a frame [`codec`] (exact pixel-unshuffle, or SD's VAE from [`vae`]);
+//! - [`bench`]: the VPM's step and feature-pass times (`h2r bench vpm`).
 
 #![forbid(unsafe_code)]
 
 pub mod behavior_extractor;
+pub mod bench;
 pub mod blocks;
 pub mod codec;
 pub mod schedulers;

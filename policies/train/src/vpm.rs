@@ -54,10 +54,10 @@ impl TrainConfig {
         match stage {
             Stage::Image => Self {
                 stage,
-                steps: 6000,
+                steps: 4000,
                 batch: 8,
                 lr: 2e-4,
-                warmup: 300,
+                warmup: 200,
                 min_lr_ratio: 0.1,
                 weight_decay: 1e-2,
                 grad_clip: 1.0,
