@@ -577,7 +577,10 @@ pub struct EpisodeData {
     pub episode_index: u32,
     pub task_index: u32,
     pub frames: Vec<FrameRow>,
+    /// The human and the robot video files ([`VIDEO_KEYS`] order)...
     pub videos: [PathBuf; 2],
+    /// ...and where in each the episode starts, in seconds (0 for one episode per file).
+    pub video_starts: [f64; 2],
 }
 
 /// `meta/info.json` of a LeRobot v3.0 dataset, as we write it (fields in the order serde_json's
@@ -633,11 +636,82 @@ pub struct VideoInfo {
     pub width: u32,
 }
 
-/// Reads a dataset written by [`DatasetWriter`]: episode by episode, frames as float vectors.
+/// Where one episode's rows and video frames are (from `meta/episodes`).
+#[derive(Clone, Debug, PartialEq)]
+struct EpisodeLocation {
+    data: PathBuf,
+    /// `[from_timestamp, to_timestamp)` of the episode in each video file ([`VIDEO_KEYS`] order).
+    videos: [(PathBuf, f64, f64); 2],
+}
+
+/// `template` (LeRobot's `data_path` / `video_path`) with its fields filled in.
+fn fill_path(template: &str, chunk: i64, file: i64, key: &str) -> String {
+    template
+        .replace("{chunk_index:03d}", &format!("{chunk:03}"))
+        .replace("{file_index:03d}", &format!("{file:03}"))
+        .replace("{video_key}", key)
+}
+
+fn f64_col(b: &RecordBatch, name: &str, path: &Path) -> Result<Vec<f64>, DatasetError> {
+    b.column_by_name(name)
+        .and_then(|c| c.as_any().downcast_ref::<Float64Array>().map(|a| a.values().to_vec()))
+        .ok_or_else(|| DatasetError::Corrupt { path: path.into(), message: format!("no float64 column {name:?}") })
+}
+
+/// Every episode's location from the `meta/episodes/**.parquet` files.
+fn episode_locations(root: &Path, info: &LeRobotInfo) -> Result<BTreeMap<u32, EpisodeLocation>, DatasetError> {
+    let dir = root.join("meta/episodes");
+    let mut files = Vec::new();
+    let mut stack = vec![dir.clone()];
+    while let Some(d) = stack.pop() {
+        for e in std::fs::read_dir(&d).map_err(io(&d))? {
+            let p = e.map_err(io(&d))?.path();
+            if p.is_dir() {
+                stack.push(p);
+            } else if p.extension().is_some_and(|x| x == "parquet") {
+                files.push(p);
+            }
+        }
+    }
+    files.sort();
+    let mut out = BTreeMap::new();
+    for f in files {
+        for b in read_parquet(&f)? {
+            let ep = int_col(&b, "episode_index", &f)?;
+            let (dc, df) = (int_col(&b, "data/chunk_index", &f)?, int_col(&b, "data/file_index", &f)?);
+            let mut vids = Vec::new();
+            for k in VIDEO_KEYS {
+                let c = int_col(&b, &format!("videos/{k}/chunk_index"), &f)?;
+                let fi = int_col(&b, &format!("videos/{k}/file_index"), &f)?;
+                let from = f64_col(&b, &format!("videos/{k}/from_timestamp"), &f)?;
+                let to = f64_col(&b, &format!("videos/{k}/to_timestamp"), &f)?;
+                vids.push((k, c, fi, from, to));
+            }
+            for r in 0..b.num_rows() {
+                let e = u32::try_from(ep[r])
+                    .map_err(|_| DatasetError::Corrupt { path: f.clone(), message: format!("episode_index {} is out of range", ep[r]) })?;
+                let video = |j: usize| {
+                    let (k, c, fi, from, to) = &vids[j];
+                    (root.join(fill_path(&info.video_path, c[r], fi[r], k)), from[r], to[r])
+                };
+                out.insert(
+                    e,
+                    EpisodeLocation { data: root.join(fill_path(&info.data_path, dc[r], df[r], "")), videos: [video(0), video(1)] },
+                );
+            }
+        }
+    }
+    Ok(out)
+}
+
+/// Reads a LeRobot v3.0 dataset with our features (ours, or another writer's with the same
+/// features and H.264 videos, several episodes per file or one): episode by episode, frames as
+/// float vectors, from the locations `meta/episodes` gives.
 #[derive(Debug)]
 pub struct DatasetReader {
     root: PathBuf,
-    episodes: Vec<u32>,
+    info: LeRobotInfo,
+    locations: BTreeMap<u32, EpisodeLocation>,
     features: Vec<VectorFeature>,
 }
 
@@ -653,16 +727,28 @@ impl DatasetReader {
                 message: format!("codebase_version is {}, not {CODEBASE_VERSION}", info.codebase_version),
             });
         }
-        let total = u32::try_from(info.total_episodes).map_err(|_| DatasetError::Corrupt {
-            path: info_path.clone(),
-            message: format!("total_episodes {} is out of range", info.total_episodes),
-        })?;
-        Ok(Self { root: root.into(), episodes: (0..total).collect(), features: vector_features() })
+        for k in VIDEO_KEYS {
+            let f = info.features.get(k).ok_or_else(|| DatasetError::Corrupt {
+                path: info_path.clone(),
+                message: format!("no video feature {k:?}: training needs both the human and the robot camera"),
+            })?;
+            if let Some(v) = &f.info {
+                if v.codec != "h264" && v.codec != "avc1" {
+                    return Err(DatasetError::Corrupt {
+                        path: info_path.clone(),
+                        message: format!("{k} is encoded as {:?}; only H.264 is read here (re-encode with libx264)", v.codec),
+                    });
+                }
+            }
+        }
+        let locations = episode_locations(root, &info)?;
+        Ok(Self { root: root.into(), info, locations, features: vector_features() })
     }
 
+    /// The committed episodes, in order.
     #[must_use]
     pub fn episodes(&self) -> Vec<u32> {
-        self.episodes.clone()
+        self.locations.keys().copied().collect()
     }
 
     #[must_use]
@@ -670,11 +756,26 @@ impl DatasetReader {
         &self.features
     }
 
+    /// The dataset's frame rate.
+    #[must_use]
+    pub fn fps(&self) -> u32 {
+        self.info.fps
+    }
+
+    #[must_use]
+    pub fn root(&self) -> &Path {
+        &self.root
+    }
+
     pub fn episode(&self, i: u32) -> Result<EpisodeData, DatasetError> {
-        let (_, data, videos) = episode_paths(&self.root, i);
+        let loc = self
+            .locations
+            .get(&i)
+            .ok_or_else(|| DatasetError::Mismatch(format!("{}: no episode {i} in meta/episodes", self.root.display())))?;
+        let data = &loc.data;
         let mut frames = Vec::new();
         let mut task_index = 0;
-        for b in read_parquet(&data)? {
+        for b in read_parquet(data)? {
             let n = b.num_rows();
             let mut cols = Vec::new();
             for f in &self.features {
@@ -696,15 +797,26 @@ impl DatasetReader {
                 .column_by_name("timestamp")
                 .and_then(|c| c.as_any().downcast_ref::<Float32Array>().map(|a| a.values().to_vec()))
                 .ok_or_else(|| DatasetError::Corrupt { path: data.clone(), message: "no timestamp column".into() })?;
-            task_index = int_col(&b, "task_index", &data)?.first().copied().unwrap_or(0) as u32;
-            for r in 0..n {
+            let eps = int_col(&b, "episode_index", data)?;
+            let tasks = int_col(&b, "task_index", data)?;
+            for r in (0..n).filter(|&r| eps[r] == i64::from(i)) {
+                task_index = tasks[r] as u32;
                 frames.push(FrameRow {
                     timestamp: ts[r],
                     vectors: cols.iter().map(|(v, d)| v[r * d..(r + 1) * d].to_vec()).collect(),
                 });
             }
         }
-        Ok(EpisodeData { episode_index: i, task_index, frames, videos })
+        if frames.is_empty() {
+            return Err(DatasetError::Corrupt { path: data.clone(), message: format!("no rows of episode {i}") });
+        }
+        Ok(EpisodeData {
+            episode_index: i,
+            task_index,
+            frames,
+            videos: [loc.videos[0].0.clone(), loc.videos[1].0.clone()],
+            video_starts: [loc.videos[0].1, loc.videos[1].1],
+        })
     }
 }
 

@@ -171,7 +171,15 @@ pub fn episode_frames(
     let [human_mp4, robot_mp4] = &data.videos;
     let read = |p: &Path| std::fs::read(p).map_err(|e| FramesError::Io { path: p.into(), message: e.to_string() });
     let (hb, rb) = (read(human_mp4)?, read(robot_mp4)?);
-    let hash = h2r_types::fnv1a(&[h2r_types::fnv1a(&hb).to_le_bytes(), h2r_types::fnv1a(&rb).to_le_bytes()].concat());
+    let hash = h2r_types::fnv1a(
+        &[
+            h2r_types::fnv1a(&hb).to_le_bytes(),
+            h2r_types::fnv1a(&rb).to_le_bytes(),
+            data.video_starts[0].to_le_bytes(),
+            data.video_starts[1].to_le_bytes(),
+        ]
+        .concat(),
+    );
     let path = cache.map(|d| cache_path(d, episode, width, height));
     if let Some(p) = &path {
         if let Some(f) = read_cache(p, episode, width, height, hash) {
@@ -181,24 +189,33 @@ pub fn episode_frames(
         }
     }
     drop((hb, rb));
-    let decode = |p: &Path| -> Result<Vec<u8>, FramesError> {
+    // The episode's frames of a video: all of a file of its own, or its span of a shared file.
+    let n = data.frames.len();
+    let decode = |p: &Path, start_s: f64| -> Result<Vec<u8>, FramesError> {
         let v = decode_mp4(p)?;
-        if v.frames.len() != data.frames.len() {
+        let first = (start_s * v.fps).round() as usize;
+        let shared = start_s > 0.0 || v.frames.len() > n;
+        if v.frames.len() < first + n || (!shared && v.frames.len() != n) {
             return Err(FramesError::Mismatch {
                 episode,
-                message: format!("{} has {} frames, the parquet {} rows", p.display(), v.frames.len(), data.frames.len()),
+                message: format!(
+                    "{} has {} frames, the episode needs frames {first}..{} (one per parquet row)",
+                    p.display(),
+                    v.frames.len(),
+                    first + n
+                ),
             });
         }
-        Ok(v.frames.iter().flat_map(|f| resize_area(f, width, height)).collect())
+        Ok(v.frames[first..first + n].iter().flat_map(|f| resize_area(f, width, height)).collect())
     };
     let frames = EpisodeFrames {
         episode,
         width,
         height,
-        len: data.frames.len(),
+        len: n,
         source_hash: hash,
-        robot: decode(robot_mp4)?,
-        human: decode(human_mp4)?,
+        robot: decode(robot_mp4, data.video_starts[1])?,
+        human: decode(human_mp4, data.video_starts[0])?,
     };
     if let Some(p) = &path {
         let mut bytes = header(width, height, frames.len, hash);
