@@ -7,7 +7,7 @@
 //! Each step's batch and noise come from an RNG derived from (seed, stage, step), so a resumed run
 //! draws what the uninterrupted run would have, and its losses after the checkpoint are the same.
 
-use std::io::Write;
+use std::io::{IsTerminal, Write};
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
@@ -68,10 +68,10 @@ impl TrainConfig {
             },
             Stage::Video => Self {
                 stage,
-                steps: 4000,
+                steps: 2500,
                 batch: 2,
                 lr: 1e-4,
-                warmup: 200,
+                warmup: 150,
                 min_lr_ratio: 0.1,
                 weight_decay: 1e-2,
                 grad_clip: 1.0,
@@ -377,6 +377,7 @@ pub fn train_vpm(args: &TrainArgs, on_checkpoint: OnCheckpoint) -> Result<TrainS
     bar.set_position(state.step as u64);
     let mut last_loss = f64::NAN;
     let vars = params.trainable_vars();
+    let (first_step, started_loop) = (state.step, Instant::now());
     let stop_at = args.stop_after.map_or(cfg.train.steps, |n| (state.step + n).min(cfg.train.steps));
     while state.step < stop_at {
         let s = state.step;
@@ -400,6 +401,12 @@ pub fn train_vpm(args: &TrainArgs, on_checkpoint: OnCheckpoint) -> Result<TrainS
         writeln!(log_file, "{}", serde_json::json!({"step": state.step, "loss": last_loss, "lr": lr}))?;
         bar.set_position(state.step as u64);
         bar.set_message(format!("loss {last_loss:.4}"));
+        if args.progress && !std::io::stderr().is_terminal() && state.step % 100 == 0 {
+            // No bar off a terminal (a log file, a batch job): a line every 100 steps instead.
+            let rate = (state.step - first_step) as f64 / started_loop.elapsed().as_secs_f64().max(1e-9);
+            let eta = (cfg.train.steps - state.step) as f64 / rate.max(1e-9);
+            eprintln!("vpm {} step {}/{} loss {last_loss:.4} {rate:.2} steps/s eta {eta:.0} s", stage_name(cfg.train.stage), state.step, cfg.train.steps);
+        }
         let done = state.step == cfg.train.steps;
         if state.step % cfg.train.val_every == 0 || done {
             let v = validate(&vpm, &val_set, &cfg, &dev)?;
