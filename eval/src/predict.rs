@@ -236,6 +236,9 @@ fn grid_png(path: &Path, rows: &[Vec<&[u8]>], w: usize, h: usize, zoom: usize) -
     RgbImage { width: gw as u32, height: gh as u32, data }.save_png(path).map_err(|e| anyhow::anyhow!("cannot write {}: {e}", path.display()))
 }
 
+/// One prediction's frames: the one-step and the fully sampled clip, packed RGB per frame.
+type Predicted = (Vec<Vec<u8>>, Vec<Vec<u8>>);
+
 /// Runs `h2r predict`; returns the metrics written to `metrics.json`.
 pub fn run_predict(opts: &PredictOptions) -> Result<serde_json::Value> {
     let (vpm, cfg, _) = h2r_train::vpm::load_vpm(&opts.checkpoint)?;
@@ -322,7 +325,7 @@ pub fn run_predict(opts: &PredictOptions) -> Result<serde_json::Value> {
         let truth: Vec<&[u8]> = idx.iter().map(|&i| ep.robot_frame(i)).collect();
         // Another episode's human clip at the same place (the next episode of another task when there is one).
         let other = (1..n_ep).map(|d| (clip.episode + d) % n_ep).find(|&o| set.episodes[o].len >= clip.start + span).unwrap_or(clip.episode);
-        let predict_with = |human_ep: usize, rng_seed: u64| -> Result<(Vec<Vec<u8>>, Vec<Vec<u8>>)> {
+        let predict_with = |human_ep: usize, rng_seed: u64| -> Result<Predicted> {
             let hep = &set.episodes[human_ep];
             let humans: Vec<&[u8]> = idx.iter().map(|&i| hep.human_frame(i)).collect();
             let human = to_tensor(&humans, w, h, &dev)?;

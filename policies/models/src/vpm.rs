@@ -185,7 +185,7 @@ impl VpmConfig {
         let f = self.codec.factor();
         let (gw, gh) = (self.width / f.max(1), self.height / f.max(1));
         let down = self.unet.downsampling();
-        if f == 0 || self.width % f != 0 || self.height % f != 0 || gw % down != 0 || gh % down != 0 {
+        if f == 0 || !self.width.is_multiple_of(f) || !self.height.is_multiple_of(f) || !gw.is_multiple_of(down) || !gh.is_multiple_of(down) {
             bail!(
                 "vpm config: {}x{} frames coded ×{f} give a {gw}x{gh} grid, which the UNet's {down}× downsampling does not divide",
                 self.width,

@@ -401,21 +401,21 @@ pub fn train_vpm(args: &TrainArgs, on_checkpoint: OnCheckpoint) -> Result<TrainS
         writeln!(log_file, "{}", serde_json::json!({"step": state.step, "loss": last_loss, "lr": lr}))?;
         bar.set_position(state.step as u64);
         bar.set_message(format!("loss {last_loss:.4}"));
-        if args.progress && !std::io::stderr().is_terminal() && state.step % 100 == 0 {
+        if args.progress && !std::io::stderr().is_terminal() && state.step.is_multiple_of(100) {
             // No bar off a terminal (a log file, a batch job): a line every 100 steps instead.
             let rate = (state.step - first_step) as f64 / started_loop.elapsed().as_secs_f64().max(1e-9);
             let eta = (cfg.train.steps - state.step) as f64 / rate.max(1e-9);
             eprintln!("vpm {} step {}/{} loss {last_loss:.4} {rate:.2} steps/s eta {eta:.0} s", stage_name(cfg.train.stage), state.step, cfg.train.steps);
         }
         let done = state.step == cfg.train.steps;
-        if state.step % cfg.train.val_every == 0 || done {
+        if state.step.is_multiple_of(cfg.train.val_every) || done {
             let v = validate(&vpm, &val_set, &cfg, &dev)?;
             writeln!(log_file, "{}", serde_json::json!({"step": state.step, "val_loss": v}))?;
             if state.best_val.is_none_or(|(b, _)| v < b) {
                 state.best_val = Some((v, state.step));
             }
         }
-        if state.step % cfg.train.checkpoint_every == 0 || done {
+        if state.step.is_multiple_of(cfg.train.checkpoint_every) || done {
             log_file.flush()?;
             checkpoint::save(&args.out, &params, &opt.state()?, &state)?;
             let mut keep = vec![state.step];
