@@ -54,7 +54,7 @@ impl TrainConfig {
         match stage {
             Stage::Image => Self {
                 stage,
-                steps: 4000,
+                steps: 3000,
                 batch: 8,
                 lr: 2e-4,
                 warmup: 200,
@@ -68,7 +68,7 @@ impl TrainConfig {
             },
             Stage::Video => Self {
                 stage,
-                steps: 2500,
+                steps: 1500,
                 batch: 2,
                 lr: 1e-4,
                 warmup: 150,
