@@ -198,11 +198,16 @@ impl LossChart {
         let mut e = llo;
         while e <= lhi + 1e-9 {
             let y = py(10f64.powf(e));
-            s += &format!("<line x1=\"{left}\" y1=\"{y:.1}\" x2=\"{:.1}\" y2=\"{y:.1}\" stroke=\"#ddd\"/>\n", w - right);
+            s +=
+                &format!("<line x1=\"{left}\" y1=\"{y:.1}\" x2=\"{:.1}\" y2=\"{y:.1}\" stroke=\"#ddd\"/>\n", w - right);
             s += &format!("<text x=\"4\" y=\"{:.1}\" font-size=\"11\">1e{e:.0}</text>\n", y + 4.0);
             e += 1.0;
         }
-        s += &format!("<text x=\"{:.1}\" y=\"{:.1}\" font-size=\"11\">step {xmax:.0}</text>\n", w - right - 90.0, h - 12.0);
+        s += &format!(
+            "<text x=\"{:.1}\" y=\"{:.1}\" font-size=\"11\">step {xmax:.0}</text>\n",
+            w - right - 90.0,
+            h - 12.0
+        );
         let path = |p: &[(f64, f64)]| -> String {
             p.iter()
                 .filter(|q| q.1 > 0.0 && q.1.is_finite())
@@ -222,10 +227,16 @@ impl LossChart {
             mean.push((self.train[i].0, acc / (i + 1).min(win) as f64));
         }
         let [r, g, b] = PALETTE[0];
-        s += &format!("<path d=\"{}\" fill=\"none\" stroke=\"rgb(170,200,225)\" stroke-width=\"0.6\"/>\n", path(&self.train));
+        s += &format!(
+            "<path d=\"{}\" fill=\"none\" stroke=\"rgb(170,200,225)\" stroke-width=\"0.6\"/>\n",
+            path(&self.train)
+        );
         s += &format!("<path d=\"{}\" fill=\"none\" stroke=\"rgb({r},{g},{b})\" stroke-width=\"1.6\"/>\n", path(&mean));
         let [r, g, b] = PALETTE[1];
-        s += &format!("<path d=\"{}\" fill=\"none\" stroke=\"rgb({r},{g},{b})\" stroke-width=\"1.6\"/>\n", path(&self.val));
+        s += &format!(
+            "<path d=\"{}\" fill=\"none\" stroke=\"rgb({r},{g},{b})\" stroke-width=\"1.6\"/>\n",
+            path(&self.val)
+        );
         for &(x, y) in self.val.iter().filter(|q| q.1 > 0.0 && q.1.is_finite()) {
             s += &format!("<circle cx=\"{:.1}\" cy=\"{:.1}\" r=\"3\" fill=\"rgb({r},{g},{b})\"/>\n", px(x), py(y));
         }

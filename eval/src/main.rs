@@ -718,7 +718,13 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             let g = |k: &str, f: &str| m[k][f]["mean"].as_f64().unwrap_or(f64::NAN);
             println!("{} clips of {} episodes (robot-mask PSNR dB / SSIM):", m["clips"], m["episodes"]);
             for k in ["ddim", "one_step", "repeat_first_frame", "mismatched_human_video"] {
-                println!("  {k:<24} {:6.2} / {:.3}   (whole frame {:6.2} / {:.3})", g(k, "robot_psnr"), g(k, "robot_ssim"), g(k, "psnr"), g(k, "ssim"));
+                println!(
+                    "  {k:<24} {:6.2} / {:.3}   (whole frame {:6.2} / {:.3})",
+                    g(k, "robot_psnr"),
+                    g(k, "robot_ssim"),
+                    g(k, "psnr"),
+                    g(k, "ssim")
+                );
             }
             eprintln!("wrote {0}/metrics.json, {0}/grid.png and {0}/clips/", out.display());
             Ok(())
@@ -726,13 +732,17 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Bench { what: BenchWhat::Vpm { json, preset, steps } } => {
             let t = h2r_train::vpm::TrainConfig::preset(&preset, h2r_train::frames::Stage::Image);
             let v = h2r_train::vpm::TrainConfig::preset(&preset, h2r_train::frames::Stage::Video);
-            let r = h2r_models::bench::run_vpm_bench(&preset, t.batch, v.batch, steps).map_err(|e| anyhow::anyhow!("--preset: {e}"))?;
+            let r = h2r_models::bench::run_vpm_bench(&preset, t.batch, v.batch, steps)
+                .map_err(|e| anyhow::anyhow!("--preset: {e}"))?;
             if json {
                 println!("{}", serde_json::to_string(&r)?);
             } else {
                 println!("vpm {} on {} threads ({} timed steps each):", r.preset, r.threads, r.steps);
                 println!("  image step  {:8.1} ms  (batch {})", r.image_step_ms, r.image_batch);
-                println!("  video step  {:8.1} ms  (batch {} clips x {} frames)", r.video_step_ms, r.video_batch, r.clip_frames);
+                println!(
+                    "  video step  {:8.1} ms  (batch {} clips x {} frames)",
+                    r.video_step_ms, r.video_batch, r.clip_frames
+                );
                 println!("  features    {:8.1} ms  (one clip, batch 1)", r.features_ms);
             }
             Ok(())

@@ -19,12 +19,12 @@ use std::path::{Path, PathBuf};
 use anyhow::{bail, Context, Result};
 use candle_core::{Device, Tensor};
 use h2r_data::frames::resize_area;
-use h2r_types::Rng;
 use h2r_scenes::{load_task, EpisodeSpec};
 use h2r_sim::render::{Outputs, Renderer};
 use h2r_sim::scene_fill::{robot_scene, ID_ROBOT};
 use h2r_train::frames::{from_tensor, to_tensor, FrameSet};
 use h2r_types::RgbImage;
+use h2r_types::Rng;
 use serde::Serialize;
 
 use crate::env::Env;
@@ -84,9 +84,8 @@ fn bootstrap(values: &[f64], seed: u64) -> Interval {
         return Interval { mean, ci95: [mean, mean] };
     }
     let mut rng = Rng::new(seed);
-    let mut means: Vec<f64> = (0..2000)
-        .map(|_| (0..n).map(|_| values[rng.below(n as u64) as usize]).sum::<f64>() / n as f64)
-        .collect();
+    let mut means: Vec<f64> =
+        (0..2000).map(|_| (0..n).map(|_| values[rng.below(n as u64) as usize]).sum::<f64>() / n as f64).collect();
     means.sort_by(f64::total_cmp);
     Interval { mean, ci95: [means[49], means[1949]] }
 }
@@ -139,7 +138,8 @@ fn ssim_map(a: &[u8], b: &[u8], w: usize, h: usize) -> Vec<f64> {
                 let n = ((y1 - y0) * (x1 - x0)) as f64;
                 let (ma, mb) = (sa / n, sb / n);
                 let (va, vb, cov) = (saa / n - ma * ma, sbb / n - mb * mb, sab / n - ma * mb);
-                out[y * w + x] += ((2.0 * ma * mb + c1) * (2.0 * cov + c2)) / ((ma * ma + mb * mb + c1) * (va + vb + c2)) / 3.0;
+                out[y * w + x] +=
+                    ((2.0 * ma * mb + c1) * (2.0 * cov + c2)) / ((ma * ma + mb * mb + c1) * (va + vb + c2)) / 3.0;
             }
         }
     }
@@ -178,13 +178,25 @@ fn score(pred: &[Vec<u8>], truth: &[&[u8]], masks: &[&[bool]], w: usize, h: usiz
 /// The robot's instance mask at every frame of an episode, at `w`×`h` (a pixel is robot when at
 /// least half its source area is), from a replay of the episode's spec. The replay's joint
 /// positions must equal the dataset's (`joints`), or the episode is refused.
-fn robot_masks(env: &mut Env, renderer: &mut Renderer, tasks_dir: &Path, spec: &EpisodeSpec, joints: &[Vec<f32>], w: usize, h: usize) -> Result<Vec<Vec<bool>>> {
+fn robot_masks(
+    env: &mut Env,
+    renderer: &mut Renderer,
+    tasks_dir: &Path,
+    spec: &EpisodeSpec,
+    joints: &[Vec<f32>],
+    w: usize,
+    h: usize,
+) -> Result<Vec<Vec<bool>>> {
     let task = load_task(tasks_dir, &spec.task.0).with_context(|| format!("task `{}`", spec.task.0))?;
     let mut masks = Vec::new();
     let mut replayed = Vec::new();
     run_paired(env, &task, spec, |_, env, rec| {
         let cam = *env.episode_camera()?;
-        let f = renderer.render_cameras(&robot_scene(env.world()?, env.episode_look()?), &[cam], Outputs { mask: true, depth: false })?;
+        let f = renderer.render_cameras(
+            &robot_scene(env.world()?, env.episode_look()?),
+            &[cam],
+            Outputs { mask: true, depth: false },
+        )?;
         let ids = f[0].ids.as_ref().ok_or_else(|| anyhow::anyhow!("the renderer returned no instance mask"))?;
         let img = RgbImage {
             width: f[0].rgb.width,
@@ -196,7 +208,10 @@ fn robot_masks(env: &mut Env, renderer: &mut Renderer, tasks_dir: &Path, spec: &
         Ok(())
     })?;
     if replayed.len() != joints.len() || replayed.iter().zip(joints).any(|(a, b)| a != b) {
-        bail!("episode {}: its replay does not reproduce the dataset's joint positions (made by another version?)", spec.index);
+        bail!(
+            "episode {}: its replay does not reproduce the dataset's joint positions (made by another version?)",
+            spec.index
+        );
     }
     Ok(masks)
 }
@@ -233,7 +248,9 @@ fn grid_png(path: &Path, rows: &[Vec<&[u8]>], w: usize, h: usize, zoom: usize) -
             }
         }
     }
-    RgbImage { width: gw as u32, height: gh as u32, data }.save_png(path).map_err(|e| anyhow::anyhow!("cannot write {}: {e}", path.display()))
+    RgbImage { width: gw as u32, height: gh as u32, data }
+        .save_png(path)
+        .map_err(|e| anyhow::anyhow!("cannot write {}: {e}", path.display()))
 }
 
 /// One prediction's frames: the one-step and the fully sampled clip, packed RGB per frame.
@@ -249,15 +266,22 @@ pub fn run_predict(opts: &PredictOptions) -> Result<serde_json::Value> {
         .with_context(|| format!("--checkpoint {}: no readable meta.json", opts.checkpoint.display()))?;
     let set = FrameSet::load(&opts.dataset, cfg.vpm.width, cfg.vpm.height, opts.progress)?;
     let gen_path = opts.dataset.join("h2r/generation.json");
-    let gen: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&gen_path).with_context(|| format!("--dataset: cannot read {}", gen_path.display()))?)?;
+    let gen: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(&gen_path)
+            .with_context(|| format!("--dataset: cannot read {}", gen_path.display()))?,
+    )?;
     let seed = gen.get("seed").and_then(serde_json::Value::as_u64);
     for key in ["dataset", "validation"] {
         let used = meta[key]["seeds"].as_array().cloned().unwrap_or_default();
         if used.iter().any(|s| s.as_u64() == seed) {
-            bail!("--dataset {}: seed {seed:?} is the model's {key} seed; score held-out episodes of another seed", opts.dataset.display());
+            bail!(
+                "--dataset {}: seed {seed:?} is the model's {key} seed; score held-out episodes of another seed",
+                opts.dataset.display()
+            );
         }
     }
-    let ids: Vec<u32> = if opts.episodes.is_empty() { set.episodes.iter().map(|e| e.episode).collect() } else { opts.episodes.clone() };
+    let ids: Vec<u32> =
+        if opts.episodes.is_empty() { set.episodes.iter().map(|e| e.episode).collect() } else { opts.episodes.clone() };
     let (w, h) = (set.width, set.height);
     let frames_per_clip = cfg.vpm.clip_frames;
     let stride = cfg.vpm.clip_stride;
@@ -276,15 +300,28 @@ pub fn run_predict(opts: &PredictOptions) -> Result<serde_json::Value> {
         change: usize,
     }
     let mut clips = Vec::new();
-    let bar = if opts.progress { indicatif::ProgressBar::new(ids.len() as u64) } else { indicatif::ProgressBar::hidden() };
-    bar.set_style(indicatif::ProgressStyle::with_template("masks [{bar:30}] {pos}/{len} episodes ({elapsed}, eta {eta})").unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()));
+    let bar =
+        if opts.progress { indicatif::ProgressBar::new(ids.len() as u64) } else { indicatif::ProgressBar::hidden() };
+    bar.set_style(
+        indicatif::ProgressStyle::with_template("masks [{bar:30}] {pos}/{len} episodes ({elapsed}, eta {eta})")
+            .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
+    );
     for &e in &ids {
-        let Some(ei) = set.episodes.iter().position(|f| f.episode == e) else { bail!("--episodes: the dataset has no episode {e}") };
+        let Some(ei) = set.episodes.iter().position(|f| f.episode == e) else {
+            bail!("--episodes: the dataset has no episode {e}")
+        };
         let rec_path = opts.dataset.join(format!("h2r/episode_{e:06}.json"));
-        let rec: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&rec_path).with_context(|| format!("cannot read {}", rec_path.display()))?)?;
-        let spec: EpisodeSpec = serde_json::from_value(rec["spec"].clone()).with_context(|| format!("{}: spec", rec_path.display()))?;
+        let rec: serde_json::Value = serde_json::from_str(
+            &std::fs::read_to_string(&rec_path).with_context(|| format!("cannot read {}", rec_path.display()))?,
+        )?;
+        let spec: EpisodeSpec =
+            serde_json::from_value(rec["spec"].clone()).with_context(|| format!("{}: spec", rec_path.display()))?;
         let data = reader.episode(e)?;
-        let ji = reader.features().iter().position(|f| f.key == "observation.joint_positions").context("no joint positions feature")?;
+        let ji = reader
+            .features()
+            .iter()
+            .position(|f| f.key == "observation.joint_positions")
+            .context("no joint positions feature")?;
         let joints: Vec<Vec<f32>> = data.frames.iter().map(|f| f.vectors[ji].clone()).collect();
         let masks = robot_masks(&mut env, &mut renderer, &opts.tasks_dir, &spec, &joints, w, h)?;
         let len = set.episodes[ei].len;
@@ -304,8 +341,12 @@ pub fn run_predict(opts: &PredictOptions) -> Result<serde_json::Value> {
         bail!("no clip of the chosen episodes passes the clip rule (robot mask change ≥ {} px)", opts.min_mask_change);
     }
 
-    let bar = if opts.progress { indicatif::ProgressBar::new(clips.len() as u64) } else { indicatif::ProgressBar::hidden() };
-    bar.set_style(indicatif::ProgressStyle::with_template("predict [{bar:30}] {pos}/{len} clips ({elapsed}, eta {eta})").unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()));
+    let bar =
+        if opts.progress { indicatif::ProgressBar::new(clips.len() as u64) } else { indicatif::ProgressBar::hidden() };
+    bar.set_style(
+        indicatif::ProgressStyle::with_template("predict [{bar:30}] {pos}/{len} clips ({elapsed}, eta {eta})")
+            .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
+    );
     let mut scores = Vec::new();
     // The grid shows the clips where the robot moves most, one per episode.
     let mut by_change: Vec<usize> = (0..clips.len()).collect();
@@ -324,7 +365,10 @@ pub fn run_predict(opts: &PredictOptions) -> Result<serde_json::Value> {
         let idx: Vec<usize> = (0..frames_per_clip).map(|k| clip.start + k * stride).collect();
         let truth: Vec<&[u8]> = idx.iter().map(|&i| ep.robot_frame(i)).collect();
         // Another episode's human clip at the same place (the next episode of another task when there is one).
-        let other = (1..n_ep).map(|d| (clip.episode + d) % n_ep).find(|&o| set.episodes[o].len >= clip.start + span).unwrap_or(clip.episode);
+        let other = (1..n_ep)
+            .map(|d| (clip.episode + d) % n_ep)
+            .find(|&o| set.episodes[o].len >= clip.start + span)
+            .unwrap_or(clip.episode);
         let predict_with = |human_ep: usize, rng_seed: u64| -> Result<Predicted> {
             let hep = &set.episodes[human_ep];
             let humans: Vec<&[u8]> = idx.iter().map(|&i| hep.human_frame(i)).collect();
@@ -410,6 +454,7 @@ pub fn run_predict(opts: &PredictOptions) -> Result<serde_json::Value> {
         "per_clip": scores,
     });
     let text = serde_json::to_string_pretty(&metrics)?;
-    h2r_types::fsutil::write_atomic(&opts.out.join("metrics.json"), format!("{text}\n").as_bytes()).with_context(|| format!("cannot write {}/metrics.json", opts.out.display()))?;
+    h2r_types::fsutil::write_atomic(&opts.out.join("metrics.json"), format!("{text}\n").as_bytes())
+        .with_context(|| format!("cannot write {}/metrics.json", opts.out.display()))?;
     Ok(metrics)
 }

@@ -32,10 +32,17 @@ fn datasets() -> &'static (tempfile::TempDir, [PathBuf; 3]) {
         let dir = tempfile::tempdir().unwrap();
         let make = |name: &str, task: &str, n: &str, seed: &str| {
             let p = dir.path().join(name);
-            ok(&h2r().args(["generate", "--tasks", task, "--episodes", n, "--seed", seed, "--out", p.to_str().unwrap()]).output().unwrap());
+            ok(&h2r()
+                .args(["generate", "--tasks", task, "--episodes", n, "--seed", seed, "--out", p.to_str().unwrap()])
+                .output()
+                .unwrap());
             p
         };
-        let sets = [make("train", "push_box", "2", "910"), make("val", "pull_plate", "1", "911"), make("test", "push_box", "1", "912")];
+        let sets = [
+            make("train", "push_box", "2", "910"),
+            make("val", "pull_plate", "1", "911"),
+            make("test", "push_box", "1", "912"),
+        ];
         (dir, sets)
     })
 }
@@ -82,7 +89,11 @@ fn a_resumed_run_equals_the_uninterrupted_one_and_its_export_predicts() {
     let read = |p: &Path| std::fs::read_to_string(p).unwrap();
     assert_eq!(read(&a.join("losses.jsonl")), read(&b.join("losses.jsonl")), "the same losses after the checkpoint");
     assert_eq!(read(&a.join("losses.jsonl")).lines().filter(|l| l.contains("\"loss\"")).count(), 8);
-    for f in ["export/model.safetensors", "checkpoints/step_000008/weights.safetensors", "checkpoints/step_000008/optimizer.safetensors"] {
+    for f in [
+        "export/model.safetensors",
+        "checkpoints/step_000008/weights.safetensors",
+        "checkpoints/step_000008/optimizer.safetensors",
+    ] {
         assert_eq!(std::fs::read(a.join(f)).unwrap(), std::fs::read(b.join(f)).unwrap(), "{f} differs");
     }
     let meta: serde_json::Value = serde_json::from_str(&read(&a.join("export/meta.json"))).unwrap();
@@ -101,8 +112,18 @@ fn a_resumed_run_equals_the_uninterrupted_one_and_its_export_predicts() {
     let best = meta["exported_step"].as_u64().unwrap();
     if best == 8 {
         for ((n, v32), (_, v16)) in p32.named().iter().zip(p16.named()) {
-            let d = (v32.as_tensor() - v16.as_tensor()).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
-            assert!(d <= 1e-3 * (1.0 + v32.as_tensor().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap()), "{n}: {d}");
+            let d = (v32.as_tensor() - v16.as_tensor())
+                .unwrap()
+                .abs()
+                .unwrap()
+                .max_all()
+                .unwrap()
+                .to_scalar::<f32>()
+                .unwrap();
+            assert!(
+                d <= 1e-3 * (1.0 + v32.as_tensor().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap()),
+                "{n}: {d}"
+            );
         }
     }
 
@@ -137,7 +158,16 @@ fn bad_inputs_get_one_clear_error_and_nothing_is_overwritten() {
     let out = tmp.path().join("r0");
     let e = fails(
         &h2r()
-            .args(["train", "vpm", "--stage", "image", "--dataset", "/no/such/dataset", "--validation", va.to_str().unwrap()])
+            .args([
+                "train",
+                "vpm",
+                "--stage",
+                "image",
+                "--dataset",
+                "/no/such/dataset",
+                "--validation",
+                va.to_str().unwrap(),
+            ])
             .args(["--out", out.to_str().unwrap()])
             .output()
             .unwrap(),
@@ -192,7 +222,10 @@ fn a_dataset_holding_a_scored_episode_is_refused() {
     // Seed 0 samples the committed basic set's seen push_box episodes.
     let tmp = tempfile::tempdir().unwrap();
     let scored = tmp.path().join("seed0");
-    ok(&h2r().args(["generate", "--tasks", "push_box", "--episodes", "1", "--seed", "0", "--out", scored.to_str().unwrap()]).output().unwrap());
+    ok(&h2r()
+        .args(["generate", "--tasks", "push_box", "--episodes", "1", "--seed", "0", "--out", scored.to_str().unwrap()])
+        .output()
+        .unwrap());
     let (_, [_, va, _]) = datasets();
     let e = fails(
         &h2r()

@@ -688,15 +688,20 @@ fn episode_locations(root: &Path, info: &LeRobotInfo) -> Result<BTreeMap<u32, Ep
                 vids.push((k, c, fi, from, to));
             }
             for r in 0..b.num_rows() {
-                let e = u32::try_from(ep[r])
-                    .map_err(|_| DatasetError::Corrupt { path: f.clone(), message: format!("episode_index {} is out of range", ep[r]) })?;
+                let e = u32::try_from(ep[r]).map_err(|_| DatasetError::Corrupt {
+                    path: f.clone(),
+                    message: format!("episode_index {} is out of range", ep[r]),
+                })?;
                 let video = |j: usize| {
                     let (k, c, fi, from, to) = &vids[j];
                     (root.join(fill_path(&info.video_path, c[r], fi[r], k)), from[r], to[r])
                 };
                 out.insert(
                     e,
-                    EpisodeLocation { data: root.join(fill_path(&info.data_path, dc[r], df[r], "")), videos: [video(0), video(1)] },
+                    EpisodeLocation {
+                        data: root.join(fill_path(&info.data_path, dc[r], df[r], "")),
+                        videos: [video(0), video(1)],
+                    },
                 );
             }
         }
@@ -736,7 +741,10 @@ impl DatasetReader {
                 if v.codec != "h264" && v.codec != "avc1" {
                     return Err(DatasetError::Corrupt {
                         path: info_path.clone(),
-                        message: format!("{k} is encoded as {:?}; only H.264 is read here (re-encode with libx264)", v.codec),
+                        message: format!(
+                            "{k} is encoded as {:?}; only H.264 is read here (re-encode with libx264)",
+                            v.codec
+                        ),
                     });
                 }
             }
@@ -768,10 +776,9 @@ impl DatasetReader {
     }
 
     pub fn episode(&self, i: u32) -> Result<EpisodeData, DatasetError> {
-        let loc = self
-            .locations
-            .get(&i)
-            .ok_or_else(|| DatasetError::Mismatch(format!("{}: no episode {i} in meta/episodes", self.root.display())))?;
+        let loc = self.locations.get(&i).ok_or_else(|| {
+            DatasetError::Mismatch(format!("{}: no episode {i} in meta/episodes", self.root.display()))
+        })?;
         let data = &loc.data;
         let mut frames = Vec::new();
         let mut task_index = 0;

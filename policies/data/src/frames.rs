@@ -139,7 +139,8 @@ fn read_cache(path: &Path, episode: u32, width: usize, height: usize, hash: u64)
     if bytes.len() < hl || &bytes[..MAGIC.len()] != MAGIC {
         return None;
     }
-    let word = |i: usize| u64::from_le_bytes(bytes[MAGIC.len() + 8 * i..MAGIC.len() + 8 * i + 8].try_into().unwrap_or([0; 8]));
+    let word =
+        |i: usize| u64::from_le_bytes(bytes[MAGIC.len() + 8 * i..MAGIC.len() + 8 * i + 8].try_into().unwrap_or([0; 8]));
     let (w, h, len, hh) = (word(0) as usize, word(1) as usize, word(2) as usize, word(3));
     let fb = width * height * 3;
     if w != width || h != height || hh != hash || bytes.len() != hl + 2 * len * fb {
@@ -224,7 +225,8 @@ pub fn episode_frames(
         if let Some(d) = p.parent() {
             std::fs::create_dir_all(d).map_err(|e| FramesError::Io { path: d.into(), message: e.to_string() })?;
         }
-        h2r_types::fsutil::write_atomic(p, &bytes).map_err(|e| FramesError::Io { path: p.clone(), message: e.to_string() })?;
+        h2r_types::fsutil::write_atomic(p, &bytes)
+            .map_err(|e| FramesError::Io { path: p.clone(), message: e.to_string() })?;
     }
     Ok(frames)
 }
@@ -236,7 +238,11 @@ mod tests {
 
     #[test]
     fn area_resize_averages_and_keeps_constants() {
-        let img = RgbImage { width: 4, height: 2, data: vec![10, 20, 30, 10, 20, 30, 50, 60, 70, 50, 60, 70, 10, 20, 30, 10, 20, 30, 50, 60, 70, 50, 60, 70] };
+        let img = RgbImage {
+            width: 4,
+            height: 2,
+            data: vec![10, 20, 30, 10, 20, 30, 50, 60, 70, 50, 60, 70, 10, 20, 30, 10, 20, 30, 50, 60, 70, 50, 60, 70],
+        };
         assert_eq!(resize_area(&img, 2, 1), vec![10, 20, 30, 50, 60, 70]);
         assert_eq!(resize_area(&img, 1, 1), vec![30, 40, 50]);
         // A non-integer ratio keeps a flat image flat.

@@ -33,12 +33,18 @@ fn frame(e: u32, cam: u32, k: u32) -> RgbImage {
 }
 
 fn row(e: u32, k: u32) -> FrameRow {
-    let v = |n: usize, base: f32| (0..n).map(|i| base + i as f32 * 0.01 + k as f32 * 0.1 + e as f32).collect::<Vec<_>>();
+    let v =
+        |n: usize, base: f32| (0..n).map(|i| base + i as f32 * 0.01 + k as f32 * 0.1 + e as f32).collect::<Vec<_>>();
     FrameRow { timestamp: k as f32 / 30.0, vectors: vector_features().iter().map(|f| v(f.names.len(), 0.5)).collect() }
 }
 
 fn read_batches(p: &Path) -> Vec<RecordBatch> {
-    ParquetRecordBatchReaderBuilder::try_new(File::open(p).unwrap()).unwrap().build().unwrap().map(|b| b.unwrap()).collect()
+    ParquetRecordBatchReaderBuilder::try_new(File::open(p).unwrap())
+        .unwrap()
+        .build()
+        .unwrap()
+        .map(|b| b.unwrap())
+        .collect()
 }
 
 #[test]
@@ -57,7 +63,12 @@ fn several_episodes_per_file_read_back_by_episode() {
             }
             mp4.finish().unwrap();
         }
-        let rec = EpisodeRecord { episode_index: e, task: "t".into(), frames: (0..n).map(|k| row(e, k)).collect(), extras: serde_json::json!({}) };
+        let rec = EpisodeRecord {
+            episode_index: e,
+            task: "t".into(),
+            frames: (0..n).map(|k| row(e, k)).collect(),
+            extras: serde_json::json!({}),
+        };
         w.commit(&rec, 0).unwrap();
     }
     w.finish(&["t".into()]).unwrap();
@@ -123,7 +134,10 @@ fn several_episodes_per_file_read_back_by_episode() {
         // frames (to within the codec) and not episode 0's.
         for k in 0..fb.len {
             let want = resize_area(&frame(e, 1, k as u32), 48, 32);
-            let err = |got: &[u8]| got.iter().zip(&want).map(|(x, y)| (f64::from(*x) - f64::from(*y)).abs()).sum::<f64>() / want.len() as f64;
+            let err = |got: &[u8]| {
+                got.iter().zip(&want).map(|(x, y)| (f64::from(*x) - f64::from(*y)).abs()).sum::<f64>()
+                    / want.len() as f64
+            };
             assert!(err(fb.robot_frame(k)) < 6.0, "episode {e} frame {k}: mean abs error {}", err(fb.robot_frame(k)));
             assert!((err(fa.robot_frame(k)) - err(fb.robot_frame(k))).abs() < 6.0);
         }

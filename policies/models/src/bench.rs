@@ -34,7 +34,13 @@ fn random_batch(cfg: &VpmConfig, clips: usize, frames: usize, rng: &mut Rng, dev
     let mut f = |n: usize| -> Result<candle_core::Tensor> {
         rng.randn(&[n, 3, cfg.height, cfg.width], dev)?.affine(0.2, 0.5)?.clamp(0f32, 1f32)
     };
-    Ok(VpmBatch { reference: f(clips)?, human: f(clips * frames)?, human_first: f(clips)?, target: f(clips * frames)?, frames })
+    Ok(VpmBatch {
+        reference: f(clips)?,
+        human: f(clips * frames)?,
+        human_first: f(clips)?,
+        target: f(clips * frames)?,
+        frames,
+    })
 }
 
 fn time_steps(vpm: &Vpm, params: &VarStore, batch: &VpmBatch, steps: usize) -> Result<f64> {
@@ -68,7 +74,8 @@ pub fn run_vpm_bench(preset: &str, image_batch: usize, video_batch: usize, steps
     let params = VarStore::new(0, &dev);
     params.set_trainable(Vpm::is_temporal_param);
     let vpm = Vpm::new(&cfg, true, params.var_builder())?;
-    let video_step_ms = time_steps(&vpm, &params, &random_batch(&cfg, video_batch, cfg.clip_frames, &mut rng, &dev)?, steps)?;
+    let video_step_ms =
+        time_steps(&vpm, &params, &random_batch(&cfg, video_batch, cfg.clip_frames, &mut rng, &dev)?, steps)?;
     let b = random_batch(&cfg, 1, cfg.clip_frames, &mut rng, &dev)?;
     let mut total = 0.0;
     for i in 0..=steps {

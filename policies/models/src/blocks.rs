@@ -182,7 +182,11 @@ impl Bank<'_> {
                 let r = if *frames == 1 {
                     r.clone()
                 } else {
-                    r.unsqueeze(1)?.broadcast_as((clips, *frames, l, d))?.contiguous()?.reshape((clips * *frames, l, d))?
+                    r.unsqueeze(1)?.broadcast_as((clips, *frames, l, d))?.contiguous()?.reshape((
+                        clips * *frames,
+                        l,
+                        d,
+                    ))?
                 };
                 Tensor::cat(&[normed, &r], 1)
             }
@@ -234,7 +238,14 @@ pub struct Transformer2D {
 }
 
 impl Transformer2D {
-    pub fn new(vb: VarBuilder, dim: usize, ctx_dim: usize, heads: usize, groups: usize, ff_mult: usize) -> Result<Self> {
+    pub fn new(
+        vb: VarBuilder,
+        dim: usize,
+        ctx_dim: usize,
+        heads: usize,
+        groups: usize,
+        ff_mult: usize,
+    ) -> Result<Self> {
         let mut norm = GroupNorm::new(vb.pp("norm"), groups, dim)?;
         norm.eps = 1e-6;
         Ok(Self {
@@ -296,7 +307,8 @@ impl TemporalTransformer {
         let attentions = (0..cfg.attention_blocks)
             .map(|i| Attention::new(blk.pp("attention_blocks").pp(i), dim, dim, heads))
             .collect::<Result<_>>()?;
-        let norms = (0..cfg.attention_blocks).map(|i| LayerNorm::new(blk.pp("norms").pp(i), dim)).collect::<Result<_>>()?;
+        let norms =
+            (0..cfg.attention_blocks).map(|i| LayerNorm::new(blk.pp("norms").pp(i), dim)).collect::<Result<_>>()?;
         Ok(Self {
             norm,
             proj_in: Proj::new(vb.pp("proj_in"), dim, dim, true)?,
@@ -321,7 +333,8 @@ impl TemporalTransformer {
         let b = n / frames;
         let t = self.norm.forward(x, false, k)?;
         // [B, T, C, HW] → [B, HW, T, C] → [B·HW, T, C]
-        let t = t.reshape((b, frames, c, h * w))?.permute((0, 3, 1, 2))?.contiguous()?.reshape((b * h * w, frames, c))?;
+        let t =
+            t.reshape((b, frames, c, h * w))?.permute((0, 3, 1, 2))?.contiguous()?.reshape((b * h * w, frames, c))?;
         let mut t = self.proj_in.forward(&t, k)?;
         let pe = self.pe.narrow(0, 0, frames)?.unsqueeze(0)?;
         for (attn, norm) in self.attentions.iter().zip(&self.norms) {
@@ -380,7 +393,11 @@ impl ResnetBlock {
             time_emb_proj: None,
             norm2,
             conv2: Conv2d::new(vb.pp("conv2"), cout, cout, 3, 1, 1)?,
-            conv_shortcut: if cin != cout { Some(Conv2d::new(vb.pp("conv_shortcut"), cin, cout, 1, 1, 0)?) } else { None },
+            conv_shortcut: if cin != cout {
+                Some(Conv2d::new(vb.pp("conv_shortcut"), cin, cout, 1, 1, 0)?)
+            } else {
+                None
+            },
         })
     }
     /// `x [N, Cin, H, W]`, `temb [N, T]` already through SiLU (ignored by a block without one).

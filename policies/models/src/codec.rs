@@ -70,10 +70,12 @@ impl Codec {
                 if r == 0 || h % r != 0 || w % r != 0 {
                     bail!("pixel unshuffle: a {w}x{h} frame does not split into {r}x{r} cells");
                 }
-                y.reshape((n, c, h / r, r, w / r, r))?
-                    .permute((0, 1, 3, 5, 2, 4))?
-                    .contiguous()?
-                    .reshape((n, c * r * r, h / r, w / r))
+                y.reshape((n, c, h / r, r, w / r, r))?.permute((0, 1, 3, 5, 2, 4))?.contiguous()?.reshape((
+                    n,
+                    c * r * r,
+                    h / r,
+                    w / r,
+                ))
             }
             Codec::SdVae(v) => (v.encode_mean(&y)? * v.cfg.scaling_factor)?.detach().contiguous(),
         }
@@ -89,7 +91,12 @@ impl Codec {
                     bail!("pixel shuffle: {cc} channels do not split into {r}x{r} cells");
                 }
                 let c = cc / (r * r);
-                z.reshape((n, c, r, r, h, w))?.permute((0, 1, 4, 2, 5, 3))?.contiguous()?.reshape((n, c, h * r, w * r))?
+                z.reshape((n, c, r, r, h, w))?.permute((0, 1, 4, 2, 5, 3))?.contiguous()?.reshape((
+                    n,
+                    c,
+                    h * r,
+                    w * r,
+                ))?
             }
             Codec::SdVae(v) => v.decode(&(z / v.cfg.scaling_factor)?)?,
         };

@@ -114,7 +114,8 @@ impl AutoencoderKl {
             let resnets = (0..cfg.layers_per_block)
                 .map(|j| ResnetBlock::without_time(b.pp("resnets").pp(j), if j == 0 { cin } else { c }, c, g, 1e-6))
                 .collect::<Result<Vec<_>>>()?;
-            let down = if i + 1 < n { Some(Conv2d::new(b.pp("downsamplers").pp(0).pp("conv"), c, c, 3, 2, 0)?) } else { None };
+            let down =
+                if i + 1 < n { Some(Conv2d::new(b.pp("downsamplers").pp(0).pp("conv"), c, c, 3, 2, 0)?) } else { None };
             enc_blocks.push((resnets, down));
             cin = c;
         }
@@ -137,7 +138,8 @@ impl AutoencoderKl {
             let resnets = (0..=cfg.layers_per_block)
                 .map(|j| ResnetBlock::without_time(b.pp("resnets").pp(j), if j == 0 { prev } else { c }, c, g, 1e-6))
                 .collect::<Result<Vec<_>>>()?;
-            let up = if u + 1 < n { Some(Conv2d::new(b.pp("upsamplers").pp(0).pp("conv"), c, c, 3, 1, 1)?) } else { None };
+            let up =
+                if u + 1 < n { Some(Conv2d::new(b.pp("upsamplers").pp(0).pp("conv"), c, c, 3, 1, 1)?) } else { None };
             dec_blocks.push((resnets, up));
             prev = c;
         }

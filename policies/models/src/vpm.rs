@@ -22,9 +22,9 @@ use serde::{Deserialize, Serialize};
 use crate::behavior_extractor::{BehaviorExtractor, BehaviorExtractorConfig, ReferenceEncoder, ReferenceEncoderConfig};
 use crate::blocks::{Bank, TemporalConfig};
 use crate::codec::{Codec, CodecConfig};
-use crate::vae::VaeConfig;
 use crate::schedulers::{Ddim, NoiseSchedule, NoiseScheduleConfig, PredictionType};
 use crate::unet::{Stop, UNet, UNetConfig, UNetInput};
+use crate::vae::VaeConfig;
 
 /// The VPM's settings: one preset per machine class.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -87,7 +87,12 @@ impl VpmConfig {
                 cross_attention_dim: 128,
                 norm_groups: 8,
                 ff_mult: 2,
-                temporal: Some(TemporalConfig { heads: vec![1, 3, 4], attention_blocks: 1, ff_mult: 2, max_frames: 32 }),
+                temporal: Some(TemporalConfig {
+                    heads: vec![1, 3, 4],
+                    attention_blocks: 1,
+                    ff_mult: 2,
+                    max_frames: 32,
+                }),
             },
             codec,
             behavior: BehaviorExtractorConfig { block_out_channels: vec![16, 32, 64], conditioning_channels: 48 },
@@ -185,7 +190,12 @@ impl VpmConfig {
         let f = self.codec.factor();
         let (gw, gh) = (self.width / f.max(1), self.height / f.max(1));
         let down = self.unet.downsampling();
-        if f == 0 || !self.width.is_multiple_of(f) || !self.height.is_multiple_of(f) || !gw.is_multiple_of(down) || !gh.is_multiple_of(down) {
+        if f == 0
+            || !self.width.is_multiple_of(f)
+            || !self.height.is_multiple_of(f)
+            || !gw.is_multiple_of(down)
+            || !gh.is_multiple_of(down)
+        {
             bail!(
                 "vpm config: {}x{} frames coded ×{f} give a {gw}x{gh} grid, which the UNet's {down}× downsampling does not divide",
                 self.width,
@@ -212,7 +222,11 @@ impl VpmConfig {
         }
         if let Some(t) = &self.unet.temporal {
             if self.clip_frames > t.max_frames {
-                bail!("vpm config: clips of {} frames, the temporal positions stop at {}", self.clip_frames, t.max_frames);
+                bail!(
+                    "vpm config: clips of {} frames, the temporal positions stop at {}",
+                    self.clip_frames,
+                    t.max_frames
+                );
             }
         }
         Ok(())
@@ -467,7 +481,11 @@ impl Vpm {
         for prefix in ["reference_unet.", "denoising_unet."] {
             let unused = params.load_prefixed(unet, prefix, |n| !Self::is_temporal_param(n))?;
             if let Some(k) = unused.first() {
-                bail!("{}: tensor `{k}` (and {} more) has no place in the {prefix} network", unet.display(), unused.len() - 1);
+                bail!(
+                    "{}: tensor `{k}` (and {} more) has no place in the {prefix} network",
+                    unet.display(),
+                    unused.len() - 1
+                );
             }
         }
         if let Some(vae) = vae {
@@ -489,5 +507,11 @@ impl Vpm {
 /// A batch of zeros of the preset's frame size (for shape tests and benchmarks).
 pub fn zeros_batch(cfg: &VpmConfig, clips: usize, frames: usize, device: &Device) -> Result<VpmBatch> {
     let f = |n: usize| Tensor::zeros((n, 3, cfg.height, cfg.width), DType::F32, device);
-    Ok(VpmBatch { reference: f(clips)?, human: f(clips * frames)?, human_first: f(clips)?, target: f(clips * frames)?, frames })
+    Ok(VpmBatch {
+        reference: f(clips)?,
+        human: f(clips * frames)?,
+        human_first: f(clips)?,
+        target: f(clips * frames)?,
+        frames,
+    })
 }

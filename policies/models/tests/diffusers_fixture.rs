@@ -104,24 +104,43 @@ fn the_vpm_loads_a_diffusers_unet_and_vae_into_its_parts() {
     let dev = Device::Cpu;
     let mut cfg = VpmConfig::paper();
     let mut unet = tiny_sd_config();
-    unet.temporal = Some(h2r_models::blocks::TemporalConfig { heads: vec![2, 2], attention_blocks: 2, ff_mult: 4, max_frames: 32 });
+    unet.temporal =
+        Some(h2r_models::blocks::TemporalConfig { heads: vec![2, 2], attention_blocks: 2, ff_mult: 4, max_frames: 32 });
     cfg.unet = unet;
     cfg.codec = h2r_models::codec::CodecConfig::SdVae(tiny_vae_config());
-    cfg.behavior = h2r_models::behavior_extractor::BehaviorExtractorConfig { block_out_channels: vec![8, 16], conditioning_channels: 32 };
+    cfg.behavior = h2r_models::behavior_extractor::BehaviorExtractorConfig {
+        block_out_channels: vec![8, 16],
+        conditioning_channels: 32,
+    };
     cfg.reference = h2r_models::behavior_extractor::ReferenceEncoderConfig { channels: vec![8, 16], embed_dim: 32 };
     (cfg.width, cfg.height) = (32, 32);
     let vs = VarStore::new(0, &dev);
     let vpm = Vpm::new(&cfg, true, vs.var_builder()).unwrap();
-    Vpm::load_sd15(&vs, &fixture("tiny_unet/diffusion_pytorch_model.safetensors"), Some(&fixture("tiny_vae/diffusion_pytorch_model.safetensors"))).unwrap();
+    Vpm::load_sd15(
+        &vs,
+        &fixture("tiny_unet/diffusion_pytorch_model.safetensors"),
+        Some(&fixture("tiny_vae/diffusion_pytorch_model.safetensors")),
+    )
+    .unwrap();
     // Both UNets now hold the file's conv_in; the motion modules kept their zero proj_out.
     let file = candle_core::safetensors::load(fixture("tiny_unet/diffusion_pytorch_model.safetensors"), &dev).unwrap();
     let named = vs.named();
     let get = |n: &str| named.iter().find(|(k, _)| k == n).unwrap().1.as_tensor().clone();
     for p in ["reference_unet.conv_in.weight", "denoising_unet.conv_in.weight"] {
-        let d = (get(p) - &file["conv_in.weight"]).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
+        let d =
+            (get(p) - &file["conv_in.weight"]).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
         assert_eq!(d, 0.0, "{p}");
     }
-    assert_eq!(get("denoising_unet.mid_block.motion_modules.0.temporal_transformer.proj_out.weight").abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap(), 0.0);
+    assert_eq!(
+        get("denoising_unet.mid_block.motion_modules.0.temporal_transformer.proj_out.weight")
+            .abs()
+            .unwrap()
+            .max_all()
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap(),
+        0.0
+    );
     // A UNet file whose network is another size is refused by name.
     let vs2 = VarStore::new(0, &dev);
     let mut cfg2 = cfg.clone();

@@ -17,7 +17,8 @@ fn frames(cfg: &VpmConfig, n: usize, phase: f32) -> Tensor {
             for y in 0..h {
                 for x in 0..w {
                     let d = ((x as f32 - cx).powi(2) + (y as f32 - cy).powi(2)) / 30.0;
-                    v[((i * 3 + c) * h + y) * w + x] = (0.2 + 0.1 * c as f32 + 0.6 * (-d).exp() + 0.1 * x as f32 / w as f32).min(1.0);
+                    v[((i * 3 + c) * h + y) * w + x] =
+                        (0.2 + 0.1 * c as f32 + 0.6 * (-d).exp() + 0.1 * x as f32 / w as f32).min(1.0);
                 }
             }
         }
@@ -47,7 +48,11 @@ fn presets_have_the_stated_shapes() {
     let b = zeros_batch(&cfg, 1, 8, &dev).unwrap();
     let r = vpm.reference(&b.reference).unwrap();
     assert_eq!(r.context.dims(), &[1, 1, 128]);
-    assert_eq!(r.bank.len(), 1 + 1 + 1 + 2 + 2, "one record per transformer block: down 1, 2, mid, up 0 (x2), up 1 (x2)");
+    assert_eq!(
+        r.bank.len(),
+        1 + 1 + 1 + 2 + 2,
+        "one record per transformer block: down 1, 2, mid, up 0 (x2), up 1 (x2)"
+    );
     let beh = vpm.behavior(&b.human, &b.human_first, 8).unwrap();
     assert_eq!(beh.dims(), &[8, 48, 16, 28]);
     let noise = vpm.noise(8, &mut Rng::new(1), &dev).unwrap();
@@ -67,7 +72,8 @@ fn presets_have_the_stated_shapes() {
     let (one, full) = vpm.predict(&b.reference, &b.human, &b.human_first, 3, 4, &mut Rng::new(3)).unwrap();
     assert_eq!(one.dims(), &[6, 3, 32, 56]);
     assert_eq!(full.dims(), &[6, 3, 32, 56]);
-    let (lo, hi) = (full.min_all().unwrap().to_scalar::<f32>().unwrap(), full.max_all().unwrap().to_scalar::<f32>().unwrap());
+    let (lo, hi) =
+        (full.min_all().unwrap().to_scalar::<f32>().unwrap(), full.max_all().unwrap().to_scalar::<f32>().unwrap());
     assert!((0.0..=1.0).contains(&lo) && (0.0..=1.0).contains(&hi));
     assert!(VpmConfig::preset("huge").unwrap_err().to_string().contains("cpu, paper, tiny"));
 }
@@ -79,11 +85,21 @@ fn zero_initialised_layers_get_gradients_and_the_first_step_moves_them() {
     let cfg = VpmConfig::tiny();
     let vs = VarStore::new(0, &dev);
     let vpm = Vpm::new(&cfg, true, vs.var_builder()).unwrap();
-    let zero_init = ["pose_guider.conv_out.weight", "pose_guider2.conv_out.weight", "denoising_unet.mid_block.motion_modules.0.temporal_transformer.proj_out.weight"];
+    let zero_init = [
+        "pose_guider.conv_out.weight",
+        "pose_guider2.conv_out.weight",
+        "denoising_unet.mid_block.motion_modules.0.temporal_transformer.proj_out.weight",
+    ];
     let named = vs.named();
-    let get = |name: &str| named.iter().find(|(n, _)| n == name).map(|(_, v)| v.clone()).unwrap_or_else(|| panic!("no {name}"));
+    let get = |name: &str| {
+        named.iter().find(|(n, _)| n == name).map(|(_, v)| v.clone()).unwrap_or_else(|| panic!("no {name}"))
+    };
     for n in zero_init {
-        assert_eq!(get(n).as_tensor().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap(), 0.0, "{n} starts at zero");
+        assert_eq!(
+            get(n).as_tensor().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap(),
+            0.0,
+            "{n} starts at zero"
+        );
     }
     let loss = vpm.loss(&batch(&cfg, 2, 3), &mut Rng::new(5)).unwrap();
     let grads = loss.backward().unwrap();
@@ -104,7 +120,8 @@ fn first_losses(steps: usize) -> Vec<u32> {
     let cfg = VpmConfig::tiny();
     let vs = VarStore::new(11, &dev);
     let vpm = Vpm::new(&cfg, true, vs.var_builder()).unwrap_or_else(|e| panic!("{e}"));
-    let mut opt = FusedAdamW::new(vs.vars(), candle_nn::ParamsAdamW { lr: 1e-3, ..Default::default() }).unwrap_or_else(|e| panic!("{e}"));
+    let mut opt = FusedAdamW::new(vs.vars(), candle_nn::ParamsAdamW { lr: 1e-3, ..Default::default() })
+        .unwrap_or_else(|e| panic!("{e}"));
     let b = batch(&cfg, 2, 4);
     (0..steps)
         .map(|s| {
@@ -134,7 +151,9 @@ fn same_seed_same_losses_on_one_and_two_threads() {
             .output()
             .unwrap();
         let text = String::from_utf8_lossy(&out.stdout).to_string();
-        text.lines().find_map(|l| l.find("LOSSES").map(|i| l[i..].to_string())).unwrap_or_else(|| panic!("no losses in {text}"))
+        text.lines()
+            .find_map(|l| l.find("LOSSES").map(|i| l[i..].to_string()))
+            .unwrap_or_else(|| panic!("no losses in {text}"))
     };
     let (a, b) = (run("1"), run("2"));
     assert_eq!(a, b, "1 thread vs 2 threads");
@@ -200,9 +219,21 @@ fn the_paper_topology_runs_forward_and_backward_at_reduced_width() {
     let b = batch(&cfg, 1, 3);
     let loss = vpm.loss(&b, &mut Rng::new(4)).unwrap();
     let grads = loss.backward().unwrap();
-    let trained = vs.named().into_iter().filter(|(n, _)| !n.starts_with("vae.")).filter(|(_, v)| grads.get(v.as_tensor()).is_some()).count();
+    let trained = vs
+        .named()
+        .into_iter()
+        .filter(|(n, _)| !n.starts_with("vae."))
+        .filter(|(_, v)| grads.get(v.as_tensor()).is_some())
+        .count();
     assert!(trained > 100, "gradients reach the network's parameters ({trained})");
-    let f = vpm.features(&vpm.reference(&b.reference).unwrap(), &vpm.behavior(&b.human, &b.human_first, 3).unwrap(), &vpm.noise(3, &mut Rng::new(1), &dev).unwrap(), 3).unwrap();
+    let f = vpm
+        .features(
+            &vpm.reference(&b.reference).unwrap(),
+            &vpm.behavior(&b.human, &b.human_first, 3).unwrap(),
+            &vpm.noise(3, &mut Rng::new(1), &dev).unwrap(),
+            3,
+        )
+        .unwrap();
     assert_eq!(f.dims(), &[3, 64, 2, 2], "F_VPM: up block 0 of a 8x8 latent");
 }
 
@@ -216,6 +247,13 @@ fn the_paper_preset_at_full_size_runs_a_forward_pass() {
     let vpm = Vpm::new(&cfg, true, vs.var_builder()).unwrap();
     eprintln!("paper preset: {} parameters", vs.count());
     let b = zeros_batch(&cfg, 1, 2, &dev).unwrap();
-    let f = vpm.features(&vpm.reference(&b.reference).unwrap(), &vpm.behavior(&b.human, &b.human_first, 2).unwrap(), &vpm.noise(2, &mut Rng::new(1), &dev).unwrap(), 2).unwrap();
+    let f = vpm
+        .features(
+            &vpm.reference(&b.reference).unwrap(),
+            &vpm.behavior(&b.human, &b.human_first, 2).unwrap(),
+            &vpm.noise(2, &mut Rng::new(1), &dev).unwrap(),
+            2,
+        )
+        .unwrap();
     assert_eq!(f.dims(), &[2, 1280, 8, 14], "F_VPM: 1280 x 14x8 per frame, the authors' features");
 }

@@ -31,7 +31,10 @@ pub struct VarStore {
 impl VarStore {
     #[must_use]
     pub fn new(seed: u64, device: &Device) -> Self {
-        Self { inner: Arc::new(Mutex::new(Inner { vars: Vec::new(), rng: Rng::new(seed), trainable: None })), device: device.clone() }
+        Self {
+            inner: Arc::new(Mutex::new(Inner { vars: Vec::new(), rng: Rng::new(seed), trainable: None })),
+            device: device.clone(),
+        }
     }
 
     /// A builder (f32) whose requests create parameters here.
@@ -108,7 +111,12 @@ impl VarStore {
     /// that file's tensor (a network's part saved on its own, e.g. diffusers' UNet file into
     /// `reference_unet.`); each selected parameter under `prefix` must be in the file with its
     /// shape. Returns the file's tensors that no parameter took, sorted.
-    pub fn load_prefixed(&self, path: &std::path::Path, prefix: &str, select: impl Fn(&str) -> bool) -> Result<Vec<String>> {
+    pub fn load_prefixed(
+        &self,
+        path: &std::path::Path,
+        prefix: &str,
+        select: impl Fn(&str) -> bool,
+    ) -> Result<Vec<String>> {
         let file = candle_core::safetensors::load(path, &self.device)?;
         let inner = self.lock();
         let mut used = std::collections::HashSet::new();

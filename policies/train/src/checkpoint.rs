@@ -40,7 +40,8 @@ pub fn step_dir(run: &Path, step: usize) -> PathBuf {
 
 fn write_json<T: Serialize>(path: &Path, v: &T) -> Result<()> {
     let text = serde_json::to_string_pretty(v).with_context(|| format!("cannot serialise {}", path.display()))?;
-    h2r_types::fsutil::write_atomic(path, format!("{text}\n").as_bytes()).with_context(|| format!("cannot write {}", path.display()))
+    h2r_types::fsutil::write_atomic(path, format!("{text}\n").as_bytes())
+        .with_context(|| format!("cannot write {}", path.display()))
 }
 
 /// Writes a checkpoint: everything into `step_NNNNNN.tmp`, renamed when complete, then `latest`.
@@ -51,7 +52,9 @@ pub fn save(run: &Path, params: &VarStore, opt: &AdamWState, state: &TrainState)
         std::fs::remove_dir_all(&tmp).with_context(|| format!("cannot clear {}", tmp.display()))?;
     }
     std::fs::create_dir_all(&tmp).with_context(|| format!("cannot create {}", tmp.display()))?;
-    params.save(&tmp.join("weights.safetensors")).with_context(|| format!("cannot write {}/weights.safetensors", tmp.display()))?;
+    params
+        .save(&tmp.join("weights.safetensors"))
+        .with_context(|| format!("cannot write {}/weights.safetensors", tmp.display()))?;
     let dev = Device::Cpu;
     let mut map = std::collections::HashMap::new();
     for (i, (m, v)) in opt.moments.iter().enumerate() {
@@ -107,13 +110,17 @@ pub fn load(dir: &Path, params: &VarStore) -> Result<(AdamWState, TrainState)> {
     let t = candle_core::safetensors::load(&o, &Device::Cpu).with_context(|| format!("cannot read {}", o.display()))?;
     let n = t.keys().filter(|k| k.starts_with("m.")).count();
     let get = |k: &str| -> Result<Vec<f32>> {
-        t.get(k).with_context(|| format!("{}: no tensor `{k}`", o.display()))?.to_vec1::<f32>().with_context(|| format!("{}: `{k}`", o.display()))
+        t.get(k)
+            .with_context(|| format!("{}: no tensor `{k}`", o.display()))?
+            .to_vec1::<f32>()
+            .with_context(|| format!("{}: `{k}`", o.display()))
     };
     let moments = (0..n).map(|i| Ok((get(&format!("m.{i}"))?, get(&format!("v.{i}"))?))).collect::<Result<Vec<_>>>()?;
     let step = t.get("step").with_context(|| format!("{}: no `step`", o.display()))?.to_vec1::<u32>()?;
     let s = dir.join("state.json");
-    let state: TrainState = serde_json::from_str(&std::fs::read_to_string(&s).with_context(|| format!("cannot read {}", s.display()))?)
-        .with_context(|| format!("{}: not a training state", s.display()))?;
+    let state: TrainState =
+        serde_json::from_str(&std::fs::read_to_string(&s).with_context(|| format!("cannot read {}", s.display()))?)
+            .with_context(|| format!("{}: not a training state", s.display()))?;
     Ok((AdamWState { step: step.first().copied().unwrap_or(0) as usize, moments }, state))
 }
 

@@ -28,13 +28,15 @@ impl FrameSet {
         if !root.join("meta/info.json").exists() {
             bail!("{}: no dataset here (no meta/info.json); make one with `h2r generate`", root.display());
         }
-        let reader = DatasetReader::open(root).with_context(|| format!("cannot open the dataset {}", root.display()))?;
+        let reader =
+            DatasetReader::open(root).with_context(|| format!("cannot open the dataset {}", root.display()))?;
         let ids = reader.episodes();
         if ids.is_empty() {
             bail!("{}: the dataset has no episodes", root.display());
         }
         let cache = root.join("h2r/cache");
-        let bar = if progress { indicatif::ProgressBar::new(ids.len() as u64) } else { indicatif::ProgressBar::hidden() };
+        let bar =
+            if progress { indicatif::ProgressBar::new(ids.len() as u64) } else { indicatif::ProgressBar::hidden() };
         bar.set_style(
             indicatif::ProgressStyle::with_template("frames [{bar:30}] {pos}/{len} episodes ({elapsed}, eta {eta})")
                 .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
@@ -49,7 +51,8 @@ impl FrameSet {
             })
             .collect::<Result<Vec<_>>>()?;
         bar.finish_and_clear();
-        let info = std::fs::read(root.join("meta/info.json")).with_context(|| format!("cannot read {}/meta/info.json", root.display()))?;
+        let info = std::fs::read(root.join("meta/info.json"))
+            .with_context(|| format!("cannot read {}/meta/info.json", root.display()))?;
         let mut bytes = h2r_types::fnv1a(&info).to_le_bytes().to_vec();
         for e in &episodes {
             bytes.extend_from_slice(&e.source_hash.to_le_bytes());
@@ -153,7 +156,11 @@ pub fn draw_sample(set: &FrameSet, stage: Stage, cfg: &VpmConfig, rng: &mut Rng)
         }
         Stage::Video => {
             let s = rng.below((len - span + 1) as u64) as usize;
-            SampleIndex { episode, reference: s, targets: (0..cfg.clip_frames).map(|k| s + k * cfg.clip_stride).collect() }
+            SampleIndex {
+                episode,
+                reference: s,
+                targets: (0..cfg.clip_frames).map(|k| s + k * cfg.clip_stride).collect(),
+            }
         }
     })
 }
@@ -169,8 +176,10 @@ pub fn make_batch(set: &FrameSet, samples: &[SampleIndex], device: &Device) -> R
     let ep = |s: &SampleIndex| &set.episodes[s.episode];
     let refs: Vec<&[u8]> = samples.iter().map(|s| ep(s).robot_frame(s.reference)).collect();
     let firsts: Vec<&[u8]> = samples.iter().map(|s| ep(s).human_frame(s.reference)).collect();
-    let humans: Vec<&[u8]> = samples.iter().flat_map(|s| s.targets.iter().map(move |&t| ep(s).human_frame(t))).collect();
-    let targets: Vec<&[u8]> = samples.iter().flat_map(|s| s.targets.iter().map(move |&t| ep(s).robot_frame(t))).collect();
+    let humans: Vec<&[u8]> =
+        samples.iter().flat_map(|s| s.targets.iter().map(move |&t| ep(s).human_frame(t))).collect();
+    let targets: Vec<&[u8]> =
+        samples.iter().flat_map(|s| s.targets.iter().map(move |&t| ep(s).robot_frame(t))).collect();
     Ok(VpmBatch {
         reference: to_tensor(&refs, w, h, device)?,
         human: to_tensor(&humans, w, h, device)?,

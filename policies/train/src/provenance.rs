@@ -35,7 +35,8 @@ pub fn committed_scenes(assets: &Path) -> Result<BTreeMap<u64, String>> {
     for f in files {
         let text = std::fs::read_to_string(&f).with_context(|| format!("cannot read {}", f.display()))?;
         for (i, line) in text.lines().enumerate().filter(|(_, l)| !l.trim().is_empty()) {
-            let v: Value = serde_json::from_str(line).with_context(|| format!("{}:{}: not a JSON spec", f.display(), i + 1))?;
+            let v: Value =
+                serde_json::from_str(line).with_context(|| format!("{}:{}: not a JSON spec", f.display(), i + 1))?;
             out.insert(scene_hash(&v), format!("{}:{}", f.display(), i + 1));
         }
     }
@@ -80,16 +81,20 @@ pub fn check_dataset(
         log::warn!("{}: not an h2r dataset (no h2r/generation.json): its episodes cannot be checked against the committed sets", root.display());
         return Ok((p, scenes));
     }
-    let gen: Value = serde_json::from_str(&std::fs::read_to_string(&gen_path).with_context(|| format!("cannot read {}", gen_path.display()))?)
-        .with_context(|| format!("{}: not JSON", gen_path.display()))?;
+    let gen: Value = serde_json::from_str(
+        &std::fs::read_to_string(&gen_path).with_context(|| format!("cannot read {}", gen_path.display()))?,
+    )
+    .with_context(|| format!("{}: not JSON", gen_path.display()))?;
     if let Some(s) = gen.get("seed").and_then(Value::as_u64) {
         p.seeds.push(s);
     }
     let (mut tasks, mut axes) = (BTreeSet::new(), BTreeSet::new());
     for &e in episodes {
         let path = root.join(format!("h2r/episode_{e:06}.json"));
-        let rec: Value = serde_json::from_str(&std::fs::read_to_string(&path).with_context(|| format!("cannot read {}", path.display()))?)
-            .with_context(|| format!("{}: not JSON", path.display()))?;
+        let rec: Value = serde_json::from_str(
+            &std::fs::read_to_string(&path).with_context(|| format!("cannot read {}", path.display()))?,
+        )
+        .with_context(|| format!("{}: not JSON", path.display()))?;
         let Some(spec) = rec.get("spec") else { bail!("{}: no `spec` field", path.display()) };
         let h = scene_hash(spec);
         if let Some(at) = committed.get(&h) {
@@ -128,9 +133,18 @@ mod tests {
 
     #[test]
     fn scene_hash_ignores_labels_only() {
-        let a: Value = serde_json::from_str(r#"{"task":"push_box","axis":"seen","index":0,"seed":0,"objects":[{"name":"box","x":0.4}]}"#).unwrap();
-        let b: Value = serde_json::from_str(r#"{"seed":100,"index":7,"axis":"seen","task":"push_box","objects":[{"name":"box","x":0.4}]}"#).unwrap();
-        let c: Value = serde_json::from_str(r#"{"task":"push_box","axis":"seen","index":0,"seed":0,"objects":[{"name":"box","x":0.41}]}"#).unwrap();
+        let a: Value = serde_json::from_str(
+            r#"{"task":"push_box","axis":"seen","index":0,"seed":0,"objects":[{"name":"box","x":0.4}]}"#,
+        )
+        .unwrap();
+        let b: Value = serde_json::from_str(
+            r#"{"seed":100,"index":7,"axis":"seen","task":"push_box","objects":[{"name":"box","x":0.4}]}"#,
+        )
+        .unwrap();
+        let c: Value = serde_json::from_str(
+            r#"{"task":"push_box","axis":"seen","index":0,"seed":0,"objects":[{"name":"box","x":0.41}]}"#,
+        )
+        .unwrap();
         assert_eq!(scene_hash(&a), scene_hash(&b));
         assert_ne!(scene_hash(&a), scene_hash(&c));
     }

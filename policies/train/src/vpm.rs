@@ -88,7 +88,16 @@ impl TrainConfig {
     pub fn preset(preset: &str, stage: Stage) -> Self {
         let cpu = Self::cpu(stage);
         match preset {
-            "tiny" => Self { steps: 200, batch: 4, lr: 1e-3, warmup: 10, checkpoint_every: 50, val_every: 50, val_batches: 2, ..cpu },
+            "tiny" => Self {
+                steps: 200,
+                batch: 4,
+                lr: 1e-3,
+                warmup: 10,
+                checkpoint_every: 50,
+                val_every: 50,
+                val_batches: 2,
+                ..cpu
+            },
             // The authors': lr 1e-5 constant after one warm-up step, batch 1 per GPU (4 GPUs),
             // 30k image steps and 100k video steps, weight decay 1e-2, clip 1.
             "paper" => Self {
@@ -210,8 +219,9 @@ fn validate(vpm: &Vpm, set: &FrameSet, cfg: &RunConfig, dev: &Device) -> Result<
     let mut total = 0.0;
     for b in 0..cfg.train.val_batches {
         let mut rng = Rng::derive(cfg.train.seed, &["vpm-val", stage_name(cfg.train.stage), &b.to_string()]);
-        let samples =
-            (0..cfg.train.batch).map(|_| draw_sample(set, cfg.train.stage, &cfg.vpm, &mut rng)).collect::<Result<Vec<_>>>()?;
+        let samples = (0..cfg.train.batch)
+            .map(|_| draw_sample(set, cfg.train.stage, &cfg.vpm, &mut rng))
+            .collect::<Result<Vec<_>>>()?;
         let batch = make_batch(set, &samples, dev)?;
         total += f64::from(vpm.loss(&batch, &mut rng)?.to_scalar::<f32>()?);
     }
@@ -278,14 +288,21 @@ pub fn train_vpm(args: &TrainArgs, on_checkpoint: OnCheckpoint) -> Result<TrainS
     let resume_from = if args.resume {
         let old = std::fs::read_to_string(&cfg_path)
             .with_context(|| format!("--resume: {} is not a training run (no config.toml)", args.out.display()))?;
-        let old: RunConfig = toml::from_str(&old).with_context(|| format!("{}: not a run config", cfg_path.display()))?;
+        let old: RunConfig =
+            toml::from_str(&old).with_context(|| format!("{}: not a run config", cfg_path.display()))?;
         if old != cfg {
-            bail!("--resume: {} was started with other settings; resume with the same preset, stage and overrides", cfg_path.display());
+            bail!(
+                "--resume: {} was started with other settings; resume with the same preset, stage and overrides",
+                cfg_path.display()
+            );
         }
         checkpoint::latest(&args.out)?
     } else {
         if args.out.exists() && std::fs::read_dir(&args.out).map(|mut d| d.next().is_some()).unwrap_or(true) {
-            bail!("--out {}: the folder is not empty; choose a new one, or add --resume to continue the run there", args.out.display());
+            bail!(
+                "--out {}: the folder is not empty; choose a new one, or add --resume to continue the run there",
+                args.out.display()
+            );
         }
         None
     };
@@ -299,11 +316,16 @@ pub fn train_vpm(args: &TrainArgs, on_checkpoint: OnCheckpoint) -> Result<TrainS
     let vids: Vec<u32> = val_set.episodes.iter().map(|e| e.episode).collect();
     let (val_prov, _) = check_dataset(&args.validation, &vids, &committed, &train_scenes)?;
     if val_prov.seeds.iter().any(|s| train_prov.seeds.contains(s)) {
-        bail!("--validation {}: its seed is the training set's; generate it with another --seed", args.validation.display());
+        bail!(
+            "--validation {}: its seed is the training set's; generate it with another --seed",
+            args.validation.display()
+        );
     }
 
-    std::fs::create_dir_all(args.out.join("checkpoints")).with_context(|| format!("cannot create {}", args.out.display()))?;
-    h2r_types::fsutil::write_atomic(&cfg_path, cfg_text.as_bytes()).with_context(|| format!("cannot write {}", cfg_path.display()))?;
+    std::fs::create_dir_all(args.out.join("checkpoints"))
+        .with_context(|| format!("cannot create {}", args.out.display()))?;
+    h2r_types::fsutil::write_atomic(&cfg_path, cfg_text.as_bytes())
+        .with_context(|| format!("cannot write {}", cfg_path.display()))?;
 
     let params = VarStore::new(cfg.train.seed, &dev);
     let temporal = cfg.train.stage == Stage::Video;
@@ -366,7 +388,11 @@ pub fn train_vpm(args: &TrainArgs, on_checkpoint: OnCheckpoint) -> Result<TrainS
         })
     };
 
-    let bar = if args.progress { indicatif::ProgressBar::new(cfg.train.steps as u64) } else { indicatif::ProgressBar::hidden() };
+    let bar = if args.progress {
+        indicatif::ProgressBar::new(cfg.train.steps as u64)
+    } else {
+        indicatif::ProgressBar::hidden()
+    };
     bar.set_style(
         indicatif::ProgressStyle::with_template(&format!(
             "vpm {} [{{bar:30}}] {{pos}}/{{len}} {{msg}} {{per_sec}} eta {{eta}}",
@@ -405,7 +431,12 @@ pub fn train_vpm(args: &TrainArgs, on_checkpoint: OnCheckpoint) -> Result<TrainS
             // No bar off a terminal (a log file, a batch job): a line every 100 steps instead.
             let rate = (state.step - first_step) as f64 / started_loop.elapsed().as_secs_f64().max(1e-9);
             let eta = (cfg.train.steps - state.step) as f64 / rate.max(1e-9);
-            eprintln!("vpm {} step {}/{} loss {last_loss:.4} {rate:.2} steps/s eta {eta:.0} s", stage_name(cfg.train.stage), state.step, cfg.train.steps);
+            eprintln!(
+                "vpm {} step {}/{} loss {last_loss:.4} {rate:.2} steps/s eta {eta:.0} s",
+                stage_name(cfg.train.stage),
+                state.step,
+                cfg.train.steps
+            );
         }
         let done = state.step == cfg.train.steps;
         if state.step.is_multiple_of(cfg.train.val_every) || done {
@@ -445,7 +476,13 @@ pub fn train_vpm(args: &TrainArgs, on_checkpoint: OnCheckpoint) -> Result<TrainS
     let mut m = meta(&state, started.elapsed().as_secs_f64());
     m["exported_step"] = serde_json::json!(best_step);
     let export = checkpoint::export(&args.out, &from, &params, &m)?;
-    Ok(TrainSummary { steps: state.step, last_loss, best_val: state.best_val, export, wall_s: started.elapsed().as_secs_f64() })
+    Ok(TrainSummary {
+        steps: state.step,
+        last_loss,
+        best_val: state.best_val,
+        export,
+        wall_s: started.elapsed().as_secs_f64(),
+    })
 }
 
 fn dataset_meta(p: &Provenance, set: &FrameSet) -> serde_json::Value {
@@ -489,7 +526,8 @@ fn clip_grads(grads: &mut candle_core::backprop::GradStore, vars: &[candle_core:
 pub fn load_vpm(dir: &Path) -> Result<(Vpm, RunConfig, VarStore)> {
     let cfg_path = dir.join("config.toml");
     let cfg_path = if cfg_path.exists() { cfg_path } else { dir.join("../../config.toml") };
-    let text = std::fs::read_to_string(&cfg_path).with_context(|| format!("--checkpoint {}: no config.toml", dir.display()))?;
+    let text = std::fs::read_to_string(&cfg_path)
+        .with_context(|| format!("--checkpoint {}: no config.toml", dir.display()))?;
     let cfg: RunConfig = toml::from_str(&text).with_context(|| format!("{}: not a run config", cfg_path.display()))?;
     if cfg.model != "vpm" {
         bail!("{}: a `{}` checkpoint, not a VPM", cfg_path.display(), cfg.model);
@@ -497,6 +535,8 @@ pub fn load_vpm(dir: &Path) -> Result<(Vpm, RunConfig, VarStore)> {
     let params = VarStore::new(0, &Device::Cpu);
     let vpm = Vpm::new(&cfg.vpm, cfg.train.stage == Stage::Video, params.var_builder())?;
     let w = weights_file(dir);
-    params.load(&w).with_context(|| format!("cannot load {} into the config of {}", w.display(), cfg_path.display()))?;
+    params
+        .load(&w)
+        .with_context(|| format!("cannot load {} into the config of {}", w.display(), cfg_path.display()))?;
     Ok((vpm, cfg, params))
 }
