@@ -244,6 +244,10 @@ enum Command {
         /// Clips shown in grid.png (human, ground truth, one-step, DDIM rows per clip).
         #[arg(long, default_value_t = 3)]
         grid_clips: usize,
+        /// Score the model's validation set instead (to choose sampler settings such as --steps);
+        /// the dataset must have the model's validation seed.
+        #[arg(long)]
+        validation: bool,
     },
     /// Throughput on this machine: physics and rendering (wall-clock figures; compare them as
     /// ratios against the MuJoCo reference measured in the same sitting).
@@ -699,7 +703,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             eprintln!("loss curve {}/loss.png, log {}/losses.jsonl", out.display(), out.display());
             Ok(())
         }
-        Command::Predict { checkpoint, dataset, episodes, out, steps, min_mask_change, grid_clips } => {
+        Command::Predict { checkpoint, dataset, episodes, out, steps, min_mask_change, grid_clips, validation } => {
             if steps == 0 || steps > 1000 {
                 anyhow::bail!("--steps {steps} is out of range: use 1 to 1000");
             }
@@ -713,6 +717,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 grid_clips,
                 tasks_dir: h2r_scenes::tasks_dir(),
                 progress: true,
+                validation,
             };
             let m = h2r_eval::predict::run_predict(&opts)?;
             let g = |k: &str, f: &str| m[k][f]["mean"].as_f64().unwrap_or(f64::NAN);

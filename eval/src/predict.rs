@@ -47,6 +47,10 @@ pub struct PredictOptions {
     pub grid_clips: usize,
     pub tasks_dir: PathBuf,
     pub progress: bool,
+    /// Score the model's own validation set (for choosing sampler settings) instead of a held-out
+    /// one: the dataset's seed must then be the model's validation seed, and `metrics.json` says
+    /// `"split": "validation"`.
+    pub validation: bool,
 }
 
 /// PSNR and SSIM of one predictor, whole frame and robot pixels.
@@ -271,14 +275,26 @@ pub fn run_predict(opts: &PredictOptions) -> Result<serde_json::Value> {
             .with_context(|| format!("--dataset: cannot read {}", gen_path.display()))?,
     )?;
     let seed = gen.get("seed").and_then(serde_json::Value::as_u64);
-    for key in ["dataset", "validation"] {
-        let used = meta[key]["seeds"].as_array().cloned().unwrap_or_default();
-        if used.iter().any(|s| s.as_u64() == seed) {
-            bail!(
-                "--dataset {}: seed {seed:?} is the model's {key} seed; score held-out episodes of another seed",
-                opts.dataset.display()
-            );
-        }
+    let seeds_of = |key: &str| meta[key]["seeds"].as_array().cloned().unwrap_or_default();
+    let is_seed_of = |key: &str| seeds_of(key).iter().any(|s| s.as_u64() == seed);
+    if is_seed_of("dataset") {
+        bail!(
+            "--dataset {}: seed {seed:?} is the model's training seed; score held-out episodes of another seed",
+            opts.dataset.display()
+        );
+    }
+    if opts.validation && !is_seed_of("validation") {
+        bail!(
+            "--validation: --dataset {} has seed {seed:?}, not the model's validation seed {:?}; tuning uses the validation set only",
+            opts.dataset.display(),
+            seeds_of("validation")
+        );
+    }
+    if !opts.validation && is_seed_of("validation") {
+        bail!(
+            "--dataset {}: seed {seed:?} is the model's validation seed; score held-out episodes of another seed (or pass --validation to tune on it)",
+            opts.dataset.display()
+        );
     }
     let ids: Vec<u32> =
         if opts.episodes.is_empty() { set.episodes.iter().map(|e| e.episode).collect() } else { opts.episodes.clone() };
@@ -438,6 +454,7 @@ pub fn run_predict(opts: &PredictOptions) -> Result<serde_json::Value> {
         "stage": meta.get("stage"),
         "dataset": opts.dataset.display().to_string(),
         "dataset_seed": seed,
+        "split": if opts.validation { "validation" } else { "held_out" },
         "episodes": ids.len(),
         "clips": scores.len(),
         "clip_rule": format!("clips of {frames_per_clip} frames {stride} apart, one after another from frame 0; scored when the ground-truth robot mask changes in at least {} of {} pixels between the first and last frame; frame 0 (given) not scored", opts.min_mask_change, w * h),

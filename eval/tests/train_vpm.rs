@@ -148,6 +148,23 @@ fn a_resumed_run_equals_the_uninterrupted_one_and_its_export_predicts() {
             .unwrap(),
     );
     assert!(e.contains("validation seed"), "{e}");
+    // --validation: the validation set is scored and marked so; a held-out set is then refused.
+    let pv = tmp.path().join("pv");
+    ok(&h2r()
+        .args(["predict", "--checkpoint", a.join("export").to_str().unwrap(), "--dataset", va.to_str().unwrap()])
+        .args(["--out", pv.to_str().unwrap(), "--steps", "1", "--min-mask-change", "1", "--validation"])
+        .output()
+        .unwrap());
+    let m: serde_json::Value = serde_json::from_str(&read(&pv.join("metrics.json"))).unwrap();
+    assert_eq!(m["split"], "validation");
+    let e = fails(
+        &h2r()
+            .args(["predict", "--checkpoint", a.join("export").to_str().unwrap(), "--dataset", te.to_str().unwrap()])
+            .args(["--out", tmp.path().join("p3").to_str().unwrap(), "--validation"])
+            .output()
+            .unwrap(),
+    );
+    assert!(e.contains("not the model's validation seed"), "{e}");
 }
 
 #[test]

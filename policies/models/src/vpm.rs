@@ -56,6 +56,12 @@ pub struct VpmConfig {
     pub noise_offset: f64,
     /// Which up block's output is the action decoder's feature F_VPM (the authors': 0).
     pub feature_block: usize,
+    /// Also concatenate the reference frame's coded grid to the ST-UNet's noisy input, channel-wise
+    /// (Stable Video Diffusion's image conditioning; not in Human2Robot). The `cpu` preset sets it:
+    /// without it the finest level, which has no attention, cannot copy the reference's detail,
+    /// and 3,000 steps gave DDIM samples of colour noise (see the README). The paper preset does not.
+    #[serde(default)]
+    pub reference_concat: bool,
     /// Fast custom ops or candle's reference ops.
     #[serde(default)]
     pub kernels: Kernels,
@@ -97,7 +103,8 @@ impl VpmConfig {
             codec,
             behavior: BehaviorExtractorConfig { block_out_channels: vec![16, 32, 64], conditioning_channels: 48 },
             reference: ReferenceEncoderConfig { channels: vec![16, 32, 64, 128], embed_dim: 128 },
-            schedule: NoiseScheduleConfig::default(),
+            // Pixel space: the clean frame lies in [−1, 1], so the sampler clamps its x₀ there.
+            schedule: NoiseScheduleConfig { clip_sample: Some(1.0), ..NoiseScheduleConfig::default() },
             clip_frames: 8,
             clip_stride: 4,
             sample_margin: 64,
@@ -105,6 +112,7 @@ impl VpmConfig {
             snr_gamma: None,
             noise_offset: 0.05,
             feature_block: 0,
+            reference_concat: true,
             kernels: Kernels::Fast,
         }
     }
@@ -168,6 +176,7 @@ impl VpmConfig {
             snr_gamma: Some(5.0),
             noise_offset: 0.05,
             feature_block: 0,
+            reference_concat: false,
             kernels: Kernels::Fast,
         }
     }
@@ -240,6 +249,9 @@ pub struct Reference {
     pub bank: Vec<Tensor>,
     /// The one cross-attention token per clip, `[clips, 1, D]`.
     pub context: Tensor,
+    /// The reference's coded grid `[clips, C, h, w]` when the config concatenates it to the
+    /// ST-UNet's input (zeros when dropped).
+    pub latent: Option<Tensor>,
 }
 
 /// A training batch: `clips` clips of `frames` frames, RGB in [0, 1].
@@ -289,7 +301,10 @@ impl Vpm {
     pub fn new(cfg: &VpmConfig, temporal: bool, vb: VarBuilder) -> Result<Self> {
         cfg.check()?;
         let k = cfg.kernels;
-        let st = if temporal { cfg.unet.clone() } else { cfg.unet.spatial() };
+        let mut st = if temporal { cfg.unet.clone() } else { cfg.unet.spatial() };
+        if cfg.reference_concat {
+            st.in_channels += cfg.codec.channels();
+        }
         if temporal && st.temporal.is_none() {
             bail!("vpm: the video stage needs the UNet's temporal settings");
         }
@@ -324,12 +339,20 @@ impl Vpm {
         let t = vec![0f32; n];
         let inp = UNetInput { timesteps: &t, context: &context, added: None, frames: 1 };
         self.reference_unet.forward(&z, &inp, &mut Bank::Write(&mut bank), Stop::LastAttention)?;
-        Ok(Reference { bank, context })
+        let latent = self.cfg.reference_concat.then_some(z);
+        Ok(Reference { bank, context, latent })
     }
 
     /// The reference dropped (unconditional): a zero token and no reference attention.
     pub fn null_reference(&self, clips: usize, device: &Device) -> Result<Reference> {
-        Ok(Reference { bank: Vec::new(), context: self.denoising_unet.zero_context(clips, device)? })
+        let latent = if self.cfg.reference_concat {
+            let f = self.cfg.codec.factor();
+            let shape = (clips, self.cfg.codec.channels(), self.cfg.height / f, self.cfg.width / f);
+            Some(Tensor::zeros(shape, DType::F32, device)?)
+        } else {
+            None
+        };
+        Ok(Reference { bank: Vec::new(), context: self.denoising_unet.zero_context(clips, device)?, latent })
     }
 
     /// The behavior features `[clips·frames, C₀, h, w]` of the human frames and each clip's first
@@ -359,6 +382,12 @@ impl Vpm {
             bail!("vpm: clips of {frames} frames need the video stage's motion modules (an image-stage model predicts single frames)");
         }
         let context = repeat_frames(&reference.context, frames)?;
+        let z = match (&reference.latent, self.cfg.reference_concat) {
+            (Some(r), true) => Tensor::cat(&[z, &repeat_frames(r, frames)?], 1)?,
+            (None, true) => bail!("vpm: the config concatenates the reference grid, and the reference has none"),
+            (_, false) => z.clone(),
+        };
+        let z = &z;
         let inp = UNetInput { timesteps, context: &context, added: Some(behavior), frames };
         let mut bank =
             if reference.bank.is_empty() { Bank::Off } else { Bank::Read { banks: &reference.bank, next: 0, frames } };
