@@ -86,7 +86,7 @@ impl VpmConfig {
             unet: UNetConfig {
                 in_channels: codec.channels(),
                 out_channels: codec.channels(),
-                block_out_channels: vec![48, 96, 128],
+                block_out_channels: vec![96, 96, 128],
                 layers_per_block: 1,
                 attention: vec![false, true, true],
                 heads: vec![1, 3, 4],
@@ -101,7 +101,7 @@ impl VpmConfig {
                 }),
             },
             codec,
-            behavior: BehaviorExtractorConfig { block_out_channels: vec![16, 32, 64], conditioning_channels: 48 },
+            behavior: BehaviorExtractorConfig { block_out_channels: vec![16, 32, 64], conditioning_channels: 96 },
             reference: ReferenceEncoderConfig { channels: vec![16, 32, 64, 128], embed_dim: 128 },
             // Pixel space: the clean frame lies in [−1, 1], so the sampler clamps its x₀ there.
             schedule: NoiseScheduleConfig { clip_sample: Some(1.0), ..NoiseScheduleConfig::default() },
