@@ -13,6 +13,10 @@
 //! - The diffusion runs on the codec's grid ([`crate::codec`]) with the authors' objective:
 //!   v-prediction on a zero-terminal-SNR scaled-linear schedule ([`NoiseScheduleConfig`]'s
 //!   default), DDIM sampling with trailing spacing.
+//! - Two additions of the `cpu` preset, not in Human2Robot (the paper preset has neither):
+//!   the reference frame's grid is concatenated to the ST-UNet's noisy input
+//!   ([`VpmConfig::reference_concat`], as Stable Video Diffusion conditions on its first frame),
+//!   and the diffusion runs on the difference to the reference frame ([`VpmConfig::residual`]).
 
 use candle_core::{bail, DType, Device, Result, Tensor};
 use candle_nn::VarBuilder;
@@ -62,6 +66,13 @@ pub struct VpmConfig {
     /// and 3,000 steps gave DDIM samples of colour noise (see the README). The paper preset does not.
     #[serde(default)]
     pub reference_concat: bool,
+    /// Diffuse the difference between each target frame's grid and the reference frame's (so "no
+    /// change" is the zero grid) and add the reference back to the sample (not in Human2Robot).
+    /// The `cpu` preset sets it: on absolute frames, 1,500 steps left the implied x₀ below the
+    /// reference frame's own PSNR at every timestep (the background had to be re-learned at each
+    /// noise level), and DDIM samples were colour noise. The paper preset does not.
+    #[serde(default)]
+    pub residual: bool,
     /// Fast custom ops or candle's reference ops.
     #[serde(default)]
     pub kernels: Kernels,
@@ -103,8 +114,9 @@ impl VpmConfig {
             codec,
             behavior: BehaviorExtractorConfig { block_out_channels: vec![16, 32, 64], conditioning_channels: 96 },
             reference: ReferenceEncoderConfig { channels: vec![16, 32, 64, 128], embed_dim: 128 },
-            // Pixel space: the clean frame lies in [−1, 1], so the sampler clamps its x₀ there.
-            schedule: NoiseScheduleConfig { clip_sample: Some(1.0), ..NoiseScheduleConfig::default() },
+            // Pixel space: the clean frame lies in [−1, 1] and its difference to the reference in
+            // [−2, 2], so the sampler clamps its x₀ there.
+            schedule: NoiseScheduleConfig { clip_sample: Some(2.0), ..NoiseScheduleConfig::default() },
             clip_frames: 8,
             clip_stride: 4,
             sample_margin: 64,
@@ -113,6 +125,7 @@ impl VpmConfig {
             noise_offset: 0.05,
             feature_block: 0,
             reference_concat: true,
+            residual: true,
             kernels: Kernels::Fast,
         }
     }
@@ -177,6 +190,7 @@ impl VpmConfig {
             noise_offset: 0.05,
             feature_block: 0,
             reference_concat: false,
+            residual: false,
             kernels: Kernels::Fast,
         }
     }
@@ -403,6 +417,10 @@ impl Vpm {
         if frames == 0 || n % frames != 0 {
             bail!("vpm: {n} target frames do not split into clips of {frames}");
         }
+        let x0 = match self.base(&batch.reference, frames)? {
+            Some(b) => (x0 - b)?,
+            None => x0,
+        };
         let clips = n / frames;
         let dev = x0.device();
         let steps = self.schedule.len() as u64;
@@ -458,6 +476,7 @@ impl Vpm {
     ) -> Result<(Tensor, Tensor)> {
         let reference = self.reference(reference_rgb)?;
         let behavior = self.behavior(human, human_first, frames)?;
+        let base = self.base(reference_rgb, frames)?;
         let n = human.dim(0)?;
         let f = self.cfg.codec.factor();
         let shape = [n, self.cfg.codec.channels(), self.cfg.height / f, self.cfg.width / f];
@@ -470,12 +489,30 @@ impl Vpm {
             let Some(out) = out.output else { bail!("vpm: the UNet stopped early") };
             if i == 0 {
                 let (x0, _) = self.schedule.split(&z, &out, t)?;
-                one_step = Some(self.codec.decode(&x0)?);
+                one_step = Some(self.decode_sample(&x0, base.as_ref())?);
             }
             z = ddim.step(i, &z, &out)?.detach();
         }
         let Some(one_step) = one_step else { bail!("vpm: no sampling step ran") };
-        Ok((one_step, self.codec.decode(&z)?))
+        Ok((one_step, self.decode_sample(&z, base.as_ref())?))
+    }
+
+    /// With [`VpmConfig::residual`]: the reference frames' grids, each repeated `frames` times,
+    /// which the diffusion's sample is relative to; `None` when the diffusion runs on the frames.
+    pub fn base(&self, reference_rgb: &Tensor, frames: usize) -> Result<Option<Tensor>> {
+        if !self.cfg.residual {
+            return Ok(None);
+        }
+        self.check_frames(reference_rgb, "reference")?;
+        Ok(Some(repeat_frames(&self.codec.encode(reference_rgb)?, frames)?))
+    }
+
+    /// RGB frames from a clean diffusion sample (the reference added back when it is relative).
+    pub fn decode_sample(&self, z: &Tensor, base: Option<&Tensor>) -> Result<Tensor> {
+        match base {
+            Some(b) => self.codec.decode(&(z + b)?),
+            None => self.codec.decode(z),
+        }
     }
 
     /// F_VPM: the output of up block `feature_block` after one ST-UNet call at the noisiest
