@@ -54,7 +54,21 @@ fn presets_have_the_stated_shapes() {
         "one record per transformer block: down 1, 2, mid, up 0 (x2), up 1 (x2)"
     );
     let beh = vpm.behavior(&b.human, &b.human_first, 8).unwrap();
-    assert_eq!(beh.dims(), &[8, 48, 16, 28]);
+    assert_eq!(beh.dims(), &[8, 96, 16, 28]);
+    // The ST-UNet reads the noisy grid and the reference's grid (48 + 48 channels); the S-UNet the
+    // reference's alone.
+    assert_eq!(vpm.denoising_unet.conv_in.weight.dims(), &[96, 96, 3, 3]);
+    assert_eq!(vpm.reference_unet.conv_in.weight.dims(), &[96, 48, 3, 3]);
+    assert!(r.latent.as_ref().is_some_and(|l| l.dims() == [1, 48, 16, 28]));
+    // Residual: the zero sample is the reference frame itself, for every frame of the clip.
+    let refs = frames(&cfg, 1, 0.3);
+    let base = vpm.base(&refs, 8).unwrap().unwrap();
+    let back = vpm.decode_sample(&base.zeros_like().unwrap(), Some(&base)).unwrap();
+    let want = refs.repeat((8, 1, 1, 1)).unwrap();
+    let d = (back - want).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
+    assert!(d < 1e-5, "zero residual decodes to the reference ({d})");
+    // The paper preset has neither addition.
+    assert!(!VpmConfig::paper().reference_concat && !VpmConfig::paper().residual);
     let noise = vpm.noise(8, &mut Rng::new(1), &dev).unwrap();
     let f = vpm.features(&r, &beh, &noise, 8).unwrap();
     assert_eq!(f.dims(), &[8, 128, 8, 14]);
@@ -170,7 +184,9 @@ fn a_tiny_set_is_overfit() {
     let vs = VarStore::new(3, &dev);
     let vpm = Vpm::new(&cfg, false, vs.var_builder()).unwrap();
     let b = batch(&cfg, 4, 1);
-    let mut opt = FusedAdamW::new(vs.vars(), candle_nn::ParamsAdamW { lr: 5e-3, ..Default::default() }).unwrap();
+    // 5e-3 (this test's rate before the reference grid was concatenated and the diffusion made
+    // relative to it) stalls at about 60 % of the start; 1e-3 and 2e-3 reach 5 % by step 150.
+    let mut opt = FusedAdamW::new(vs.vars(), candle_nn::ParamsAdamW { lr: 2e-3, ..Default::default() }).unwrap();
     let mut first = None;
     let mut reached = None;
     for s in 0..300 {
