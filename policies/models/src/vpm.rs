@@ -121,7 +121,10 @@ impl VpmConfig {
             clip_stride: 4,
             sample_margin: 64,
             uncond_ratio: 0.0,
-            snr_gamma: None,
+            // The authors' min-SNR γ 5. Weighing every timestep alike (v-loss = (SNR + 1) × x₀-loss)
+            // gave the lowest noise levels ~180× the weight of the highest: at 2,250 steps the
+            // model ignored the human frames (x₀ PSNR the same without them) and moved no arm.
+            snr_gamma: Some(5.0),
             noise_offset: 0.05,
             feature_block: 0,
             reference_concat: true,

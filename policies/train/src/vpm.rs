@@ -54,7 +54,7 @@ impl TrainConfig {
         match stage {
             Stage::Image => Self {
                 stage,
-                steps: 5000,
+                steps: 3000,
                 batch: 8,
                 lr: 2e-4,
                 warmup: 200,
@@ -68,10 +68,10 @@ impl TrainConfig {
             },
             Stage::Video => Self {
                 stage,
-                steps: 600,
+                steps: 300,
                 batch: 2,
                 lr: 1e-4,
-                warmup: 60,
+                warmup: 30,
                 min_lr_ratio: 0.1,
                 weight_decay: 1e-2,
                 grad_clip: 1.0,
