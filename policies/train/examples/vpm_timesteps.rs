@@ -1,6 +1,7 @@
 //! Per-timestep diagnostic of a VPM checkpoint on a dataset (use the validation set): for fixed
-//! timesteps, the v-prediction MSE and the PSNR of the implied x₀ against the target frame, beside
-//! the PSNR of the reference frame itself.
+//! timesteps, the v-prediction MSE and the PSNR of the implied x₀ against the target frame (also
+//! with the human frames zeroed, and with another sample's human frames), beside the PSNR of the
+//! reference frame itself.
 //! `cargo run --release -p h2r-train --example vpm_timesteps -- CHECKPOINT_DIR DATASET_DIR`
 
 use anyhow::Result;
@@ -38,6 +39,12 @@ fn main() -> Result<()> {
     println!("reference vs target PSNR {:.2} dB", psnr(&r0, &frame)?);
     let reference = vpm.reference(&batch.reference)?;
     let behavior = vpm.behavior(&batch.human, &batch.human_first, 1)?;
+    // Another sample's human frames (the batch rolled by one): what the human's motion adds.
+    let roll = |x: &Tensor| -> Result<Tensor> {
+        let n = x.dim(0)?;
+        Ok(Tensor::cat(&[x.narrow(0, 1, n - 1)?, x.narrow(0, 0, 1)?], 0)?)
+    };
+    let behavior_other = vpm.behavior(&roll(&batch.human)?, &roll(&batch.human_first)?, 1)?;
     let n = x0.dim(0)?;
     for &t in &[999usize, 950, 800, 600, 400, 200, 100, 30, 5] {
         let noise = rng.randn(x0.dims(), &dev)?;
@@ -48,18 +55,19 @@ fn main() -> Result<()> {
         let out = vpm.denoise(&xt, &tf, &reference, &behavior, 1, h2r_models::unet::Stop::Output)?.output.unwrap();
         let mse = (&out - &target)?.sqr()?.mean_all()?.to_scalar::<f32>()?;
         let (x0_hat, _) = vpm.schedule.split(&xt, &out, t)?;
-        // Without the human: zero behaviour features.
-        let out0 = vpm
-            .denoise(&xt, &tf, &reference, &behavior.zeros_like()?, 1, h2r_models::unet::Stop::Output)?
-            .output
-            .unwrap();
-        let (x0_nh, _) = vpm.schedule.split(&xt, &out0, t)?;
+        // Without the human (zero behaviour features), and with another sample's human frames.
+        let with = |b: &Tensor| -> Result<Tensor> {
+            let out = vpm.denoise(&xt, &tf, &reference, b, 1, h2r_models::unet::Stop::Output)?.output.unwrap();
+            Ok(vpm.schedule.split(&xt, &out, t)?.0)
+        };
+        let x0_nh = with(&behavior.zeros_like()?)?;
+        let x0_other = with(&behavior_other)?;
         println!(
-            "t {t:4}  abar {:.4}  v-mse {mse:.4}  x0 PSNR {:.2} dB  (no human {:.2})  x_t PSNR {:.2}",
+            "t {t:4}  abar {:.4}  v-mse {mse:.4}  x0 PSNR {:.2} dB  (no human {:.2}, another's human {:.2})",
             vpm.schedule.alpha_bar(t)?,
             psnr(&abs(&x0_hat)?, &frame)?,
             psnr(&abs(&x0_nh)?, &frame)?,
-            psnr(&xt, &x0)?
+            psnr(&abs(&x0_other)?, &frame)?
         );
     }
     println!("behavior feature abs mean {:.5}", behavior.abs()?.mean_all()?.to_scalar::<f32>()?);

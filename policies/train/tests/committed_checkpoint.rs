@@ -1,6 +1,7 @@
 //! The committed `cpu` VPM checkpoint (`assets/checkpoints/vpm_cpu`): it loads with today's code,
 //! its config is today's `cpu` preset, its weights are f16, its provenance keeps training and
-//! validation apart from the scored seeds, and it predicts finite frames.
+//! validation apart from the scored seeds, and it predicts finite frames. Ignored until a
+//! checkpoint passes `h2r predict`'s held-out test and is committed there.
 
 #![allow(clippy::unwrap_used)]
 
@@ -17,6 +18,7 @@ fn dir() -> PathBuf {
 }
 
 #[test]
+#[ignore = "no cpu checkpoint is committed yet: none has passed its held-out test (issue 17)"]
 fn the_committed_checkpoint_is_the_cpu_preset_in_f16_with_its_provenance() {
     let d = dir();
     let weights = d.join("model.safetensors");
@@ -33,8 +35,7 @@ fn the_committed_checkpoint_is_the_cpu_preset_in_f16_with_its_provenance() {
     assert_eq!(cfg.train, TrainConfig::cpu(Stage::Video), "the checkpoint's training config is not today's cpu preset");
     assert!(vpm.temporal, "the committed checkpoint is the video stage's");
 
-    let meta: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(d.join("meta.json")).unwrap()).unwrap();
+    let meta: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(d.join("meta.json")).unwrap()).unwrap();
     assert_eq!(meta["stage"], "video");
     assert_eq!(meta["parameters"].as_u64().unwrap() as usize, params.count());
     assert_eq!(meta["dataset"]["seeds"], serde_json::json!([100]));
@@ -48,6 +49,7 @@ fn the_committed_checkpoint_is_the_cpu_preset_in_f16_with_its_provenance() {
 }
 
 #[test]
+#[ignore = "no cpu checkpoint is committed yet: none has passed its held-out test (issue 17)"]
 fn the_committed_checkpoint_predicts_finite_frames_in_range() {
     let (vpm, cfg, _) = load_vpm(&dir()).unwrap();
     let (w, h) = (cfg.vpm.width, cfg.vpm.height);
