@@ -55,6 +55,12 @@ pub struct VpmConfig {
     pub uncond_ratio: f64,
     /// Min-SNR loss weighting γ (the authors': 5); `None` weighs every timestep alike.
     pub snr_gamma: Option<f64>,
+    /// Weigh each sample's loss so that it is the MSE of the implied x₀ (v-loss × 1/(SNR + 1)),
+    /// which gives every noise level the same weight in x₀ terms, the noisiest included (where
+    /// only the human frames can tell where the arm goes). Not the authors'; overrides
+    /// `snr_gamma`. Off in every preset: tried on 2026-12-16 (see the README).
+    #[serde(default)]
+    pub x0_loss: bool,
     /// Offset noise: this times one normal draw per frame and channel is added to the noise (the
     /// authors': 0.05).
     pub noise_offset: f64,
@@ -73,6 +79,13 @@ pub struct VpmConfig {
     /// noise level), and DDIM samples were colour noise. The paper preset does not.
     #[serde(default)]
     pub residual: bool,
+    /// Also feed each human frame's coded grid to the ST-UNet's input (a 3×3 convolution to the
+    /// first width, added after `conv_in`: the same as concatenating the grid to its input), so
+    /// the hand is pixel-aligned with the frame it drives (not in Human2Robot; the behavior
+    /// extractors stay). Off in every preset: tried on 2026-12-16, it did not make the model use
+    /// the human frames within 500 steps (see the README).
+    #[serde(default)]
+    pub human_concat: bool,
     /// Fast custom ops or candle's reference ops.
     #[serde(default)]
     pub kernels: Kernels,
@@ -125,10 +138,12 @@ impl VpmConfig {
             // gave the lowest noise levels ~180× the weight of the highest: at 2,250 steps the
             // model ignored the human frames (x₀ PSNR the same without them) and moved no arm.
             snr_gamma: Some(5.0),
+            x0_loss: false,
             noise_offset: 0.05,
             feature_block: 0,
             reference_concat: true,
             residual: true,
+            human_concat: false,
             kernels: Kernels::Fast,
         }
     }
@@ -190,10 +205,12 @@ impl VpmConfig {
             sample_margin: 64,
             uncond_ratio: 0.1,
             snr_gamma: Some(5.0),
+            x0_loss: false,
             noise_offset: 0.05,
             feature_block: 0,
             reference_concat: false,
             residual: false,
+            human_concat: false,
             kernels: Kernels::Fast,
         }
     }
@@ -295,6 +312,8 @@ pub struct Vpm {
     pub pose_guider: BehaviorExtractor,
     pub pose_guider2: BehaviorExtractor,
     pub image_encoder: ReferenceEncoder,
+    /// With [`VpmConfig::human_concat`]: the human frame's grid to the ST-UNet's first width.
+    pub human_in: Option<h2r_nn::Conv2d>,
     pub schedule: NoiseSchedule,
     /// Whether the ST-UNet has its motion modules (the video stage).
     pub temporal: bool,
@@ -333,6 +352,12 @@ impl Vpm {
             pose_guider: BehaviorExtractor::new(&cfg.behavior, k, vb.pp("pose_guider"))?,
             pose_guider2: BehaviorExtractor::new(&cfg.behavior, k, vb.pp("pose_guider2"))?,
             image_encoder: ReferenceEncoder::new(&cfg.reference, k, vb.pp("image_encoder"))?,
+            human_in: if cfg.human_concat {
+                let c0 = cfg.unet.block_out_channels[0];
+                Some(h2r_nn::Conv2d::new(vb.pp("human_conv_in"), cfg.codec.channels(), c0, 3, 1, 1)?)
+            } else {
+                None
+            },
             schedule: NoiseSchedule::new(&cfg.schedule)?,
             temporal,
         })
@@ -382,7 +407,10 @@ impl Vpm {
         }
         let a = self.pose_guider.forward(human)?;
         let b = repeat_frames(&self.pose_guider2.forward(human_first)?, frames)?;
-        a + b
+        match &self.human_in {
+            Some(conv) => (a + b)? + conv.forward(&self.codec.encode(human)?, self.cfg.kernels)?,
+            None => a + b,
+        }
     }
 
     /// One ST-UNet call on noisy grids `z [clips·frames, C, h, w]` at one timestep per frame.
@@ -445,6 +473,22 @@ impl Vpm {
         let out = self.denoise(&xt, &tf, &reference, &behavior, frames, Stop::Output)?;
         let Some(out) = out.output else { bail!("vpm: the UNet stopped early") };
         let err = (out - target)?.sqr()?.flatten_from(1)?.mean(1)?;
+        if self.cfg.x0_loss {
+            // x̂₀ − x₀ = −√(1 − ᾱ)(v̂ − v) = −√((1 − ᾱ)/ᾱ)(ε̂ − ε): the x₀ error's square is
+            // (1 − ᾱ) times v's, (1 − ᾱ)/ᾱ times ε's.
+            let wts: Vec<f32> = t
+                .iter()
+                .map(|&t| {
+                    let a = self.schedule.alpha_bar(t)?;
+                    Ok(match self.cfg.schedule.prediction_type {
+                        PredictionType::VPrediction => 1.0 - a,
+                        PredictionType::Epsilon => (1.0 - a) / a.max(1e-12),
+                        PredictionType::Sample => 1.0,
+                    } as f32)
+                })
+                .collect::<Result<_>>()?;
+            return (err * Tensor::from_vec(wts, n, dev)?)?.mean_all();
+        }
         match self.cfg.snr_gamma {
             None => err.mean_all(),
             Some(g) => {

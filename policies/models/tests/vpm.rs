@@ -45,6 +45,7 @@ fn presets_have_the_stated_shapes() {
     let cfg = VpmConfig::cpu();
     let vs = VarStore::new(0, &dev);
     let vpm = Vpm::new(&cfg, true, vs.var_builder()).unwrap();
+    eprintln!("cpu preset: {} parameters with the motion modules", vs.count());
     let b = zeros_batch(&cfg, 1, 8, &dev).unwrap();
     let r = vpm.reference(&b.reference).unwrap();
     assert_eq!(r.context.dims(), &[1, 1, 128]);
@@ -69,6 +70,22 @@ fn presets_have_the_stated_shapes() {
     assert!(d < 1e-5, "zero residual decodes to the reference ({d})");
     // The paper preset has neither addition.
     assert!(!VpmConfig::paper().reference_concat && !VpmConfig::paper().residual);
+    // The human grid fed to the ST-UNet's input and the x₀-weighted loss (options of no preset).
+    {
+        let mut cfg = VpmConfig::tiny();
+        cfg.human_concat = true;
+        cfg.x0_loss = true;
+        let vs = VarStore::new(0, &dev);
+        let vpm = Vpm::new(&cfg, false, vs.var_builder()).unwrap();
+        assert_eq!(vpm.human_in.as_ref().unwrap().weight.dims(), &[48, 48, 3, 3]);
+        let b = batch(&cfg, 2, 1);
+        let loss = vpm.loss(&b, &mut Rng::new(4)).unwrap();
+        assert!(loss.to_scalar::<f32>().unwrap().is_finite());
+        let grads = loss.backward().unwrap();
+        let w = vs.named().into_iter().find(|(n, _)| n == "human_conv_in.weight").unwrap().1;
+        let g = grads.get(w.as_tensor()).unwrap().abs().unwrap().sum_all().unwrap().to_scalar::<f32>().unwrap();
+        assert!(g > 0.0, "the human grid's convolution gets a gradient");
+    }
     let noise = vpm.noise(8, &mut Rng::new(1), &dev).unwrap();
     let f = vpm.features(&r, &beh, &noise, 8).unwrap();
     assert_eq!(f.dims(), &[8, 128, 8, 14]);
