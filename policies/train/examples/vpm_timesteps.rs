@@ -4,7 +4,7 @@
 //! reference frame itself.
 //! `cargo run --release -p h2r-train --example vpm_timesteps -- CHECKPOINT_DIR DATASET_DIR`
 
-use anyhow::Result;
+use anyhow::{bail, Context, Result};
 use candle_core::{Device, Tensor};
 use h2r_nn::{Rng, TensorRng};
 use h2r_train::frames::{draw_sample, make_batch, FrameSet, Stage};
@@ -17,6 +17,9 @@ fn psnr(a: &Tensor, b: &Tensor) -> Result<f64> {
 
 fn main() -> Result<()> {
     let args: Vec<String> = std::env::args().collect();
+    if args.len() != 3 {
+        bail!("usage: vpm_timesteps CHECKPOINT_DIR DATASET_DIR (use the validation set)");
+    }
     let (vpm, cfg, _) = h2r_train::vpm::load_vpm(std::path::Path::new(&args[1]))?;
     let set = FrameSet::load(std::path::Path::new(&args[2]), cfg.vpm.width, cfg.vpm.height, false)?;
     let dev = Device::Cpu;
@@ -52,12 +55,18 @@ fn main() -> Result<()> {
         let xt = vpm.schedule.add_noise(&x0, &noise, &ts)?;
         let target = vpm.schedule.target(&x0, &noise, &ts)?;
         let tf = vec![t as f32; n];
-        let out = vpm.denoise(&xt, &tf, &reference, &behavior, 1, h2r_models::unet::Stop::Output)?.output.unwrap();
+        let out = vpm
+            .denoise(&xt, &tf, &reference, &behavior, 1, h2r_models::unet::Stop::Output)?
+            .output
+            .context("the UNet stopped early")?;
         let mse = (&out - &target)?.sqr()?.mean_all()?.to_scalar::<f32>()?;
         let (x0_hat, _) = vpm.schedule.split(&xt, &out, t)?;
         // Without the human (zero behaviour features), and with another sample's human frames.
         let with = |b: &Tensor| -> Result<Tensor> {
-            let out = vpm.denoise(&xt, &tf, &reference, b, 1, h2r_models::unet::Stop::Output)?.output.unwrap();
+            let out = vpm
+                .denoise(&xt, &tf, &reference, b, 1, h2r_models::unet::Stop::Output)?
+                .output
+                .context("the UNet stopped early")?;
             Ok(vpm.schedule.split(&xt, &out, t)?.0)
         };
         let x0_nh = with(&behavior.zeros_like()?)?;
