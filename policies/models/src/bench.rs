@@ -31,15 +31,8 @@ pub struct VpmBench {
 }
 
 fn random_batch(cfg: &VpmConfig, clips: usize, frames: usize, rng: &mut Rng, dev: &Device) -> Result<VpmBatch> {
-    let mut f = |n: usize| -> Result<candle_core::Tensor> {
+    crate::vpm::batch_of(clips, frames, |n| {
         rng.randn(&[n, 3, cfg.height, cfg.width], dev)?.affine(0.2, 0.5)?.clamp(0f32, 1f32)
-    };
-    Ok(VpmBatch {
-        reference: f(clips)?,
-        human: f(clips * frames)?,
-        human_first: f(clips)?,
-        target: f(clips * frames)?,
-        frames,
     })
 }
 

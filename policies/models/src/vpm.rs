@@ -75,7 +75,7 @@ pub struct VpmConfig {
     /// Diffuse the difference between each target frame's grid and the reference frame's (so "no
     /// change" is the zero grid) and add the reference back to the sample (not in Human2Robot).
     /// The `cpu` preset sets it: on absolute frames, 1,500 steps left the implied x₀ below the
-    /// reference frame's own PSNR at every timestep (the background had to be re-learned at each
+    /// reference frame's own PSNR at every timestep from 30 up (the background had to be re-learned at each
     /// noise level), and DDIM samples were colour noise. The paper preset does not.
     #[serde(default)]
     pub residual: bool,
@@ -136,7 +136,7 @@ impl VpmConfig {
             uncond_ratio: 0.0,
             // The authors' min-SNR γ 5. Weighing every timestep alike (v-loss = (SNR + 1) × x₀-loss)
             // gave the lowest noise levels ~180× the weight of the highest: at 2,250 steps the
-            // model ignored the human frames (x₀ PSNR the same without them) and moved no arm.
+            // model ignored the human frames (x₀ PSNR within 0.3 dB without them) and moved no arm.
             snr_gamma: Some(5.0),
             x0_loss: false,
             noise_offset: 0.05,
@@ -473,39 +473,32 @@ impl Vpm {
         let out = self.denoise(&xt, &tf, &reference, &behavior, frames, Stop::Output)?;
         let Some(out) = out.output else { bail!("vpm: the UNet stopped early") };
         let err = (out - target)?.sqr()?.flatten_from(1)?.mean(1)?;
-        if self.cfg.x0_loss {
-            // x̂₀ − x₀ = −√(1 − ᾱ)(v̂ − v) = −√((1 − ᾱ)/ᾱ)(ε̂ − ε): the x₀ error's square is
-            // (1 − ᾱ) times v's, (1 − ᾱ)/ᾱ times ε's.
-            let wts: Vec<f32> = t
-                .iter()
-                .map(|&t| {
-                    let a = self.schedule.alpha_bar(t)?;
-                    Ok(match self.cfg.schedule.prediction_type {
-                        PredictionType::VPrediction => 1.0 - a,
-                        PredictionType::Epsilon => (1.0 - a) / a.max(1e-12),
-                        PredictionType::Sample => 1.0,
-                    } as f32)
-                })
-                .collect::<Result<_>>()?;
-            return (err * Tensor::from_vec(wts, n, dev)?)?.mean_all();
-        }
-        match self.cfg.snr_gamma {
-            None => err.mean_all(),
-            Some(g) => {
-                let wts: Vec<f32> = t
-                    .iter()
-                    .map(|&t| {
-                        let snr = self.schedule.snr(t)?;
-                        let m = snr.min(g);
-                        Ok(match self.cfg.schedule.prediction_type {
-                            PredictionType::VPrediction => m / (snr + 1.0),
-                            PredictionType::Epsilon => m / snr.max(1e-12),
-                            PredictionType::Sample => m,
-                        } as f32)
-                    })
-                    .collect::<Result<_>>()?;
-                (err * Tensor::from_vec(wts, n, dev)?)?.mean_all()
+        // One weight per sample: the x₀-MSE's (`x0_loss`), min-SNR's, or none.
+        let pt = self.cfg.schedule.prediction_type;
+        let weight = |t: usize| -> Result<Option<f32>> {
+            if self.cfg.x0_loss {
+                // x̂₀ − x₀ = −√(1 − ᾱ)(v̂ − v) = −√((1 − ᾱ)/ᾱ)(ε̂ − ε): the x₀ error's square is
+                // (1 − ᾱ) times v's, (1 − ᾱ)/ᾱ times ε's.
+                let a = self.schedule.alpha_bar(t)?;
+                return Ok(Some(match pt {
+                    PredictionType::VPrediction => 1.0 - a,
+                    PredictionType::Epsilon => (1.0 - a) / a.max(1e-12),
+                    PredictionType::Sample => 1.0,
+                } as f32));
             }
+            let Some(g) = self.cfg.snr_gamma else { return Ok(None) };
+            let snr = self.schedule.snr(t)?;
+            let m = snr.min(g);
+            Ok(Some(match pt {
+                PredictionType::VPrediction => m / (snr + 1.0),
+                PredictionType::Epsilon => m / snr.max(1e-12),
+                PredictionType::Sample => m,
+            } as f32))
+        };
+        let wts: Option<Vec<f32>> = t.iter().map(|&t| weight(t)).collect::<Result<Vec<_>>>()?.into_iter().collect();
+        match wts {
+            None => err.mean_all(),
+            Some(w) => (err * Tensor::from_vec(w, n, dev)?)?.mean_all(),
         }
     }
 
@@ -617,14 +610,18 @@ impl Vpm {
     }
 }
 
-/// A batch of zeros of the preset's frame size (for shape tests and benchmarks).
-pub fn zeros_batch(cfg: &VpmConfig, clips: usize, frames: usize, device: &Device) -> Result<VpmBatch> {
-    let f = |n: usize| Tensor::zeros((n, 3, cfg.height, cfg.width), DType::F32, device);
+/// A batch of `clips` clips of `frames` frames whose tensors `make(n)` gives (`n` frames each).
+pub fn batch_of(clips: usize, frames: usize, mut make: impl FnMut(usize) -> Result<Tensor>) -> Result<VpmBatch> {
     Ok(VpmBatch {
-        reference: f(clips)?,
-        human: f(clips * frames)?,
-        human_first: f(clips)?,
-        target: f(clips * frames)?,
+        reference: make(clips)?,
+        human: make(clips * frames)?,
+        human_first: make(clips)?,
+        target: make(clips * frames)?,
         frames,
     })
+}
+
+/// A batch of zeros of the preset's frame size (for shape tests and benchmarks).
+pub fn zeros_batch(cfg: &VpmConfig, clips: usize, frames: usize, device: &Device) -> Result<VpmBatch> {
+    batch_of(clips, frames, |n| Tensor::zeros((n, 3, cfg.height, cfg.width), DType::F32, device))
 }
