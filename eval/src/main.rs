@@ -287,6 +287,10 @@ enum TrainWhat {
         /// Continue the run in --out from its last checkpoint.
         #[arg(long)]
         resume: bool,
+        /// VPM settings in place of the preset's: an earlier run's config.toml (its [vpm] table)
+        /// or a bare VPM settings file, edited to try a variant. Training settings stay the preset's.
+        #[arg(long)]
+        vpm_config: Option<PathBuf>,
         /// Override the preset's step count.
         #[arg(long)]
         steps: Option<usize>,
@@ -660,6 +664,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                     sd15,
                     out,
                     resume,
+                    vpm_config,
                     steps,
                     batch,
                     checkpoint_every,
@@ -677,6 +682,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 sd15,
                 out: out.clone(),
                 resume,
+                vpm_config,
                 steps,
                 batch,
                 checkpoint_every,

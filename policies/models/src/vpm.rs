@@ -86,6 +86,18 @@ pub struct VpmConfig {
     /// the human frames within 500 steps (see the README).
     #[serde(default)]
     pub human_concat: bool,
+    /// Training timesteps are drawn uniformly from `timestep_min..num_train_timesteps` (0 in
+    /// every preset: the whole schedule). A probe: at the noisiest timesteps only the human frames
+    /// can tell where the arm goes, so a run trained there alone shows whether the network can
+    /// learn to read them at all.
+    #[serde(default)]
+    pub timestep_min: usize,
+    /// Motion-weighted loss: each element of the coded grid where the target frame differs from
+    /// the reference frame by more than 0.1 (on [−1, 1]) weighs `1 + motion_weight` (0: plain
+    /// mean). The arm's motion is a few dozen of the 7,168 pixels of a 112×64 frame, the only part
+    /// the human frames can explain; this puts the loss where they matter.
+    #[serde(default)]
+    pub motion_weight: f64,
     /// Fast custom ops or candle's reference ops.
     #[serde(default)]
     pub kernels: Kernels,
@@ -134,16 +146,23 @@ impl VpmConfig {
             clip_stride: 4,
             sample_margin: 64,
             uncond_ratio: 0.0,
-            // The authors' min-SNR γ 5. Weighing every timestep alike (v-loss = (SNR + 1) × x₀-loss)
-            // gave the lowest noise levels ~180× the weight of the highest: at 2,250 steps the
-            // model ignored the human frames (x₀ PSNR within 0.3 dB without them) and moved no arm.
+            // The authors' min-SNR γ 5 is kept for the record, but `x0_loss` overrides it: min-SNR
+            // gives the noisiest timestep (SNR 0) no weight at all, and there only the human frames
+            // can tell where the arm goes; uniform v-loss gave the lowest noise levels ~180× the
+            // weight of the highest. Neither, alone, made the model read the human frames.
             snr_gamma: Some(5.0),
-            x0_loss: false,
+            x0_loss: true,
             noise_offset: 0.05,
             feature_block: 0,
             reference_concat: true,
             residual: true,
-            human_concat: false,
+            // The human frame pixel-aligned with the robot frame it drives, and the loss put on
+            // the pixels that move: with both, 500 steps at the noisiest timestep alone made the
+            // model read the human frames (another sample's human frames cost 2.8 dB of x₀ PSNR
+            // on validation); without the motion weight, 500 such steps left it at 0.02 dB.
+            human_concat: true,
+            timestep_min: 0,
+            motion_weight: 20.0,
             kernels: Kernels::Fast,
         }
     }
@@ -211,6 +230,8 @@ impl VpmConfig {
             reference_concat: false,
             residual: false,
             human_concat: false,
+            timestep_min: 0,
+            motion_weight: 0.0,
             kernels: Kernels::Fast,
         }
     }
@@ -262,6 +283,16 @@ impl VpmConfig {
         }
         if self.clip_frames == 0 || self.clip_stride == 0 {
             bail!("vpm config: clip_frames and clip_stride must be positive");
+        }
+        if !(self.motion_weight >= 0.0 && self.motion_weight.is_finite()) {
+            bail!("vpm config: motion_weight must be a finite number >= 0, not {}", self.motion_weight);
+        }
+        if self.timestep_min >= self.schedule.num_train_timesteps {
+            bail!(
+                "vpm config: timestep_min {} leaves no timestep of the {} in the schedule",
+                self.timestep_min,
+                self.schedule.num_train_timesteps
+            );
         }
         if let Some(t) = &self.unet.temporal {
             if self.clip_frames > t.max_frames {
@@ -448,6 +479,14 @@ impl Vpm {
         if frames == 0 || n % frames != 0 {
             bail!("vpm: {n} target frames do not split into clips of {frames}");
         }
+        // Where the target differs from the reference (for the motion-weighted loss).
+        let moved = if self.cfg.motion_weight > 0.0 {
+            let r = repeat_frames(&self.codec.encode(&batch.reference)?, frames)?;
+            let m = (&x0 - r)?.abs()?.gt(0.1)?.to_dtype(DType::F32)?;
+            Some(((m * self.cfg.motion_weight)? + 1.0)?)
+        } else {
+            None
+        };
         let x0 = match self.base(&batch.reference, frames)? {
             Some(b) => (x0 - b)?,
             None => x0,
@@ -455,7 +494,8 @@ impl Vpm {
         let clips = n / frames;
         let dev = x0.device();
         let steps = self.schedule.len() as u64;
-        let t_clip: Vec<usize> = (0..clips).map(|_| rng.below(steps) as usize).collect();
+        let lo = (self.cfg.timestep_min as u64).min(steps - 1);
+        let t_clip: Vec<usize> = (0..clips).map(|_| (lo + rng.below(steps - lo)) as usize).collect();
         let t: Vec<usize> = t_clip.iter().flat_map(|&t| std::iter::repeat_n(t, frames)).collect();
         let mut noise = rng.randn(&[n, c, h, w], dev)?;
         if self.cfg.noise_offset > 0.0 {
@@ -472,7 +512,12 @@ impl Vpm {
         let tf: Vec<f32> = t.iter().map(|&t| t as f32).collect();
         let out = self.denoise(&xt, &tf, &reference, &behavior, frames, Stop::Output)?;
         let Some(out) = out.output else { bail!("vpm: the UNet stopped early") };
-        let err = (out - target)?.sqr()?.flatten_from(1)?.mean(1)?;
+        let err = (out - target)?.sqr()?;
+        let err = match &moved {
+            Some(m) => (err * m)?,
+            None => err,
+        };
+        let err = err.flatten_from(1)?.mean(1)?;
         // One weight per sample: the x₀-MSE's (`x0_loss`), min-SNR's, or none.
         let pt = self.cfg.schedule.prediction_type;
         let weight = |t: usize| -> Result<Option<f32>> {

@@ -290,3 +290,63 @@ fn the_paper_preset_at_full_size_runs_a_forward_pass() {
         .unwrap();
     assert_eq!(f.dims(), &[2, 1280, 8, 14], "F_VPM: 1280 x 14x8 per frame, the authors' features");
 }
+
+/// Frames of one blob each, at `xs[i]` (a fraction of the width), on a fixed background.
+fn blob_frames(cfg: &VpmConfig, xs: &[f32]) -> Tensor {
+    let (w, h) = (cfg.width, cfg.height);
+    let mut v = vec![0f32; xs.len() * 3 * w * h];
+    for (i, &fx) in xs.iter().enumerate() {
+        let (cx, cy) = (fx * w as f32, 0.5 * h as f32);
+        for c in 0..3 {
+            for y in 0..h {
+                for x in 0..w {
+                    let d = ((x as f32 - cx).powi(2) + (y as f32 - cy).powi(2)) / 8.0;
+                    v[((i * 3 + c) * h + y) * w + x] = 0.3 + 0.1 * c as f32 + 0.6 * (-d).exp();
+                }
+            }
+        }
+    }
+    Tensor::from_vec(v, (xs.len(), 3, h, w), &Device::Cpu).unwrap_or_else(|e| panic!("{e}"))
+}
+
+#[test]
+#[allow(clippy::unwrap_used)]
+fn the_human_frames_reach_the_prediction() {
+    // Every sample has the same reference frame; the target's blob sits where the human frame's
+    // does. Only the human frames can tell the samples apart, so the loss at the noisiest
+    // timestep can fall only through the behavior extractor (the paper's path, no human_concat).
+    let dev = Device::Cpu;
+    let mut cfg = VpmConfig::tiny();
+    cfg.timestep_min = cfg.schedule.num_train_timesteps - 1;
+    cfg.x0_loss = true;
+    cfg.noise_offset = 0.0;
+    let vs = VarStore::new(5, &dev);
+    let vpm = Vpm::new(&cfg, false, vs.var_builder()).unwrap();
+    let xs = [0.15f32, 0.35, 0.55, 0.75, 0.9, 0.25];
+    let n = xs.len();
+    let rolled: Vec<f32> = (0..n).map(|i| xs[(i + 1) % n]).collect();
+    let reference = blob_frames(&cfg, &vec![0.5; n]);
+    let make = |human: &[f32]| VpmBatch {
+        reference: reference.clone(),
+        human: blob_frames(&cfg, human),
+        human_first: blob_frames(&cfg, &vec![0.5; n]),
+        target: blob_frames(&cfg, &xs),
+        frames: 1,
+    };
+    let (matched, mismatched) = (make(&xs), make(&rolled));
+    let mut opt = FusedAdamW::new(vs.vars(), candle_nn::ParamsAdamW { lr: 2e-3, ..Default::default() }).unwrap();
+    let loss = |b: &VpmBatch| vpm.loss(b, &mut Rng::new(7)).unwrap();
+    let start = loss(&matched).to_scalar::<f32>().unwrap();
+    for s in 0..150 {
+        let l = loss(&matched);
+        opt.backward_step(&l).unwrap();
+        if s % 25 == 0 {
+            eprintln!("step {s}: {}", l.to_scalar::<f32>().unwrap());
+        }
+    }
+    let m = loss(&matched).to_scalar::<f32>().unwrap();
+    let o = loss(&mismatched).to_scalar::<f32>().unwrap();
+    eprintln!("start {start:.5}, matched human {m:.5}, another sample's human {o:.5}");
+    assert!(m < 0.25 * start, "the loss fell only from {start} to {m}");
+    assert!(o > 4.0 * m, "another sample's human frames give {o}, the matched ones {m}: the human frames are unused");
+}

@@ -54,7 +54,7 @@ impl TrainConfig {
         match stage {
             Stage::Image => Self {
                 stage,
-                steps: 3000,
+                steps: 2000,
                 batch: 8,
                 lr: 2e-4,
                 warmup: 200,
@@ -162,6 +162,9 @@ pub struct TrainArgs {
     pub sd15: Option<PathBuf>,
     pub out: PathBuf,
     pub resume: bool,
+    /// A TOML file of VPM settings in place of the preset's: a run's `config.toml` (its `[vpm]`
+    /// table is used) or a bare `VpmConfig`. The preset still names the training settings.
+    pub vpm_config: Option<PathBuf>,
     /// Overrides of the preset's settings.
     pub steps: Option<usize>,
     pub batch: Option<usize>,
@@ -254,12 +257,27 @@ fn truncate_log(path: &Path, step: usize) -> Result<()> {
     h2r_types::fsutil::write_atomic(path, kept.as_bytes()).with_context(|| format!("cannot write {}", path.display()))
 }
 
+/// VPM settings from a TOML file: a run's `config.toml` or a bare `VpmConfig`.
+pub fn read_vpm_config(path: &Path) -> Result<VpmConfig> {
+    let text = std::fs::read_to_string(path).with_context(|| format!("--vpm-config: cannot read {}", path.display()))?;
+    let cfg = match toml::from_str::<RunConfig>(&text) {
+        Ok(run) => run.vpm,
+        Err(_) => toml::from_str::<VpmConfig>(&text)
+            .with_context(|| format!("--vpm-config {}: neither a run's config.toml nor VPM settings", path.display()))?,
+    };
+    cfg.check().with_context(|| format!("--vpm-config {}", path.display()))?;
+    Ok(cfg)
+}
+
 /// Trains (or resumes) one stage. Returns when the run is complete.
 pub fn train_vpm(args: &TrainArgs, on_checkpoint: OnCheckpoint) -> Result<TrainSummary> {
     let started = Instant::now();
     let dev = Device::Cpu;
     h2r_nn::keep_large_allocations();
-    let vpm_cfg = VpmConfig::preset(&args.preset).map_err(|e| anyhow::anyhow!("--preset: {e}"))?;
+    let vpm_cfg = match &args.vpm_config {
+        None => VpmConfig::preset(&args.preset).map_err(|e| anyhow::anyhow!("--preset: {e}"))?,
+        Some(p) => read_vpm_config(p)?,
+    };
     let mut train = TrainConfig::preset(&args.preset, args.stage);
     if let Some(v) = args.steps {
         train.steps = v;
