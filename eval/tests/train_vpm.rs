@@ -232,6 +232,22 @@ fn bad_inputs_get_one_clear_error_and_nothing_is_overwritten() {
     std::fs::write(&cfg, "not = [toml").unwrap();
     let e = h2r_train::vpm::load_vpm(&bad).unwrap_err();
     assert!(format!("{e:#}").contains("config.toml"), "{e:#}");
+    // --vpm-config: a missing file, a file of something else, and settings that do not fit.
+    let e = fails(&train(&tmp.path().join("r3"), &["--vpm-config", "/no/such/vpm.toml"]));
+    assert!(e.contains("--vpm-config") && e.contains("/no/such/vpm.toml"), "{e}");
+    let e = fails(&train(&tmp.path().join("r4"), &["--vpm-config", cfg.to_str().unwrap()]));
+    assert!(e.contains("--vpm-config") && e.contains("neither a run's config.toml"), "{e}");
+    let odd = tmp.path().join("odd.toml");
+    let good = std::fs::read_to_string(run.join("config.toml")).unwrap();
+    std::fs::write(&odd, good.replacen("timestep_min = 0", "timestep_min = 5000", 1)).unwrap();
+    let e = fails(&train(&tmp.path().join("r5"), &["--vpm-config", odd.to_str().unwrap()]));
+    assert!(e.contains("timestep_min 5000"), "{e}");
+    assert!(!tmp.path().join("r5/config.toml").exists(), "nothing written for a refused config");
+    // A run's own config.toml, edited, is taken in place of the preset's.
+    std::fs::write(&odd, good.replacen("motion_weight = 20.0", "motion_weight = 3.0", 1)).unwrap();
+    ok(&train(&tmp.path().join("r6"), &["--vpm-config", odd.to_str().unwrap()]));
+    let written = std::fs::read_to_string(tmp.path().join("r6/config.toml")).unwrap();
+    assert!(written.contains("motion_weight = 3.0"), "{written}");
 }
 
 #[test]

@@ -246,6 +246,40 @@ impl UNet {
     }
 
     /// The index of the last up block with spatial transformers.
+    /// The name prefixes (relative to this network) of the parameters that a call stopped at
+    /// [`Stop::LastAttention`] for the reference bank never reaches: the last transformer block
+    /// after its first norm (the bank records that norm's output) and its output projection, that
+    /// up block's upsampler, the up blocks after it and the output layers. The S-UNet's, so an
+    /// export need not store weights that never train (`tests/vpm.rs` checks the list against the
+    /// gradient).
+    #[must_use]
+    pub fn unused_by_last_attention(&self) -> Vec<String> {
+        let last = self.last_attention_up();
+        let mut out = Vec::new();
+        for (u, block) in self.up.iter().enumerate() {
+            match last {
+                Some(l) if u < l => {}
+                Some(l) if u == l => {
+                    let a = format!("up_blocks.{u}.attentions.{}.", block.attentions.len().saturating_sub(1));
+                    for p in
+                        ["transformer_blocks.0.attn1.", "transformer_blocks.0.norm2.", "transformer_blocks.0.attn2."]
+                            .into_iter()
+                            .chain(["transformer_blocks.0.norm3.", "transformer_blocks.0.ff.", "proj_out."])
+                    {
+                        out.push(format!("{a}{p}"));
+                    }
+                    if block.sampler.is_some() {
+                        out.push(format!("up_blocks.{u}.upsamplers."));
+                    }
+                }
+                _ => out.push(format!("up_blocks.{u}.")),
+            }
+        }
+        out.push("conv_norm_out.".into());
+        out.push("conv_out.".into());
+        out
+    }
+
     fn last_attention_up(&self) -> Option<usize> {
         self.up.iter().rposition(|b| !b.attentions.is_empty())
     }

@@ -617,6 +617,16 @@ impl Vpm {
         rng.randn(&[n, self.cfg.codec.channels(), self.cfg.height / f, self.cfg.width / f], device)
     }
 
+    /// Whether a parameter is one that no call of the model reaches: the S-UNet's layers after
+    /// its last transformer block (it runs only that far). They keep their initial values, and
+    /// exports leave them out.
+    #[must_use]
+    pub fn is_unused_param(&self, name: &str) -> bool {
+        name.strip_prefix("reference_unet.").is_some_and(|local| {
+            self.reference_unet.unused_by_last_attention().iter().any(|p| local.starts_with(p.as_str()))
+        })
+    }
+
     /// Whether a parameter belongs to the motion modules (the video stage trains only those).
     #[must_use]
     pub fn is_temporal_param(name: &str) -> bool {

@@ -312,11 +312,20 @@ fn blob_frames(cfg: &VpmConfig, xs: &[f32]) -> Tensor {
 #[test]
 #[allow(clippy::unwrap_used)]
 fn the_human_frames_reach_the_prediction() {
+    // Both paths: the behavior extractors alone (the paper's) and with the human grid concatenated.
+    for human_concat in [false, true] {
+        human_frames_reach_the_prediction(human_concat);
+    }
+}
+
+#[allow(clippy::unwrap_used)]
+fn human_frames_reach_the_prediction(human_concat: bool) {
     // Every sample has the same reference frame; the target's blob sits where the human frame's
     // does. Only the human frames can tell the samples apart, so the loss at the noisiest
-    // timestep can fall only through the behavior extractor (the paper's path, no human_concat).
+    // timestep can fall only through them.
     let dev = Device::Cpu;
     let mut cfg = VpmConfig::tiny();
+    cfg.human_concat = human_concat;
     cfg.timestep_min = cfg.schedule.num_train_timesteps - 1;
     cfg.x0_loss = true;
     cfg.noise_offset = 0.0;
@@ -335,18 +344,51 @@ fn the_human_frames_reach_the_prediction() {
     };
     let (matched, mismatched) = (make(&xs), make(&rolled));
     let mut opt = FusedAdamW::new(vs.vars(), candle_nn::ParamsAdamW { lr: 2e-3, ..Default::default() }).unwrap();
-    let loss = |b: &VpmBatch| vpm.loss(b, &mut Rng::new(7)).unwrap();
-    let start = loss(&matched).to_scalar::<f32>().unwrap();
+    // Fresh noise every step (with the same noise each step, the noise itself tells the samples
+    // apart at the noisiest timestep and the model memorises it); scored on noise never trained on.
+    let loss = |b: &VpmBatch, seed: u64| vpm.loss(b, &mut Rng::new(seed)).unwrap();
+    let start = loss(&matched, 7).to_scalar::<f32>().unwrap();
     for s in 0..150 {
-        let l = loss(&matched);
+        let l = loss(&matched, 1000 + s);
         opt.backward_step(&l).unwrap();
         if s % 25 == 0 {
             eprintln!("step {s}: {}", l.to_scalar::<f32>().unwrap());
         }
     }
-    let m = loss(&matched).to_scalar::<f32>().unwrap();
-    let o = loss(&mismatched).to_scalar::<f32>().unwrap();
-    eprintln!("start {start:.5}, matched human {m:.5}, another sample's human {o:.5}");
+    let m = loss(&matched, 7).to_scalar::<f32>().unwrap();
+    let o = loss(&mismatched, 7).to_scalar::<f32>().unwrap();
+    eprintln!("human_concat {human_concat}: start {start:.5}, matched human {m:.5}, another sample's human {o:.5}");
     assert!(m < 0.25 * start, "the loss fell only from {start} to {m}");
     assert!(o > 4.0 * m, "another sample's human frames give {o}, the matched ones {m}: the human frames are unused");
+}
+
+#[test]
+#[allow(clippy::unwrap_used)]
+fn the_unused_parameters_are_exactly_those_the_reference_pass_never_reaches() {
+    // The S-UNet runs to its last transformer block; what `is_unused_param` names gets no gradient
+    // from that pass, and every other S-UNet parameter does (so an export may leave them out).
+    for cfg in [VpmConfig::tiny(), VpmConfig::cpu()] {
+        unused_parameters_get_no_gradient(&cfg);
+    }
+}
+
+#[allow(clippy::unwrap_used)]
+fn unused_parameters_get_no_gradient(cfg: &VpmConfig) {
+    let dev = Device::Cpu;
+    let vs = VarStore::new(11, &dev);
+    let vpm = Vpm::new(cfg, false, vs.var_builder()).unwrap();
+    let r = vpm.reference(&frames(cfg, 1, 0.0)).unwrap();
+    let mut total = r.context.sqr().unwrap().sum_all().unwrap();
+    for b in &r.bank {
+        total = (total + b.sqr().unwrap().sum_all().unwrap()).unwrap();
+    }
+    let grads = total.backward().unwrap();
+    let mut unused = 0;
+    for (name, var) in vs.named().into_iter().filter(|(n, _)| n.starts_with("reference_unet.")) {
+        let reached = grads.get(var.as_tensor()).is_some();
+        assert_eq!(reached, !vpm.is_unused_param(&name), "{name}: reached {reached}");
+        unused += usize::from(!reached);
+    }
+    assert!(unused > 0, "the presets' S-UNets have layers after their last transformer block");
+    assert!(vs.named().iter().all(|(n, _)| n.starts_with("reference_unet.") || !vpm.is_unused_param(n)));
 }

@@ -92,10 +92,16 @@ impl VarStore {
 
     /// Writes all parameters to a safetensors file, by name, converted to `dtype` (an f16 export).
     pub fn save_as(&self, path: &std::path::Path, dtype: DType) -> Result<()> {
+        self.save_selected(path, dtype, |_| true)
+    }
+
+    /// Writes the parameters whose names pass `select` to a safetensors file, converted to `dtype`.
+    pub fn save_selected(&self, path: &std::path::Path, dtype: DType, select: impl Fn(&str) -> bool) -> Result<()> {
         let map = self
             .lock()
             .vars
             .iter()
+            .filter(|(n, _)| select(n))
             .map(|(n, v)| Ok((n.clone(), v.as_tensor().to_dtype(dtype)?)))
             .collect::<Result<std::collections::HashMap<String, Tensor>>>()?;
         candle_core::safetensors::save(&map, path)

@@ -124,15 +124,24 @@ pub fn load(dir: &Path, params: &VarStore) -> Result<(AdamWState, TrainState)> {
     Ok((AdamWState { step: step.first().copied().unwrap_or(0) as usize, moments }, state))
 }
 
-/// Writes the f16 export of a checkpoint's weights with the run's `config.toml` and `meta.json`.
-pub fn export(run: &Path, from: &Path, params: &VarStore, meta: &serde_json::Value) -> Result<PathBuf> {
+/// Writes the f16 export of a checkpoint's weights (all but those `unused` names: parameters
+/// no call reaches) with the run's `config.toml` and `meta.json`.
+pub fn export(
+    run: &Path,
+    from: &Path,
+    params: &VarStore,
+    unused: impl Fn(&str) -> bool,
+    meta: &serde_json::Value,
+) -> Result<PathBuf> {
     let out = run.join("export");
     std::fs::create_dir_all(&out).with_context(|| format!("cannot create {}", out.display()))?;
     let w = from.join("weights.safetensors");
     params.load(&w).with_context(|| format!("cannot load {}", w.display()))?;
     let dst = out.join("model.safetensors");
     let tmp = out.join("model.safetensors.tmp");
-    params.save_as(&tmp, DType::F16).with_context(|| format!("cannot write {}", tmp.display()))?;
+    params
+        .save_selected(&tmp, DType::F16, |n| !unused(n))
+        .with_context(|| format!("cannot write {}", tmp.display()))?;
     std::fs::rename(&tmp, &dst).with_context(|| format!("cannot write {}", dst.display()))?;
     let cfg = run.join("config.toml");
     std::fs::copy(&cfg, out.join("config.toml")).with_context(|| format!("cannot copy {}", cfg.display()))?;

@@ -259,11 +259,13 @@ fn truncate_log(path: &Path, step: usize) -> Result<()> {
 
 /// VPM settings from a TOML file: a run's `config.toml` or a bare `VpmConfig`.
 pub fn read_vpm_config(path: &Path) -> Result<VpmConfig> {
-    let text = std::fs::read_to_string(path).with_context(|| format!("--vpm-config: cannot read {}", path.display()))?;
+    let text =
+        std::fs::read_to_string(path).with_context(|| format!("--vpm-config: cannot read {}", path.display()))?;
     let cfg = match toml::from_str::<RunConfig>(&text) {
         Ok(run) => run.vpm,
-        Err(_) => toml::from_str::<VpmConfig>(&text)
-            .with_context(|| format!("--vpm-config {}: neither a run's config.toml nor VPM settings", path.display()))?,
+        Err(_) => toml::from_str::<VpmConfig>(&text).with_context(|| {
+            format!("--vpm-config {}: neither a run's config.toml nor VPM settings", path.display())
+        })?,
     };
     cfg.check().with_context(|| format!("--vpm-config {}", path.display()))?;
     Ok(cfg)
@@ -353,7 +355,7 @@ pub fn train_vpm(args: &TrainArgs, on_checkpoint: OnCheckpoint) -> Result<TrainS
     if let (Some(init), None) = (&args.init, &resume_from) {
         let w = init_weights(init)?;
         let unused = params
-            .load_matching(&w, |n| !Vpm::is_temporal_param(n))
+            .load_matching(&w, |n| !Vpm::is_temporal_param(n) && !vpm.is_unused_param(n))
             .with_context(|| format!("--init: {} does not fit the {} preset", w.display(), cfg.preset))?;
         if !unused.is_empty() {
             log::warn!("--init {}: {} tensors not used ({}…)", w.display(), unused.len(), unused[0]);
@@ -493,7 +495,7 @@ pub fn train_vpm(args: &TrainArgs, on_checkpoint: OnCheckpoint) -> Result<TrainS
     let from = checkpoint::step_dir(&args.out, best_step);
     let mut m = meta(&state, started.elapsed().as_secs_f64());
     m["exported_step"] = serde_json::json!(best_step);
-    let export = checkpoint::export(&args.out, &from, &params, &m)?;
+    let export = checkpoint::export(&args.out, &from, &params, |n| vpm.is_unused_param(n), &m)?;
     Ok(TrainSummary {
         steps: state.step,
         last_loss,
@@ -553,8 +555,9 @@ pub fn load_vpm(dir: &Path) -> Result<(Vpm, RunConfig, VarStore)> {
     let params = VarStore::new(0, &Device::Cpu);
     let vpm = Vpm::new(&cfg.vpm, cfg.train.stage == Stage::Video, params.var_builder())?;
     let w = weights_file(dir);
+    // The S-UNet's unreached layers are not in exports (and are ignored where a checkpoint has them).
     params
-        .load(&w)
+        .load_matching(&w, |n| !vpm.is_unused_param(n))
         .with_context(|| format!("cannot load {} into the config of {}", w.display(), cfg_path.display()))?;
     Ok((vpm, cfg, params))
 }
