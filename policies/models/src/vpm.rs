@@ -98,6 +98,12 @@ pub struct VpmConfig {
     /// the human frames can explain; this puts the loss where they matter.
     #[serde(default)]
     pub motion_weight: f64,
+    /// The motion weight also on the elements where the model's implied x₀ (detached) differs
+    /// from the reference by more than 0.1: a change drawn where nothing moves costs as much as
+    /// one missed (the target-only weight makes hallucinated change cheap, which DDIM's
+    /// lower-noise steps showed as colour noise over the frame).
+    #[serde(default)]
+    pub motion_weight_predicted: bool,
     /// Fast custom ops or candle's reference ops.
     #[serde(default)]
     pub kernels: Kernels,
@@ -159,10 +165,15 @@ impl VpmConfig {
             // The human frame pixel-aligned with the robot frame it drives, and the loss put on
             // the pixels that move: with both, 500 steps at the noisiest timestep alone made the
             // model read the human frames (another sample's human frames cost 2.8 dB of x₀ PSNR
-            // on validation); without the motion weight, 500 such steps left it at 0.02 dB.
+            // on validation); without the motion weight, 500 such steps left it at 0.02 dB. The
+            // weight also falls where the model draws a change (`motion_weight_predicted`):
+            // weighing only the true changes made false ones cheap, and DDIM samples carried
+            // colour noise over the whole frame (2000 steps: whole-frame PSNR 16.5 dB at 4 DDIM
+            // steps; 500 more steps with the predicted weight: 19.9 dB).
             human_concat: true,
             timestep_min: 0,
             motion_weight: 20.0,
+            motion_weight_predicted: true,
             kernels: Kernels::Fast,
         }
     }
@@ -232,6 +243,7 @@ impl VpmConfig {
             human_concat: false,
             timestep_min: 0,
             motion_weight: 0.0,
+            motion_weight_predicted: false,
             kernels: Kernels::Fast,
         }
     }
@@ -480,14 +492,17 @@ impl Vpm {
             bail!("vpm: {n} target frames do not split into clips of {frames}");
         }
         // Where the target differs from the reference (for the motion-weighted loss).
-        let moved = if self.cfg.motion_weight > 0.0 {
-            let r = repeat_frames(&self.codec.encode(&batch.reference)?, frames)?;
-            let m = (&x0 - r)?.abs()?.gt(0.1)?.to_dtype(DType::F32)?;
-            Some(((m * self.cfg.motion_weight)? + 1.0)?)
+        let r = if self.cfg.motion_weight > 0.0 {
+            Some(repeat_frames(&self.codec.encode(&batch.reference)?, frames)?)
         } else {
             None
         };
-        let x0 = match self.base(&batch.reference, frames)? {
+        let moved = match &r {
+            Some(r) => Some((&x0 - r)?.abs()?.gt(0.1)?),
+            None => None,
+        };
+        let base = self.base(&batch.reference, frames)?;
+        let x0 = match &base {
             Some(b) => (x0 - b)?,
             None => x0,
         };
@@ -512,10 +527,26 @@ impl Vpm {
         let tf: Vec<f32> = t.iter().map(|&t| t as f32).collect();
         let out = self.denoise(&xt, &tf, &reference, &behavior, frames, Stop::Output)?;
         let Some(out) = out.output else { bail!("vpm: the UNet stopped early") };
-        let err = (out - target)?.sqr()?;
-        let err = match &moved {
-            Some(m) => (err * m)?,
-            None => err,
+        let diff = (&out - &target)?;
+        let err = diff.sqr()?;
+        let err = match (&moved, &r) {
+            (Some(m), Some(r)) => {
+                let m = if self.cfg.motion_weight_predicted {
+                    // Where the implied x₀ moves away from the reference too (detached): a change
+                    // drawn where nothing moves costs as much as one missed.
+                    let k = self.schedule.x0_error_coef(&t, &diff)?;
+                    let x0_hat = (&x0 - diff.detach().broadcast_mul(&k)?)?;
+                    let x0_hat = match &base {
+                        Some(b) => (x0_hat + b)?,
+                        None => x0_hat,
+                    };
+                    m.maximum(&(x0_hat - r)?.abs()?.gt(0.1)?)?
+                } else {
+                    m.clone()
+                };
+                (err * ((m.to_dtype(DType::F32)? * self.cfg.motion_weight)? + 1.0)?)?
+            }
+            _ => err,
         };
         let err = err.flatten_from(1)?.mean(1)?;
         // One weight per sample: the x₀-MSE's (`x0_loss`), min-SNR's, or none.

@@ -70,7 +70,7 @@ fn presets_have_the_stated_shapes() {
     assert!(d < 1e-5, "zero residual decodes to the reference ({d})");
     // The paper preset has neither addition.
     assert!(!VpmConfig::paper().reference_concat && !VpmConfig::paper().residual);
-    // The human grid fed to the ST-UNet's input and the x₀-weighted loss (options of no preset).
+    // The human grid fed to the ST-UNet's input and the x₀-weighted loss (the cpu preset's).
     {
         let mut cfg = VpmConfig::tiny();
         cfg.human_concat = true;
@@ -391,4 +391,36 @@ fn unused_parameters_get_no_gradient(cfg: &VpmConfig) {
     }
     assert!(unused > 0, "the presets' S-UNets have layers after their last transformer block");
     assert!(vs.named().iter().all(|(n, _)| n.starts_with("reference_unet.") || !vpm.is_unused_param(n)));
+}
+
+#[test]
+#[allow(clippy::unwrap_used)]
+fn the_motion_weight_falls_on_what_moves() {
+    let dev = Device::Cpu;
+    let loss_with = |weight: f64, predicted: bool, b: &VpmBatch| -> f32 {
+        let mut cfg = VpmConfig::tiny();
+        cfg.motion_weight = weight;
+        cfg.motion_weight_predicted = predicted;
+        let vpm = Vpm::new(&cfg, false, VarStore::new(8, &dev).var_builder()).unwrap();
+        vpm.loss(b, &mut Rng::new(3)).unwrap().to_scalar::<f32>().unwrap()
+    };
+    let cfg = VpmConfig::tiny();
+    // Nothing moves (the target is the reference): the target-only weight changes nothing; the
+    // untrained model's implied x₀ does move, so the predicted-motion weight adds to the loss.
+    let still = VpmBatch {
+        reference: frames(&cfg, 2, 0.0),
+        human: frames(&cfg, 2, 0.5),
+        human_first: frames(&cfg, 2, 0.5),
+        target: frames(&cfg, 2, 0.0),
+        frames: 1,
+    };
+    let plain = loss_with(0.0, false, &still);
+    assert_eq!(loss_with(20.0, false, &still), plain);
+    assert!(loss_with(20.0, true, &still) > 1.5 * plain);
+    // The blob moves: its elements weigh 21×.
+    let moving = VpmBatch { target: frames(&cfg, 2, 0.5), ..still };
+    assert!(loss_with(20.0, false, &moving) > 1.5 * loss_with(0.0, false, &moving));
+    let mut bad = VpmConfig::tiny();
+    bad.motion_weight = f64::NAN;
+    assert!(bad.check().unwrap_err().to_string().contains("motion_weight"));
 }

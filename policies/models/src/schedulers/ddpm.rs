@@ -138,6 +138,16 @@ impl NoiseSchedule {
         }
     }
 
+    /// Per-sample `k` with x̂₀ − x₀ = −k (output − target), as a tensor broadcastable against
+    /// `like`: √(1 − ᾱ) for v, √((1 − ᾱ)/ᾱ) for ε (capped at 1e3 where ᾱ is 0), 1 for x₀.
+    pub fn x0_error_coef(&self, t: &[usize], like: &Tensor) -> Result<Tensor> {
+        match self.cfg.prediction_type {
+            PredictionType::VPrediction => self.coef(t, like, |a| (1.0 - a).sqrt()),
+            PredictionType::Epsilon => self.coef(t, like, |a| ((1.0 - a) / a.max(1e-6)).sqrt().min(1e3)),
+            PredictionType::Sample => self.coef(t, like, |_| 1.0),
+        }
+    }
+
     /// The clean sample and the noise implied by the network's `output` for `x_t` at `t` (every
     /// sample of the batch at the same timestep, as when sampling). `clip_sample` clamps x₀.
     pub fn split(&self, x_t: &Tensor, output: &Tensor, t: usize) -> Result<(Tensor, Tensor)> {
