@@ -19,5 +19,10 @@ fn main() {
             println!("cargo:rerun-if-changed={dir}/{f}");
         }
     }
+    // …and when a tracked source changes without a commit, so that "-dirty" is not left out (a
+    // binary built from edited sources once recorded the clean commit it started from).
+    for d in ["src", "../policies", "../sim", "../scenes", "../assets", "../Cargo.toml"] {
+        println!("cargo:rerun-if-changed={d}");
+    }
     println!("cargo:rerun-if-changed=build.rs");
 }
