@@ -1,7 +1,7 @@
 //! The committed `cpu` VPM checkpoint (`assets/checkpoints/vpm_cpu`): it loads with today's code,
 //! its config is today's `cpu` preset, its weights are f16, its provenance keeps training and
-//! validation apart from the scored seeds, and it predicts finite frames. Ignored until a
-//! checkpoint passes `h2r predict`'s held-out test and is committed there.
+//! validation apart from the scored seeds, and it predicts finite frames. The checkpoint passed
+//! `h2r predict`'s held-out test on seed 300 (README, docs/vpm_metrics_s300.json).
 
 #![allow(clippy::unwrap_used)]
 
@@ -18,7 +18,6 @@ fn dir() -> PathBuf {
 }
 
 #[test]
-#[ignore = "no cpu checkpoint is committed yet: none has passed its held-out test (issue 17)"]
 fn the_committed_checkpoint_is_the_cpu_preset_in_f16_with_its_provenance() {
     let d = dir();
     let weights = d.join("model.safetensors");
@@ -49,7 +48,6 @@ fn the_committed_checkpoint_is_the_cpu_preset_in_f16_with_its_provenance() {
 }
 
 #[test]
-#[ignore = "no cpu checkpoint is committed yet: none has passed its held-out test (issue 17)"]
 fn the_committed_checkpoint_predicts_finite_frames_in_range() {
     let (vpm, cfg, _) = load_vpm(&dir()).unwrap();
     let (w, h) = (cfg.vpm.width, cfg.vpm.height);
