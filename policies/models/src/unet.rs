@@ -245,7 +245,6 @@ impl UNet {
         })
     }
 
-    /// The index of the last up block with spatial transformers.
     /// The name prefixes (relative to this network) of the parameters that a call stopped at
     /// [`Stop::LastAttention`] for the reference bank never reaches: the last transformer block
     /// after its first norm (the bank records that norm's output) and its output projection, that
@@ -280,6 +279,7 @@ impl UNet {
         out
     }
 
+    /// The index of the last up block with spatial transformers.
     fn last_attention_up(&self) -> Option<usize> {
         self.up.iter().rposition(|b| !b.attentions.is_empty())
     }

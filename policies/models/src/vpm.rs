@@ -345,6 +345,10 @@ pub struct VpmBatch {
     pub frames: usize,
 }
 
+/// How far (on the coded grid's [−1, 1] scale) an element must differ from the reference frame's
+/// to count as moved, for [`VpmConfig::motion_weight`].
+const MOTION_THRESHOLD: f64 = 0.1;
+
 /// The VPM (see the module docs).
 #[derive(Debug)]
 pub struct Vpm {
@@ -360,6 +364,8 @@ pub struct Vpm {
     pub schedule: NoiseSchedule,
     /// Whether the ST-UNet has its motion modules (the video stage).
     pub temporal: bool,
+    /// The S-UNet's parameter-name prefixes that no call reaches (see [`Vpm::is_unused_param`]).
+    unused_prefixes: Vec<String>,
 }
 
 /// `[B, ...]` → `[B·frames, ...]`, each row repeated `frames` times in place.
@@ -387,10 +393,13 @@ impl Vpm {
         if temporal && st.temporal.is_none() {
             bail!("vpm: the video stage needs the UNet's temporal settings");
         }
+        let reference_unet = UNet::new(&cfg.unet.spatial(), k, vb.pp("reference_unet"))?;
+        let unused_prefixes =
+            reference_unet.unused_by_last_attention().into_iter().map(|p| format!("reference_unet.{p}")).collect();
         Ok(Self {
             cfg: cfg.clone(),
             codec: Codec::new(&cfg.codec, k, vb.clone())?,
-            reference_unet: UNet::new(&cfg.unet.spatial(), k, vb.pp("reference_unet"))?,
+            reference_unet,
             denoising_unet: UNet::new(&st, k, vb.pp("denoising_unet"))?,
             pose_guider: BehaviorExtractor::new(&cfg.behavior, k, vb.pp("pose_guider"))?,
             pose_guider2: BehaviorExtractor::new(&cfg.behavior, k, vb.pp("pose_guider2"))?,
@@ -403,6 +412,7 @@ impl Vpm {
             },
             schedule: NoiseSchedule::new(&cfg.schedule)?,
             temporal,
+            unused_prefixes,
         })
     }
 
@@ -491,17 +501,15 @@ impl Vpm {
         if frames == 0 || n % frames != 0 {
             bail!("vpm: {n} target frames do not split into clips of {frames}");
         }
-        // Where the target differs from the reference (for the motion-weighted loss).
-        let r = if self.cfg.motion_weight > 0.0 {
-            Some(repeat_frames(&self.codec.encode(&batch.reference)?, frames)?)
-        } else {
-            None
-        };
-        let moved = match &r {
-            Some(r) => Some((&x0 - r)?.abs()?.gt(0.1)?),
-            None => None,
-        };
+        // The reference's grid, once: what a residual target is relative to, and what the
+        // motion-weighted loss measures change against.
         let base = self.base(&batch.reference, frames)?;
+        let r = match (&base, self.cfg.motion_weight > 0.0) {
+            (Some(b), true) => Some(b.clone()),
+            (None, true) => Some(repeat_frames(&self.codec.encode(&batch.reference)?, frames)?),
+            (_, false) => None,
+        };
+        let moved = r.as_ref().map(|r| (&x0 - r)?.abs()?.gt(MOTION_THRESHOLD)).transpose()?;
         let x0 = match &base {
             Some(b) => (x0 - b)?,
             None => x0,
@@ -509,7 +517,7 @@ impl Vpm {
         let clips = n / frames;
         let dev = x0.device();
         let steps = self.schedule.len() as u64;
-        let lo = (self.cfg.timestep_min as u64).min(steps - 1);
+        let lo = self.cfg.timestep_min as u64; // below `steps`: `VpmConfig::check`
         let t_clip: Vec<usize> = (0..clips).map(|_| (lo + rng.below(steps - lo)) as usize).collect();
         let t: Vec<usize> = t_clip.iter().flat_map(|&t| std::iter::repeat_n(t, frames)).collect();
         let mut noise = rng.randn(&[n, c, h, w], dev)?;
@@ -540,7 +548,7 @@ impl Vpm {
                         Some(b) => (x0_hat + b)?,
                         None => x0_hat,
                     };
-                    m.maximum(&(x0_hat - r)?.abs()?.gt(0.1)?)?
+                    m.maximum(&(x0_hat - r)?.abs()?.gt(MOTION_THRESHOLD)?)?
                 } else {
                     m.clone()
                 };
@@ -653,9 +661,7 @@ impl Vpm {
     /// exports leave them out.
     #[must_use]
     pub fn is_unused_param(&self, name: &str) -> bool {
-        name.strip_prefix("reference_unet.").is_some_and(|local| {
-            self.reference_unet.unused_by_last_attention().iter().any(|p| local.starts_with(p.as_str()))
-        })
+        self.unused_prefixes.iter().any(|p| name.starts_with(p.as_str()))
     }
 
     /// Whether a parameter belongs to the motion modules (the video stage trains only those).
