@@ -200,9 +200,10 @@ impl Env {
                 Some(strokes.clone())
             }
         };
+        // A glyph episode's limit follows the glyph's strokes (the task's `glyph_time_limit`).
+        let max_frames = task.episode_max_frames(glyph.as_ref(), self.sim.control_hz);
         let monitor = GoalMonitor::new(&task.goal, &world, glyph);
         let camera = self.camera.camera(&mut episode_rng(spec, "camera"));
-        let max_frames = (task.time_limit_s * f64::from(self.sim.control_hz)).ceil() as u32;
         self.episode = Some(Episode {
             world,
             monitor,

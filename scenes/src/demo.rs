@@ -504,7 +504,16 @@ impl Teleoperator {
         let first = demo.pose(0);
         human.hand = first.clone();
         human.step_frame(&first);
-        let max_frames = ((task.time_limit_s * f64::from(sim.control_hz)).ceil() as u32).max(demo.frames());
+        // The episode's limit, as the robot's (a glyph's follows its strokes), or the whole
+        // demonstration if that is longer.
+        let glyph = match &spec.glyph {
+            None => None,
+            Some(g) => {
+                let set = crate::GlyphSet::bundled().map_err(|e| demo_err!("{e}"))?;
+                Some(set.get(g).cloned().ok_or_else(|| demo_err!("no glyph `{g}` in {}", set.path.display()))?)
+            }
+        };
+        let max_frames = task.episode_max_frames(glyph.as_ref(), sim.control_hz).max(demo.frames());
         Ok(Self {
             human,
             demo,

@@ -26,5 +26,7 @@ pub use library::{objects_file, LibraryObject, ObjectLibrary};
 pub use monitor::{GoalMonitor, PredicateValue};
 pub use predicate::Predicate;
 pub use suite::{episode_set_file, load_suite, suite_names, suites_dir, Suite, SuiteEpisode, SuiteError, SuiteRow};
-pub use task::{load_task, task_names, tasks_dir, Region, Step, TaskError, TaskId, TaskObject, TaskSpec};
+pub use task::{
+    load_task, task_names, tasks_dir, GlyphTimeLimit, Region, Step, TaskError, TaskId, TaskObject, TaskSpec,
+};
 pub use variant::{sample_episode, Variants};

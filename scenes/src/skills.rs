@@ -240,6 +240,27 @@ pub fn pen_runs(
     Ok(lines.iter().flat_map(|l| split_runs(l)).collect())
 }
 
+/// What a glyph's writing takes on the desk: its stroke length and the runs it is drawn in.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct PenPath {
+    /// Total length of the strokes on the desk, metres.
+    pub length_m: f64,
+    /// Stretches drawn without lifting the pen: the strokes split where they turn by more than
+    /// [`SPLIT_TURN_DEG`], as [`pen_runs`] splits them.
+    pub runs: usize,
+}
+
+/// The pen path of writing `strokes` (a glyph in the unit box) in `task`'s `trace_matches` square;
+/// `None` when the task has no such goal.
+#[must_use]
+pub fn glyph_pen_path(task: &TaskSpec, strokes: &[Vec<[f64; 2]>]) -> Option<PenPath> {
+    let (center, size) = find_trace_area(&task.goal)?;
+    let runs: Vec<_> =
+        crate::predicate::glyph_on_desk(strokes, center, size).iter().flat_map(|l| split_runs(l)).collect();
+    let length_m = runs.iter().flat_map(|r| r.windows(2)).map(|w| (w[1][0] - w[0][0]).hypot(w[1][1] - w[0][1])).sum();
+    Some(PenPath { length_m, runs: runs.len() })
+}
+
 /// The tool yaw for each segment of a run: the jaws along the segment (the desk's drag then pushes
 /// the pen into a pad instead of pivoting it between the pads). The first is the one (mod a half
 /// turn) nearest the home pose's yaw 0, turned to in the air; starting from the previous run's yaw

@@ -1,12 +1,15 @@
 //! Task specifications as data (`assets/tasks/*.toml`): objects, placement regions, the goal as
-//! predicates, a time limit and a language instruction.
+//! predicates, a time limit (for glyph episodes, one that follows the glyph's strokes) and a
+//! language instruction.
 
 use std::path::{Path, PathBuf};
 
 use h2r_sim::physics::ObjectSpec;
 use serde::{Deserialize, Serialize};
 
+use crate::glyph::Strokes;
 use crate::predicate::Predicate;
+use crate::skills::{glyph_pen_path, PenPath};
 
 /// A task's name, e.g. `pick_place_cube`.
 #[derive(Clone, Debug, PartialEq, Eq, PartialOrd, Ord, Hash, Serialize, Deserialize)]
@@ -75,8 +78,13 @@ impl TaskObject {
 pub struct TaskSpec {
     pub name: TaskId,
     pub instruction: String,
-    /// Episode time limit, simulated seconds.
+    /// Episode time limit, simulated seconds (for an episode with a glyph, `glyph_time_limit`
+    /// replaces it when set).
     pub time_limit_s: f64,
+    /// The time limit of an episode that writes a glyph, from the glyph's strokes. Only for tasks
+    /// with a `trace_matches` goal. Default: none (such episodes get `time_limit_s`).
+    #[serde(default)]
+    pub glyph_time_limit: Option<GlyphTimeLimit>,
     /// Minimum centre distance between sampled objects, metres. Default 0.12.
     #[serde(default = "default_separation")]
     pub min_separation: f64,
@@ -89,6 +97,46 @@ pub struct TaskSpec {
     /// Default: none.
     #[serde(default)]
     pub instance_objects: Vec<String>,
+}
+
+/// A glyph episode's time limit as `base_s + per_metre_s × L + per_run_s × R`, where `L` is the
+/// glyph's stroke length on the desk (metres, in the `trace_matches` square) and `R` its runs: the
+/// stretches drawn without lifting the pen (each stroke split where it turns sharply, as the
+/// writing skill draws it; see [`crate::skills::glyph_pen_path`]). In task files:
+/// `glyph_time_limit = { base_s = 10.0, per_metre_s = 25.0, per_run_s = 6.5 }`.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct GlyphTimeLimit {
+    /// Seconds every glyph gets, whatever its strokes (reaching and gripping the pen, slack).
+    /// Positive.
+    pub base_s: f64,
+    /// Seconds per metre of stroke on the desk. Not negative.
+    pub per_metre_s: f64,
+    /// Seconds per run (moving to its start in the air, pressing down, lifting; gripping the pen
+    /// again when it slid). Not negative.
+    pub per_run_s: f64,
+}
+
+impl GlyphTimeLimit {
+    /// The limit for a glyph whose pen path is `path`, simulated seconds.
+    #[must_use]
+    pub fn seconds(&self, path: &PenPath) -> f64 {
+        self.base_s + self.per_metre_s * path.length_m + self.per_run_s * path.runs as f64
+    }
+
+    /// The first field out of its range (`base_s` positive, the rates not negative, all finite),
+    /// with what is wrong.
+    fn problem(&self) -> Option<(&'static str, String)> {
+        let fields = [
+            ("base_s", self.base_s, "positive", self.base_s > 0.0),
+            ("per_metre_s", self.per_metre_s, "non-negative", self.per_metre_s >= 0.0),
+            ("per_run_s", self.per_run_s, "non-negative", self.per_run_s >= 0.0),
+        ];
+        fields
+            .into_iter()
+            .find(|(_, v, _, in_range)| !(v.is_finite() && *in_range))
+            .map(|(name, v, range, _)| (name, format!("must be a finite, {range} number of seconds, got {v}")))
+    }
 }
 
 /// One step of a task's demonstration script. In task files: `[[script]]` tables such as
@@ -195,6 +243,17 @@ impl TaskSpec {
         let bad = |field: String, message: String| TaskError::Invalid { path: path.to_owned(), field, message };
         if !(self.time_limit_s > 0.0) {
             return Err(bad("time_limit_s".into(), format!("must be positive, got {}", self.time_limit_s)));
+        }
+        if let Some(g) = &self.glyph_time_limit {
+            if let Some((field, message)) = g.problem() {
+                return Err(bad(format!("glyph_time_limit.{field}"), message));
+            }
+            if !self.writes_glyph() {
+                return Err(bad(
+                    "glyph_time_limit".into(),
+                    "only a task with a `trace_matches` goal has glyph episodes".into(),
+                ));
+            }
         }
         for (i, o) in self.objects.iter().enumerate() {
             let regions =
@@ -317,6 +376,22 @@ impl TaskSpec {
             matches!(p, Predicate::TraceMatches { .. }) || p.children().iter().any(any)
         }
         self.goal.iter().any(any)
+    }
+
+    /// An episode's time limit, simulated seconds: from `glyph_time_limit` and the glyph's pen path
+    /// for an episode writing `glyph` (its strokes in the unit box), else `time_limit_s`.
+    #[must_use]
+    pub fn episode_time_limit_s(&self, glyph: Option<&Strokes>) -> f64 {
+        match (&self.glyph_time_limit, glyph.and_then(|g| glyph_pen_path(self, g))) {
+            (Some(limit), Some(path)) => limit.seconds(&path),
+            _ => self.time_limit_s,
+        }
+    }
+
+    /// [`TaskSpec::episode_time_limit_s`] in control frames at `control_hz` (rounded up).
+    #[must_use]
+    pub fn episode_max_frames(&self, glyph: Option<&Strokes>, control_hz: u32) -> u32 {
+        (self.episode_time_limit_s(glyph) * f64::from(control_hz)).ceil() as u32
     }
 
     /// The object named `name`.

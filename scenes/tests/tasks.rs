@@ -5,6 +5,7 @@
 
 use std::path::Path;
 
+use h2r_scenes::skills::{glyph_pen_path, SkillConfig};
 use h2r_scenes::suite::episode_set_file;
 use h2r_scenes::{
     load_suite, load_task, sample_episode, suite_names, suites_dir, task_names, tasks_dir, Axis, EpisodeSpec, GlyphSet,
@@ -152,6 +153,64 @@ fn glyph_font_covers_capitals_and_digits_and_rejects_empty_glyphs() {
 
 fn task(name: &str) -> TaskSpec {
     load_task(&tasks_dir(), name).unwrap()
+}
+
+#[test]
+fn a_glyphs_time_limit_follows_its_strokes_and_outlasts_the_scripted_writing() {
+    let w = task("write_glyph");
+    let limit = w.glyph_time_limit.expect("write_glyph sets glyph_time_limit");
+    // Longer strokes and more pen lifts get more time; a glyph-less episode keeps `time_limit_s`.
+    let line = |len: f64| vec![vec![[0.1, 0.1], [0.1, 0.1 + len]]];
+    let corner = vec![vec![[0.1, 0.1], [0.1, 0.6], [0.6, 0.6]]];
+    let t = |s: &Vec<Vec<[f64; 2]>>| w.episode_time_limit_s(Some(s));
+    let per_metre = (t(&line(0.8)) - t(&line(0.4))) / (0.4 * 0.08);
+    assert!((per_metre - limit.per_metre_s).abs() < 1e-9, "{per_metre}");
+    assert!((t(&corner) - t(&line(1.0)) - limit.per_run_s).abs() < 1e-9);
+    assert_eq!(w.episode_time_limit_s(None), w.time_limit_s);
+    assert_eq!(task("handwriting_play").episode_time_limit_s(Some(&line(0.5))), task("handwriting_play").time_limit_s);
+    assert_eq!(w.episode_max_frames(Some(&line(0.5)), 30), (t(&line(0.5)) * 30.0).ceil() as u32);
+    // A lower bound of the scripted writing skill's time (SkillConfig): the pen draws at
+    // `write_speed`; each run takes three moves of at least `min_move_s` (to its start, down, up)
+    // and may need a regrip first (setting the pen down and gripping it again: seven more).
+    let c = SkillConfig::default();
+    let per_run_s = (3.0 + 7.0) * c.min_move_s;
+    let glyphs = GlyphSet::bundled().unwrap();
+    let mut longest = ("", 0.0);
+    for (name, strokes) in &glyphs.glyphs {
+        let path = glyph_pen_path(&w, strokes).unwrap();
+        let scripted = path.length_m / c.write_speed + path.runs as f64 * per_run_s;
+        assert!(t(strokes) > scripted + limit.base_s / 2.0, "{name}: {} s for {scripted} s of writing", t(strokes));
+        if scripted > longest.1 {
+            longest = (name, scripted);
+        }
+    }
+    // `8` (13 runs, 29 cm) takes longest; the scripted planner needed up to 73 s for it (seed 1),
+    // more than the old fixed 60 s.
+    assert_eq!(longest.0, "8");
+    assert!(t(&glyphs.glyphs["8"]) > 90.0, "{}", t(&glyphs.glyphs["8"]));
+}
+
+#[test]
+fn bad_glyph_time_limits_name_the_field() {
+    let writing = std::fs::read_to_string(tasks_dir().join("write_glyph.toml")).unwrap();
+    let good = "glyph_time_limit = { base_s = 10.0, per_metre_s = 25.0, per_run_s = 6.5 }";
+    assert!(writing.contains(good), "write_glyph.toml changed its glyph_time_limit line");
+    for (bad, field) in [
+        ("{ base_s = 0.0, per_metre_s = 25.0, per_run_s = 6.5 }", "glyph_time_limit.base_s"),
+        ("{ base_s = 10.0, per_metre_s = -1.0, per_run_s = 6.5 }", "glyph_time_limit.per_metre_s"),
+        ("{ base_s = 10.0, per_metre_s = 25.0, per_run_s = nan }", "glyph_time_limit.per_run_s"),
+        ("{ base_s = 10.0, per_metre_s = 25.0, per_run_s = inf }", "glyph_time_limit.per_run_s"),
+    ] {
+        let e = load_err(&writing.replace(good, &format!("glyph_time_limit = {bad}")));
+        assert!(e.contains(field), "{e}");
+    }
+    let e = load_err(&writing.replace(good, "glyph_time_limit = { base_s = 10.0, per_metre_s = 25.0 }"));
+    assert!(e.contains("per_run_s"), "{e}");
+    let e = load_err(&writing.replace("per_run_s = 6.5 }", "per_run_s = 6.5, per_lift_s = 1.0 }"));
+    assert!(e.contains("per_lift_s"), "{e}");
+    // Only a task that writes a glyph may set one.
+    let e = load_err(&GOOD.replace("time_limit_s = 5.0", &format!("time_limit_s = 5.0\n{good}")));
+    assert!(e.contains("glyph_time_limit") && e.contains("trace_matches"), "{e}");
 }
 
 #[test]
