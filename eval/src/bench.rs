@@ -185,3 +185,93 @@ pub fn run_train_bench_cli(json: bool, steps: usize, reference: bool) -> Result<
     }
     Ok(())
 }
+
+/// What `h2r bench policy --json` prints.
+#[derive(Debug, Serialize)]
+pub struct PolicyBench {
+    pub policy: String,
+    /// Milliseconds per `act` call that returned a chunk (the first call, a warm-up, left out).
+    pub chunk_ms_median: f64,
+    pub chunk_ms_p95: f64,
+    pub chunks: usize,
+    pub frames_per_chunk: f64,
+    /// Simulated seconds per wall second of whole episodes (rendering both videos, physics, the
+    /// policy); `None` when no episode ran.
+    pub realtime_factor: Option<f64>,
+    pub episodes: u32,
+    pub threads: usize,
+}
+
+/// A policy that times its inner policy's `act` calls.
+struct Timed {
+    inner: Box<dyn h2r_policies::Policy>,
+    times: Vec<f64>,
+    actions: usize,
+}
+
+impl h2r_policies::Policy for Timed {
+    fn name(&self) -> &str {
+        self.inner.name()
+    }
+    fn inputs(&self) -> h2r_policies::PolicyInputs {
+        self.inner.inputs()
+    }
+    fn reset(
+        &mut self,
+        ctx: &h2r_policies::EpisodeContext<'_>,
+        p: Option<&h2r_policies::PrivilegedEpisode<'_>>,
+    ) -> Result<(), h2r_policies::PolicyError> {
+        self.inner.reset(ctx, p)
+    }
+    fn act(
+        &mut self,
+        obs: &h2r_policies::Observation<'_>,
+    ) -> Result<Vec<h2r_policies::Action>, h2r_policies::PolicyError> {
+        let t = Instant::now();
+        let a = self.inner.act(obs)?;
+        self.times.push(t.elapsed().as_secs_f64() * 1e3);
+        self.actions += a.len();
+        Ok(a)
+    }
+}
+
+/// Runs `episodes` episodes of push_box (seed 0, the seen axis) with the policy, timing each
+/// action chunk and the whole loop.
+pub fn run_policy_bench(policy: &str, checkpoint: &std::path::Path, episodes: u32) -> Result<PolicyBench> {
+    if episodes == 0 || episodes > 100 {
+        anyhow::bail!("--episodes {episodes} is out of range: use 1 to 100");
+    }
+    let mut env = crate::Env::bundled(true)?;
+    let inner = h2r_policies::make_policy_with(policy, Some(checkpoint), &env.model)?;
+    let mut timed = Timed { inner, times: Vec::new(), actions: 0 };
+    let task = load_task(&tasks_dir(), "push_box")?;
+    let (mut sim_s, started) = (0.0, Instant::now());
+    for i in 0..episodes {
+        let spec = EpisodeSpec::sample(&task, Axis::Seen, i, 0)?;
+        let r = crate::run_episode(&task, &spec, &mut timed, &mut env);
+        if let Some(f) = &r.failure {
+            if !matches!(f, crate::Failure::GoalNotMet | crate::Failure::Timeout) {
+                anyhow::bail!("episode {i}: {f}");
+            }
+        }
+        sim_s += r.duration_s;
+    }
+    let wall = started.elapsed().as_secs_f64();
+    let calls = timed.times.len();
+    let mut t: Vec<f64> = timed.times.iter().skip(1).copied().collect();
+    if t.is_empty() {
+        anyhow::bail!("the policy was asked for no chunk");
+    }
+    t.sort_by(f64::total_cmp);
+    let pick = |q: f64| t[((t.len() - 1) as f64 * q).round() as usize];
+    Ok(PolicyBench {
+        policy: policy.into(),
+        chunk_ms_median: pick(0.5),
+        chunk_ms_p95: pick(0.95),
+        chunks: t.len(),
+        frames_per_chunk: timed.actions as f64 / calls.max(1) as f64,
+        realtime_factor: Some(sim_s / wall.max(1e-9)),
+        episodes,
+        threads: std::thread::available_parallelism().map_or(1, std::num::NonZero::get),
+    })
+}

@@ -9,7 +9,7 @@ use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
 use anyhow::{anyhow, bail, Context, Result};
-use h2r_policies::make_policy;
+use h2r_policies::make_policy_with;
 use h2r_scenes::suite::episode_set_file;
 use h2r_scenes::{
     load_suite, load_task, sample_episode, suites_dir, tasks_dir, Axis, EpisodeSpec, GlyphSet, TaskSpec, Variants,
@@ -28,7 +28,7 @@ use crate::env::Env;
 use crate::frames::FrameFiles;
 use crate::pool::run_ordered;
 use crate::results::{EpisodeSetInfo, Results, RunMeta, GIT_COMMIT};
-use crate::runner::{run_episode_recorded, EpisodeResult, Failure};
+use crate::runner::{run_episode_with_human, EpisodeResult, Failure};
 
 #[derive(Clone, Debug)]
 pub struct EvalOptions {
@@ -41,6 +41,8 @@ pub struct EvalOptions {
     /// Glyphs for tasks that write one; empty: the suite's (or H and R).
     pub glyphs: Vec<String>,
     pub policy: String,
+    /// The learned policy's trained weights (`--checkpoint DIR`).
+    pub checkpoint: Option<PathBuf>,
     /// Episodes per row; `None`: 50 for a task, the suite's count (20) for a suite.
     pub episodes: Option<u32>,
     pub seed: u64,
@@ -66,6 +68,22 @@ pub struct EvalOptions {
     pub shard: Option<Shard>,
     /// Write `.rrd` recordings of these episodes.
     pub rerun: Option<RerunSelection>,
+    /// Whose human demonstration a policy that reads it gets (a control; default its own).
+    pub human_video: HumanVideoSource,
+}
+
+/// Whose human demonstration each episode's policy is shown.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "snake_case")]
+pub enum HumanVideoSource {
+    /// The episode's own (how the paper tests).
+    #[default]
+    Own,
+    /// The next episode's of the same task (wrapping): the same task, another placement and, on
+    /// the designated-object tasks, possibly another target.
+    NextEpisode,
+    /// The episode at the same place in the next task's rows (wrapping): another task's demonstration.
+    OtherTask,
 }
 
 impl EvalOptions {
@@ -80,6 +98,7 @@ impl EvalOptions {
             axis: Axis::Seen,
             glyphs: Vec::new(),
             policy: policy.into(),
+            checkpoint: None,
             episodes: None,
             seed: 0,
             out: out.to_owned(),
@@ -96,6 +115,7 @@ impl EvalOptions {
             overwrite: false,
             shard: None,
             rerun: None,
+            human_video: HumanVideoSource::Own,
         }
     }
 }
@@ -161,6 +181,12 @@ pub struct RunManifest {
     /// FNV-1a 64 of the camera spec, the URDF path and the tasks folder.
     pub setup_hash: String,
     pub shard: Option<Shard>,
+    /// The learned policy's weights (`Policy::checkpoint`: the decoder's and VPM's hashes).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub policy_checkpoint: Option<String>,
+    /// A control run's source of the human videos (absent: each episode's own).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub human_video: Option<HumanVideoSource>,
 }
 
 impl RunManifest {
@@ -277,6 +303,45 @@ struct Job {
     task: Arc<TaskSpec>,
     spec: EpisodeSpec,
     group: Option<String>,
+    /// Whose human demonstration the policy gets, when not the episode's own.
+    human_from: Option<(Arc<TaskSpec>, EpisodeSpec)>,
+}
+
+/// Sets each job's `human_from` for a control run.
+fn assign_human_videos(jobs: &mut [Job], source: HumanVideoSource) {
+    if source == HumanVideoSource::Own {
+        return;
+    }
+    let mut tasks: Vec<String> = Vec::new();
+    for j in jobs.iter() {
+        if !tasks.contains(&j.task.name.0) {
+            tasks.push(j.task.name.0.clone());
+        }
+    }
+    let of_task = |name: &str, jobs: &[Job]| -> Vec<usize> {
+        jobs.iter().enumerate().filter(|(_, j)| j.task.name.0 == name).map(|(i, _)| i).collect()
+    };
+    let picks: Vec<Option<usize>> = (0..jobs.len())
+        .map(|i| {
+            let own = of_task(&jobs[i].task.name.0, jobs);
+            let k = own.iter().position(|&x| x == i)?;
+            match source {
+                HumanVideoSource::Own => None,
+                HumanVideoSource::NextEpisode => (own.len() > 1).then(|| own[(k + 1) % own.len()]),
+                HumanVideoSource::OtherTask => {
+                    let t = tasks.iter().position(|n| *n == jobs[i].task.name.0)?;
+                    if tasks.len() < 2 {
+                        return None;
+                    }
+                    let other = of_task(&tasks[(t + 1) % tasks.len()], jobs);
+                    Some(other[k % other.len()])
+                }
+            }
+        })
+        .collect();
+    for (i, p) in picks.into_iter().enumerate() {
+        jobs[i].human_from = p.map(|p| (jobs[p].task.clone(), jobs[p].spec.clone()));
+    }
 }
 
 /// The episodes of a suite: its committed set when the run asks for the committed one (the suite's
@@ -311,7 +376,12 @@ fn suite_jobs(
     };
     let jobs = eps
         .into_iter()
-        .map(|e| Job { task: tasks[e.row].clone(), spec: e.spec, group: Some(suite.rows[e.row].group.clone()) })
+        .map(|e| Job {
+            task: tasks[e.row].clone(),
+            spec: e.spec,
+            group: Some(suite.rows[e.row].group.clone()),
+            human_from: None,
+        })
         .collect();
     Ok((jobs, use_committed, glyphs, episodes))
 }
@@ -406,7 +476,7 @@ pub fn run_eval(opts: &EvalOptions) -> Result<Results> {
     let variants = Variants::bundled()?;
     let glyph_set = GlyphSet::bundled()?;
     // Episodes per row: --episodes, else the suite file's count, else 50 for a single task.
-    let (jobs, set_name, glyphs, episodes): (Vec<Job>, String, Vec<String>, u32) = if opts.suite.is_some() {
+    let (mut jobs, set_name, glyphs, episodes): (Vec<Job>, String, Vec<String>, u32) = if opts.suite.is_some() {
         let (jobs, committed, glyphs, per_row) = suite_jobs(opts, &dir, &variants, &glyph_set)?;
         let name = if committed { opts.suite.clone().unwrap_or_default() } else { "sampled".into() };
         (jobs, name, glyphs, per_row)
@@ -424,11 +494,12 @@ pub fn run_eval(opts: &EvalOptions) -> Result<Results> {
         for g in &glyphs {
             for i in 0..episodes {
                 let spec = sample_episode(&task, opts.axis, i, opts.seed, &variants, g.as_deref())?;
-                jobs.push(Job { task: task.clone(), spec, group: None });
+                jobs.push(Job { task: task.clone(), spec, group: None, human_from: None });
             }
         }
         (jobs, "sampled".into(), glyphs.into_iter().flatten().collect(), episodes)
     };
+    assign_human_videos(&mut jobs, opts.human_video);
     if let Some(sh) = opts.shard {
         if sh.count as usize > jobs.len() {
             bail!("--shard {sh}: the episode set has only {} episodes, fewer than {} shards", jobs.len(), sh.count);
@@ -444,7 +515,7 @@ pub fn run_eval(opts: &EvalOptions) -> Result<Results> {
         );
     }
     // The policy name is checked before any work starts.
-    let probe_policy = make_policy(&opts.policy, &model)?;
+    let probe_policy = make_policy_with(&opts.policy, opts.checkpoint.as_deref(), &model)?;
     let inputs = probe_policy.inputs();
     let checkpoint = probe_policy.checkpoint();
     drop(probe_policy);
@@ -494,6 +565,8 @@ pub fn run_eval(opts: &EvalOptions) -> Result<Results> {
         episode_set: episode_set.clone(),
         setup_hash: format!("{:016x}", fnv1a(&setup)),
         shard: opts.shard,
+        policy_checkpoint: checkpoint.clone(),
+        human_video: (opts.human_video != HumanVideoSource::Own).then_some(opts.human_video),
     };
     // This shard's jobs, as (index in the set, job).
     let mine: Vec<(usize, &Job)> =
@@ -546,7 +619,7 @@ pub fn run_eval(opts: &EvalOptions) -> Result<Results> {
     let mut successes = done.iter().filter(|r| r.success).count();
     let adapter = std::sync::Mutex::new(if render { None } else { Some("none".to_string()) });
     let make_worker = || -> Result<Worker> {
-        let policy = make_policy(&opts.policy, &model)?;
+        let policy = make_policy_with(&opts.policy, opts.checkpoint.as_deref(), &model)?;
         let renderer = if render { Some(Renderer::new()?) } else { None };
         if let (Some(r), Ok(mut a)) = (&renderer, adapter.lock()) {
             a.get_or_insert_with(|| r.adapter().to_string());
@@ -568,16 +641,18 @@ pub fn run_eval(opts: &EvalOptions) -> Result<Results> {
             if record {
                 let dir = opts.rerun.as_ref().map(|r| r.dir.clone()).unwrap_or_default();
                 let rec = w.rerun.get_or_insert_with(|| RerunRecorder::new(Target::Dir(dir)));
-                let r = run_episode_recorded(
+                let r = run_episode_with_human(
                     &job.task,
                     &job.spec,
+                    job.human_from.as_ref().map(|(t, s)| (t.as_ref(), s)),
                     w.policy.as_mut(),
                     &mut w.env,
                     &mut (&mut w.files, &mut *rec),
                 );
                 rec.take_error().map_or(Ok(r), Err)
             } else {
-                Ok(run_episode_recorded(&job.task, &job.spec, w.policy.as_mut(), &mut w.env, &mut w.files))
+                let human = job.human_from.as_ref().map(|(t, s)| (t.as_ref(), s));
+                Ok(run_episode_with_human(&job.task, &job.spec, human, w.policy.as_mut(), &mut w.env, &mut w.files))
             }
         }));
         match outcome {
@@ -591,7 +666,7 @@ pub fn run_eval(opts: &EvalOptions) -> Result<Results> {
                     .cloned()
                     .or_else(|| panic.downcast_ref::<&str>().map(|s| (*s).to_string()))
                     .unwrap_or_else(|| "unknown panic".into());
-                w.policy = make_policy(&opts.policy, &w.env.model)?;
+                w.policy = make_policy_with(&opts.policy, opts.checkpoint.as_deref(), &w.env.model)?;
                 Ok(EpisodeResult::failed(&job.spec, Failure::Panic(text)))
             }
         }
@@ -670,6 +745,8 @@ mod tests {
             episode_set: EpisodeSetInfo { name: "basic".into(), episodes: 280, hash: "00".into() },
             setup_hash: "11".into(),
             shard: None,
+            policy_checkpoint: None,
+            human_video: None,
         }
     }
 
@@ -699,6 +776,7 @@ mod tests {
                 task: task.clone(),
                 spec: EpisodeSpec::sample(&task, Axis::Seen, i, 0).unwrap(),
                 group: None,
+                human_from: None,
             })
             .collect();
         let refs: Vec<&Job> = jobs.iter().collect();

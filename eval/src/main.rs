@@ -38,9 +38,17 @@ enum Command {
         /// Glyphs for writing tasks, e.g. H,R [default: the suite's, else H,R].
         #[arg(long, value_delimiter = ',')]
         glyphs: Vec<String>,
-        /// Policy name.
+        /// Policy name: scripted, retarget (privileged references) or h2r (learned; needs --checkpoint).
         #[arg(long, default_value = "scripted")]
         policy: String,
+        /// The learned policy's trained decoder folder (config.toml, model.safetensors, meta.json;
+        /// its VPM is found by the path and hash it records), e.g. assets/checkpoints/h2r_cpu.
+        #[arg(long)]
+        checkpoint: Option<PathBuf>,
+        /// Whose human demonstration a policy that reads it is shown: own (the episode's), or a
+        /// control: next-episode (the same task's next episode) or other-task (another task's).
+        #[arg(long, value_enum, default_value = "own")]
+        human_video: h2r_eval::eval_run::HumanVideoSource,
         /// Episodes per task row (1–100000) [default: 50 for --task, the suite's (20) for --suite].
         #[arg(long)]
         episodes: Option<u32>,
@@ -310,6 +318,43 @@ enum TrainWhat {
         #[arg(long, hide = true)]
         stop_after: Option<usize>,
     },
+    /// Human2Robot's action decoder (Video Former + diffusion-transformer head, EDM) on a frozen
+    /// VPM's one-step features, cached on disk in --out/features.
+    Decoder {
+        /// The trained VPM (video stage): an export folder such as assets/checkpoints/vpm_cpu.
+        #[arg(long)]
+        vpm: PathBuf,
+        /// The training dataset (seen-axis episodes; refused if it holds a committed episode).
+        #[arg(long)]
+        dataset: PathBuf,
+        /// The validation dataset (another seed): checkpoint selection and all tuning.
+        #[arg(long)]
+        validation: PathBuf,
+        /// Model size: cpu, paper or tiny (tests).
+        #[arg(long, default_value = "cpu")]
+        preset: String,
+        /// The run folder (new or empty; with --resume, the interrupted run).
+        #[arg(long)]
+        out: PathBuf,
+        /// Continue the run in --out from its last checkpoint.
+        #[arg(long)]
+        resume: bool,
+        /// Override the preset's step count.
+        #[arg(long)]
+        steps: Option<usize>,
+        /// Override the preset's batch size.
+        #[arg(long)]
+        batch: Option<usize>,
+        /// Override the checkpoint interval (steps).
+        #[arg(long)]
+        checkpoint_every: Option<usize>,
+        /// Override the validation interval (steps).
+        #[arg(long)]
+        val_every: Option<usize>,
+        /// Stop after this many steps, as an interrupted run would (for trying --resume).
+        #[arg(long, hide = true)]
+        stop_after: Option<usize>,
+    },
 }
 
 #[derive(Subcommand, Debug)]
@@ -371,6 +416,21 @@ enum BenchWhat {
         #[arg(long, default_value_t = 5)]
         steps: usize,
     },
+    /// A learned policy's time per action chunk (median and p95 over rendered observations of
+    /// a real episode) and the closed-loop eval's real-time factor on a few episodes.
+    Policy {
+        /// Print one JSON object `{"chunk_ms_median", "chunk_ms_p95", "realtime_factor", ...}`.
+        #[arg(long)]
+        json: bool,
+        #[arg(long, default_value = "h2r")]
+        policy: String,
+        /// The trained decoder folder.
+        #[arg(long)]
+        checkpoint: PathBuf,
+        /// Episodes of push_box (seed 0, seen) run and timed.
+        #[arg(long, default_value_t = 2)]
+        episodes: u32,
+    },
     /// Render frames per second for shadows + 4x MSAA, 4x MSAA alone and neither, one and two
     /// cameras per frame.
     Render {
@@ -419,6 +479,8 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             axis,
             glyphs,
             policy,
+            checkpoint,
+            human_video,
             episodes,
             seed,
             out,
@@ -449,6 +511,8 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 glyphs,
                 suites_dir,
                 policy,
+                checkpoint,
+                human_video,
                 episodes,
                 seed,
                 out: out.clone(),
@@ -709,6 +773,55 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             eprintln!("loss curve {}/loss.png, log {}/losses.jsonl", out.display(), out.display());
             Ok(())
         }
+        Command::Train {
+            what:
+                TrainWhat::Decoder {
+                    vpm,
+                    dataset,
+                    validation,
+                    preset,
+                    out,
+                    resume,
+                    steps,
+                    batch,
+                    checkpoint_every,
+                    val_every,
+                    stop_after,
+                },
+        } => {
+            let args = h2r_train::decoder::DecoderArgs {
+                vpm,
+                dataset,
+                validation,
+                preset,
+                out: out.clone(),
+                resume,
+                steps,
+                batch,
+                checkpoint_every,
+                val_every,
+                assets: h2r_sim::assets_dir(),
+                commit: h2r_eval::results::GIT_COMMIT.into(),
+                progress: true,
+                stop_after,
+            };
+            let mut hook = |run: &std::path::Path| h2r_eval::train_cmd::draw_loss_curve(run);
+            let s = h2r_train::decoder::train_decoder(&args, &mut hook)?;
+            if s.export.as_os_str().is_empty() {
+                eprintln!("stopped at step {} (--stop-after); continue with --resume", s.steps);
+                return Ok(());
+            }
+            let best = s.best_val.map_or("none".to_string(), |(l, st)| format!("{l:.1} mm at step {st}"));
+            eprintln!(
+                "trained {} steps in {:.0} s this session (last loss {:.5}, best validation position error {best}); export in {}",
+                s.steps,
+                s.wall_s,
+                s.last_loss,
+                s.export.display()
+            );
+            eprintln!("loss curve {}/loss.png, log {}/losses.jsonl", out.display(), out.display());
+            Ok(())
+        }
         Command::Predict { checkpoint, dataset, episodes, out, steps, min_mask_change, grid_clips, validation } => {
             if steps == 0 || steps > 1000 {
                 anyhow::bail!("--steps {steps} is out of range: use 1 to 1000");
@@ -755,6 +868,25 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                     r.video_step_ms, r.video_batch, r.clip_frames
                 );
                 println!("  features    {:8.1} ms  (one clip, batch 1)", r.features_ms);
+            }
+            Ok(())
+        }
+        Command::Bench { what: BenchWhat::Policy { json, policy, checkpoint, episodes } } => {
+            let r = h2r_eval::bench::run_policy_bench(&policy, &checkpoint, episodes)?;
+            if json {
+                println!("{}", serde_json::to_string(&r)?);
+            } else {
+                println!("{} ({}) on {} threads:", r.policy, checkpoint.display(), r.threads);
+                println!(
+                    "  per action chunk  median {:.1} ms, p95 {:.1} ms ({} chunks of {} control frames)",
+                    r.chunk_ms_median, r.chunk_ms_p95, r.chunks, r.frames_per_chunk
+                );
+                if let Some(f) = r.realtime_factor {
+                    println!(
+                        "  closed-loop eval  {f:.2}x real time ({} episodes of push_box, rendering both videos)",
+                        r.episodes
+                    );
+                }
             }
             Ok(())
         }

@@ -196,9 +196,23 @@ pub fn run_episode_recorded(
     env: &mut Env,
     rec: &mut dyn Recorder,
 ) -> EpisodeResult {
+    run_episode_with_human(task, spec, None, policy, env, rec)
+}
+
+/// [`run_episode_recorded`], handing a policy that reads the human video the demonstration of
+/// another episode (`human_from`: its task and spec) in place of this one's: the control that
+/// shows whether a policy reads the human video at all.
+pub fn run_episode_with_human(
+    task: &TaskSpec,
+    spec: &EpisodeSpec,
+    human_from: Option<(&TaskSpec, &EpisodeSpec)>,
+    policy: &mut dyn Policy,
+    env: &mut Env,
+    rec: &mut dyn Recorder,
+) -> EpisodeResult {
     let mut result = EpisodeResult { failure: None, ..EpisodeResult::failed(spec, Failure::Timeout) };
     // Setup: a failure here ends the episode before its first frame, with no verdict.
-    if let Err(f) = start_episode(task, spec, policy, env, rec, &mut result) {
+    if let Err(f) = start_episode(task, spec, human_from, policy, env, rec, &mut result) {
         result.failure = Some(f);
         return result;
     }
@@ -230,6 +244,7 @@ pub fn run_episode_recorded(
 fn start_episode(
     task: &TaskSpec,
     spec: &EpisodeSpec,
+    human_from: Option<(&TaskSpec, &EpisodeSpec)>,
     policy: &mut dyn Policy,
     env: &mut Env,
     rec: &mut dyn Recorder,
@@ -237,9 +252,21 @@ fn start_episode(
 ) -> Result<(), Failure> {
     let inputs = policy.inputs();
     env.observe_for(&inputs);
+    let human_video = match human_from {
+        Some((t, s)) if inputs.human_video => {
+            // The other episode's demonstration, in its own scene; then this episode's scene.
+            env.reset(t, s)?;
+            Some(env.human_video()?)
+        }
+        _ => None,
+    };
     env.reset(task, spec)?;
     result.predicates = env.predicates()?;
-    let human_video = if inputs.human_video { Some(env.human_video()?) } else { None };
+    let human_video = match human_video {
+        Some(v) => Some(v),
+        None if inputs.human_video => Some(env.human_video()?),
+        None => None,
+    };
     let ctx = EpisodeContext {
         instruction: inputs.instruction.then_some(task.instruction.as_str()),
         human_video: human_video.as_ref(),

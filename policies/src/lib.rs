@@ -20,4 +20,4 @@ pub use h2r_policy::{
     PrivilegedState, Proprio,
 };
 pub use h2r_policy_reference::{retarget, scripted, RetargetPolicy, ScriptedPolicy};
-pub use registry::{make_policy, UnknownPolicy, POLICY_NAMES};
+pub use registry::{make_policy, make_policy_with, MakePolicyError, UnknownPolicy, LEARNED_POLICIES, POLICY_NAMES};

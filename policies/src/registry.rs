@@ -1,6 +1,7 @@
 //! Policies by name: the one registry the command line, the workers and the tests build policies
 //! from.
 
+use std::path::Path;
 use std::sync::Arc;
 
 use h2r_policy::Policy;
@@ -10,16 +11,52 @@ use h2r_sim::physics::SimConfig;
 use h2r_sim::robot::RobotModel;
 
 /// Every policy name [`make_policy`] knows, sorted.
-pub const POLICY_NAMES: &[&str] = &["retarget", "scripted"];
+pub const POLICY_NAMES: &[&str] = &["h2r", "retarget", "scripted"];
 
-/// A fresh policy instance by name. `model` is the robot the episodes run with (the retargeting
-/// calibrates against it).
-pub fn make_policy(name: &str, model: &Arc<RobotModel>) -> Result<Box<dyn Policy>, UnknownPolicy> {
-    match name {
-        "scripted" => Ok(Box::new(ScriptedPolicy::new(SkillConfig::default()))),
-        "retarget" => Ok(Box::new(RetargetPolicy::new(model.clone(), SimConfig::default()))),
-        _ => Err(UnknownPolicy { name: name.into(), known: POLICY_NAMES.join(", ") }),
+/// The policies that load trained weights (`--checkpoint DIR`).
+pub const LEARNED_POLICIES: &[&str] = &["h2r"];
+
+/// A fresh policy instance by name (one without weights). `model` is the robot the episodes run
+/// with (the retargeting calibrates against it).
+pub fn make_policy(name: &str, model: &Arc<RobotModel>) -> Result<Box<dyn Policy>, MakePolicyError> {
+    make_policy_with(name, None, model)
+}
+
+/// A fresh policy instance by name, loading `checkpoint` for the learned ones.
+pub fn make_policy_with(
+    name: &str,
+    checkpoint: Option<&Path>,
+    model: &Arc<RobotModel>,
+) -> Result<Box<dyn Policy>, MakePolicyError> {
+    let learned = LEARNED_POLICIES.contains(&name);
+    match (checkpoint, learned) {
+        (None, true) => return Err(MakePolicyError::NeedsCheckpoint(name.into())),
+        (Some(c), false) if POLICY_NAMES.contains(&name) => {
+            return Err(MakePolicyError::NoWeights { name: name.into(), checkpoint: c.display().to_string() })
+        }
+        _ => {}
     }
+    match (name, checkpoint) {
+        ("scripted", _) => Ok(Box::new(ScriptedPolicy::new(SkillConfig::default()))),
+        ("retarget", _) => Ok(Box::new(RetargetPolicy::new(model.clone(), SimConfig::default()))),
+        ("h2r", Some(dir)) => h2r_train::policy::H2rPolicy::load(dir)
+            .map(|p| Box::new(p) as Box<dyn Policy>)
+            .map_err(|e| MakePolicyError::Load(format!("{e:#}"))),
+        _ => Err(MakePolicyError::Unknown(UnknownPolicy { name: name.into(), known: POLICY_NAMES.join(", ") })),
+    }
+}
+
+/// Why [`make_policy_with`] gave no policy.
+#[derive(Debug, thiserror::Error)]
+pub enum MakePolicyError {
+    #[error(transparent)]
+    Unknown(#[from] UnknownPolicy),
+    #[error("policy `{0}` is learned: give its trained weights with --checkpoint DIR")]
+    NeedsCheckpoint(String),
+    #[error("policy `{name}` has no weights; --checkpoint {checkpoint} is for the learned policies")]
+    NoWeights { name: String, checkpoint: String },
+    #[error("{0}")]
+    Load(String),
 }
 
 /// A policy name [`make_policy`] does not know.
@@ -41,11 +78,15 @@ mod tests {
         sorted.sort_unstable();
         assert_eq!(sorted, POLICY_NAMES);
         let model = Arc::new(h2r_sim::robot::load_urdf(&h2r_sim::xarm7_urdf()).expect("the bundled URDF"));
-        for name in POLICY_NAMES {
+        for name in POLICY_NAMES.iter().filter(|n| !LEARNED_POLICIES.contains(n)) {
             let p = make_policy(name, &model).expect("a known name");
             assert_eq!(p.name(), *name);
         }
         let e = make_policy("nope", &model).err().map(|e| e.to_string()).unwrap_or_default();
-        assert_eq!(e, "unknown policy `nope`; known policies: retarget, scripted");
+        assert_eq!(e, "unknown policy `nope`; known policies: h2r, retarget, scripted");
+        let e = make_policy("h2r", &model).err().map(|e| e.to_string()).unwrap_or_default();
+        assert!(e.contains("--checkpoint"), "{e}");
+        let e = make_policy_with("h2r", Some(Path::new("/nonexistent/dec")), &model).err().map(|e| e.to_string());
+        assert!(e.unwrap_or_default().contains("/nonexistent/dec"));
     }
 }

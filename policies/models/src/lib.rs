@@ -8,6 +8,8 @@
 //! - [`vpm`]: Human2Robot's video prediction model, built of [`unet`] (diffusers' UNet layout with
 //!   reference attention and AnimateDiff motion modules, from [`blocks`]), [`behavior_extractor`]
 //!   and a frame [`codec`] (exact pixel-unshuffle, or SD's VAE from [`vae`]);
+//! - [`decoder`]: the action decoder (Video Former and diffusion-transformer head, EDM) that
+//!   samples action chunks from the VPM's features;
 //! - [`bench`]: the VPM's step and feature-pass times (`h2r bench vpm`).
 
 #![forbid(unsafe_code)]
@@ -16,6 +18,7 @@ pub mod behavior_extractor;
 pub mod bench;
 pub mod blocks;
 pub mod codec;
+pub mod decoder;
 pub mod schedulers;
 pub mod unet;
 pub mod vae;

@@ -6,11 +6,17 @@
 //!   from them;
 //! - [`checkpoint`]: checkpoints (f32 weights, optimiser moments, the step that is the data
 //!   cursor), exact resume, f16 exports;
-//! - [`vpm`]: the video prediction model's image and video stages (`h2r train vpm`).
+//! - [`vpm`]: the video prediction model's image and video stages (`h2r train vpm`);
+//! - [`actions`], [`decoder`]: the action decoder's action parametrisation, feature cache and
+//!   training on the frozen VPM (`h2r train decoder`);
+//! - [`policy`]: the trained Human2Robot policy behind the harness's `Policy` seam (`--policy h2r`).
 
 #![forbid(unsafe_code)]
 
+pub mod actions;
 pub mod checkpoint;
+pub mod decoder;
 pub mod frames;
+pub mod policy;
 pub mod provenance;
 pub mod vpm;

@@ -239,7 +239,7 @@ fn stage_name(s: Stage) -> &'static str {
 }
 
 /// Keeps the lines of `losses.jsonl` of steps before `step` (a resume rewrites what came after).
-fn truncate_log(path: &Path, step: usize) -> Result<()> {
+pub(crate) fn truncate_log(path: &Path, step: usize) -> Result<()> {
     if !path.exists() {
         return Ok(());
     }
@@ -505,7 +505,7 @@ pub fn train_vpm(args: &TrainArgs, on_checkpoint: OnCheckpoint) -> Result<TrainS
     })
 }
 
-fn dataset_meta(p: &Provenance, set: &FrameSet) -> serde_json::Value {
+pub(crate) fn dataset_meta(p: &Provenance, set: &FrameSet) -> serde_json::Value {
     serde_json::json!({
         "path": p.path,
         "hash": format!("{:016x}", set.hash),
@@ -520,7 +520,7 @@ fn dataset_meta(p: &Provenance, set: &FrameSet) -> serde_json::Value {
 }
 
 /// Scales the gradients so that their global L2 norm is at most `max_norm`.
-fn clip_grads(grads: &mut candle_core::backprop::GradStore, vars: &[candle_core::Var], max_norm: f64) -> Result<()> {
+pub(crate) fn clip_grads(grads: &mut candle_core::backprop::GradStore, vars: &[candle_core::Var], max_norm: f64) -> Result<()> {
     if !(max_norm > 0.0) {
         return Ok(());
     }

@@ -1,0 +1,180 @@
+//! `h2r train decoder` and `h2r eval --policy h2r` end to end on small generated datasets with
+//! the `tiny` presets: a resumed decoder run equals the uninterrupted one, its export runs as a
+//! policy (the same actions on 1 and 2 workers), and bad inputs get one clear error naming the
+//! file.
+#![allow(clippy::unwrap_used, clippy::expect_used)]
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+use std::sync::OnceLock;
+
+fn h2r() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_h2r"))
+}
+
+fn ok(out: &Output) -> String {
+    let err = String::from_utf8_lossy(&out.stderr).to_string();
+    assert!(out.status.success(), "h2r failed: {err}");
+    err
+}
+
+fn fails(out: &Output) -> String {
+    let err = String::from_utf8_lossy(&out.stderr).to_string();
+    assert!(!out.status.success(), "h2r should have failed: {err}");
+    assert!(!err.contains("panicked"), "a panic, not an error: {err}");
+    err
+}
+
+fn s(p: &Path) -> &str {
+    p.to_str().unwrap()
+}
+
+/// Training (seed 920, 2 episodes) and validation (921, 1) datasets, a tiny VPM (image then
+/// video stage), made once.
+fn setup() -> &'static (tempfile::TempDir, PathBuf, PathBuf, PathBuf) {
+    static D: OnceLock<(tempfile::TempDir, PathBuf, PathBuf, PathBuf)> = OnceLock::new();
+    D.get_or_init(|| {
+        let dir = tempfile::tempdir().unwrap();
+        let make = |name: &str, task: &str, n: &str, seed: &str| {
+            let p = dir.path().join(name);
+            ok(&h2r()
+                .args(["generate", "--tasks", task, "--episodes", n, "--seed", seed, "--out", s(&p)])
+                .output()
+                .unwrap());
+            p
+        };
+        let (tr, va) = (make("train", "push_box", "2", "920"), make("val", "push_box", "1", "921"));
+        let img = dir.path().join("vpm_image");
+        let vid = dir.path().join("vpm_video");
+        for (stage, out, init) in [("image", &img, None), ("video", &vid, Some(&img))] {
+            let mut c = h2r();
+            c.args(["train", "vpm", "--preset", "tiny", "--stage", stage, "--dataset", s(&tr), "--validation", s(&va)])
+                .args(["--out", s(out), "--steps", "2", "--checkpoint-every", "2", "--val-every", "2"]);
+            if let Some(i) = init {
+                c.args(["--init", s(i)]);
+            }
+            ok(&c.output().unwrap());
+        }
+        (dir, tr, va, vid.join("export"))
+    })
+}
+
+fn train(out: &Path, extra: &[&str]) -> Output {
+    let (_, tr, va, vpm) = setup();
+    h2r()
+        .args(["train", "decoder", "--preset", "tiny", "--vpm", s(vpm), "--dataset", s(tr), "--validation", s(va)])
+        .args(["--out", s(out), "--steps", "8", "--checkpoint-every", "4", "--val-every", "4"])
+        .args(extra)
+        .output()
+        .unwrap()
+}
+
+#[test]
+fn a_resumed_decoder_run_equals_the_uninterrupted_one_and_its_export_acts() {
+    let tmp = tempfile::tempdir().unwrap();
+    let (a, b) = (tmp.path().join("a"), tmp.path().join("b"));
+    ok(&train(&a, &[]));
+    let said = ok(&train(&b, &["--stop-after", "5"]));
+    assert!(said.contains("stopped at step 5"), "{said}");
+    ok(&train(&b, &["--resume"]));
+    let read = |p: &Path| std::fs::read_to_string(p).unwrap();
+    assert_eq!(read(&a.join("losses.jsonl")), read(&b.join("losses.jsonl")));
+    assert_eq!(
+        std::fs::read(a.join("export/model.safetensors")).unwrap(),
+        std::fs::read(b.join("export/model.safetensors")).unwrap()
+    );
+    // Every validation reports the offline action error; meta names the VPM by path and hash.
+    let vals: Vec<serde_json::Value> = read(&a.join("losses.jsonl"))
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .filter(|v: &serde_json::Value| v.get("pos_mm").is_some())
+        .collect();
+    assert_eq!(vals.len(), 2);
+    assert!(vals.iter().all(|v| v["pos_mm"].as_f64().unwrap().is_finite() && v["grip_acc"].as_f64().unwrap() <= 1.0));
+    let meta: serde_json::Value = serde_json::from_str(&read(&a.join("export/meta.json"))).unwrap();
+    assert_eq!(meta["vpm"]["hash"].as_str().unwrap().len(), 16);
+    assert_eq!(meta["dataset"]["seeds"], serde_json::json!([920]));
+    assert!(a.join("loss.png").exists());
+
+    // The export as a policy: the same episodes on 1 and 2 workers, its hashes in results.json.
+    let run = |out: &Path, workers: &str| {
+        ok(&h2r()
+            .args(["eval", "--task", "push_box", "--episodes", "2", "--policy", "h2r"])
+            .args(["--checkpoint", s(&a.join("export")), "--workers", workers, "--out", s(out)])
+            .output()
+            .unwrap())
+    };
+    let (e1, e2) = (tmp.path().join("e1"), tmp.path().join("e2"));
+    run(&e1, "1");
+    run(&e2, "2");
+    assert_eq!(read(&e1.join("episodes.jsonl")), read(&e2.join("episodes.jsonl")));
+    let r: serde_json::Value = serde_json::from_str(&read(&e1.join("results.json"))).unwrap();
+    assert_eq!(r["privileged"], false, "a learned policy reads no privileged state");
+    let ck = r.to_string();
+    assert!(ck.contains("decoder fnv1a:") && ck.contains("vpm fnv1a:"), "{ck}");
+}
+
+#[test]
+fn bad_decoder_inputs_get_one_clear_error() {
+    let tmp = tempfile::tempdir().unwrap();
+    let a = tmp.path().join("a");
+    ok(&train(&a, &["--steps", "4"]));
+    let eval = |ck: Option<&Path>, out: &str| {
+        let mut c = h2r();
+        c.args(["eval", "--task", "push_box", "--episodes", "1", "--policy", "h2r", "--out"]).arg(tmp.path().join(out));
+        if let Some(ck) = ck {
+            c.args(["--checkpoint", s(ck)]);
+        }
+        fails(&c.output().unwrap())
+    };
+    // No checkpoint; a missing one.
+    assert!(eval(None, "o1").contains("--checkpoint"));
+    let missing = tmp.path().join("nope");
+    assert!(eval(Some(&missing), "o2").contains(s(&missing)));
+    // A decoder whose recorded VPM hash is another model's.
+    let other = tmp.path().join("other");
+    std::fs::create_dir_all(&other).unwrap();
+    for f in ["model.safetensors", "meta.json", "config.toml"] {
+        std::fs::copy(a.join("export").join(f), other.join(f)).unwrap();
+    }
+    let cfg = read_to(&other.join("config.toml"));
+    let h = cfg.lines().find(|l| l.starts_with("hash")).unwrap().to_string();
+    std::fs::write(other.join("config.toml"), cfg.replace(&h, "hash = \"0123456789abcdef\"")).unwrap();
+    let e = eval(Some(&other), "o3");
+    assert!(e.contains("another VPM") && e.contains("0123456789abcdef"), "{e}");
+    // A config whose shape differs from the weights.
+    let cfg = read_to(&a.join("export/config.toml"));
+    std::fs::write(other.join("config.toml"), cfg.replace("width = 16", "width = 32")).unwrap();
+    let e = eval(Some(&other), "o4");
+    assert!(e.contains("model.safetensors"), "{e}");
+    // The decoder trained on an image-stage VPM, or on a folder that is no VPM.
+    let (_, tr, va, vpm) = setup();
+    let bad = |v: &Path, out: &str| {
+        fails(
+            &h2r()
+                .args([
+                    "train",
+                    "decoder",
+                    "--preset",
+                    "tiny",
+                    "--vpm",
+                    s(v),
+                    "--dataset",
+                    s(tr),
+                    "--validation",
+                    s(va),
+                ])
+                .args(["--out"])
+                .arg(tmp.path().join(out))
+                .output()
+                .unwrap(),
+        )
+    };
+    let image = vpm.parent().unwrap().parent().unwrap().join("vpm_image/export");
+    assert!(bad(&image, "d1").contains("image-stage"));
+    assert!(bad(&missing, "d2").contains(s(&missing)));
+}
+
+fn read_to(p: &Path) -> String {
+    std::fs::read_to_string(p).unwrap()
+}

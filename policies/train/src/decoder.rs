@@ -1,0 +1,710 @@
+//! `h2r train decoder`: Human2Robot's action decoder on the frozen VPM's features.
+//!
+//! - **Clips.** In every episode a clip starts every `start_stride` frames. A clip starting at
+//!   frame s reads the robot frame s (the VPM's reference), the human frames s + k·stride
+//!   (k < the VPM's clip length; clamped at the episode's last frame, so the end of an episode
+//!   teaches holding still) and the first human frame s; its targets are the `action` rows at
+//!   s + (j + 1)·stride (j < chunk), its state the `observation.state` row at s. With the cpu
+//!   preset a chunk is 8 actions 4 frames apart: the 32 control frames after s.
+//! - **Features.** F_VPM of each clip, from one ST-UNet pass at the noisiest timestep on noise
+//!   seeded by (episode, start), computed once and cached on disk (f16, one file per episode,
+//!   keyed by the VPM's weights, the dataset and the clip settings; an interrupted pass resumes).
+//! - **Training.** EDM on the cached features (`ActionDecoder::loss`), AdamW with warm-up and
+//!   cosine decay, checkpoints with exact resume, validation loss and the offline action error
+//!   (position mm, rotation degrees, gripper accuracy) of sampled chunks on the validation set at
+//!   every validation, the export is the checkpoint with the lowest validation position error.
+
+use std::io::{IsTerminal, Write};
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use anyhow::{bail, Context, Result};
+use candle_core::{DType, Device, Tensor};
+use candle_nn::{Optimizer, ParamsAdamW};
+use h2r_data::dataset::DatasetReader;
+use h2r_models::decoder::{ActionDecoder, DecoderConfig};
+use h2r_models::vpm::Vpm;
+use h2r_nn::optim::FusedAdamW;
+use h2r_nn::{Rng, VarStore};
+use serde::{Deserialize, Serialize};
+
+use crate::actions::{self, ActionNorm, ACTION_DIM};
+use crate::checkpoint::{self, TrainState};
+use crate::frames::{to_tensor, FrameSet};
+use crate::provenance::{check_dataset, committed_scenes};
+use crate::vpm::{clip_grads, dataset_meta, load_vpm, truncate_log};
+
+/// The decoder's optimisation and data settings.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct DecoderTrainConfig {
+    pub steps: usize,
+    pub batch: usize,
+    pub lr: f64,
+    pub warmup: usize,
+    pub min_lr_ratio: f64,
+    pub weight_decay: f64,
+    pub grad_clip: f64,
+    pub seed: u64,
+    pub checkpoint_every: usize,
+    pub val_every: usize,
+    pub val_batches: usize,
+    /// Validation clips whose chunks are sampled for the offline action error.
+    pub val_sampled_clips: usize,
+    /// Frames between clip starts in an episode (training and validation).
+    pub start_stride: usize,
+}
+
+impl DecoderTrainConfig {
+    /// The `cpu` preset (learned_policies.md §3.3: B 32, AdamW 2e-4, wd 0.05, warm-up, cosine).
+    #[must_use]
+    pub fn cpu() -> Self {
+        Self {
+            steps: 4000,
+            batch: 32,
+            lr: 2e-4,
+            warmup: 200,
+            min_lr_ratio: 0.1,
+            weight_decay: 0.05,
+            grad_clip: 1.0,
+            seed: 3,
+            checkpoint_every: 250,
+            val_every: 250,
+            val_batches: 4,
+            val_sampled_clips: 64,
+            start_stride: 8,
+        }
+    }
+
+    #[must_use]
+    pub fn preset(preset: &str) -> Self {
+        let cpu = Self::cpu();
+        match preset {
+            "tiny" => Self {
+                steps: 60,
+                batch: 4,
+                lr: 1e-3,
+                warmup: 5,
+                checkpoint_every: 20,
+                val_every: 20,
+                val_batches: 1,
+                val_sampled_clips: 4,
+                start_stride: 32,
+                ..cpu
+            },
+            // The authors': batch 16, lr 1e-5 constant, wd 1e-2, 100k steps.
+            "paper" => Self {
+                steps: 100_000,
+                batch: 16,
+                lr: 1e-5,
+                warmup: 1,
+                min_lr_ratio: 1.0,
+                weight_decay: 1e-2,
+                checkpoint_every: 1000,
+                val_every: 1000,
+                ..cpu
+            },
+            _ => cpu,
+        }
+    }
+
+    fn check(&self) -> Result<()> {
+        if self.steps == 0 || self.batch == 0 || self.checkpoint_every == 0 || self.val_every == 0 {
+            bail!("decoder train config: steps, batch, checkpoint_every and val_every must be positive");
+        }
+        if self.start_stride == 0 {
+            bail!("decoder train config: start_stride must be positive");
+        }
+        if !(self.lr > 0.0) || !(0.0..=1.0).contains(&self.min_lr_ratio) {
+            bail!("decoder train config: lr must be positive and min_lr_ratio in [0, 1]");
+        }
+        Ok(())
+    }
+
+    fn lr_at(&self, s: usize) -> f64 {
+        if s < self.warmup {
+            return self.lr * (s + 1) as f64 / self.warmup as f64;
+        }
+        let span = self.steps.saturating_sub(self.warmup).max(1);
+        let p = ((s - self.warmup) as f64 / span as f64).min(1.0);
+        let lo = self.lr * self.min_lr_ratio;
+        lo + (self.lr - lo) * 0.5 * (1.0 + (std::f64::consts::PI * p).cos())
+    }
+}
+
+/// The VPM a decoder was trained on: where it was and the FNV-1a of its weights file.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct VpmRef {
+    pub path: String,
+    pub hash: String,
+}
+
+/// A decoder run's `config.toml`.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct DecoderRunConfig {
+    pub model: String,
+    pub preset: String,
+    pub vpm: VpmRef,
+    pub actions: ActionNorm,
+    pub decoder: DecoderConfig,
+    pub train: DecoderTrainConfig,
+}
+
+/// What `h2r train decoder` was asked.
+#[derive(Clone, Debug)]
+pub struct DecoderArgs {
+    pub vpm: PathBuf,
+    pub dataset: PathBuf,
+    pub validation: PathBuf,
+    pub preset: String,
+    pub out: PathBuf,
+    pub resume: bool,
+    pub steps: Option<usize>,
+    pub batch: Option<usize>,
+    pub checkpoint_every: Option<usize>,
+    pub val_every: Option<usize>,
+    pub assets: PathBuf,
+    pub commit: String,
+    pub progress: bool,
+    pub stop_after: Option<usize>,
+}
+
+/// The FNV-1a (hex) of a VPM folder's weights file.
+pub fn vpm_hash(dir: &Path) -> Result<String> {
+    let w = if dir.join("model.safetensors").exists() {
+        dir.join("model.safetensors")
+    } else {
+        dir.join("weights.safetensors")
+    };
+    let bytes = std::fs::read(&w).with_context(|| format!("--vpm {}: cannot read {}", dir.display(), w.display()))?;
+    Ok(format!("{:016x}", h2r_types::fnv1a(&bytes)))
+}
+
+/// The frame indices of the clip starting at `s` in an episode of `len` frames: the human
+/// frames the VPM reads and the target frames of the chunk.
+#[must_use]
+pub fn clip_frames(s: usize, len: usize, frames: usize, stride: usize, chunk: usize) -> (Vec<usize>, Vec<usize>) {
+    let last = len.saturating_sub(1);
+    (
+        (0..frames).map(|k| (s + k * stride).min(last)).collect(),
+        (0..chunk).map(|j| (s + (j + 1) * stride).min(last)).collect(),
+    )
+}
+
+/// F_VPM `[clips·frames, C, h, w]` for clips given by their reference robot frames, human frames
+/// and first human frames (packed RGB at the VPM's size), on the given noise.
+pub fn clip_features(vpm: &Vpm, reference: &Tensor, human: &Tensor, first: &Tensor, noise: &Tensor) -> Result<Tensor> {
+    let frames = vpm.cfg.clip_frames;
+    let r = vpm.reference(reference)?;
+    let beh = vpm.behavior(human, first, frames)?;
+    // Detached: the VPM is frozen, and a kept tensor would otherwise hold its whole graph.
+    Ok(vpm.features(&r, &beh, noise, frames)?.detach())
+}
+
+/// One split's clips in memory: features per episode (f16), states and encoded targets per clip.
+pub struct ClipSet {
+    pub features: Vec<Tensor>,
+    /// Per episode, per clip: the encoded state and the encoded chunk.
+    pub states: Vec<Vec<[f32; ACTION_DIM]>>,
+    pub targets: Vec<Vec<Vec<[f32; ACTION_DIM]>>>,
+    /// (episode position, clip) of every clip.
+    pub index: Vec<(usize, usize)>,
+    pub frames: usize,
+}
+
+/// The rows (state, action) of every episode of a dataset, in the reader's order.
+fn vector_rows(root: &Path) -> Result<Vec<(Vec<Vec<f32>>, Vec<Vec<f32>>)>> {
+    let reader = DatasetReader::open(root).with_context(|| format!("cannot open {}", root.display()))?;
+    reader
+        .episodes()
+        .into_iter()
+        .map(|e| {
+            let ep = reader.episode(e).with_context(|| format!("{}: episode {e}", root.display()))?;
+            Ok((
+                ep.frames.iter().map(|f| f.vectors[0].clone()).collect(),
+                ep.frames.iter().map(|f| f.vectors[1].clone()).collect(),
+            ))
+        })
+        .collect()
+}
+
+/// Computes (or reads from `cache`) the features of every clip of a split.
+#[allow(clippy::too_many_arguments)]
+fn build_clips(
+    vpm: &Vpm,
+    vpm_hash: &str,
+    set: &FrameSet,
+    rows: &[(Vec<Vec<f32>>, Vec<Vec<f32>>)],
+    norm: &ActionNorm,
+    cfg: &DecoderRunConfig,
+    cache: &Path,
+    progress: bool,
+) -> Result<ClipSet> {
+    let (frames, stride, chunk) = (vpm.cfg.clip_frames, vpm.cfg.clip_stride, cfg.decoder.chunk);
+    let key = serde_json::json!({
+        "vpm": vpm_hash, "dataset": format!("{:016x}", set.hash), "start_stride": cfg.train.start_stride,
+        "frames": frames, "stride": stride, "noise_seed": cfg.train.seed, "format": 1,
+    });
+    std::fs::create_dir_all(cache).with_context(|| format!("cannot create {}", cache.display()))?;
+    let key_path = cache.join("key.json");
+    let old = std::fs::read_to_string(&key_path).ok().and_then(|t| serde_json::from_str::<serde_json::Value>(&t).ok());
+    if old.as_ref() != Some(&key) {
+        for e in std::fs::read_dir(cache)? {
+            let p = e?.path();
+            if p.extension().is_some_and(|x| x == "safetensors") {
+                std::fs::remove_file(&p).with_context(|| format!("cannot clear {}", p.display()))?;
+            }
+        }
+        h2r_types::fsutil::write_atomic(&key_path, serde_json::to_string_pretty(&key)?.as_bytes())?;
+    }
+    let bar = if progress {
+        indicatif::ProgressBar::new(set.episodes.len() as u64)
+    } else {
+        indicatif::ProgressBar::hidden()
+    };
+    bar.set_style(
+        indicatif::ProgressStyle::with_template("features [{bar:30}] {pos}/{len} episodes ({elapsed}, eta {eta})")
+            .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
+    );
+    let dev = Device::Cpu;
+    let (w, h) = (set.width, set.height);
+    let mut out = ClipSet { features: Vec::new(), states: Vec::new(), targets: Vec::new(), index: Vec::new(), frames };
+    let started = Instant::now();
+    for (pos, ep) in set.episodes.iter().enumerate() {
+        let (state_rows, action_rows) = &rows[pos];
+        if state_rows.len() != ep.len {
+            bail!(
+                "{}: episode {} has {} frames of video and {} rows",
+                set.root.display(),
+                ep.episode,
+                ep.len,
+                state_rows.len()
+            );
+        }
+        let starts: Vec<usize> = (0..ep.len).step_by(cfg.train.start_stride).collect();
+        let file = cache.join(format!("episode_{:06}.safetensors", ep.episode));
+        let feats = match candle_core::safetensors::load(&file, &dev).ok().and_then(|mut m| m.remove("features")) {
+            Some(t) if t.dim(0).ok() == Some(starts.len() * frames) => t,
+            _ => {
+                let mut parts = Vec::new();
+                for group in starts.chunks(4) {
+                    let mut refs = Vec::new();
+                    let mut humans = Vec::new();
+                    let mut firsts = Vec::new();
+                    let mut noise = Vec::new();
+                    for &s in group {
+                        let (hf, _) = clip_frames(s, ep.len, frames, stride, chunk);
+                        refs.push(ep.robot_frame(s));
+                        firsts.push(ep.human_frame(s));
+                        humans.extend(hf.iter().map(|&i| ep.human_frame(i)));
+                        let mut rng =
+                            Rng::derive(cfg.train.seed, &["features", &ep.episode.to_string(), &s.to_string()]);
+                        noise.push(vpm.noise(frames, &mut rng, &dev)?);
+                    }
+                    let f = clip_features(
+                        vpm,
+                        &to_tensor(&refs, w, h, &dev)?,
+                        &to_tensor(&humans, w, h, &dev)?,
+                        &to_tensor(&firsts, w, h, &dev)?,
+                        &Tensor::cat(&noise, 0)?,
+                    )?;
+                    parts.push(f.to_dtype(DType::F16)?);
+                }
+                let t = Tensor::cat(&parts, 0)?;
+                let tmp = file.with_extension("tmp");
+                candle_core::safetensors::save(
+                    &std::collections::HashMap::from([("features".to_string(), t.clone())]),
+                    &tmp,
+                )
+                .with_context(|| format!("cannot write {}", tmp.display()))?;
+                std::fs::rename(&tmp, &file).with_context(|| format!("cannot write {}", file.display()))?;
+                t
+            }
+        };
+        let mut st = Vec::new();
+        let mut tg = Vec::new();
+        for (c, &s) in starts.iter().enumerate() {
+            let (_, targets) = clip_frames(s, ep.len, frames, stride, chunk);
+            st.push(actions::encode(&state_rows[s], norm));
+            tg.push(targets.iter().map(|&i| actions::encode(&action_rows[i], norm)).collect());
+            out.index.push((pos, c));
+        }
+        out.features.push(feats);
+        out.states.push(st);
+        out.targets.push(tg);
+        bar.inc(1);
+    }
+    bar.finish_and_clear();
+    log::info!(
+        "features of {} clips ready in {:.0} s ({})",
+        out.index.len(),
+        started.elapsed().as_secs_f64(),
+        cache.display()
+    );
+    Ok(out)
+}
+
+impl ClipSet {
+    /// Features `[B·frames, C, h, w]` (f32), states `[B, 10]` and targets `[B, chunk, 10]` of the
+    /// given clips.
+    pub fn batch(&self, clips: &[(usize, usize)], dev: &Device) -> Result<(Tensor, Tensor, Tensor)> {
+        let f: Vec<Tensor> = clips
+            .iter()
+            .map(|&(e, c)| self.features[e].narrow(0, c * self.frames, self.frames))
+            .collect::<candle_core::Result<_>>()?;
+        let f = Tensor::cat(&f, 0)?.to_dtype(DType::F32)?;
+        let s: Vec<f32> = clips.iter().flat_map(|&(e, c)| self.states[e][c]).collect();
+        let chunk = self.targets[clips[0].0][clips[0].1].len();
+        let t: Vec<f32> = clips.iter().flat_map(|&(e, c)| self.targets[e][c].iter().flatten().copied()).collect();
+        Ok((
+            f,
+            Tensor::from_vec(s, (clips.len(), ACTION_DIM), dev)?,
+            Tensor::from_vec(t, (clips.len(), chunk, ACTION_DIM), dev)?,
+        ))
+    }
+}
+
+/// The offline action error of sampled chunks: mean position error (mm), mean rotation error
+/// (degrees) and gripper accuracy (closed if > 0.5) over every action of the chunks.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize)]
+pub struct ActionError {
+    pub pos_mm: f64,
+    pub rot_deg: f64,
+    pub grip_acc: f64,
+}
+
+/// Samples the chunks of `clips` and compares them with their targets.
+pub fn action_error(
+    dec: &ActionDecoder,
+    set: &ClipSet,
+    clips: &[(usize, usize)],
+    norm: &ActionNorm,
+    seed: u64,
+) -> Result<ActionError> {
+    let dev = Device::Cpu;
+    let (mut pos, mut rot, mut grip, mut n) = (0f64, 0f64, 0f64, 0f64);
+    for (b, group) in clips.chunks(16).enumerate() {
+        let (f, s, t) = set.batch(group, &dev)?;
+        let state = (dec.cfg.proprio > 0).then_some(&s);
+        let a = dec.sample(&f, state, &mut Rng::derive(seed, &["decoder-val-sample", &b.to_string()]))?;
+        let a = a.flatten_all()?.to_vec1::<f32>()?;
+        let t = t.flatten_all()?.to_vec1::<f32>()?;
+        for (pa, ta) in a.chunks_exact(ACTION_DIM).zip(t.chunks_exact(ACTION_DIM)) {
+            let (pp, pq, pg) = actions::decode(pa, norm);
+            let (tp, tq, tg) = actions::decode(ta, norm);
+            pos += ((pp[0] - tp[0]).powi(2) + (pp[1] - tp[1]).powi(2) + (pp[2] - tp[2]).powi(2)).sqrt() * 1e3;
+            rot += actions::angle_deg(pq, tq);
+            grip += f64::from(u8::from((pg > 0.5) == (tg > 0.5)));
+            n += 1.0;
+        }
+    }
+    let n = n.max(1.0);
+    Ok(ActionError { pos_mm: pos / n, rot_deg: rot / n, grip_acc: grip / n })
+}
+
+/// Trains (or resumes) the decoder. Returns when the run is complete (or stopped).
+pub fn train_decoder(args: &DecoderArgs, on_checkpoint: crate::vpm::OnCheckpoint) -> Result<crate::vpm::TrainSummary> {
+    let started = Instant::now();
+    let dev = Device::Cpu;
+    h2r_nn::keep_large_allocations();
+    let mut decoder_cfg = DecoderConfig::preset(&args.preset).map_err(|e| anyhow::anyhow!("--preset: {e}"))?;
+    let mut train = DecoderTrainConfig::preset(&args.preset);
+    if let Some(v) = args.steps {
+        train.steps = v;
+    }
+    if let Some(v) = args.batch {
+        train.batch = v;
+    }
+    if let Some(v) = args.checkpoint_every {
+        train.checkpoint_every = v;
+    }
+    if let Some(v) = args.val_every {
+        train.val_every = v;
+    }
+    train.check()?;
+    if !args.vpm.join("config.toml").exists() {
+        bail!("--vpm {}: not a VPM export (no config.toml); train one with `h2r train vpm`", args.vpm.display());
+    }
+    let (vpm, vpm_run, _vpm_params) = load_vpm(&args.vpm).with_context(|| format!("--vpm {}", args.vpm.display()))?;
+    if !vpm.temporal {
+        bail!("--vpm {}: an image-stage model; the decoder reads the video stage's clips", args.vpm.display());
+    }
+    // The decoder reads the VPM's F_VPM: its channels, grid and clip length, from one pass.
+    let frames = vpm.cfg.clip_frames;
+    let blank = Tensor::zeros((1, 3, vpm.cfg.height, vpm.cfg.width), DType::F32, &dev)?;
+    let human = Tensor::zeros((frames, 3, vpm.cfg.height, vpm.cfg.width), DType::F32, &dev)?;
+    let probe = clip_features(&vpm, &blank, &human, &blank, &vpm.noise(frames, &mut Rng::new(0), &dev)?)?;
+    let (_, fc, fh, fw) = probe.dims4()?;
+    decoder_cfg.feature_channels = fc;
+    decoder_cfg.feature_tokens = fh * fw;
+    decoder_cfg.frames = frames;
+    let hash = vpm_hash(&args.vpm)?;
+
+    // Data, and the checks that no scored episode is trained or validated on.
+    let committed = committed_scenes(&args.assets)?;
+    let train_set = FrameSet::load(&args.dataset, vpm.cfg.width, vpm.cfg.height, args.progress)?;
+    let ids: Vec<u32> = train_set.episodes.iter().map(|e| e.episode).collect();
+    let (train_prov, train_scenes) = check_dataset(&args.dataset, &ids, &committed, &Default::default())?;
+    let val_set = FrameSet::load(&args.validation, vpm.cfg.width, vpm.cfg.height, args.progress)?;
+    let vids: Vec<u32> = val_set.episodes.iter().map(|e| e.episode).collect();
+    let (val_prov, _) = check_dataset(&args.validation, &vids, &committed, &train_scenes)?;
+    if val_prov.seeds.iter().any(|s| train_prov.seeds.contains(s)) {
+        bail!(
+            "--validation {}: its seed is the training set's; generate it with another --seed",
+            args.validation.display()
+        );
+    }
+    let train_rows = vector_rows(&args.dataset)?;
+    let val_rows = vector_rows(&args.validation)?;
+    let norm = ActionNorm::fit(train_rows.iter().flat_map(|(_, a)| a.iter().map(Vec::as_slice)));
+    let cfg = DecoderRunConfig {
+        model: "decoder".into(),
+        preset: args.preset.clone(),
+        vpm: VpmRef { path: args.vpm.display().to_string(), hash: hash.clone() },
+        actions: norm.clone(),
+        decoder: decoder_cfg,
+        train,
+    };
+
+    let cfg_path = args.out.join("config.toml");
+    let cfg_text = toml::to_string(&cfg).context("cannot serialise the run config")?;
+    let resume_from = if args.resume {
+        let old = std::fs::read_to_string(&cfg_path)
+            .with_context(|| format!("--resume: {} is not a training run (no config.toml)", args.out.display()))?;
+        let old: DecoderRunConfig =
+            toml::from_str(&old).with_context(|| format!("{}: not a decoder run config", cfg_path.display()))?;
+        if old != cfg {
+            bail!("--resume: {} was started with other settings (preset, overrides, VPM or data)", cfg_path.display());
+        }
+        checkpoint::latest(&args.out)?
+    } else {
+        let empty_or_cache = |d: &Path| {
+            std::fs::read_dir(d).map(|r| r.filter_map(|e| e.ok()).all(|e| e.file_name() == "features")).unwrap_or(false)
+        };
+        if args.out.exists() && !empty_or_cache(&args.out) {
+            bail!(
+                "--out {}: the folder is not empty; choose a new one, or add --resume to continue the run there",
+                args.out.display()
+            );
+        }
+        None
+    };
+    std::fs::create_dir_all(args.out.join("checkpoints"))
+        .with_context(|| format!("cannot create {}", args.out.display()))?;
+    h2r_types::fsutil::write_atomic(&cfg_path, cfg_text.as_bytes())
+        .with_context(|| format!("cannot write {}", cfg_path.display()))?;
+
+    let train_clips = build_clips(
+        &vpm,
+        &hash,
+        &train_set,
+        &train_rows,
+        &norm,
+        &cfg,
+        &args.out.join("features/train"),
+        args.progress,
+    )?;
+    let val_clips = build_clips(
+        &vpm,
+        &hash,
+        &val_set,
+        &val_rows,
+        &norm,
+        &cfg,
+        &args.out.join("features/validation"),
+        args.progress,
+    )?;
+    drop(vpm);
+    if train_clips.index.is_empty() || val_clips.index.is_empty() {
+        bail!("no clips: the datasets are empty");
+    }
+    let sampled: Vec<(usize, usize)> = {
+        let n = cfg.train.val_sampled_clips.min(val_clips.index.len()).max(1);
+        (0..n).map(|i| val_clips.index[i * val_clips.index.len() / n]).collect()
+    };
+
+    let params = VarStore::new(cfg.train.seed, &dev);
+    let dec = ActionDecoder::new(&cfg.decoder, params.var_builder())?;
+    let mut opt = FusedAdamW::new(
+        params.trainable_vars(),
+        ParamsAdamW { lr: cfg.train.lr, weight_decay: cfg.train.weight_decay, ..Default::default() },
+    )?;
+    let mut state = TrainState { step: 0, seed: cfg.train.seed, data_cursor: 0, best_val: None };
+    if let Some(dir) = &resume_from {
+        let (o, s) = checkpoint::load(dir, &params)?;
+        opt.set_state(o)?;
+        state = s;
+        log::info!("resuming {} from step {}", args.out.display(), state.step);
+    }
+    let log_path = args.out.join("losses.jsonl");
+    truncate_log(&log_path, if resume_from.is_some() { state.step } else { 0 })?;
+    let mut log_file = std::fs::OpenOptions::new()
+        .create(true)
+        .append(true)
+        .open(&log_path)
+        .with_context(|| format!("cannot open {}", log_path.display()))?;
+    let meta = |state: &TrainState, wall: f64, errors: &[serde_json::Value]| {
+        serde_json::json!({
+            "model": "decoder",
+            "preset": cfg.preset,
+            "step": state.step,
+            "steps": cfg.train.steps,
+            "seed": cfg.train.seed,
+            "best_val": state.best_val.map(|(l, s)| serde_json::json!({"pos_mm": l, "step": s})),
+            "selection": "lowest validation position error of sampled chunks",
+            "vpm": {"path": cfg.vpm.path, "hash": cfg.vpm.hash, "preset": vpm_run.preset},
+            "dataset": dataset_meta(&train_prov, &train_set),
+            "validation": dataset_meta(&val_prov, &val_set),
+            "clips": {"train": train_clips.index.len(), "validation": val_clips.index.len(), "sampled": sampled.len()},
+            "commit": args.commit,
+            "parameters": params.count(),
+            "threads": rayon::current_num_threads(),
+            "wall_s_this_session": wall,
+            "validation_errors": errors,
+        })
+    };
+    let mut errors: Vec<serde_json::Value> = std::fs::read_to_string(&log_path)
+        .unwrap_or_default()
+        .lines()
+        .filter_map(|l| serde_json::from_str::<serde_json::Value>(l).ok())
+        .filter(|v| v.get("pos_mm").is_some())
+        .collect();
+
+    let bar = if args.progress {
+        indicatif::ProgressBar::new(cfg.train.steps as u64)
+    } else {
+        indicatif::ProgressBar::hidden()
+    };
+    bar.set_style(
+        indicatif::ProgressStyle::with_template("decoder [{bar:30}] {pos}/{len} {msg} {per_sec} eta {eta}")
+            .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
+    );
+    bar.set_position(state.step as u64);
+    let vars = params.trainable_vars();
+    let mut last_loss = f64::NAN;
+    let (first_step, started_loop) = (state.step, Instant::now());
+    let stop_at = args.stop_after.map_or(cfg.train.steps, |n| (state.step + n).min(cfg.train.steps));
+    let with_state = cfg.decoder.proprio > 0;
+    while state.step < stop_at {
+        let s = state.step;
+        let lr = cfg.train.lr_at(s);
+        opt.set_learning_rate(lr);
+        let mut rng = Rng::derive(cfg.train.seed, &["decoder", &s.to_string()]);
+        let picks: Vec<(usize, usize)> = (0..cfg.train.batch)
+            .map(|_| train_clips.index[rng.below(train_clips.index.len() as u64) as usize])
+            .collect();
+        let (f, st, t) = train_clips.batch(&picks, &dev)?;
+        let loss = dec.loss(&f, with_state.then_some(&st), &t, &mut rng)?;
+        let mut grads = loss.backward()?;
+        clip_grads(&mut grads, &vars, cfg.train.grad_clip)?;
+        opt.step(&grads)?;
+        last_loss = f64::from(loss.to_scalar::<f32>()?);
+        if !last_loss.is_finite() {
+            bail!("step {s}: the loss is {last_loss}; the run stops (the last checkpoint is intact)");
+        }
+        state.step = s + 1;
+        state.data_cursor = state.step;
+        writeln!(log_file, "{}", serde_json::json!({"step": state.step, "loss": last_loss, "lr": lr}))?;
+        bar.set_position(state.step as u64);
+        bar.set_message(format!("loss {last_loss:.4}"));
+        if args.progress && !std::io::stderr().is_terminal() && state.step.is_multiple_of(100) {
+            let rate = (state.step - first_step) as f64 / started_loop.elapsed().as_secs_f64().max(1e-9);
+            let eta = (cfg.train.steps - state.step) as f64 / rate.max(1e-9);
+            eprintln!(
+                "decoder step {}/{} loss {last_loss:.4} {rate:.2} steps/s eta {eta:.0} s",
+                state.step, cfg.train.steps
+            );
+        }
+        let done = state.step == cfg.train.steps;
+        if state.step.is_multiple_of(cfg.train.val_every) || done {
+            let mut v = 0.0;
+            for b in 0..cfg.train.val_batches {
+                let mut rng = Rng::derive(cfg.train.seed, &["decoder-val", &b.to_string()]);
+                let picks: Vec<(usize, usize)> = (0..cfg.train.batch)
+                    .map(|_| val_clips.index[rng.below(val_clips.index.len() as u64) as usize])
+                    .collect();
+                let (f, st, t) = val_clips.batch(&picks, &dev)?;
+                v += f64::from(dec.loss(&f, with_state.then_some(&st), &t, &mut rng)?.to_scalar::<f32>()?);
+            }
+            v /= cfg.train.val_batches.max(1) as f64;
+            let e = action_error(&dec, &val_clips, &sampled, &norm, cfg.train.seed)?;
+            let line = serde_json::json!({"step": state.step, "val_loss": v, "pos_mm": e.pos_mm, "rot_deg": e.rot_deg, "grip_acc": e.grip_acc});
+            writeln!(log_file, "{line}")?;
+            errors.push(line);
+            if args.progress {
+                bar.println(format!(
+                    "step {}: validation loss {v:.4}, position {:.1} mm, rotation {:.1}°, gripper {:.1} %",
+                    state.step,
+                    e.pos_mm,
+                    e.rot_deg,
+                    100.0 * e.grip_acc
+                ));
+            }
+            if state.best_val.is_none_or(|(b, _)| e.pos_mm < b) {
+                state.best_val = Some((e.pos_mm, state.step));
+            }
+        }
+        if state.step.is_multiple_of(cfg.train.checkpoint_every) || done {
+            log_file.flush()?;
+            checkpoint::save(&args.out, &params, &opt.state()?, &state)?;
+            let mut keep = vec![state.step];
+            if let Some((_, b)) = state.best_val {
+                keep.push(b);
+            }
+            checkpoint::prune(&args.out, &keep)?;
+            let text = serde_json::to_string_pretty(&meta(&state, started.elapsed().as_secs_f64(), &errors))?;
+            h2r_types::fsutil::write_atomic(&args.out.join("meta.json"), format!("{text}\n").as_bytes())?;
+            on_checkpoint(&args.out)?;
+        }
+    }
+    bar.finish_and_clear();
+    log_file.flush()?;
+    if state.step < cfg.train.steps {
+        return Ok(crate::vpm::TrainSummary {
+            steps: state.step,
+            last_loss,
+            best_val: state.best_val,
+            export: PathBuf::new(),
+            wall_s: started.elapsed().as_secs_f64(),
+        });
+    }
+    let best_step = state.best_val.map_or(state.step, |(_, s)| s);
+    let from = checkpoint::step_dir(&args.out, best_step);
+    let mut m = meta(&state, started.elapsed().as_secs_f64(), &errors);
+    m["exported_step"] = serde_json::json!(best_step);
+    let export = checkpoint::export(&args.out, &from, &params, |_| false, &m)?;
+    Ok(crate::vpm::TrainSummary {
+        steps: state.step,
+        last_loss,
+        best_val: state.best_val,
+        export,
+        wall_s: started.elapsed().as_secs_f64(),
+    })
+}
+
+/// A trained decoder from its export (or checkpoint) folder, with the VPM it names, checked
+/// against the VPM's hash.
+pub fn load_decoder(dir: &Path) -> Result<(ActionDecoder, DecoderRunConfig, VarStore)> {
+    let cfg_path = dir.join("config.toml");
+    let cfg_path = if cfg_path.exists() { cfg_path } else { dir.join("../../config.toml") };
+    let text = std::fs::read_to_string(&cfg_path)
+        .with_context(|| format!("--checkpoint {}: no config.toml", dir.display()))?;
+    let cfg: DecoderRunConfig =
+        toml::from_str(&text).with_context(|| format!("{}: not a decoder config", cfg_path.display()))?;
+    if cfg.model != "decoder" {
+        bail!("{}: a `{}` checkpoint, not an action decoder", cfg_path.display(), cfg.model);
+    }
+    let params = VarStore::new(0, &Device::Cpu);
+    let dec = ActionDecoder::new(&cfg.decoder, params.var_builder())?;
+    let w = if dir.join("model.safetensors").exists() {
+        dir.join("model.safetensors")
+    } else {
+        dir.join("weights.safetensors")
+    };
+    params
+        .load(&w)
+        .with_context(|| format!("cannot load {} into the config of {}", w.display(), cfg_path.display()))?;
+    Ok((dec, cfg, params))
+}

@@ -1,0 +1,204 @@
+//! `--policy h2r`: the trained Human2Robot policy (a frozen VPM and its action decoder) behind the
+//! harness's `Policy` seam. Inputs: the robot camera, proprioception and the episode's human
+//! demonstration video — nothing privileged.
+//!
+//! Every `stride · chunk` control frames (32 with the cpu presets), at frame s:
+//! 1. the current robot image is the VPM's reference frame; the human frames s + k·stride
+//!    (clamped at the video's end) and the human frame s are its human clip, so the human video
+//!    plays in step with the episode (as the paper's policy is run);
+//! 2. F_VPM from one ST-UNet pass at the noisiest timestep on noise seeded by the episode's noise
+//!    seed and s;
+//! 3. the decoder samples a chunk of absolute TCP targets at s + (j + 1)·stride from the
+//!    features and the current TCP state;
+//! 4. the chunk is executed one control frame at a time, linearly interpolated (positions,
+//!    gripper; normalised linear interpolation of the quaternions) from the previous chunk's last
+//!    target (the measured TCP at the first chunk).
+
+use std::path::{Path, PathBuf};
+
+use anyhow::{bail, Context, Result};
+use candle_core::{Device, Tensor};
+use h2r_data::frames::resize_area;
+use h2r_models::decoder::ActionDecoder;
+use h2r_models::vpm::Vpm;
+use h2r_nn::Rng;
+use h2r_policy::{Action, EpisodeContext, Observation, Policy, PolicyError, PolicyInputs, Pose, PrivilegedEpisode};
+
+use crate::actions::{self, ActionNorm};
+use crate::decoder::{clip_features, load_decoder, vpm_hash, DecoderRunConfig};
+use crate::frames::to_tensor;
+use crate::vpm::load_vpm;
+
+/// The trained policy's parts, shared by every episode.
+pub struct H2rPolicy {
+    vpm: Vpm,
+    decoder: ActionDecoder,
+    norm: ActionNorm,
+    identity: String,
+    human: Vec<Vec<u8>>,
+    noise_seed: u64,
+    last: Option<([f64; 3], [f64; 4], f64)>,
+}
+
+impl std::fmt::Debug for H2rPolicy {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("H2rPolicy").field("checkpoint", &self.identity).finish_non_exhaustive()
+    }
+}
+
+/// The VPM folder a decoder names: its recorded path, else a sibling folder of the decoder's with
+/// the same name (a committed checkpoint moved with its VPM).
+fn find_vpm(dir: &Path, cfg: &DecoderRunConfig) -> Result<PathBuf> {
+    let named = PathBuf::from(&cfg.vpm.path);
+    let sibling = named.file_name().map(|n| dir.join("..").join(n));
+    for p in std::iter::once(named.clone()).chain(sibling) {
+        if p.join("config.toml").exists() {
+            let h = vpm_hash(&p)?;
+            if h == cfg.vpm.hash {
+                return Ok(p);
+            }
+            bail!(
+                "--checkpoint {}: the decoder was trained on the VPM with weights hash {}, and {} has {h} (another VPM)",
+                dir.display(),
+                cfg.vpm.hash,
+                p.display()
+            );
+        }
+    }
+    bail!("--checkpoint {}: its VPM {} is not there (nor beside the decoder)", dir.display(), named.display())
+}
+
+impl H2rPolicy {
+    /// Loads a decoder folder (`config.toml`, `model.safetensors`, `meta.json`) and the VPM it
+    /// names, checked by hash.
+    pub fn load(dir: &Path) -> Result<Self> {
+        if !dir.join("config.toml").exists() {
+            bail!("--checkpoint {}: no decoder here (no config.toml)", dir.display());
+        }
+        let (decoder, cfg, _) = load_decoder(dir)?;
+        let vdir = find_vpm(dir, &cfg)?;
+        let (vpm, _, _) = load_vpm(&vdir).with_context(|| format!("the VPM {}", vdir.display()))?;
+        if vpm.cfg.clip_frames != decoder.cfg.frames {
+            bail!(
+                "--checkpoint {}: the decoder reads clips of {} frames, the VPM {} makes {}",
+                dir.display(),
+                decoder.cfg.frames,
+                vdir.display(),
+                vpm.cfg.clip_frames
+            );
+        }
+        let w = dir.join("model.safetensors");
+        let w = if w.exists() { w } else { dir.join("weights.safetensors") };
+        let bytes = std::fs::read(&w).with_context(|| format!("cannot read {}", w.display()))?;
+        let identity = format!("decoder fnv1a:{:016x} vpm fnv1a:{}", h2r_types::fnv1a(&bytes), cfg.vpm.hash);
+        Ok(Self { vpm, decoder, norm: cfg.actions, identity, human: Vec::new(), noise_seed: 0, last: None })
+    }
+
+    /// Control frames per chunk.
+    #[must_use]
+    pub fn frames_per_chunk(&self) -> usize {
+        self.vpm.cfg.clip_stride * self.decoder.cfg.chunk
+    }
+
+    /// The sampled chunk at frame `s` as (position, quaternion, gripper) targets, one per
+    /// `stride` frames.
+    pub fn chunk(
+        &self,
+        s: usize,
+        rgb: &h2r_policy::RgbImage,
+        tcp: &Pose,
+        gripper: f64,
+    ) -> Result<Vec<([f64; 3], [f64; 4], f64)>> {
+        let (w, h) = (self.vpm.cfg.width, self.vpm.cfg.height);
+        let (frames, stride) = (self.vpm.cfg.clip_frames, self.vpm.cfg.clip_stride);
+        let dev = Device::Cpu;
+        let last = self.human.len() - 1;
+        let reference = resize_area(rgb, w, h);
+        let human: Vec<&[u8]> = (0..frames).map(|k| self.human[(s + k * stride).min(last)].as_slice()).collect();
+        let first = self.human[s.min(last)].as_slice();
+        let noise =
+            self.vpm.noise(frames, &mut Rng::derive(self.noise_seed, &["h2r-features", &s.to_string()]), &dev)?;
+        let f = clip_features(
+            &self.vpm,
+            &to_tensor(&[reference.as_slice()], w, h, &dev)?,
+            &to_tensor(&human, w, h, &dev)?,
+            &to_tensor(&[first], w, h, &dev)?,
+            &noise,
+        )?;
+        let row: Vec<f32> =
+            tcp.position.iter().chain(tcp.quat_wxyz.iter()).map(|&v| v as f32).chain([gripper as f32]).collect();
+        let state = Tensor::from_vec(actions::encode(&row, &self.norm).to_vec(), (1, actions::ACTION_DIM), &dev)?;
+        let a = self.decoder.sample(
+            &f,
+            (self.decoder.cfg.proprio > 0).then_some(&state),
+            &mut Rng::derive(self.noise_seed, &["h2r-actions", &s.to_string()]),
+        )?;
+        let a = a.flatten_all()?.to_vec1::<f32>()?;
+        Ok(a.chunks_exact(actions::ACTION_DIM).map(|c| actions::decode(c, &self.norm)).collect())
+    }
+}
+
+/// Linear interpolation of positions and gripper, normalised linear of quaternions (sign-aligned).
+fn lerp(a: &([f64; 3], [f64; 4], f64), b: &([f64; 3], [f64; 4], f64), t: f64) -> ([f64; 3], [f64; 4], f64) {
+    let p = [0, 1, 2].map(|i| a.0[i] + (b.0[i] - a.0[i]) * t);
+    let dot: f64 = (0..4).map(|i| a.1[i] * b.1[i]).sum();
+    let sb = if dot < 0.0 { -1.0 } else { 1.0 };
+    let q = [0, 1, 2, 3].map(|i| a.1[i] + (sb * b.1[i] - a.1[i]) * t);
+    let n = q.iter().map(|v| v * v).sum::<f64>().sqrt().max(1e-12);
+    (p, q.map(|v| v / n), a.2 + (b.2 - a.2) * t)
+}
+
+impl Policy for H2rPolicy {
+    fn name(&self) -> &str {
+        "h2r"
+    }
+
+    fn inputs(&self) -> PolicyInputs {
+        PolicyInputs { robot_rgb: true, proprio: true, human_video: true, ..Default::default() }
+    }
+
+    fn reset(
+        &mut self,
+        ctx: &EpisodeContext<'_>,
+        _privileged: Option<&PrivilegedEpisode<'_>>,
+    ) -> Result<(), PolicyError> {
+        let video = ctx.human_video.ok_or(PolicyError::MissingInput { policy: "h2r".into(), input: "human_video" })?;
+        if video.frames.is_empty() {
+            return Err(PolicyError::Failed {
+                policy: "h2r".into(),
+                message: "the human demonstration has no frames".into(),
+            });
+        }
+        let (w, h) = (self.vpm.cfg.width, self.vpm.cfg.height);
+        self.human = video.frames.iter().map(|f| resize_area(f, w, h)).collect();
+        self.noise_seed = ctx.noise_seed;
+        self.last = None;
+        Ok(())
+    }
+
+    fn act(&mut self, obs: &Observation<'_>) -> Result<Vec<Action>, PolicyError> {
+        let fail = |e: anyhow::Error| PolicyError::Failed { policy: "h2r".into(), message: format!("{e:#}") };
+        let rgb = obs.robot_rgb.ok_or(PolicyError::MissingInput { policy: "h2r".into(), input: "robot_rgb" })?;
+        let p = obs.proprio.ok_or(PolicyError::MissingInput { policy: "h2r".into(), input: "proprio" })?;
+        if self.human.is_empty() {
+            return Err(PolicyError::Failed { policy: "h2r".into(), message: "act before reset".into() });
+        }
+        let targets = self.chunk(obs.frame as usize, rgb, &p.tcp, p.gripper).map_err(fail)?;
+        let stride = self.vpm.cfg.clip_stride;
+        let mut prev = self.last.unwrap_or((p.tcp.position, p.tcp.quat_wxyz, p.gripper));
+        let mut out = Vec::with_capacity(targets.len() * stride);
+        for t in &targets {
+            for i in 1..=stride {
+                let (pos, q, g) = lerp(&prev, t, i as f64 / stride as f64);
+                out.push(Action { tcp: Pose { position: pos, quat_wxyz: q }, gripper: g as f32 });
+            }
+            prev = *t;
+        }
+        self.last = Some(prev);
+        Ok(out)
+    }
+
+    fn checkpoint(&self) -> Option<String> {
+        Some(self.identity.clone())
+    }
+}
