@@ -38,7 +38,8 @@ enum Command {
         /// Glyphs for writing tasks, e.g. H,R [default: the suite's, else H,R].
         #[arg(long, value_delimiter = ',')]
         glyphs: Vec<String>,
-        /// Policy name: scripted, retarget (privileged references) or h2r (learned; needs --checkpoint).
+        /// Policy name: scripted, retarget (privileged references), h2r or h2r-knn (learned; need
+        /// --checkpoint).
         #[arg(long, default_value = "scripted")]
         policy: String,
         /// The learned policy's trained decoder folder (config.toml, model.safetensors, meta.json;
@@ -317,6 +318,16 @@ enum TrainWhat {
         /// Stop after this many steps, as an interrupted run would (for trying --resume).
         #[arg(long, hide = true)]
         stop_after: Option<usize>,
+    },
+    /// The KNN index of `--policy h2r-knn`: every training episode's first robot frame embedded
+    /// with the decoder's VPM, written to index.json beside the decoder.
+    Index {
+        /// The trained decoder folder.
+        #[arg(long)]
+        checkpoint: PathBuf,
+        /// The decoder's training dataset (refused if it is another).
+        #[arg(long)]
+        dataset: PathBuf,
     },
     /// Human2Robot's action decoder (Video Former + diffusion-transformer head, EDM) on a frozen
     /// VPM's one-step features, cached on disk in --out/features.
@@ -771,6 +782,11 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 s.export.display()
             );
             eprintln!("loss curve {}/loss.png, log {}/losses.jsonl", out.display(), out.display());
+            Ok(())
+        }
+        Command::Train { what: TrainWhat::Index { checkpoint, dataset } } => {
+            let n = h2r_train::knn::write_index(&checkpoint, &dataset)?;
+            eprintln!("indexed {n} training episodes into {}/index.json", checkpoint.display());
             Ok(())
         }
         Command::Train {

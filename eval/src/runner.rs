@@ -252,13 +252,29 @@ fn start_episode(
 ) -> Result<(), Failure> {
     let inputs = policy.inputs();
     env.observe_for(&inputs);
+    let mut retrieved = None;
+    if inputs.retrieval {
+        // The first robot image, then the training demonstration the policy names, rendered in
+        // its own scene (deterministic: the frames `h2r generate` recorded for it).
+        env.reset(task, spec)?;
+        let first =
+            env.observe()?.robot_rgb.ok_or_else(|| Failure::Policy("retrieval needs the robot camera".into()))?;
+        if let Some(req) = policy.retrieve(&first).map_err(|e| Failure::Policy(e.to_string()))? {
+            let bad = |m: String| Failure::Policy(format!("retrieved demonstration: {m}"));
+            let other_spec: EpisodeSpec = serde_json::from_str(&req.spec_json).map_err(|e| bad(e.to_string()))?;
+            let other_task =
+                h2r_scenes::load_task(&h2r_scenes::tasks_dir(), &req.task).map_err(|e| bad(e.to_string()))?;
+            env.reset(&other_task, &other_spec)?;
+            retrieved = Some(env.human_video()?);
+        }
+    }
     let human_video = match human_from {
         Some((t, s)) if inputs.human_video => {
             // The other episode's demonstration, in its own scene; then this episode's scene.
             env.reset(t, s)?;
             Some(env.human_video()?)
         }
-        _ => None,
+        _ => retrieved,
     };
     env.reset(task, spec)?;
     result.predicates = env.predicates()?;

@@ -112,13 +112,63 @@ fn a_resumed_decoder_run_equals_the_uninterrupted_one_and_its_export_acts() {
     assert_eq!(r["privileged"], false, "a learned policy reads no privileged state");
     let ck = r.to_string();
     assert!(ck.contains("decoder fnv1a:") && ck.contains("vpm fnv1a:"), "{ck}");
+
+    // KNN: the index of the training set beside the decoder; another dataset is refused; the
+    // policy runs without the episode's human video.
+    let (_, tr, va, _) = setup();
+    let index = |ds: &Path| {
+        h2r().args(["train", "index", "--checkpoint", s(&a.join("export")), "--dataset", s(ds)]).output().unwrap()
+    };
+    let e = fails(
+        &h2r()
+            .args(["eval", "--task", "push_box", "--episodes", "1", "--policy", "h2r-knn"])
+            .args(["--checkpoint", s(&a.join("export")), "--out", s(&tmp.path().join("k0"))])
+            .output()
+            .unwrap(),
+    );
+    assert!(e.contains("h2r train index"), "{e}");
+    assert!(fails(&index(va)).contains("not the decoder's training set"));
+    ok(&index(tr));
+    let idx: serde_json::Value = serde_json::from_str(&read(&a.join("export/index.json"))).unwrap();
+    assert_eq!(idx["entries"].as_array().unwrap().len(), 2);
+    let k1 = tmp.path().join("k1");
+    ok(&h2r()
+        .args(["eval", "--task", "push_box", "--episodes", "1", "--policy", "h2r-knn"])
+        .args(["--checkpoint", s(&a.join("export")), "--out", s(&k1)])
+        .output()
+        .unwrap());
+    let r: serde_json::Value = serde_json::from_str(&read(&k1.join("results.json"))).unwrap();
+    assert!(r.to_string().contains("index fnv1a:"));
+}
+
+#[test]
+fn a_training_episodes_demonstration_re_renders_to_the_datasets_video() {
+    // What KNN retrieval relies on: the human video rendered again from an episode's recorded
+    // spec is the dataset's, to the byte of the H.264 file.
+    let (_, tr, _, _) = setup();
+    let extras: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(tr.join("h2r/episode_000001.json")).unwrap()).unwrap();
+    let spec: h2r_scenes::EpisodeSpec = serde_json::from_value(extras["spec"].clone()).unwrap();
+    let task = h2r_scenes::load_task(&h2r_scenes::tasks_dir(), extras["task"].as_str().unwrap()).unwrap();
+    let mut env = h2r_eval::Env::bundled(true).unwrap();
+    env.reset(&task, &spec).unwrap();
+    let video = env.human_video().unwrap();
+    let tmp = tempfile::tempdir().unwrap();
+    let f = video.frames[0].clone();
+    let mut w = h2r_sim::video::Mp4Writer::create(&tmp.path().join("h.mp4"), f.width, f.height, video.fps).unwrap();
+    for f in &video.frames {
+        w.push(f).unwrap();
+    }
+    let mine = w.finish().unwrap();
+    let (_, _, [human, _]) = h2r_data::dataset::episode_paths(tr, 1);
+    assert_eq!(std::fs::read(mine).unwrap(), std::fs::read(human).unwrap(), "the re-rendered human video differs");
 }
 
 #[test]
 fn bad_decoder_inputs_get_one_clear_error() {
     let tmp = tempfile::tempdir().unwrap();
     let a = tmp.path().join("a");
-    ok(&train(&a, &["--steps", "4"]));
+    ok(&train(&a, &[]));
     let eval = |ck: Option<&Path>, out: &str| {
         let mut c = h2r();
         c.args(["eval", "--task", "push_box", "--episodes", "1", "--policy", "h2r", "--out"]).arg(tmp.path().join(out));

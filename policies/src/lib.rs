@@ -16,7 +16,7 @@ pub mod registry;
 pub use h2r_data::{dataset, hdf5, video};
 pub use h2r_nn as nn;
 pub use h2r_policy::{
-    Action, EpisodeContext, HumanVideo, Observation, Policy, PolicyError, PolicyInputs, PrivilegedEpisode,
+    Action, DemoRequest, EpisodeContext, HumanVideo, Observation, Policy, PolicyError, PolicyInputs, PrivilegedEpisode,
     PrivilegedState, Proprio,
 };
 pub use h2r_policy_reference::{retarget, scripted, RetargetPolicy, ScriptedPolicy};

@@ -11,10 +11,10 @@ use h2r_sim::physics::SimConfig;
 use h2r_sim::robot::RobotModel;
 
 /// Every policy name [`make_policy`] knows, sorted.
-pub const POLICY_NAMES: &[&str] = &["h2r", "retarget", "scripted"];
+pub const POLICY_NAMES: &[&str] = &["h2r", "h2r-knn", "retarget", "scripted"];
 
 /// The policies that load trained weights (`--checkpoint DIR`).
-pub const LEARNED_POLICIES: &[&str] = &["h2r"];
+pub const LEARNED_POLICIES: &[&str] = &["h2r", "h2r-knn"];
 
 /// A fresh policy instance by name (one without weights). `model` is the robot the episodes run
 /// with (the retargeting calibrates against it).
@@ -40,6 +40,9 @@ pub fn make_policy_with(
         ("scripted", _) => Ok(Box::new(ScriptedPolicy::new(SkillConfig::default()))),
         ("retarget", _) => Ok(Box::new(RetargetPolicy::new(model.clone(), SimConfig::default()))),
         ("h2r", Some(dir)) => h2r_train::policy::H2rPolicy::load(dir)
+            .map(|p| Box::new(p) as Box<dyn Policy>)
+            .map_err(|e| MakePolicyError::Load(format!("{e:#}"))),
+        ("h2r-knn", Some(dir)) => h2r_train::knn::KnnPolicy::load(dir)
             .map(|p| Box::new(p) as Box<dyn Policy>)
             .map_err(|e| MakePolicyError::Load(format!("{e:#}"))),
         _ => Err(MakePolicyError::Unknown(UnknownPolicy { name: name.into(), known: POLICY_NAMES.join(", ") })),
@@ -83,7 +86,7 @@ mod tests {
             assert_eq!(p.name(), *name);
         }
         let e = make_policy("nope", &model).err().map(|e| e.to_string()).unwrap_or_default();
-        assert_eq!(e, "unknown policy `nope`; known policies: h2r, retarget, scripted");
+        assert_eq!(e, "unknown policy `nope`; known policies: h2r, h2r-knn, retarget, scripted");
         let e = make_policy("h2r", &model).err().map(|e| e.to_string()).unwrap_or_default();
         assert!(e.contains("--checkpoint"), "{e}");
         let e = make_policy_with("h2r", Some(Path::new("/nonexistent/dec")), &model).err().map(|e| e.to_string());

@@ -65,6 +65,14 @@ pub struct Observation<'a> {
     pub privileged: Option<&'a PrivilegedState>,
 }
 
+/// A demonstration a retrieving policy asks to be shown: a task by name and an episode spec (as
+/// JSON, the form the harness records them in) from the policy's index of training episodes.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct DemoRequest {
+    pub task: String,
+    pub spec_json: String,
+}
+
 /// An absolute TCP target in the robot base frame and a gripper command in [0, 1] (0 open, 1 closed).
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct Action {
@@ -84,6 +92,11 @@ pub struct PolicyInputs {
     pub instruction: bool,
     /// The episode's human demonstration video, at reset.
     pub human_video: bool,
+    /// Retrieval: the policy is shown the first robot image before the episode starts, names a
+    /// demonstration from its own index of *training* episodes ([`Policy::retrieve`]), and gets
+    /// that demonstration, re-rendered, as its human video at reset (Human2Robot with KNN). It
+    /// is not given the episode's own demonstration.
+    pub retrieval: bool,
     /// Privileged: the episode's spec and task script at reset, and the simulator's object poses
     /// every frame.
     pub privileged_state: bool,
@@ -161,6 +174,11 @@ pub trait Policy: Send {
     ) -> Result<(), PolicyError>;
     /// One action, or a chunk executed one per frame.
     fn act(&mut self, obs: &Observation<'_>) -> Result<Vec<Action>, PolicyError>;
+    /// For policies that declare `retrieval`: given the episode's first robot image (before
+    /// `reset`), the training demonstration to be shown as the human video; `None` for none.
+    fn retrieve(&mut self, _first_frame: &RgbImage) -> Result<Option<DemoRequest>, PolicyError> {
+        Ok(None)
+    }
     /// Whether the policy considers the episode finished (the runner then evaluates and stops).
     fn done(&self) -> bool {
         false

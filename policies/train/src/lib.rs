@@ -9,7 +9,8 @@
 //! - [`vpm`]: the video prediction model's image and video stages (`h2r train vpm`);
 //! - [`actions`], [`decoder`]: the action decoder's action parametrisation, feature cache and
 //!   training on the frozen VPM (`h2r train decoder`);
-//! - [`policy`]: the trained Human2Robot policy behind the harness's `Policy` seam (`--policy h2r`).
+//! - [`policy`]: the trained Human2Robot policy behind the harness's `Policy` seam (`--policy h2r`);
+//! - [`knn`]: its KNN variant (`--policy h2r-knn`, `h2r train index`).
 
 #![forbid(unsafe_code)]
 
@@ -17,6 +18,7 @@ pub mod actions;
 pub mod checkpoint;
 pub mod decoder;
 pub mod frames;
+pub mod knn;
 pub mod policy;
 pub mod provenance;
 pub mod vpm;

@@ -35,6 +35,7 @@ pub struct H2rPolicy {
     decoder: ActionDecoder,
     norm: ActionNorm,
     identity: String,
+    vpm_hash: String,
     human: Vec<Vec<u8>>,
     noise_seed: u64,
     last: Option<([f64; 3], [f64; 4], f64)>,
@@ -91,7 +92,34 @@ impl H2rPolicy {
         let w = if w.exists() { w } else { dir.join("weights.safetensors") };
         let bytes = std::fs::read(&w).with_context(|| format!("cannot read {}", w.display()))?;
         let identity = format!("decoder fnv1a:{:016x} vpm fnv1a:{}", h2r_types::fnv1a(&bytes), cfg.vpm.hash);
-        Ok(Self { vpm, decoder, norm: cfg.actions, identity, human: Vec::new(), noise_seed: 0, last: None })
+        Ok(Self {
+            vpm,
+            decoder,
+            norm: cfg.actions,
+            identity,
+            vpm_hash: cfg.vpm.hash,
+            human: Vec::new(),
+            noise_seed: 0,
+            last: None,
+        })
+    }
+
+    /// The frozen VPM.
+    #[must_use]
+    pub fn vpm(&self) -> &Vpm {
+        &self.vpm
+    }
+
+    /// The FNV-1a (hex) of the VPM's weights file.
+    #[must_use]
+    pub fn vpm_hash(&self) -> &str {
+        &self.vpm_hash
+    }
+
+    /// The decoder's and VPM's hashes, as `results.json` records them.
+    #[must_use]
+    pub fn identity(&self) -> &str {
+        &self.identity
     }
 
     /// Control frames per chunk.
