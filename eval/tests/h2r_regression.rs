@@ -1,0 +1,90 @@
+//! The CI success-rate regression test of the committed Human2Robot checkpoint
+//! (`assets/checkpoints/h2r_cpu`): 10 episodes each of two seen tasks (seed 0). The simulation
+//! and the policy are deterministic, so every episode's line of `episodes.jsonl` (success,
+//! failure, frames, predicates) must equal the committed `regression.jsonl`; a damaged checkpoint
+//! (its action head's output layer zeroed) must not.
+//!
+//! After a deliberate change of the checkpoint, rewrite the file with
+//! `H2R_WRITE_REGRESSION=1 cargo test --release -p h2r-eval --test h2r_regression`.
+#![allow(clippy::unwrap_used, clippy::expect_used)]
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+/// The tasks and episodes of the regression set.
+const TASKS: [&str; 2] = ["push_box", "pull_plate"];
+const EPISODES: &str = "10";
+
+fn checkpoint() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../assets/checkpoints/h2r_cpu")
+}
+
+/// Runs the regression set with the decoder in `ck`; the episodes' lines, task after task.
+fn run(ck: &Path, tmp: &Path, tasks: &[&str]) -> Vec<String> {
+    let mut lines = Vec::new();
+    for t in tasks {
+        let out = tmp.join(t);
+        let o = Command::new(env!("CARGO_BIN_EXE_h2r"))
+            .args(["eval", "--task", t, "--episodes", EPISODES, "--seed", "0", "--policy", "h2r", "--workers", "2"])
+            .arg("--checkpoint")
+            .arg(ck)
+            .arg("--out")
+            .arg(&out)
+            .current_dir(Path::new(env!("CARGO_MANIFEST_DIR")).join(".."))
+            .output()
+            .unwrap();
+        assert!(o.status.success(), "h2r eval failed: {}", String::from_utf8_lossy(&o.stderr));
+        lines.extend(std::fs::read_to_string(out.join("episodes.jsonl")).unwrap().lines().map(String::from));
+    }
+    lines
+}
+
+fn expected() -> Vec<String> {
+    let p = checkpoint().join("regression.jsonl");
+    std::fs::read_to_string(&p).unwrap_or_else(|e| panic!("{}: {e}", p.display())).lines().map(String::from).collect()
+}
+
+#[test]
+fn the_committed_checkpoint_repeats_its_committed_outcomes() {
+    let tmp = tempfile::tempdir().unwrap();
+    let got = run(&checkpoint(), tmp.path(), &TASKS);
+    if std::env::var_os("H2R_WRITE_REGRESSION").is_some() {
+        std::fs::write(checkpoint().join("regression.jsonl"), got.join("\n") + "\n").unwrap();
+        return;
+    }
+    let want = expected();
+    assert_eq!(got.len(), want.len(), "episode count");
+    for (g, w) in got.iter().zip(&want) {
+        assert_eq!(g, w, "an episode's outcome changed");
+    }
+    // The floor: the committed outcomes are what the checkpoint scores; a rerun that succeeds less
+    // often than the file says has regressed.
+    let successes = |v: &[String]| v.iter().filter(|l| l.contains("\"success\":true")).count();
+    assert!(successes(&got) >= successes(&want));
+}
+
+#[test]
+fn a_damaged_checkpoint_fails_the_regression_test() {
+    let tmp = tempfile::tempdir().unwrap();
+    let bad = tmp.path().join("h2r_cpu");
+    std::fs::create_dir_all(&bad).unwrap();
+    for f in ["config.toml", "meta.json"] {
+        std::fs::copy(checkpoint().join(f), bad.join(f)).unwrap();
+    }
+    // Zero the action head's output layer: the sampler's chunks no longer follow the features.
+    let dev = candle_core::Device::Cpu;
+    let mut t = candle_core::safetensors::load(checkpoint().join("model.safetensors"), &dev).unwrap();
+    let mut zeroed = 0;
+    for (k, v) in &mut t {
+        if k.starts_with("action_head.out.") {
+            *v = v.zeros_like().unwrap();
+            zeroed += 1;
+        }
+    }
+    assert_eq!(zeroed, 2, "the action head's output weight and bias");
+    candle_core::safetensors::save(&t, bad.join("model.safetensors")).unwrap();
+    // The decoder finds its VPM by the recorded path (the repository's, relative to its root).
+    let got = run(&bad, &tmp.path().join("runs"), &TASKS[..1]);
+    let want = expected();
+    assert!(got.iter().zip(&want).any(|(g, w)| g != w), "the damaged checkpoint gave the committed outcomes");
+}
