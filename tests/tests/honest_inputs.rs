@@ -137,8 +137,14 @@ fn holds_sentinels(s: &Seen) -> Vec<String> {
 #[test]
 fn an_unprivileged_policy_receives_no_placement_and_a_privileged_one_does() {
     let mut env = Env::bundled(true).unwrap();
-    let all_unprivileged =
-        PolicyInputs { robot_rgb: true, proprio: true, instruction: true, human_video: true, retrieval: false, privileged_state: false };
+    let all_unprivileged = PolicyInputs {
+        robot_rgb: true,
+        proprio: true,
+        instruction: true,
+        human_video: true,
+        retrieval: false,
+        privileged_state: false,
+    };
     let seen = run(all_unprivileged, &mut env);
     assert!(!seen.privileged_reset && seen.privileged_frames == 0 && seen.facts_x.is_none());
     assert_eq!(seen.images, 3, "the robot camera every frame");

@@ -520,7 +520,11 @@ pub(crate) fn dataset_meta(p: &Provenance, set: &FrameSet) -> serde_json::Value 
 }
 
 /// Scales the gradients so that their global L2 norm is at most `max_norm`.
-pub(crate) fn clip_grads(grads: &mut candle_core::backprop::GradStore, vars: &[candle_core::Var], max_norm: f64) -> Result<()> {
+pub(crate) fn clip_grads(
+    grads: &mut candle_core::backprop::GradStore,
+    vars: &[candle_core::Var],
+    max_norm: f64,
+) -> Result<()> {
     if !(max_norm > 0.0) {
         return Ok(());
     }
