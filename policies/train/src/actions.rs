@@ -114,11 +114,17 @@ pub fn decode(a: &[f32], norm: &ActionNorm) -> ([f64; 3], [f64; 4], f64) {
     (p, matrix_to_quat(m), g)
 }
 
-/// The angle in degrees between two unit quaternions' rotations.
+/// The angle in degrees between two unit quaternions' rotations (from the relative rotation
+/// conj(a)·b, by atan2, which stays precise near zero where acos of the dot product does not).
 #[must_use]
 pub fn angle_deg(a: [f64; 4], b: [f64; 4]) -> f64 {
-    let d = (a[0] * b[0] + a[1] * b[1] + a[2] * b[2] + a[3] * b[3]).abs().min(1.0);
-    2.0 * d.acos().to_degrees()
+    let [aw, ax, ay, az] = a;
+    let [bw, bx, by, bz] = b;
+    let w = aw * bw + ax * bx + ay * by + az * bz;
+    let x = aw * bx - ax * bw - ay * bz + az * by;
+    let y = aw * by + ax * bz - ay * bw - az * bx;
+    let z = aw * bz - ax * by + ay * bx - az * bw;
+    2.0 * (x * x + y * y + z * z).sqrt().atan2(w.abs()).to_degrees()
 }
 
 #[cfg(test)]
@@ -147,5 +153,9 @@ mod tests {
         a[8] -= 0.2;
         let (_, q, _) = decode(&a, &norm);
         assert!((q.iter().map(|v| v * v).sum::<f64>() - 1.0).abs() < 1e-9);
+        // The angle between rotations: 90° about z, and 0 for a quaternion and its negation.
+        let h = std::f64::consts::FRAC_1_SQRT_2;
+        assert!((angle_deg([1.0, 0.0, 0.0, 0.0], [h, 0.0, 0.0, h]) - 90.0).abs() < 1e-9);
+        assert!(angle_deg([h, 0.0, h, 0.0], [-h, 0.0, -h, 0.0]) < 1e-9);
     }
 }
