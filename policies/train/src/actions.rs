@@ -85,10 +85,13 @@ pub fn encode(row: &[f32], norm: &ActionNorm) -> [f32; ACTION_DIM] {
     a
 }
 
+/// A decoded action: position in metres, unit quaternion (w first), gripper command in [0, 1].
+pub type Target = ([f64; 3], [f64; 4], f64);
+
 /// 10 numbers → (position in metres, unit quaternion w-first, gripper in [0, 1]). The two
 /// rotation columns are orthonormalised (Gram–Schmidt), the third is their cross product.
 #[must_use]
-pub fn decode(a: &[f32], norm: &ActionNorm) -> ([f64; 3], [f64; 4], f64) {
+pub fn decode(a: &[f32], norm: &ActionNorm) -> Target {
     let p = [0, 1, 2].map(|i| f64::from(a[i]) * norm.std[i] + norm.mean[i]);
     let c1 = [f64::from(a[3]), f64::from(a[4]), f64::from(a[5])];
     let c2 = [f64::from(a[6]), f64::from(a[7]), f64::from(a[8])];

@@ -214,8 +214,11 @@ pub struct ClipSet {
     pub frames: usize,
 }
 
+/// An episode's `observation.state` and `action` rows.
+type EpisodeRows = (Vec<Vec<f32>>, Vec<Vec<f32>>);
+
 /// The rows (state, action) of every episode of a dataset, in the reader's order.
-fn vector_rows(root: &Path) -> Result<Vec<(Vec<Vec<f32>>, Vec<Vec<f32>>)>> {
+fn vector_rows(root: &Path) -> Result<Vec<EpisodeRows>> {
     let reader = DatasetReader::open(root).with_context(|| format!("cannot open {}", root.display()))?;
     reader
         .episodes()
@@ -236,7 +239,7 @@ fn build_clips(
     vpm: &Vpm,
     vpm_hash: &str,
     set: &FrameSet,
-    rows: &[(Vec<Vec<f32>>, Vec<Vec<f32>>)],
+    rows: &[EpisodeRows],
     norm: &ActionNorm,
     cfg: &DecoderRunConfig,
     cache: &Path,

@@ -136,7 +136,7 @@ impl H2rPolicy {
         rgb: &h2r_policy::RgbImage,
         tcp: &Pose,
         gripper: f64,
-    ) -> Result<Vec<([f64; 3], [f64; 4], f64)>> {
+    ) -> Result<Vec<actions::Target>> {
         let (w, h) = (self.vpm.cfg.width, self.vpm.cfg.height);
         let (frames, stride) = (self.vpm.cfg.clip_frames, self.vpm.cfg.clip_stride);
         let dev = Device::Cpu;
