@@ -32,7 +32,7 @@ use crate::actions::{self, ActionNorm, ACTION_DIM};
 use crate::checkpoint::{self, TrainState};
 use crate::frames::{to_tensor, FrameSet};
 use crate::provenance::{check_dataset, committed_scenes};
-use crate::vpm::{clip_grads, dataset_meta, load_vpm, truncate_log};
+use crate::vpm::{clip_grads, dataset_meta, load_vpm, truncate_log, warmup_cosine, weights_file};
 
 /// The decoder's optimisation and data settings.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -122,13 +122,7 @@ impl DecoderTrainConfig {
     }
 
     fn lr_at(&self, s: usize) -> f64 {
-        if s < self.warmup {
-            return self.lr * (s + 1) as f64 / self.warmup as f64;
-        }
-        let span = self.steps.saturating_sub(self.warmup).max(1);
-        let p = ((s - self.warmup) as f64 / span as f64).min(1.0);
-        let lo = self.lr * self.min_lr_ratio;
-        lo + (self.lr - lo) * 0.5 * (1.0 + (std::f64::consts::PI * p).cos())
+        warmup_cosine(s, self.lr, self.warmup, self.steps, self.min_lr_ratio)
     }
 }
 
@@ -171,13 +165,9 @@ pub struct DecoderArgs {
     pub stop_after: Option<usize>,
 }
 
-/// The FNV-1a (hex) of a VPM folder's weights file.
+/// The FNV-1a (hex) of a model folder's weights file (a VPM's, or a decoder's).
 pub fn vpm_hash(dir: &Path) -> Result<String> {
-    let w = if dir.join("model.safetensors").exists() {
-        dir.join("model.safetensors")
-    } else {
-        dir.join("weights.safetensors")
-    };
+    let w = weights_file(dir);
     let bytes = std::fs::read(&w).with_context(|| format!("--vpm {}: cannot read {}", dir.display(), w.display()))?;
     Ok(format!("{:016x}", h2r_types::fnv1a(&bytes)))
 }
@@ -701,11 +691,7 @@ pub fn load_decoder(dir: &Path) -> Result<(ActionDecoder, DecoderRunConfig, VarS
     }
     let params = VarStore::new(0, &Device::Cpu);
     let dec = ActionDecoder::new(&cfg.decoder, params.var_builder())?;
-    let w = if dir.join("model.safetensors").exists() {
-        dir.join("model.safetensors")
-    } else {
-        dir.join("weights.safetensors")
-    };
+    let w = weights_file(dir);
     params
         .load(&w)
         .with_context(|| format!("cannot load {} into the config of {}", w.display(), cfg_path.display()))?;

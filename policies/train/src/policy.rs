@@ -88,10 +88,7 @@ impl H2rPolicy {
                 vpm.cfg.clip_frames
             );
         }
-        let w = dir.join("model.safetensors");
-        let w = if w.exists() { w } else { dir.join("weights.safetensors") };
-        let bytes = std::fs::read(&w).with_context(|| format!("cannot read {}", w.display()))?;
-        let identity = format!("decoder fnv1a:{:016x} vpm fnv1a:{}", h2r_types::fnv1a(&bytes), cfg.vpm.hash);
+        let identity = format!("decoder fnv1a:{} vpm fnv1a:{}", vpm_hash(dir)?, cfg.vpm.hash);
         Ok(Self {
             vpm,
             decoder,

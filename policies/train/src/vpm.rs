@@ -117,13 +117,7 @@ impl TrainConfig {
     /// The learning rate of step `s` (0-based).
     #[must_use]
     pub fn lr_at(&self, s: usize) -> f64 {
-        if s < self.warmup {
-            return self.lr * (s + 1) as f64 / self.warmup as f64;
-        }
-        let span = self.steps.saturating_sub(self.warmup).max(1);
-        let p = ((s - self.warmup) as f64 / span as f64).min(1.0);
-        let lo = self.lr * self.min_lr_ratio;
-        lo + (self.lr - lo) * 0.5 * (1.0 + (std::f64::consts::PI * p).cos())
+        warmup_cosine(s, self.lr, self.warmup, self.steps, self.min_lr_ratio)
     }
 
     fn check(&self) -> Result<()> {
@@ -135,6 +129,18 @@ impl TrainConfig {
         }
         Ok(())
     }
+}
+
+/// Linear warm-up over `warmup` steps to `lr`, then cosine down to `lr · min_ratio` at step `steps`.
+#[must_use]
+pub fn warmup_cosine(s: usize, lr: f64, warmup: usize, steps: usize, min_ratio: f64) -> f64 {
+    if s < warmup {
+        return lr * (s + 1) as f64 / warmup as f64;
+    }
+    let span = steps.saturating_sub(warmup).max(1);
+    let p = ((s - warmup) as f64 / span as f64).min(1.0);
+    let lo = lr * min_ratio;
+    lo + (lr - lo) * 0.5 * (1.0 + (std::f64::consts::PI * p).cos())
 }
 
 /// A run's `config.toml`.
@@ -194,7 +200,8 @@ pub struct TrainSummary {
     pub wall_s: f64,
 }
 
-fn weights_file(dir: &Path) -> PathBuf {
+/// A run folder's weights: an export's `model.safetensors`, else a checkpoint's `weights.safetensors`.
+pub(crate) fn weights_file(dir: &Path) -> PathBuf {
     if dir.join("model.safetensors").exists() {
         dir.join("model.safetensors")
     } else {
