@@ -224,14 +224,20 @@ impl Env {
     /// What can be observed now: the robot camera rendered (when rendering), proprioception, and
     /// object poses when [`Env::privileged`] is set.
     pub fn observe(&mut self) -> Result<EnvObservation, Failure> {
+        self.observe_with(true)
+    }
+
+    /// [`Env::observe`], rendering the robot camera only if `render` (a frame nobody looks at is
+    /// not drawn; the simulation does not depend on it).
+    pub fn observe_with(&mut self, render: bool) -> Result<EnvObservation, Failure> {
         let ep = self.episode.as_ref().ok_or_else(not_reset)?;
         let robot_rgb = match &mut self.renderer {
-            Some(r) => r
+            Some(r) if render => r
                 .render_cameras(&robot_scene(&ep.world, &ep.look), std::slice::from_ref(&ep.camera), Outputs::RGB)
                 .map_err(|e| Failure::Render(e.to_string()))?
                 .pop()
                 .map(|f| f.rgb),
-            None => None,
+            _ => None,
         };
         Ok(EnvObservation {
             frame: ep.frames,
@@ -305,6 +311,13 @@ impl Env {
     /// camera at the control rate, for as long as paired generation records it. Call it before the
     /// first step (the operator calibrates against the robot's start state). Needs the renderer.
     pub fn human_video(&mut self) -> Result<HumanVideo, Failure> {
+        self.human_video_every(1)
+    }
+
+    /// The human video with only every `every`-th frame and the last rendered (the others are
+    /// played, not filmed): what a policy that declares `human_video_every` reads.
+    pub fn human_video_every(&mut self, every: usize) -> Result<HumanVideo, Failure> {
+        let every = every.max(1);
         let ep = self.episode.as_ref().ok_or_else(not_reset)?;
         if ep.frames > 0 {
             return Err(Failure::Setup("the human video is made before the first step".into()));
@@ -312,8 +325,12 @@ impl Env {
         let Some(renderer) = self.renderer.as_mut() else {
             return Err(Failure::Policy("the policy reads the human video but rendering is off".into()));
         };
-        let mut frames = Vec::new();
-        play_demonstration(&ep.task, &ep.spec, &ep.world, &self.sim, |_, human| -> Result<(), Failure> {
+        let (mut frames, mut len) = (Vec::new(), 0);
+        play_demonstration(&ep.task, &ep.spec, &ep.world, &self.sim, |f, last, human| -> Result<(), Failure> {
+            len = f as usize + 1;
+            if !last && f as usize % every != 0 {
+                return Ok(());
+            }
             let img = renderer
                 .render_cameras(&human_scene(human, &ep.look), std::slice::from_ref(&ep.camera), Outputs::RGB)
                 .map_err(|e| Failure::Render(e.to_string()))?
@@ -322,7 +339,7 @@ impl Env {
             frames.push(img.rgb);
             Ok(())
         })?;
-        Ok(HumanVideo { fps: f64::from(self.sim.control_hz), frames })
+        Ok(HumanVideo { fps: f64::from(self.sim.control_hz), len, every, frames })
     }
 
     /// A seed for the policy's own randomness in this episode: a one-way hash of the episode.

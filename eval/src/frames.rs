@@ -37,6 +37,10 @@ impl Recorder for FrameFiles {
         false
     }
 
+    fn wants_images(&self) -> bool {
+        self.frames_dir.is_some() || self.video_dir.is_some()
+    }
+
     fn begin(&mut self, start: &EpisodeStart<'_>) -> Result<(), Failure> {
         let name = episode_name(start.spec);
         self.episode_dir = None;

@@ -253,15 +253,16 @@ impl RerunRecorder {
         let look: &ResolvedLook = s.look;
         let rec = &c.rec;
         let dt = 1.0 / f64::from(s.sim.control_hz);
-        let outcome = h2r_scenes::demo::play_demonstration(s.task, s.spec, s.world, s.sim, |f, human| -> Result<()> {
-            let img = renderer.render_cameras(&human_scene(human, look), &[camera], Outputs::RGB)?;
-            rec.set_time_sequence("frame", i64::from(f) + 1);
-            rec.set_duration_secs("time", f64::from(f + 1) * dt);
-            if let Some(f) = img.first() {
-                rec.log("cameras/human", &image(&f.rgb)?)?;
-            }
-            Ok(())
-        });
+        let outcome =
+            h2r_scenes::demo::play_demonstration(s.task, s.spec, s.world, s.sim, |f, _, human| -> Result<()> {
+                let img = renderer.render_cameras(&human_scene(human, look), &[camera], Outputs::RGB)?;
+                rec.set_time_sequence("frame", i64::from(f) + 1);
+                rec.set_duration_secs("time", f64::from(f + 1) * dt);
+                if let Some(f) = img.first() {
+                    rec.log("cameras/human", &image(&f.rgb)?)?;
+                }
+                Ok(())
+            });
         if let Err(e) = outcome {
             rec.log_static(
                 "cameras/human/note",

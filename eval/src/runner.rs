@@ -70,7 +70,8 @@ pub struct FrameRecord<'a> {
     pub time_s: f64,
     pub world: &'a SimWorld,
     pub look: &'a ResolvedLook,
-    /// The robot camera's image the policy saw this frame (when rendering).
+    /// The robot camera's image this frame (when rendering; on frames the policy is not asked,
+    /// only for a recorder that [`Recorder::wants_images`]).
     pub image: Option<&'a RgbImage>,
     /// The action executed this frame (robot base frame).
     pub action: &'a Action,
@@ -88,6 +89,11 @@ pub trait Recorder {
     }
     /// Once the world is built and the policy reset, before the first frame.
     fn begin(&mut self, start: &EpisodeStart<'_>) -> Result<(), Failure>;
+    /// Whether every frame's robot image is wanted ([`Recorder::observed`] and
+    /// [`FrameRecord::image`]); if not, the loop renders only the frames the policy is shown.
+    fn wants_images(&self) -> bool {
+        true
+    }
     /// The robot camera's image of frame `frame`, as the policy is about to see it.
     fn observed(&mut self, _frame: u32, _image: &RgbImage) -> Result<(), Failure> {
         Ok(())
@@ -110,6 +116,9 @@ impl Recorder for NoRecorder {
     fn wants_frames(&self) -> bool {
         false
     }
+    fn wants_images(&self) -> bool {
+        false
+    }
     fn begin(&mut self, _: &EpisodeStart<'_>) -> Result<(), Failure> {
         Ok(())
     }
@@ -120,6 +129,9 @@ impl Recorder for NoRecorder {
 impl<R: Recorder + ?Sized> Recorder for &mut R {
     fn wants_frames(&self) -> bool {
         (**self).wants_frames()
+    }
+    fn wants_images(&self) -> bool {
+        (**self).wants_images()
     }
     fn begin(&mut self, start: &EpisodeStart<'_>) -> Result<(), Failure> {
         (**self).begin(start)
@@ -142,6 +154,9 @@ impl<R: Recorder + ?Sized> Recorder for &mut R {
 impl<A: Recorder, B: Recorder> Recorder for (A, B) {
     fn wants_frames(&self) -> bool {
         self.0.wants_frames() || self.1.wants_frames()
+    }
+    fn wants_images(&self) -> bool {
+        self.0.wants_images() || self.1.wants_images()
     }
     fn begin(&mut self, start: &EpisodeStart<'_>) -> Result<(), Failure> {
         self.0.begin(start)?;
@@ -265,14 +280,14 @@ fn start_episode(
             let other_task =
                 h2r_scenes::load_task(&h2r_scenes::tasks_dir(), &req.task).map_err(|e| bad(e.to_string()))?;
             env.reset(&other_task, &other_spec)?;
-            retrieved = Some(env.human_video()?);
+            retrieved = Some(env.human_video_every(inputs.human_video_every)?);
         }
     }
     let human_video = match human_from {
         Some((t, s)) if inputs.human_video => {
             // The other episode's demonstration, in its own scene; then this episode's scene.
             env.reset(t, s)?;
-            Some(env.human_video()?)
+            Some(env.human_video_every(inputs.human_video_every)?)
         }
         _ => retrieved,
     };
@@ -280,7 +295,7 @@ fn start_episode(
     result.predicates = env.predicates()?;
     let human_video = match human_video {
         Some(v) => Some(v),
-        None if inputs.human_video => Some(env.human_video()?),
+        None if inputs.human_video => Some(env.human_video_every(inputs.human_video_every)?),
         None => None,
     };
     let ctx = EpisodeContext {
@@ -305,12 +320,14 @@ fn start_episode(
 fn frame_loop(policy: &mut dyn Policy, env: &mut Env, rec: &mut dyn Recorder) -> Result<LoopEnd, Failure> {
     let inputs = policy.inputs();
     let mut queue: VecDeque<Action> = VecDeque::new();
+    let every_image = rec.wants_images();
     for frame in 0..env.max_frames()? {
-        let obs = env.observe()?;
+        // A chunk's executed frames are shown to nobody unless a recorder keeps them.
+        let obs = env.observe_with(queue.is_empty() || every_image)?;
         if let Some(img) = &obs.robot_rgb {
             rec.observed(frame, img)?;
         }
-        if inputs.robot_rgb && obs.robot_rgb.is_none() {
+        if inputs.robot_rgb && queue.is_empty() && obs.robot_rgb.is_none() {
             return Err(Failure::Policy("the policy reads images but rendering is off".into()));
         }
         if queue.is_empty() {

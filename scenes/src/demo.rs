@@ -566,19 +566,20 @@ impl Teleoperator {
 
 /// Plays the demonstration of `spec` in the human workspace alone (the operator calibrated against
 /// the robot world `robot` at its start state), calling `on_frame` with each frame's index and the
-/// human world, for as long as a paired episode records it.
+/// human world, for as long as a paired episode records it; `on_frame`'s flag marks the last frame.
 pub fn play_demonstration<E: From<DemoError>>(
     task: &TaskSpec,
     spec: &EpisodeSpec,
     robot: &SimWorld,
     sim: &SimConfig,
-    mut on_frame: impl FnMut(u32, &HumanWorld) -> std::result::Result<(), E>,
+    mut on_frame: impl FnMut(u32, bool, &HumanWorld) -> std::result::Result<(), E>,
 ) -> std::result::Result<(), E> {
     let mut op = Teleoperator::new(task, spec, robot, sim)?;
     for f in 0..op.max_frames {
         op.step(f, true);
-        on_frame(f, &op.human)?;
-        if op.finished_after(f) {
+        let last = op.finished_after(f);
+        on_frame(f, last, &op.human)?;
+        if last {
             break;
         }
     }

@@ -142,6 +142,7 @@ fn an_unprivileged_policy_receives_no_placement_and_a_privileged_one_does() {
         proprio: true,
         instruction: true,
         human_video: true,
+        human_video_every: 1,
         retrieval: false,
         privileged_state: false,
     };

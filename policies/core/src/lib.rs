@@ -49,7 +49,48 @@ impl PrivilegedState {
 pub struct HumanVideo {
     /// Frames per second.
     pub fps: f64,
+    /// Frames in the whole demonstration.
+    pub len: usize,
+    /// Every `every`-th frame was rendered, and the last one: the policy's declared
+    /// [`PolicyInputs::human_video_every`] (1: all of them).
+    pub every: usize,
+    /// The rendered frames in order: frame 0, `every`, 2·`every`, …, then the last frame if it is
+    /// not among them. Read them by frame index with [`HumanVideo::frame`].
     pub frames: Vec<RgbImage>,
+}
+
+impl HumanVideo {
+    /// A video of every frame.
+    #[must_use]
+    pub fn complete(fps: f64, frames: Vec<RgbImage>) -> Self {
+        Self { fps, len: frames.len(), every: 1, frames }
+    }
+
+    /// Whether frame `i` of a demonstration of `len` frames is rendered when every `every`-th is.
+    #[must_use]
+    pub fn is_kept(i: usize, len: usize, every: usize) -> bool {
+        i < len && (i % every.max(1) == 0 || i + 1 == len)
+    }
+
+    /// Frame `i` of the demonstration, if it was rendered.
+    #[must_use]
+    pub fn frame(&self, i: usize) -> Option<&RgbImage> {
+        let every = self.every.max(1);
+        if i >= self.len {
+            None
+        } else if i % every == 0 {
+            self.frames.get(i / every)
+        } else if i + 1 == self.len {
+            self.frames.last()
+        } else {
+            None
+        }
+    }
+
+    /// The indices of the rendered frames, in the order of [`HumanVideo::frames`].
+    pub fn kept(&self) -> impl Iterator<Item = usize> + '_ {
+        (0..self.len).filter(|&i| Self::is_kept(i, self.len, self.every))
+    }
 }
 
 /// One control frame's observation. Each input is present only when the policy declared it.
@@ -84,7 +125,8 @@ pub struct Action {
 /// explicit, and reports mark the runs of policies that declare them.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize)]
 pub struct PolicyInputs {
-    /// The robot camera's RGB image, every frame.
+    /// The robot camera's RGB image, on every frame the policy is asked to act (a policy that
+    /// returns a chunk is not shown, and the harness need not render, the frames it executes).
     pub robot_rgb: bool,
     /// Joint positions and velocities, TCP pose, gripper closure, every frame.
     pub proprio: bool,
@@ -92,6 +134,9 @@ pub struct PolicyInputs {
     pub instruction: bool,
     /// The episode's human demonstration video, at reset.
     pub human_video: bool,
+    /// Of the human video, only every n-th frame (and the last) is read; the harness renders just
+    /// those ([`HumanVideo::frame`]). 0 and 1 mean every frame.
+    pub human_video_every: usize,
     /// Retrieval: the policy is shown the first robot image before the episode starts, names a
     /// demonstration from its own index of *training* episodes ([`Policy::retrieve`]), and gets
     /// that demonstration, re-rendered, as its human video at reset (Human2Robot with KNN). It

@@ -176,7 +176,7 @@ impl Policy for KnnPolicy {
     }
 
     fn inputs(&self) -> PolicyInputs {
-        PolicyInputs { robot_rgb: true, proprio: true, retrieval: true, ..Default::default() }
+        PolicyInputs { retrieval: true, human_video: false, ..self.inner.inputs() }
     }
 
     fn retrieve(&mut self, first_frame: &RgbImage) -> Result<Option<DemoRequest>, PolicyError> {

@@ -36,7 +36,8 @@ pub struct H2rPolicy {
     norm: ActionNorm,
     identity: String,
     vpm_hash: String,
-    human: Vec<Vec<u8>>,
+    /// The human video's frames at the VPM's size, by frame index (`None`: not rendered).
+    human: Vec<Option<Vec<u8>>>,
     noise_seed: u64,
     last: Option<([f64; 3], [f64; 4], f64)>,
 }
@@ -139,8 +140,13 @@ impl H2rPolicy {
         let dev = Device::Cpu;
         let last = self.human.len() - 1;
         let reference = resize_area(rgb, w, h);
-        let human: Vec<&[u8]> = (0..frames).map(|k| self.human[(s + k * stride).min(last)].as_slice()).collect();
-        let first = self.human[s.min(last)].as_slice();
+        let at = |i: usize| {
+            self.human[i].as_deref().with_context(|| {
+                format!("human frame {i} was not rendered (the policy reads every {stride}th; asked at frame {s})")
+            })
+        };
+        let human = (0..frames).map(|k| at((s + k * stride).min(last))).collect::<Result<Vec<&[u8]>>>()?;
+        let first = at(s.min(last))?;
         let noise =
             self.vpm.noise(frames, &mut Rng::derive(self.noise_seed, &["h2r-features", &s.to_string()]), &dev)?;
         let f = clip_features(
@@ -179,7 +185,13 @@ impl Policy for H2rPolicy {
     }
 
     fn inputs(&self) -> PolicyInputs {
-        PolicyInputs { robot_rgb: true, proprio: true, human_video: true, ..Default::default() }
+        PolicyInputs {
+            robot_rgb: true,
+            proprio: true,
+            human_video: true,
+            human_video_every: self.vpm.cfg.clip_stride,
+            ..Default::default()
+        }
     }
 
     fn reset(
@@ -188,14 +200,14 @@ impl Policy for H2rPolicy {
         _privileged: Option<&PrivilegedEpisode<'_>>,
     ) -> Result<(), PolicyError> {
         let video = ctx.human_video.ok_or(PolicyError::MissingInput { policy: "h2r".into(), input: "human_video" })?;
-        if video.frames.is_empty() {
+        if video.len == 0 || video.frame(0).is_none() {
             return Err(PolicyError::Failed {
                 policy: "h2r".into(),
                 message: "the human demonstration has no frames".into(),
             });
         }
         let (w, h) = (self.vpm.cfg.width, self.vpm.cfg.height);
-        self.human = video.frames.iter().map(|f| resize_area(f, w, h)).collect();
+        self.human = (0..video.len).map(|i| video.frame(i).map(|f| resize_area(f, w, h))).collect();
         self.noise_seed = ctx.noise_seed;
         self.last = None;
         Ok(())
