@@ -14,7 +14,9 @@
 use std::path::{Path, PathBuf};
 
 use anyhow::{anyhow, Context, Result};
+use h2r_policies::PolicyTrace;
 use h2r_sim::math::Iso;
+use h2r_sim::physics::SimWorld;
 use h2r_sim::render::{mesh_for, Camera, Outputs, Renderer, RgbImage};
 use h2r_sim::scene_fill::{human_scene, robot_scene, ResolvedLook, ID_BACKDROP, ID_FIRST_OBJECT, ID_ROBOT, ID_TABLE};
 use rerun::blueprint::{Blueprint, Horizontal, Spatial2DView, Spatial3DView, TimeSeriesView, Vertical};
@@ -97,6 +99,9 @@ pub fn blueprint() -> Blueprint {
     let cameras = Horizontal::new([
         Spatial2DView::new("robot camera").with_origin("cameras/robot").into(),
         Spatial2DView::new("human camera").with_origin("cameras/human").into(),
+        // A learned policy's trace: the human frames it read and the robot video it predicted.
+        Spatial2DView::new("policy: human clip read").with_origin("policy/human_clip").into(),
+        Spatial2DView::new("policy: predicted robot video").with_origin("policy/predicted").into(),
     ]);
     let left = Vertical::new([cameras.into(), Spatial3DView::new("scene").with_origin("world").into()]);
     let plots = Vertical::new([
@@ -124,6 +129,48 @@ struct Current {
     /// (entity path, instance index in the robot scene) of everything that moves.
     moving: Vec<(String, usize)>,
     tcp_path: Vec<[f32; 3]>,
+    /// The policy's traced chunks, for the trace sheet.
+    sheet: Vec<SheetRow>,
+}
+
+/// One traced chunk of the trace sheet: the robot camera when the policy acted, the human frames
+/// it read and the robot frames its world model predicted.
+struct SheetRow {
+    frame: u32,
+    robot: Option<Vec<u8>>,
+    human: Vec<RgbImage>,
+    predicted: Vec<RgbImage>,
+}
+
+/// `<episode>-trace.png`: one row per chunk: the robot camera (at the policy's frame size) as the
+/// policy acted, a gap, the human clip it read, a gap, the robot video it predicted.
+fn trace_sheet(rows: &[SheetRow]) -> Option<RgbImage> {
+    let first = rows.iter().find_map(|r| r.human.first().or(r.predicted.first()))?;
+    let (w, h) = (first.width as usize, first.height as usize);
+    let cols = rows.iter().map(|r| r.human.len() + r.predicted.len()).max()? + 1;
+    let gap = 6;
+    let (width, height) = (cols * w + 2 * gap, rows.len() * (h + 2) + 2);
+    let mut data = vec![255u8; width * height * 3];
+    let mut blit = |img: &[u8], x0: usize, y0: usize| {
+        for y in 0..h {
+            let dst = ((y0 + y) * width + x0) * 3;
+            data[dst..dst + w * 3].copy_from_slice(&img[y * w * 3..(y + 1) * w * 3]);
+        }
+    };
+    for (i, r) in rows.iter().enumerate() {
+        let y0 = 1 + i * (h + 2);
+        if let Some(robot) = &r.robot {
+            blit(robot, 0, y0);
+        }
+        for (k, im) in r.human.iter().filter(|im| im.data.len() == w * h * 3).enumerate() {
+            blit(&im.data, (k + 1) * w + gap, y0);
+        }
+        let x1 = (r.human.len() + 1) * w + 2 * gap;
+        for (k, im) in r.predicted.iter().filter(|im| im.data.len() == w * h * 3).enumerate() {
+            blit(&im.data, x1 + k * w, y0);
+        }
+    }
+    Some(RgbImage { width: width as u32, height: height as u32, data })
 }
 
 impl std::fmt::Debug for RerunRecorder {
@@ -228,7 +275,7 @@ impl RerunRecorder {
                 moving.push((path, i));
             }
         }
-        self.current = Some(Current { rec, file, moving, tcp_path: Vec::new() });
+        self.current = Some(Current { rec, file, moving, tcp_path: Vec::new(), sheet: Vec::new() });
         self.log_human(s)?;
         // Frame 0: the start state.
         if let Some(c) = &self.current {
@@ -272,6 +319,49 @@ impl RerunRecorder {
         Ok(())
     }
 
+    /// A policy's plan at frame `frame`: its chunk of targets as a line in the scene (world
+    /// frame) with the gripper command plotted at each target's frame, and its images, each at
+    /// its own frame (a predicted clip plays in step with the robot camera).
+    fn log_plan(&mut self, frame: u32, world: &SimWorld, t: &PolicyTrace) -> Result<()> {
+        let Some(c) = self.current.as_mut() else { return Ok(()) };
+        let rec = &c.rec;
+        let points: Vec<[f32; 3]> = t
+            .targets
+            .iter()
+            .map(|(_, a)| {
+                let p = (world.base * a.tcp.to_iso()).translation.vector;
+                [p.x as f32, p.y as f32, p.z as f32]
+            })
+            .collect();
+        rec.set_time_sequence("frame", i64::from(frame) + 1);
+        rec.log(
+            "world/plan",
+            &rerun::LineStrips3D::new([points.clone()]).with_colors([rerun::Color::from_rgb(200, 40, 200)]),
+        )?;
+        rec.log(
+            "world/plan_points",
+            &rerun::Points3D::new(points).with_radii([0.005]).with_colors([rerun::Color::from_rgb(200, 40, 200)]),
+        )?;
+        for (f, a) in &t.targets {
+            rec.set_time_sequence("frame", i64::from(*f) + 1);
+            rec.log("plots/gripper/planned", &rerun::Scalars::single(f64::from(a.gripper)))?;
+        }
+        let named = |n: &str| t.images.iter().filter(|i| i.name == n).map(|i| i.image.clone()).collect::<Vec<_>>();
+        let (human, predicted) = (named("human_clip"), named("predicted"));
+        if !human.is_empty() || !predicted.is_empty() {
+            c.sheet.push(SheetRow { frame, robot: None, human, predicted });
+        }
+        for n in &t.notes {
+            rec.log("policy/notes", &rerun::TextLog::new(n.as_str()))?;
+        }
+        for im in &t.images {
+            rec.set_time_sequence("frame", i64::from(im.frame) + 1);
+            rec.log(format!("policy/{}", im.name), &image(&im.image)?)?;
+        }
+        rec.set_time_sequence("frame", i64::from(frame) + 1);
+        Ok(())
+    }
+
     fn log_frame(&mut self, f: &FrameRecord<'_>) -> Result<()> {
         let Some(c) = self.current.as_mut() else { return Ok(()) };
         let rec = &c.rec;
@@ -279,6 +369,12 @@ impl RerunRecorder {
         rec.set_duration_secs("time", f.time_s);
         if let Some(img) = f.image {
             rec.log("cameras/robot", &image(img)?)?;
+            if let Some(row) = c.sheet.last_mut().filter(|r| r.frame == f.frame && r.robot.is_none()) {
+                let size = row.human.first().or(row.predicted.first()).map(|i| (i.width, i.height));
+                if let Some((w, h)) = size {
+                    row.robot = Some(h2r_data::frames::resize_area(img, w as usize, h as usize));
+                }
+            }
         }
         let scene = robot_scene(f.world, f.look);
         for (path, i) in &c.moving {
@@ -337,6 +433,10 @@ impl RerunRecorder {
         drop(c.rec);
         if let Some((tmp, path)) = &c.file {
             std::fs::rename(tmp, path).with_context(|| format!("cannot write {}", path.display()))?;
+            if let Some(sheet) = trace_sheet(&c.sheet) {
+                let png = path.with_extension("").with_extension("trace.png");
+                sheet.save_png(&png).with_context(|| format!("cannot write {}", png.display()))?;
+            }
         }
         Ok(())
     }
@@ -348,6 +448,12 @@ impl Recorder for RerunRecorder {
             self.fail(e);
         }
         Ok(())
+    }
+
+    fn planned(&mut self, frame: u32, world: &SimWorld, trace: &PolicyTrace) {
+        if let Err(e) = self.log_plan(frame, world, trace) {
+            self.fail(e);
+        }
     }
 
     fn frame(&mut self, frame: &FrameRecord<'_>) {

@@ -53,6 +53,9 @@ pub struct PaperTable2Row {
 pub struct PaperFigures {
     pub table1: PaperTable1,
     pub table2: PaperTable2,
+    /// Our policy name → the paper's name for it.
+    #[serde(default)]
+    pub policies: std::collections::BTreeMap<String, String>,
     #[serde(default)]
     pub aliases: std::collections::BTreeMap<String, String>,
 }
@@ -78,12 +81,71 @@ impl PaperFigures {
     /// The paper's Human2Robot figure (%) for a suite group, if it reports one.
     #[must_use]
     pub fn h2r(&self, group: &str) -> Option<f64> {
+        self.value("H2R", group)
+    }
+
+    /// The paper's figure (%) of its method `paper_name` for a suite group: its Table 1 row or its
+    /// Table 2 column.
+    #[must_use]
+    pub fn value(&self, paper_name: &str, group: &str) -> Option<f64> {
         let g = self.aliases.get(group).map_or(group, String::as_str);
         if let Some(i) = self.table1.groups.iter().position(|x| x == g) {
-            return self.table1.rows.iter().find(|r| r.policy == "H2R").map(|r| r.values[i]);
+            return self.table1.rows.iter().find(|r| r.policy == paper_name).map(|r| r.values[i]);
         }
-        let col = self.table2.policies.iter().position(|p| p == "H2R")?;
+        let col = self.table2.policies.iter().position(|p| p == paper_name)?;
         self.table2.rows.iter().find(|r| r.group == g).map(|r| r.values[col])
+    }
+
+    /// The paper's name for the run's method: its own row for a learned policy the paper reports,
+    /// H2R's (the target) for a privileged reference; `None` for others.
+    #[must_use]
+    pub fn paper_name(&self, r: &Results) -> Option<&str> {
+        if r.privileged {
+            Some("H2R")
+        } else {
+            self.policies.get(&r.policy).map(String::as_str)
+        }
+    }
+
+    /// `(paper's name, figure)` beside the run's cell of `group`.
+    #[must_use]
+    pub fn beside(&self, r: &Results, group: &str) -> Option<(&str, f64)> {
+        let name = self.paper_name(r)?;
+        self.value(name, group).map(|v| (name, v))
+    }
+}
+
+/// The reference whose rate is the ceiling of a learned policy's: the privileged `retarget`
+/// policy, which replays the same human demonstration through the teleoperation alignment.
+pub const CEILING_POLICY: &str = "retarget";
+
+/// The ceiling run for `r` among `runs`: `retarget` on the same episode set (suite, seed, hash).
+fn ceiling_run<'a>(r: &Results, runs: &'a [Results]) -> Option<&'a Results> {
+    if r.privileged {
+        return None;
+    }
+    runs.iter().find(|c| {
+        c.privileged
+            && c.policy == CEILING_POLICY
+            && c.suite == r.suite
+            && c.seed == r.seed
+            && c.episode_set.hash == r.episode_set.hash
+    })
+}
+
+/// ` (paper NAME v · ceiling c)`, the parts that are known.
+fn beside_text(paper: Option<(&str, f64)>, ceiling: Option<f64>) -> String {
+    let mut parts = Vec::new();
+    if let Some((n, v)) = paper {
+        parts.push(format!("paper {n} {v:.0}"));
+    }
+    if let Some(c) = ceiling {
+        parts.push(format!("ceiling {}", pct(c)));
+    }
+    if parts.is_empty() {
+        String::new()
+    } else {
+        format!(" ({})", parts.join(" · "))
     }
 }
 
@@ -140,7 +202,9 @@ pub struct Report {
 pub fn build_report(runs: &[Results], sources: &[String], paper: &PaperFigures) -> Result<Report> {
     let mut md = String::from("# h2r evaluation report\n\n");
     md += "Success rates in % with Wilson 95 % intervals; the paper's figures (20 trials per task) beside them. ";
-    md += "Privileged policies read simulator state and are references, not results to compare with the paper's.\n\n";
+    md += "Privileged policies read simulator state and are references, not results to compare with the paper's. ";
+    md += "A learned policy's cell shows the paper's figure for the same method and, when the `retarget` reference ran on the same episodes, ";
+    md += "its rate as the ceiling (it replays the same human demonstration through the teleoperation alignment).\n\n";
     md += "| run | policy | suite | episodes | success | seed | episode set | commit | renderer |\n";
     md += "|---|---|---|---|---|---|---|---|---|\n";
     for (r, src) in runs.iter().zip(sources) {
@@ -175,20 +239,26 @@ pub fn build_report(runs: &[Results], sources: &[String], paper: &PaperFigures) 
         md += &"---|".repeat(t1.labels.len() + 1);
         md += "\n";
         for r in &basic {
-            let _ = write!(md, "| **{}** (h2r) |", policy_label(r));
+            let _ = write!(md, "| **{}** (h2r, {}) |", policy_label(r), r.suite);
             let mut rates = Vec::new();
             for g in &t1.groups {
                 match group_of(r, g) {
                     Some(x) => {
                         rates.push(x.success_rate);
-                        let paper_h2r = paper.h2r(g).map(|v| format!(" (paper H2R {v:.0})")).unwrap_or_default();
-                        let _ = write!(md, " {}{paper_h2r} |", cell(x.success_rate, x.ci95));
+                        let ceiling = ceiling_run(r, runs).and_then(|c| group_of(c, g)).map(|c| c.success_rate);
+                        let side = beside_text(paper.beside(r, g), ceiling);
+                        let _ = write!(md, " {}{side} |", cell(x.success_rate, x.ci95));
                     }
                     None => md += " – |",
                 }
             }
             let avg = if rates.is_empty() { 0.0 } else { rates.iter().sum::<f64>() / rates.len() as f64 };
-            let _ = writeln!(md, " {} |", pct(avg));
+            let paper_avg = paper
+                .paper_name(r)
+                .and_then(|n| t1.rows.iter().find(|p| p.policy == n))
+                .map(|p| format!(" (paper {} {:.0})", p.policy, p.average))
+                .unwrap_or_default();
+            let _ = writeln!(md, " {}{paper_avg} |", pct(avg));
         }
         for p in &t1.rows {
             let _ = write!(md, "| paper: {} |", p.policy);
@@ -232,7 +302,9 @@ pub fn build_report(runs: &[Results], sources: &[String], paper: &PaperFigures) 
                 let g = r.groups.iter().find(|g| paper.aliases.get(&g.group).unwrap_or(&g.group) == &row.group);
                 match g {
                     Some(x) => {
-                        let _ = write!(md, " {} |", cell(x.success_rate, x.ci95));
+                        let ceiling = ceiling_run(r, runs).and_then(|c| group_of(c, &x.group)).map(|c| c.success_rate);
+                        let side = beside_text(paper.beside(r, &x.group), ceiling);
+                        let _ = write!(md, " {}{side} |", cell(x.success_rate, x.ci95));
                     }
                     None => md += " – |",
                 }
@@ -244,16 +316,20 @@ pub fn build_report(runs: &[Results], sources: &[String], paper: &PaperFigures) 
 
     // Every row of every run.
     md += "## Rows\n\n![success per row](chart.png)\n\n";
-    md += "| policy | suite | group | task / axis | episodes | successes | success [95 % CI] | success once | paper H2R |\n";
-    md += "|---|---|---|---|---|---|---|---|---|\n";
+    md += "| policy | suite | group | task / axis | episodes | successes | success [95 % CI] | success once | paper | ceiling |\n";
+    md += "|---|---|---|---|---|---|---|---|---|---|\n";
     let mut csv_rows: Vec<CsvRow> = Vec::new();
     for r in runs {
+        let ceiling = ceiling_run(r, runs);
         for row in &r.rows {
             let group = row.group.clone().unwrap_or_default();
             let paper_v = row.group.as_deref().and_then(|g| paper.h2r(g));
+            let own = row.group.as_deref().and_then(|g| paper.beside(r, g));
+            let ceil = ceiling
+                .and_then(|c| c.rows.iter().find(|x| x.task == row.task && x.axis == row.axis && x.glyph == row.glyph));
             let _ = writeln!(
                 md,
-                "| {} | {} | {} | {} | {} | {} | {} | {} | {} |",
+                "| {} | {} | {} | {} | {} | {} | {} | {} | {} | {} |",
                 policy_label(r),
                 r.suite,
                 if group.is_empty() { "–" } else { &group },
@@ -262,7 +338,8 @@ pub fn build_report(runs: &[Results], sources: &[String], paper: &PaperFigures) 
                 row.successes,
                 cell(row.success_rate, row.ci95),
                 row.successes_once,
-                paper_v.map_or_else(|| "–".to_string(), |v| format!("{v:.0}")),
+                own.map_or_else(|| "–".to_string(), |(n, v)| format!("{n} {v:.0}")),
+                ceil.map_or_else(|| "–".to_string(), |c| pct(c.success_rate)),
             );
             csv_rows.push(CsvRow {
                 policy: &r.policy,
@@ -280,6 +357,9 @@ pub fn build_report(runs: &[Results], sources: &[String], paper: &PaperFigures) 
                 ci95_high: row.ci95[1],
                 successes_once: Some(row.successes_once),
                 paper_h2r: paper_v,
+                paper_method: own.map(|(n, _)| n),
+                paper: own.map(|(_, v)| v),
+                ceiling: ceil.map(|c| c.success_rate),
             });
         }
         for g in &r.groups {
@@ -299,6 +379,9 @@ pub fn build_report(runs: &[Results], sources: &[String], paper: &PaperFigures) 
                 ci95_high: g.ci95[1],
                 successes_once: None,
                 paper_h2r: paper.h2r(&g.group),
+                paper_method: paper.beside(r, &g.group).map(|(n, _)| n),
+                paper: paper.beside(r, &g.group).map(|(_, v)| v),
+                ceiling: ceiling.and_then(|c| group_of(c, &g.group)).map(|c| c.success_rate),
             });
         }
         let o = &r.overall;
@@ -318,6 +401,9 @@ pub fn build_report(runs: &[Results], sources: &[String], paper: &PaperFigures) 
             ci95_high: o.ci95[1],
             successes_once: None,
             paper_h2r: None,
+            paper_method: None,
+            paper: None,
+            ceiling: ceiling.map(|c| c.overall.success_rate),
         });
     }
     let csv = write_csv(&csv_rows)?;
@@ -383,7 +469,13 @@ struct CsvRow<'a> {
     ci95_low: f64,
     ci95_high: f64,
     successes_once: Option<u32>,
+    /// The paper's H2R figure for the group.
     paper_h2r: Option<f64>,
+    /// The paper's name for this method, and its figure for the group.
+    paper_method: Option<&'a str>,
+    paper: Option<f64>,
+    /// The `retarget` reference's rate on the same episodes, when that run is in the report.
+    ceiling: Option<f64>,
 }
 
 fn write_csv(rows: &[CsvRow<'_>]) -> Result<String> {
@@ -497,6 +589,13 @@ mod tests {
         assert_eq!(&recs[3][3], "row");
         assert_eq!(&recs[5][3], "overall");
         assert_eq!(recs[3][10].parse::<f64>().unwrap(), 0.5);
+        // The learned policy's own paper row and the ceiling beside its cells.
+        let runs = [run("h2r-knn", false, 0.5), run("retarget", true, 0.9), run("h2r", false, 0.25)];
+        let md = build_report(&runs, &["k".into(), "r".into(), "h".into()], &paper).unwrap().markdown;
+        assert!(md.contains("50.0 [29.9, 70.1] (paper H2R w. KNN 90 · ceiling 90.0)"), "{md}");
+        assert!(md.contains("(paper H2R 100 · ceiling 90.0)"), "{md}");
+        assert!(md.contains("| 50.0 (paper H2R w. KNN 82) |"), "{md}");
+        assert!(md.contains("| 90.0 [69.9, 97.2] (paper H2R 100) |"), "the reference beside the target: {md}");
         // One chart, two encodings.
         assert!(r.svg.contains("h2r@ckpt,ema") && r.png.starts_with(b"\x89PNG"));
     }

@@ -5,7 +5,7 @@
 
 use std::collections::VecDeque;
 
-use h2r_policies::{Action, EpisodeContext, Observation, Policy, PrivilegedEpisode, Proprio};
+use h2r_policies::{Action, EpisodeContext, Observation, Policy, PolicyTrace, PrivilegedEpisode, Proprio};
 use h2r_scenes::{EpisodeFacts, EpisodeSpec, TaskSpec};
 use h2r_sim::physics::{SimConfig, SimWorld};
 use h2r_sim::render::{Camera, RgbImage};
@@ -98,6 +98,9 @@ pub trait Recorder {
     fn observed(&mut self, _frame: u32, _image: &RgbImage) -> Result<(), Failure> {
         Ok(())
     }
+    /// What the policy planned when it acted at frame `frame` (only with [`Recorder::wants_frames`]
+    /// and a policy that traces).
+    fn planned(&mut self, _frame: u32, _world: &SimWorld, _trace: &PolicyTrace) {}
     /// After each executed frame.
     fn frame(&mut self, frame: &FrameRecord<'_>);
     /// After the last frame, before the verdict.
@@ -133,6 +136,9 @@ impl<R: Recorder + ?Sized> Recorder for &mut R {
     fn wants_images(&self) -> bool {
         (**self).wants_images()
     }
+    fn planned(&mut self, frame: u32, world: &SimWorld, trace: &PolicyTrace) {
+        (**self).planned(frame, world, trace);
+    }
     fn begin(&mut self, start: &EpisodeStart<'_>) -> Result<(), Failure> {
         (**self).begin(start)
     }
@@ -157,6 +163,14 @@ impl<A: Recorder, B: Recorder> Recorder for (A, B) {
     }
     fn wants_images(&self) -> bool {
         self.0.wants_images() || self.1.wants_images()
+    }
+    fn planned(&mut self, frame: u32, world: &SimWorld, trace: &PolicyTrace) {
+        if self.0.wants_frames() {
+            self.0.planned(frame, world, trace);
+        }
+        if self.1.wants_frames() {
+            self.1.planned(frame, world, trace);
+        }
     }
     fn begin(&mut self, start: &EpisodeStart<'_>) -> Result<(), Failure> {
         self.0.begin(start)?;
@@ -321,6 +335,8 @@ fn frame_loop(policy: &mut dyn Policy, env: &mut Env, rec: &mut dyn Recorder) ->
     let inputs = policy.inputs();
     let mut queue: VecDeque<Action> = VecDeque::new();
     let every_image = rec.wants_images();
+    let tracing = rec.wants_frames();
+    policy.set_tracing(tracing);
     for frame in 0..env.max_frames()? {
         // A chunk's executed frames are shown to nobody unless a recorder keeps them.
         let obs = env.observe_with(queue.is_empty() || every_image)?;
@@ -341,6 +357,11 @@ fn frame_loop(policy: &mut dyn Policy, env: &mut Env, rec: &mut dyn Recorder) ->
             let actions = policy.act(&seen).map_err(|e| Failure::Policy(e.to_string()))?;
             if actions.is_empty() {
                 return Err(Failure::Policy("the policy returned no action".into()));
+            }
+            if tracing {
+                if let Some(t) = policy.take_trace() {
+                    rec.planned(frame, env.world()?, &t);
+                }
             }
             queue.extend(actions);
         }

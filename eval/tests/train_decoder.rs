@@ -113,6 +113,24 @@ fn a_resumed_decoder_run_equals_the_uninterrupted_one_and_its_export_acts() {
     let ck = r.to_string();
     assert!(ck.contains("decoder fnv1a:") && ck.contains("vpm fnv1a:"), "{ck}");
 
+    // Recorded, the same episodes, with the policy's trace: a recording and a trace sheet (the
+    // robot camera, the human clip read and the predicted robot video per chunk) for each.
+    let e3 = tmp.path().join("e3");
+    ok(&h2r()
+        .args(["eval", "--task", "push_box", "--episodes", "2", "--policy", "h2r", "--rerun"])
+        .args(["--checkpoint", s(&a.join("export")), "--out", s(&e3)])
+        .output()
+        .unwrap());
+    assert_eq!(read(&e1.join("episodes.jsonl")), read(&e3.join("episodes.jsonl")), "tracing changed the episodes");
+    for k in 0..2 {
+        let name = format!("push_box-seen-{k:04}");
+        assert!(e3.join(format!("rerun/{name}.rrd")).exists());
+        let png = std::fs::read(e3.join(format!("rerun/{name}.trace.png"))).unwrap();
+        assert!(png.starts_with(b"\x89PNG"));
+        let height = u32::from_be_bytes([png[20], png[21], png[22], png[23]]);
+        assert!(height > 60, "one row per chunk: {height} px");
+    }
+
     // KNN: the index of the training set beside the decoder; another dataset is refused; the
     // policy runs without the episode's human video.
     let (_, tr, va, _) = setup();

@@ -16,8 +16,8 @@ pub mod registry;
 pub use h2r_data::{dataset, hdf5, video};
 pub use h2r_nn as nn;
 pub use h2r_policy::{
-    Action, DemoRequest, EpisodeContext, HumanVideo, Observation, Policy, PolicyError, PolicyInputs, PrivilegedEpisode,
-    PrivilegedState, Proprio,
+    Action, DemoRequest, EpisodeContext, HumanVideo, Observation, Policy, PolicyError, PolicyInputs, PolicyTrace,
+    PrivilegedEpisode, PrivilegedState, Proprio, TraceImage,
 };
 pub use h2r_policy_reference::{retarget, scripted, RetargetPolicy, ScriptedPolicy};
 pub use registry::{make_policy, make_policy_with, MakePolicyError, UnknownPolicy, LEARNED_POLICIES, POLICY_NAMES};

@@ -196,6 +196,28 @@ impl<'a> PrivilegedEpisode<'a> {
     }
 }
 
+/// What a policy planned at its last `act`, for recordings only: the harness logs it beside the
+/// episode (the rerun viewer) and never scores with it.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct PolicyTrace {
+    /// The sampled targets (robot base frame) and the control frame each is for, before any
+    /// interpolation.
+    pub targets: Vec<(u32, Action)>,
+    /// Images tied to control frames: for example the human frames the policy read and the robot
+    /// video its world model predicts.
+    pub images: Vec<TraceImage>,
+    /// Lines of text about the decision (for example which demonstration a retrieval chose).
+    pub notes: Vec<String>,
+}
+
+/// One image of a [`PolicyTrace`]: shown as `policy/<name>` at control frame `frame`.
+#[derive(Clone, Debug, PartialEq)]
+pub struct TraceImage {
+    pub name: String,
+    pub frame: u32,
+    pub image: RgbImage,
+}
+
 #[derive(Debug, thiserror::Error)]
 pub enum PolicyError {
     #[error("policy `{policy}` cannot run task `{task}`: {message}")]
@@ -227,6 +249,13 @@ pub trait Policy: Send {
     /// Whether the policy considers the episode finished (the runner then evaluates and stops).
     fn done(&self) -> bool {
         false
+    }
+    /// Turns the trace of each `act` on or off ([`Policy::take_trace`]); the harness turns it on
+    /// for recorded episodes only, since a trace may cost time (a predicted video).
+    fn set_tracing(&mut self, _on: bool) {}
+    /// The trace of the last `act`, when tracing.
+    fn take_trace(&mut self) -> Option<PolicyTrace> {
+        None
     }
     /// What the policy's weights are (for example the checkpoint's SHA-256), recorded as
     /// `policy_checkpoint` in `results.json`; `None` for policies without weights.

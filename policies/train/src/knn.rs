@@ -19,7 +19,8 @@ use candle_core::Device;
 use h2r_data::frames::resize_area;
 use h2r_models::vpm::Vpm;
 use h2r_policy::{
-    Action, DemoRequest, EpisodeContext, Observation, Policy, PolicyError, PolicyInputs, PrivilegedEpisode, RgbImage,
+    Action, DemoRequest, EpisodeContext, Observation, Policy, PolicyError, PolicyInputs, PolicyTrace,
+    PrivilegedEpisode, RgbImage,
 };
 use serde::{Deserialize, Serialize};
 
@@ -144,6 +145,8 @@ pub struct KnnPolicy {
     identity: String,
     /// The last retrieval (for recordings and tests).
     pub last: Option<Retrieval>,
+    /// Whether this episode's trace has told the retrieval.
+    noted: bool,
 }
 
 impl std::fmt::Debug for KnnPolicy {
@@ -166,7 +169,7 @@ impl KnnPolicy {
             bail!("{}: built with the VPM {}, the decoder's is {}", p.display(), index.vpm_hash, inner.vpm_hash());
         }
         let identity = format!("{} index fnv1a:{:016x}", inner.identity(), h2r_types::fnv1a(text.as_bytes()));
-        Ok(Self { inner, index, identity, last: None })
+        Ok(Self { inner, index, identity, last: None, noted: false })
     }
 }
 
@@ -191,11 +194,33 @@ impl Policy for KnnPolicy {
     }
 
     fn reset(&mut self, ctx: &EpisodeContext<'_>, p: Option<&PrivilegedEpisode<'_>>) -> Result<(), PolicyError> {
+        self.noted = false;
         self.inner.reset(ctx, p)
     }
 
     fn act(&mut self, obs: &Observation<'_>) -> Result<Vec<Action>, PolicyError> {
         self.inner.act(obs)
+    }
+
+    fn set_tracing(&mut self, on: bool) {
+        self.inner.set_tracing(on);
+    }
+
+    fn take_trace(&mut self) -> Option<PolicyTrace> {
+        let mut t = self.inner.take_trace()?;
+        if let Some(r) = self.last.as_ref().filter(|_| !self.noted) {
+            self.noted = true;
+            let e = &self.index.entries[r.entry];
+            let votes: Vec<String> = r.votes.iter().map(|(task, n)| format!("{task} ×{n}")).collect();
+            t.notes.push(format!(
+                "retrieved training episode {} ({}), similarity {:.4}; votes {}",
+                e.episode,
+                e.task,
+                r.similarity,
+                votes.join(", ")
+            ));
+        }
+        Some(t)
     }
 
     fn checkpoint(&self) -> Option<String> {

@@ -22,11 +22,14 @@ use h2r_data::frames::resize_area;
 use h2r_models::decoder::ActionDecoder;
 use h2r_models::vpm::Vpm;
 use h2r_nn::Rng;
-use h2r_policy::{Action, EpisodeContext, Observation, Policy, PolicyError, PolicyInputs, Pose, PrivilegedEpisode};
+use h2r_policy::{
+    Action, EpisodeContext, Observation, Policy, PolicyError, PolicyInputs, PolicyTrace, Pose, PrivilegedEpisode,
+    RgbImage, TraceImage,
+};
 
 use crate::actions::{self, ActionNorm};
 use crate::decoder::{clip_features, load_decoder, vpm_hash, DecoderRunConfig};
-use crate::frames::to_tensor;
+use crate::frames::{from_tensor, to_tensor};
 use crate::vpm::load_vpm;
 
 /// The trained policy's parts, shared by every episode.
@@ -40,7 +43,12 @@ pub struct H2rPolicy {
     human: Vec<Option<Vec<u8>>>,
     noise_seed: u64,
     last: Option<([f64; 3], [f64; 4], f64)>,
+    tracing: bool,
+    trace: Option<PolicyTrace>,
 }
+
+/// DDIM steps of the predicted robot video in a trace (as `h2r predict`'s default).
+pub const TRACE_DDIM_STEPS: usize = 20;
 
 impl std::fmt::Debug for H2rPolicy {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
@@ -99,6 +107,8 @@ impl H2rPolicy {
             human: Vec::new(),
             noise_seed: 0,
             last: None,
+            tracing: false,
+            trace: None,
         })
     }
 
@@ -129,7 +139,7 @@ impl H2rPolicy {
     /// The sampled chunk at frame `s` as (position, quaternion, gripper) targets, one per
     /// `stride` frames.
     pub fn chunk(
-        &self,
+        &mut self,
         s: usize,
         rgb: &h2r_policy::RgbImage,
         tcp: &Pose,
@@ -149,13 +159,12 @@ impl H2rPolicy {
         let first = at(s.min(last))?;
         let noise =
             self.vpm.noise(frames, &mut Rng::derive(self.noise_seed, &["h2r-features", &s.to_string()]), &dev)?;
-        let f = clip_features(
-            &self.vpm,
-            &to_tensor(&[reference.as_slice()], w, h, &dev)?,
-            &to_tensor(&human, w, h, &dev)?,
-            &to_tensor(&[first], w, h, &dev)?,
-            &noise,
-        )?;
+        let (reference_t, human_t, first_t) = (
+            to_tensor(&[reference.as_slice()], w, h, &dev)?,
+            to_tensor(&human, w, h, &dev)?,
+            to_tensor(&[first], w, h, &dev)?,
+        );
+        let f = clip_features(&self.vpm, &reference_t, &human_t, &first_t, &noise)?;
         let row: Vec<f32> =
             tcp.position.iter().chain(tcp.quat_wxyz.iter()).map(|&v| v as f32).chain([gripper as f32]).collect();
         let state = Tensor::from_vec(actions::encode(&row, &self.norm).to_vec(), (1, actions::ACTION_DIM), &dev)?;
@@ -165,7 +174,42 @@ impl H2rPolicy {
             &mut Rng::derive(self.noise_seed, &["h2r-actions", &s.to_string()]),
         )?;
         let a = a.flatten_all()?.to_vec1::<f32>()?;
-        Ok(a.chunks_exact(actions::ACTION_DIM).map(|c| actions::decode(c, &self.norm)).collect())
+        let targets: Vec<actions::Target> =
+            a.chunks_exact(actions::ACTION_DIM).map(|c| actions::decode(c, &self.norm)).collect();
+        if self.tracing {
+            // For recordings: the human frames read and the robot video the VPM predicts from them
+            // (fully sampled; the actions above came from one pass), at the frames they stand for.
+            let (_, predicted) = self.vpm.predict(
+                &reference_t,
+                &human_t,
+                &first_t,
+                frames,
+                TRACE_DDIM_STEPS,
+                &mut Rng::derive(self.noise_seed, &["h2r-trace", &s.to_string()]),
+            )?;
+            let image = |data: Vec<u8>| RgbImage { width: w as u32, height: h as u32, data };
+            let at = |k: usize| (s + k * stride) as u32;
+            let mut images: Vec<TraceImage> = human
+                .iter()
+                .enumerate()
+                .map(|(k, f)| TraceImage { name: "human_clip".into(), frame: at(k), image: image(f.to_vec()) })
+                .collect();
+            images.extend(from_tensor(&predicted)?.into_iter().enumerate().map(|(k, f)| TraceImage {
+                name: "predicted".into(),
+                frame: at(k),
+                image: image(f),
+            }));
+            let planned = targets
+                .iter()
+                .enumerate()
+                .map(|(j, (p, q, g))| {
+                    let tcp = Pose { position: *p, quat_wxyz: *q };
+                    (at(j + 1), Action { tcp, gripper: *g as f32 })
+                })
+                .collect();
+            self.trace = Some(PolicyTrace { targets: planned, images, notes: Vec::new() });
+        }
+        Ok(targets)
     }
 }
 
@@ -233,6 +277,15 @@ impl Policy for H2rPolicy {
         }
         self.last = Some(prev);
         Ok(out)
+    }
+
+    fn set_tracing(&mut self, on: bool) {
+        self.tracing = on;
+        self.trace = None;
+    }
+
+    fn take_trace(&mut self) -> Option<PolicyTrace> {
+        self.trace.take()
     }
 
     fn checkpoint(&self) -> Option<String> {
