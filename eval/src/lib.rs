@@ -9,6 +9,7 @@ pub mod env;
 pub mod eval_run;
 pub mod failure;
 pub mod frames;
+pub mod gate;
 pub mod generate;
 pub mod merge;
 pub mod metrics;

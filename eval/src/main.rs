@@ -112,6 +112,23 @@ enum Command {
         #[arg(long)]
         out: Option<PathBuf>,
     },
+    /// Compare a run's per-episode outcomes with a committed baseline of the same episodes; exit
+    /// 1 when a row dropped (a one-sided Fisher exact test at --alpha) or, with --exact, when any
+    /// episode's outcome changed; exit 2 on bad input
+    Gate {
+        /// The run: a result folder (its episodes.jsonl) or an episodes.jsonl file.
+        results: PathBuf,
+        /// The baseline: a result folder or an episodes.jsonl file of the same episode set.
+        #[arg(long)]
+        baseline: PathBuf,
+        /// Significance level of the one-sided test per row and for all episodes pooled.
+        #[arg(long, default_value_t = h2r_eval::gate::DEFAULT_ALPHA)]
+        alpha: f64,
+        /// Also require every episode's outcome (success, predicates, frames, failure) to equal the
+        /// baseline's: the simulation is deterministic.
+        #[arg(long)]
+        exact: bool,
+    },
     /// Combine the shard folders of one run (`h2r eval --shard i/N`) into the folder the unsharded
     /// run would have written, byte for byte; or the shards of one `h2r generate --shard i/N` into
     /// the dataset the unsharded command writes.
@@ -473,6 +490,16 @@ fn main() -> ExitCode {
         .format_timestamp(None)
         .init();
     let cli = Cli::parse();
+    if let Command::Gate { results, baseline, alpha, exact } = &cli.command {
+        return match h2r_eval::gate::run_gate(results, baseline, *alpha, *exact) {
+            Ok(true) => ExitCode::SUCCESS,
+            Ok(false) => ExitCode::from(1),
+            Err(e) => {
+                eprintln!("error: {e:#}");
+                ExitCode::from(2)
+            }
+        };
+    }
     match run(cli) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
@@ -554,6 +581,8 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             }
             Ok(())
         }
+        // Run by `main`, which turns its verdict into the exit code.
+        Command::Gate { .. } => Ok(()),
         Command::Report { dirs, out } => {
             let out = h2r_eval::report::run_report(&dirs, out.as_deref())?;
             eprintln!("wrote {0}/report.md, report.csv, chart.png and chart.svg", out.display());

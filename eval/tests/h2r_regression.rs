@@ -1,8 +1,9 @@
 //! The CI success-rate regression test of the committed Human2Robot checkpoint
-//! (`assets/checkpoints/h2r_cpu`): 10 episodes each of two seen tasks (seed 0). The simulation
-//! and the policy are deterministic, so every episode's line of `episodes.jsonl` (success,
-//! failure, frames, predicates) must equal the committed `regression.jsonl`; a damaged checkpoint
-//! (its action head's output layer zeroed) must not.
+//! (`assets/checkpoints/h2r_cpu`): 10 episodes each of two seen tasks (seed 0), judged by
+//! `h2r gate --exact` against the committed `regression.jsonl`: no row may drop by the gate's
+//! statistical rule, and since the simulation and the policy are deterministic every episode's
+//! outcome (success, failure, frames, predicates) must equal the file's. A damaged checkpoint (its
+//! action head's output layer zeroed) fails the statistical rule alone.
 //!
 //! After a deliberate change of the checkpoint, rewrite the file with
 //! `H2R_WRITE_REGRESSION=1 cargo test --release -p h2r-eval --test h2r_regression`.
@@ -39,6 +40,25 @@ fn run(ck: &Path, tmp: &Path, tasks: &[&str]) -> Vec<String> {
     lines
 }
 
+/// `h2r gate RUN --baseline BASELINE [extra]` on the two line sets: exit code and output.
+fn gate(tmp: &Path, run: &[String], baseline: &[String], extra: &[&str]) -> (i32, String) {
+    let (r, b) = (tmp.join("gate_run.jsonl"), tmp.join("gate_baseline.jsonl"));
+    std::fs::write(&r, run.join("\n") + "\n").unwrap();
+    std::fs::write(&b, baseline.join("\n") + "\n").unwrap();
+    let o = Command::new(env!("CARGO_BIN_EXE_h2r"))
+        .arg("gate")
+        .arg(&r)
+        .arg("--baseline")
+        .arg(&b)
+        .args(extra)
+        .output()
+        .unwrap();
+    (
+        o.status.code().unwrap_or(-1),
+        format!("{}{}", String::from_utf8_lossy(&o.stdout), String::from_utf8_lossy(&o.stderr)),
+    )
+}
+
 fn expected() -> Vec<String> {
     let p = checkpoint().join("regression.jsonl");
     std::fs::read_to_string(&p).unwrap_or_else(|e| panic!("{}: {e}", p.display())).lines().map(String::from).collect()
@@ -52,15 +72,8 @@ fn the_committed_checkpoint_repeats_its_committed_outcomes() {
         std::fs::write(checkpoint().join("regression.jsonl"), got.join("\n") + "\n").unwrap();
         return;
     }
-    let want = expected();
-    assert_eq!(got.len(), want.len(), "episode count");
-    for (g, w) in got.iter().zip(&want) {
-        assert_eq!(g, w, "an episode's outcome changed");
-    }
-    // The floor: the committed outcomes are what the checkpoint scores; a rerun that succeeds less
-    // often than the file says has regressed.
-    let successes = |v: &[String]| v.iter().filter(|l| l.contains("\"success\":true")).count();
-    assert!(successes(&got) >= successes(&want));
+    let (code, text) = gate(tmp.path(), &got, &expected(), &["--exact"]);
+    assert_eq!(code, 0, "the committed checkpoint regressed:\n{text}");
 }
 
 #[test]
@@ -85,6 +98,8 @@ fn a_damaged_checkpoint_fails_the_regression_test() {
     candle_core::safetensors::save(&t, bad.join("model.safetensors")).unwrap();
     // The decoder finds its VPM by the recorded path (the repository's, relative to its root).
     let got = run(&bad, &tmp.path().join("runs"), &TASKS[..1]);
-    let want = expected();
-    assert!(got.iter().zip(&want).any(|(g, w)| g != w), "the damaged checkpoint gave the committed outcomes");
+    let want: Vec<String> = expected().into_iter().filter(|l| l.contains("\"task\":\"push_box\"")).collect();
+    let (code, text) = gate(tmp.path(), &got, &want, &[]);
+    assert_eq!(code, 1, "the damaged checkpoint passed the gate:\n{text}");
+    assert!(text.contains("DROPPED push_box / seen"), "{text}");
 }
