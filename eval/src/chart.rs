@@ -110,15 +110,17 @@ impl BarChart {
             for (k, ser) in self.series.iter().enumerate() {
                 let Some((v, ci)) = ser.values.get(i).copied().flatten() else { continue };
                 let y = y0 + k as u32 * BAR_H;
-                let x1 = Self::x_of(&l, v);
-                s += &format!(
-                    "<rect x=\"{}\" y=\"{}\" width=\"{:.1}\" height=\"{}\" fill=\"{}\"/>\n",
-                    l.plot_x,
-                    y + 1,
-                    x1 - f64::from(l.plot_x),
-                    BAR_H - 2,
-                    rgb(PALETTE[ser.colour % PALETTE.len()])
-                );
+                let width = Self::x_of(&l, v) - f64::from(l.plot_x);
+                // A 0 % bar has no rectangle (a zero-width one is invalid SVG); its whisker stays.
+                if width >= 0.05 {
+                    s += &format!(
+                        "<rect x=\"{}\" y=\"{}\" width=\"{width:.1}\" height=\"{}\" fill=\"{}\"/>\n",
+                        l.plot_x,
+                        y + 1,
+                        BAR_H - 2,
+                        rgb(PALETTE[ser.colour % PALETTE.len()])
+                    );
+                }
                 let (a, b) = (Self::x_of(&l, ci[0]), Self::x_of(&l, ci[1]));
                 let ym = y + BAR_H / 2;
                 s += &format!(

@@ -239,7 +239,7 @@ pub fn build_report(runs: &[Results], sources: &[String], paper: &PaperFigures) 
         md += &"---|".repeat(t1.labels.len() + 1);
         md += "\n";
         for r in &basic {
-            let _ = write!(md, "| **{}** (h2r, {}) |", policy_label(r), r.suite);
+            let _ = write!(md, "| **{}** (ours, {}) |", policy_label(r), r.suite);
             let mut rates = Vec::new();
             for g in &t1.groups {
                 match group_of(r, g) {
@@ -288,7 +288,7 @@ pub fn build_report(runs: &[Results], sources: &[String], paper: &PaperFigures) 
             let _ = write!(md, " paper {p} |");
         }
         for r in &gen {
-            let _ = write!(md, " **{}** on {} (h2r) |", policy_label(r), r.suite);
+            let _ = write!(md, " **{}** on {} (ours) |", policy_label(r), r.suite);
         }
         md += "\n|---|";
         md += &"---|".repeat(t2.policies.len() + gen.len());
