@@ -86,6 +86,18 @@ pub enum HumanVideoSource {
     OtherTask,
 }
 
+impl HumanVideoSource {
+    /// The flag's value (`own`, `next-episode`, `other-task`).
+    #[must_use]
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Self::Own => "own",
+            Self::NextEpisode => "next-episode",
+            Self::OtherTask => "other-task",
+        }
+    }
+}
+
 impl EvalOptions {
     /// `policy` on the default task (`pick_place_cube`, seen axis) into `out`, with `h2r eval`'s
     /// defaults for everything else (one worker, rendering on, no progress bar, no resume). Set
@@ -708,6 +720,7 @@ pub fn run_eval(opts: &EvalOptions) -> Result<Results> {
         adapter: adapter.unwrap_or_else(|| "none".into()),
         policy_checkpoint: checkpoint,
         shard: opts.shard.map(|s| s.to_string()),
+        human_video: (opts.human_video != HumanVideoSource::Own).then_some(opts.human_video),
     };
     let results = Results::from_episodes(&meta, &done, &groups);
     crate::report::write_run_outputs(&opts.out, &results)?;

@@ -141,6 +141,7 @@ pub fn run_merge(dirs: &[PathBuf], out: &Path) -> Result<Results> {
         adapter: adapters.join(" + "),
         policy_checkpoint: r0.policy_checkpoint.clone(),
         shard: None,
+        human_video: r0.human_video,
     };
     let results = Results::from_episodes(&meta, &episodes, &groups);
 

@@ -171,10 +171,10 @@ fn cell(rate: f64, ci: [f64; 2]) -> String {
 }
 
 fn policy_label(r: &Results) -> String {
-    if r.privileged {
-        format!("{} (privileged)", r.policy)
-    } else {
-        r.policy.clone()
+    let base = if r.privileged { format!("{} (privileged)", r.policy) } else { r.policy.clone() };
+    match r.human_video {
+        Some(v) => format!("{base} [control: {} human video]", v.as_str()),
+        None => base,
     }
 }
 
@@ -555,6 +555,7 @@ mod tests {
             adapter: "none".into(),
             policy_checkpoint: None,
             shard: None,
+            human_video: None,
             groups: vec![GroupRow {
                 group: "push_pull".into(),
                 episodes: 20,

@@ -2,6 +2,7 @@
 
 use serde::{Deserialize, Serialize};
 
+use crate::eval_run::HumanVideoSource;
 use crate::metrics::{round4, wilson95};
 use crate::runner::EpisodeResult;
 
@@ -80,6 +81,9 @@ pub struct RunMeta {
     /// `i/N` for one shard of a run; absent for a whole run (and a merge of all its shards).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub shard: Option<String>,
+    /// A control run's source of the human videos (`--human-video`); absent: each episode's own.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub human_video: Option<HumanVideoSource>,
 }
 
 /// Identifies an episode set: its name, its size and a hash of every episode spec in order.
@@ -110,6 +114,9 @@ pub struct Results {
     pub policy_checkpoint: Option<String>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub shard: Option<String>,
+    /// A control run's source of the human videos (`--human-video`); absent: each episode's own.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub human_video: Option<HumanVideoSource>,
     pub rows: Vec<Row>,
     /// Rows pooled by group, in the order groups first appear (suites only).
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
@@ -202,6 +209,7 @@ impl Results {
             adapter: meta.adapter.clone(),
             policy_checkpoint: meta.policy_checkpoint.clone(),
             shard: meta.shard.clone(),
+            human_video: meta.human_video,
             rows,
             groups: group_rows,
             overall: Overall { episodes: n, successes: s, success_rate: r.success_rate, ci95: r.ci95 },
@@ -296,6 +304,7 @@ mod tests {
             adapter: "none".into(),
             policy_checkpoint: None,
             shard: None,
+            human_video: None,
         }
     }
 

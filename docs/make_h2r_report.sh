@@ -1,0 +1,46 @@
+#!/usr/bin/env bash
+# Rebuilds docs/h2r_report/: the committed Human2Robot checkpoint (assets/checkpoints/h2r_cpu) as
+# `h2r` and `h2r-knn`, with the privileged `retarget` reference as the ceiling, on every suite's
+# committed episode set (seed 0, 20 episodes per row), on the held-out seed 300, and the human-video
+# controls. Each run goes to runs/<name> and resumes if interrupted; finished runs are kept, so a
+# second call only re-renders. On this 2-core machine the learned runs take about 2 hours in all
+# (2 workers; see docs/h2r_report/README.md for each run's wall time).
+set -euo pipefail
+root="$(cd "$(dirname "$0")/.." && pwd)"
+cd "$root"
+ck=assets/checkpoints/h2r_cpu
+run() { # name, then the eval flags
+  local name=$1
+  shift
+  if [ -f "runs/$name/results.json" ]; then return; fi
+  local resume=()
+  if [ -f "runs/$name/run.json" ]; then resume=(--resume); fi
+  scripts/h2r eval "$@" --workers 2 --out "runs/$name" "${resume[@]}"
+}
+for suite in basic generalization long_horizon writing; do
+  run "retarget_$suite" --suite "$suite" --policy retarget --no-render
+  run "h2r_$suite" --suite "$suite" --policy h2r --checkpoint "$ck"
+  run "h2r_knn_$suite" --suite "$suite" --policy h2r-knn --checkpoint "$ck"
+done
+run retarget_basic_s300 --suite basic --seed 300 --policy retarget --no-render
+run h2r_basic_s300 --suite basic --seed 300 --policy h2r --checkpoint "$ck"
+run h2r_knn_basic_s300 --suite basic --seed 300 --policy h2r-knn --checkpoint "$ck"
+run h2r_basic_othertask --suite basic --policy h2r --checkpoint "$ck" --human-video other-task
+run h2r_long_horizon_nextep --suite long_horizon --policy h2r --checkpoint "$ck" --human-video next-episode
+
+out=docs/h2r_report
+rm -rf "$out"
+mkdir -p "$out/heldout_s300" "$out/controls"
+report() { # output folder, then run names
+  local dest=$1
+  shift
+  local dirs=()
+  for n in "$@"; do dirs+=("runs/$n"); done
+  scripts/h2r report "${dirs[@]}" --out "$dest"
+  for n in "$@"; do cp "runs/$n/results.json" "$dest/results-$n.json"; done
+}
+report "$out" h2r_basic h2r_knn_basic retarget_basic h2r_generalization h2r_knn_generalization \
+  retarget_generalization h2r_long_horizon h2r_knn_long_horizon retarget_long_horizon h2r_writing \
+  h2r_knn_writing retarget_writing
+report "$out/heldout_s300" h2r_basic_s300 h2r_knn_basic_s300 retarget_basic_s300
+report "$out/controls" h2r_basic h2r_basic_othertask h2r_long_horizon h2r_long_horizon_nextep
