@@ -328,7 +328,7 @@ impl Env {
         let (mut frames, mut len) = (Vec::new(), 0);
         play_demonstration(&ep.task, &ep.spec, &ep.world, &self.sim, |f, last, human| -> Result<(), Failure> {
             len = f as usize + 1;
-            if !last && f as usize % every != 0 {
+            if !last && !(f as usize).is_multiple_of(every) {
                 return Ok(());
             }
             let img = renderer

@@ -105,7 +105,7 @@ fn a_chunked_policy_is_shown_its_frames_and_the_human_frames_it_reads() {
     let kept: Vec<usize> = video.kept().collect();
     assert_eq!(kept.len(), video.frames.len());
     assert!(kept.iter().all(|i| i % 4 == 0 || *i + 1 == full.len) && kept.contains(&(full.len - 1)));
-    assert_eq!(kept.len(), full.len.div_ceil(4) + usize::from((full.len - 1) % 4 != 0));
+    assert_eq!(kept.len(), full.len.div_ceil(4) + usize::from(!(full.len - 1).is_multiple_of(4)));
     for i in 0..full.len {
         match video.frame(i) {
             Some(f) => assert!(f == &full.frames[i], "frame {i} differs from the complete video's"),

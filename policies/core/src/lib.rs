@@ -69,7 +69,7 @@ impl HumanVideo {
     /// Whether frame `i` of a demonstration of `len` frames is rendered when every `every`-th is.
     #[must_use]
     pub fn is_kept(i: usize, len: usize, every: usize) -> bool {
-        i < len && (i % every.max(1) == 0 || i + 1 == len)
+        i < len && (i.is_multiple_of(every.max(1)) || i + 1 == len)
     }
 
     /// Frame `i` of the demonstration, if it was rendered.
@@ -78,7 +78,7 @@ impl HumanVideo {
         let every = self.every.max(1);
         if i >= self.len {
             None
-        } else if i % every == 0 {
+        } else if i.is_multiple_of(every) {
             self.frames.get(i / every)
         } else if i + 1 == self.len {
             self.frames.last()
