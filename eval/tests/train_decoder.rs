@@ -241,6 +241,34 @@ fn bad_decoder_inputs_get_one_clear_error() {
     let image = vpm.parent().unwrap().parent().unwrap().join("vpm_image/export");
     assert!(bad(&image, "d1").contains("image-stage"));
     assert!(bad(&missing, "d2").contains(s(&missing)));
+
+    // An episode without a human demonstration: a task file must script one (a task without is
+    // refused, naming its file), and the policy refuses a reset without the video or with none of
+    // its frames, naming the input.
+    let tasks = tmp.path().join("tasks");
+    std::fs::create_dir_all(&tasks).unwrap();
+    for e in std::fs::read_dir(h2r_scenes::tasks_dir()).unwrap() {
+        let p = e.unwrap().path();
+        std::fs::copy(&p, tasks.join(p.file_name().unwrap())).unwrap();
+    }
+    let push = read_to(&tasks.join("push_box.toml"));
+    let cut = push.find("[[script]]").unwrap();
+    std::fs::write(tasks.join("push_box.toml"), format!("{}script = []\n", &push[..cut])).unwrap();
+    let e = fails(
+        &h2r()
+            .args(["eval", "--task", "push_box", "--episodes", "1", "--policy", "h2r", "--tasks-dir", s(&tasks)])
+            .args(["--checkpoint", s(&a.join("export")), "--out", s(&tmp.path().join("o5"))])
+            .output()
+            .unwrap(),
+    );
+    assert!(e.contains("push_box.toml"), "{e}");
+    let mut policy = h2r_train::policy::H2rPolicy::load(&a.join("export")).unwrap();
+    let ctx = |v| h2r_policies::EpisodeContext { instruction: None, human_video: v, noise_seed: 1 };
+    let e = h2r_policies::Policy::reset(&mut policy, &ctx(None), None).unwrap_err().to_string();
+    assert!(e.contains("missing input `human_video`"), "{e}");
+    let empty = h2r_policies::HumanVideo::complete(30.0, Vec::new());
+    let e = h2r_policies::Policy::reset(&mut policy, &ctx(Some(&empty)), None).unwrap_err().to_string();
+    assert!(e.contains("no frames"), "{e}");
 }
 
 fn read_to(p: &Path) -> String {
