@@ -4,7 +4,7 @@
 # committed episode set (seed 0, 20 episodes per row), on the held-out seed 300, and the human-video
 # controls. Each run goes to runs/<name> and resumes if interrupted; finished runs are kept, so a
 # second call only re-renders. On this 2-core machine the learned runs take about 2 hours in all
-# (2 workers; see docs/h2r_report/README.md for each run's wall time).
+# (2 workers; docs/h2r_report/README.md gives each run's wall time and reads the results).
 set -euo pipefail
 root="$(cd "$(dirname "$0")/.." && pwd)"
 cd "$root"
@@ -29,7 +29,8 @@ run h2r_basic_othertask --suite basic --policy h2r --checkpoint "$ck" --human-vi
 run h2r_long_horizon_nextep --suite long_horizon --policy h2r --checkpoint "$ck" --human-video next-episode
 
 out=docs/h2r_report
-rm -rf "$out"
+# The generated files only (README.md, the written account of these runs, stays).
+rm -rf "$out/heldout_s300" "$out/controls" "$out"/results-*.json "$out"/report.* "$out"/chart.*
 mkdir -p "$out/heldout_s300" "$out/controls"
 report() { # output folder, then run names
   local dest=$1

@@ -174,11 +174,12 @@ pub fn gate(run: &[EpisodeResult], baseline: &[EpisodeResult], alpha: f64, exact
     let differing: Vec<usize> =
         if exact { (0..run.len()).filter(|&i| run[i] != baseline[i]).collect() } else { Vec::new() };
 
-    let mut text = format!("{:<36} {:>16} {:>16} {:>9}  verdict\n", "row", "baseline", "run", "p (lower)");
+    let w = rows.iter().map(|r| r.row.chars().count()).max().unwrap_or(0).max(12);
+    let mut text = format!("{:<w$} {:>16} {:>16} {:>9}  verdict\n", "row", "baseline", "run", "p (lower)");
     for r in rows.iter().chain(std::iter::once(&pooled)) {
         let _ = writeln!(
             text,
-            "{:<36} {:>7}/{:<3} {:>5.1}% {:>7}/{:<3} {:>5.1}% {:>9.4}  {}",
+            "{:<w$} {:>7}/{:<3} {:>5.1}% {:>7}/{:<3} {:>5.1}% {:>9.4}  {}",
             r.row,
             r.baseline.0,
             r.baseline.1,
