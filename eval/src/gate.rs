@@ -43,17 +43,10 @@ pub struct GateReport {
     pub pooled: GateRow,
     /// With `--exact`: positions of episodes whose outcome differs.
     pub differing: Vec<usize>,
-    pub exact: bool,
-    pub alpha: f64,
+    /// No row nor the pool dropped, and (with `--exact`) no outcome changed.
+    pub passed: bool,
     /// The printed table and verdict.
     pub text: String,
-}
-
-impl GateReport {
-    #[must_use]
-    pub fn passed(&self) -> bool {
-        !self.pooled.failed && self.rows.iter().all(|r| !r.failed) && self.differing.is_empty()
-    }
 }
 
 /// Reads `episodes.jsonl` from a file or a result folder, naming the file and line on error.
@@ -101,25 +94,20 @@ pub fn fisher_lower(run: (u32, u32), baseline: (u32, u32)) -> f64 {
     p.min(1.0)
 }
 
-fn compare(row: String, run: &[&EpisodeResult], base: &[&EpisodeResult], positions: &[usize], alpha: f64) -> GateRow {
-    let count = |v: &[&EpisodeResult]| (v.iter().filter(|e| e.success).count() as u32, v.len() as u32);
+/// The row of the episodes at `positions` (of both sides).
+fn compare(row: String, run: &[EpisodeResult], base: &[EpisodeResult], positions: &[usize], alpha: f64) -> GateRow {
+    let count =
+        |v: &[EpisodeResult]| (positions.iter().filter(|&&i| v[i].success).count() as u32, positions.len() as u32);
     let (r, b) = (count(run), count(base));
     let p = fisher_lower(r, b);
-    let lost = positions
-        .iter()
-        .zip(run.iter().zip(base))
-        .filter(|(_, (r, b))| b.success && !r.success)
-        .map(|(i, _)| *i)
-        .collect();
+    let lost = positions.iter().copied().filter(|&i| base[i].success && !run[i].success).collect();
     GateRow { row, baseline: b, run: r, p, failed: p < alpha, lost }
 }
 
-fn pct(k: u32, n: u32) -> f64 {
-    if n == 0 {
-        0.0
-    } else {
-        100.0 * f64::from(k) / f64::from(n)
-    }
+/// `k/n (x %)`.
+fn rate((k, n): (u32, u32)) -> String {
+    let pct = if n == 0 { 0.0 } else { 100.0 * f64::from(k) / f64::from(n) };
+    format!("{k}/{n} ({pct:.1}%)")
 }
 
 /// Compares `run` with `baseline` (see the module's rule).
@@ -147,89 +135,62 @@ pub fn gate(run: &[EpisodeResult], baseline: &[EpisodeResult], alpha: f64, exact
             );
         }
     }
-    let mut names: Vec<String> = Vec::new();
-    for b in baseline {
-        let n = row_name(b);
-        if !names.contains(&n) {
-            names.push(n);
+    let names: Vec<String> = baseline.iter().map(row_name).collect();
+    let mut order: Vec<&String> = Vec::new();
+    for n in &names {
+        if !order.contains(&n) {
+            order.push(n);
         }
     }
-    let rows: Vec<GateRow> = names
+    let rows: Vec<GateRow> = order
         .iter()
         .map(|name| {
-            let pos: Vec<usize> = (0..baseline.len()).filter(|&i| row_name(&baseline[i]) == *name).collect();
-            let r: Vec<&EpisodeResult> = pos.iter().map(|&i| &run[i]).collect();
-            let b: Vec<&EpisodeResult> = pos.iter().map(|&i| &baseline[i]).collect();
-            compare(name.clone(), &r, &b, &pos, alpha)
+            let pos: Vec<usize> = (0..names.len()).filter(|&i| names[i] == **name).collect();
+            compare((*name).clone(), run, baseline, &pos, alpha)
         })
         .collect();
     let all: Vec<usize> = (0..baseline.len()).collect();
-    let pooled = compare(
-        "all episodes".into(),
-        &run.iter().collect::<Vec<_>>(),
-        &baseline.iter().collect::<Vec<_>>(),
-        &all,
-        alpha,
-    );
+    let pooled = compare("all episodes".into(), run, baseline, &all, alpha);
     let differing: Vec<usize> =
         if exact { (0..run.len()).filter(|&i| run[i] != baseline[i]).collect() } else { Vec::new() };
+    let passed = !pooled.failed && rows.iter().all(|r| !r.failed) && differing.is_empty();
 
     let w = rows.iter().map(|r| r.row.chars().count()).max().unwrap_or(0).max(12);
     let mut text = format!("{:<w$} {:>16} {:>16} {:>9}  verdict\n", "row", "baseline", "run", "p (lower)");
-    for r in rows.iter().chain(std::iter::once(&pooled)) {
-        let _ = writeln!(
-            text,
-            "{:<w$} {:>7}/{:<3} {:>5.1}% {:>7}/{:<3} {:>5.1}% {:>9.4}  {}",
-            r.row,
-            r.baseline.0,
-            r.baseline.1,
-            pct(r.baseline.0, r.baseline.1),
-            r.run.0,
-            r.run.1,
-            pct(r.run.0, r.run.1),
-            r.p,
-            if r.failed { "DROPPED" } else { "ok" }
-        );
+    let all_rows = || rows.iter().chain(std::iter::once(&pooled));
+    for r in all_rows() {
+        let verdict = if r.failed { "DROPPED" } else { "ok" };
+        let _ = writeln!(text, "{:<w$} {:>16} {:>16} {:>9.4}  {verdict}", r.row, rate(r.baseline), rate(r.run), r.p);
     }
-    let report = GateReport { rows, pooled, differing, exact, alpha, text };
-    let mut text = report.text.clone();
     let _ = writeln!(
         text,
         "rule: a row fails when a one-sided Fisher exact test puts the run below the baseline at alpha = {alpha}{}",
         if exact { "; --exact: every episode's outcome must equal the baseline's" } else { "" }
     );
-    for r in report.rows.iter().chain(std::iter::once(&report.pooled)).filter(|r| r.failed) {
+    for r in all_rows().filter(|r| r.failed) {
         let _ = writeln!(
             text,
-            "DROPPED {}: {}/{} ({:.1}%) in the baseline, {}/{} ({:.1}%) now, p = {:.4} < {alpha}; episodes lost: {:?}",
+            "DROPPED {}: {} in the baseline, {} now, p = {:.4} < {alpha}; episodes lost: {:?}",
             r.row,
-            r.baseline.0,
-            r.baseline.1,
-            pct(r.baseline.0, r.baseline.1),
-            r.run.0,
-            r.run.1,
-            pct(r.run.0, r.run.1),
+            rate(r.baseline),
+            rate(r.run),
             r.p,
             r.lost
         );
     }
-    if !report.differing.is_empty() {
-        let list: Vec<String> = report
-            .differing
-            .iter()
-            .take(10)
-            .map(|&i| format!("{i} ({} #{})", row_name(&baseline[i]), baseline[i].spec.index))
-            .collect();
+    if !differing.is_empty() {
+        let list: Vec<String> =
+            differing.iter().take(10).map(|&i| format!("{i} ({} #{})", names[i], baseline[i].spec.index)).collect();
+        let more = if differing.len() > 10 { ", …" } else { "" };
         let _ = writeln!(
             text,
-            "CHANGED: {} episode outcomes differ from the baseline's: {}{}",
-            report.differing.len(),
-            list.join(", "),
-            if report.differing.len() > 10 { ", …" } else { "" }
+            "CHANGED: {} episode outcomes differ from the baseline's: {}{more}",
+            differing.len(),
+            list.join(", ")
         );
     }
-    let _ = writeln!(text, "gate: {}", if report.passed() { "passed" } else { "FAILED" });
-    Ok(GateReport { text, ..report })
+    let _ = writeln!(text, "gate: {}", if passed { "passed" } else { "FAILED" });
+    Ok(GateReport { rows, pooled, differing, passed, text })
 }
 
 /// `h2r gate`: reads both sides, prints the comparison; `Ok(false)` when the gate fails.
@@ -238,7 +199,7 @@ pub fn run_gate(results: &Path, baseline: &Path, alpha: f64, exact: bool) -> Res
     let (bfile, base) = read_episodes(baseline, "--baseline")?;
     let report = gate(&run, &base, alpha, exact).with_context(|| format!("gating against {}", bfile.display()))?;
     print!("{}", report.text);
-    Ok(report.passed())
+    Ok(report.passed)
 }
 
 #[cfg(test)]
