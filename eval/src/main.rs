@@ -261,7 +261,7 @@ enum Command {
         #[arg(long)]
         out: PathBuf,
         /// DDIM sampling steps.
-        #[arg(long, default_value_t = 20)]
+        #[arg(long, default_value_t = h2r_models::vpm::PREDICT_DDIM_STEPS)]
         steps: usize,
         /// The clip rule: clips whose ground-truth robot mask changes in at least this many pixels
         /// (at the model's frame size) between their first and last frame.

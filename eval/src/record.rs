@@ -142,7 +142,7 @@ struct SheetRow {
     predicted: Vec<RgbImage>,
 }
 
-/// `<episode>-trace.png`: one row per chunk: the robot camera (at the policy's frame size) as the
+/// `<episode>.trace.png`: one row per chunk: the robot camera (at the policy's frame size) as the
 /// policy acted, a gap, the human clip it read, a gap, the robot video it predicted.
 fn trace_sheet(rows: &[SheetRow]) -> Option<RgbImage> {
     let first = rows.iter().find_map(|r| r.human.first().or(r.predicted.first()))?;

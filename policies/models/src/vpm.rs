@@ -349,6 +349,10 @@ pub struct VpmBatch {
 /// to count as moved, for [`VpmConfig::motion_weight`].
 const MOTION_THRESHOLD: f64 = 0.1;
 
+/// DDIM steps of a predicted clip unless told otherwise: `h2r predict`'s default and a policy
+/// trace's predicted video.
+pub const PREDICT_DDIM_STEPS: usize = 20;
+
 /// The VPM (see the module docs).
 #[derive(Debug)]
 pub struct Vpm {

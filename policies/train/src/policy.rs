@@ -47,9 +47,6 @@ pub struct H2rPolicy {
     trace: Option<PolicyTrace>,
 }
 
-/// DDIM steps of the predicted robot video in a trace (as `h2r predict`'s default).
-pub const TRACE_DDIM_STEPS: usize = 20;
-
 impl std::fmt::Debug for H2rPolicy {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         f.debug_struct("H2rPolicy").field("checkpoint", &self.identity).finish_non_exhaustive()
@@ -184,19 +181,19 @@ impl H2rPolicy {
                 &human_t,
                 &first_t,
                 frames,
-                TRACE_DDIM_STEPS,
+                h2r_models::vpm::PREDICT_DDIM_STEPS,
                 &mut Rng::derive(self.noise_seed, &["h2r-trace", &s.to_string()]),
             )?;
             let image = |data: Vec<u8>| RgbImage { width: w as u32, height: h as u32, data };
-            let at = |k: usize| (s + k * stride) as u32;
+            let frame_of = |k: usize| (s + k * stride) as u32;
             let mut images: Vec<TraceImage> = human
                 .iter()
                 .enumerate()
-                .map(|(k, f)| TraceImage { name: "human_clip".into(), frame: at(k), image: image(f.to_vec()) })
+                .map(|(k, f)| TraceImage { name: "human_clip".into(), frame: frame_of(k), image: image(f.to_vec()) })
                 .collect();
             images.extend(from_tensor(&predicted)?.into_iter().enumerate().map(|(k, f)| TraceImage {
                 name: "predicted".into(),
-                frame: at(k),
+                frame: frame_of(k),
                 image: image(f),
             }));
             let planned = targets
@@ -204,7 +201,7 @@ impl H2rPolicy {
                 .enumerate()
                 .map(|(j, (p, q, g))| {
                     let tcp = Pose { position: *p, quat_wxyz: *q };
-                    (at(j + 1), Action { tcp, gripper: *g as f32 })
+                    (frame_of(j + 1), Action { tcp, gripper: *g as f32 })
                 })
                 .collect();
             self.trace = Some(PolicyTrace { targets: planned, images, notes: Vec::new() });
