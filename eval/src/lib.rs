@@ -3,6 +3,7 @@
 
 #![forbid(unsafe_code)]
 
+pub mod agreement;
 pub mod bench;
 pub mod chart;
 pub mod env;

@@ -38,8 +38,8 @@ enum Command {
         /// Glyphs for writing tasks, e.g. H,R [default: the suite's, else H,R].
         #[arg(long, value_delimiter = ',')]
         glyphs: Vec<String>,
-        /// Policy name: scripted, retarget (privileged references), h2r or h2r-knn (learned; need
-        /// --checkpoint).
+        /// Policy name: scripted, retarget (privileged references), h2r, h2r-knn or
+        /// h2r-no-pretrain (learned; need --checkpoint).
         #[arg(long, default_value = "scripted")]
         policy: String,
         /// The learned policy's trained decoder folder (config.toml, model.safetensors, meta.json;
@@ -382,6 +382,11 @@ enum TrainWhat {
         /// Stop after this many steps, as an interrupted run would (for trying --resume).
         #[arg(long, hide = true)]
         stop_after: Option<usize>,
+        /// "H2R w/o pretrain": train on the VPM of --vpm's config at its initialisation (random
+        /// layers, zero behavior and temporal outputs), frozen; its trained weights are not read.
+        /// Score the result as `--policy h2r-no-pretrain`.
+        #[arg(long)]
+        untrained_vpm: bool,
     },
 }
 
@@ -832,6 +837,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                     checkpoint_every,
                     val_every,
                     stop_after,
+                    untrained_vpm,
                 },
         } => {
             let args = h2r_train::decoder::DecoderArgs {
@@ -849,6 +855,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 commit: h2r_eval::results::GIT_COMMIT.into(),
                 progress: true,
                 stop_after,
+                untrained_vpm,
             };
             let mut hook = |run: &std::path::Path| h2r_eval::train_cmd::draw_loss_curve(run);
             let s = h2r_train::decoder::train_decoder(&args, &mut hook)?;

@@ -189,6 +189,65 @@ fn group_of<'a>(r: &'a Results, g: &str) -> Option<&'a crate::results::GroupRow>
     r.groups.iter().find(|x| x.group == g)
 }
 
+/// Whether a run stands for its method in the comparison with the paper: a learned policy the
+/// paper reports, shown its own human video (no control).
+fn compared(r: &Results, paper: &PaperFigures) -> Option<String> {
+    if r.privileged || r.human_video.is_some() {
+        return None;
+    }
+    paper.paper_name(r).map(str::to_string)
+}
+
+/// "Agreement with the paper": Pearson r, MMRV and pairwise orderings over the Table 1 cells and the
+/// Table 2 cells of the compared runs (the first run given for each method and table).
+fn agreement_section(runs: &[Results], paper: &PaperFigures) -> String {
+    use crate::agreement::{agreement, markdown, MethodCells};
+    let mut t1: Vec<MethodCells> = Vec::new();
+    let mut t2: Vec<MethodCells> = Vec::new();
+    for r in runs {
+        let Some(name) = compared(r, paper) else { continue };
+        if !t1.iter().any(|m| m.method == name) {
+            let cells: Vec<(String, f64, f64)> = paper
+                .table1
+                .groups
+                .iter()
+                .zip(&paper.table1.labels)
+                .filter_map(|(g, l)| Some((l.clone(), group_of(r, g)?.success_rate, paper.value(&name, g)? / 100.0)))
+                .collect();
+            if !cells.is_empty() {
+                t1.push(MethodCells { method: name.clone(), cells });
+            }
+        }
+        if !t2.iter().any(|m| m.method == name) {
+            let cells: Vec<(String, f64, f64)> = r
+                .groups
+                .iter()
+                .filter_map(|g| {
+                    let key = paper.aliases.get(&g.group).unwrap_or(&g.group);
+                    let row = paper.table2.rows.iter().find(|x| &x.group == key)?;
+                    Some((row.label.clone(), g.success_rate, paper.value(&name, &g.group)? / 100.0))
+                })
+                .collect();
+            if !cells.is_empty() {
+                t2.push(MethodCells { method: name.clone(), cells });
+            }
+        }
+    }
+    if t1.is_empty() && t2.is_empty() {
+        return String::new();
+    }
+    let mut md = String::from("## Agreement with the paper\n\n");
+    md += "Our learned policies' cells against the paper's for the same methods (privileged references and controls left out; ";
+    md += "the first run given for each method). MMRV is SimplerEnv's mean maximum rank violation, computed per column and averaged; ";
+    md += "the pairwise orderings compare each method's mean over the table's columns.\n\n";
+    for (title, t) in [("Table 1 (basic tasks)", &t1), ("Table 2 (generalization)", &t2)] {
+        if !t.is_empty() {
+            md += &markdown(title, t, &agreement(t));
+        }
+    }
+    md
+}
+
 /// The reports of one or more runs.
 #[derive(Clone, Debug)]
 pub struct Report {
@@ -226,51 +285,74 @@ pub fn build_report(runs: &[Results], sources: &[String], paper: &PaperFigures) 
     }
     md += "\n";
 
-    // Table 1: the basic suite's groups.
+    // Table 1: the basic suite's groups, one line per method of the paper (our run's cell beside
+    // the paper's figure, `–` where none ran), then the other runs.
     let t1 = &paper.table1;
     let basic: Vec<&Results> = runs.iter().filter(|r| t1.groups.iter().any(|g| group_of(r, g).is_some())).collect();
+    let our_cell = |r: &Results, g: &str| -> Option<(f64, String)> {
+        let x = group_of(r, g)?;
+        let ceiling = ceiling_run(r, runs).and_then(|c| group_of(c, g)).map(|c| c.success_rate);
+        Some((x.success_rate, format!("{}{}", cell(x.success_rate, x.ci95), beside_text(paper.beside(r, g), ceiling))))
+    };
     if !basic.is_empty() {
         let _ = writeln!(md, "## {} (layout of the paper's Table 1)\n", t1.caption);
-        md += "| policy |";
+        md += "| method | ours: policy (suite) |";
         for l in &t1.labels {
             let _ = write!(md, " {l} |");
         }
-        md += " Average |\n|---|";
+        md += " Average |\n|---|---|";
         md += &"---|".repeat(t1.labels.len() + 1);
         md += "\n";
-        for r in &basic {
-            let _ = write!(md, "| **{}** (ours, {}) |", policy_label(r), r.suite);
+        let mut shown: Vec<*const Results> = Vec::new();
+        for p in &t1.rows {
+            let ours = basic.iter().find(|r| compared(r, paper).as_deref() == Some(p.policy.as_str()));
+            match ours {
+                Some(r) => {
+                    shown.push(std::ptr::from_ref(*r));
+                    let _ = write!(md, "| {} | **{}** ({}) |", p.policy, policy_label(r), r.suite);
+                    let mut rates = Vec::new();
+                    for g in &t1.groups {
+                        match our_cell(r, g) {
+                            Some((rate, text)) => {
+                                rates.push(rate);
+                                let _ = write!(md, " {text} |");
+                            }
+                            None => md += " – |",
+                        }
+                    }
+                    let avg = if rates.is_empty() { 0.0 } else { rates.iter().sum::<f64>() / rates.len() as f64 };
+                    let _ = writeln!(md, " {} (paper {:.0}) |", pct(avg), p.average);
+                }
+                None => {
+                    let _ = write!(md, "| {} | not run |", p.policy);
+                    for v in &p.values {
+                        let _ = write!(md, " – (paper {v:.0}) |");
+                    }
+                    let _ = writeln!(md, " – (paper {:.0}) |", p.average);
+                }
+            }
+        }
+        for r in basic.iter().filter(|r| !shown.contains(&std::ptr::from_ref(**r))) {
+            let _ = write!(md, "| – | **{}** ({}) |", policy_label(r), r.suite);
             let mut rates = Vec::new();
             for g in &t1.groups {
-                match group_of(r, g) {
-                    Some(x) => {
-                        rates.push(x.success_rate);
-                        let ceiling = ceiling_run(r, runs).and_then(|c| group_of(c, g)).map(|c| c.success_rate);
-                        let side = beside_text(paper.beside(r, g), ceiling);
-                        let _ = write!(md, " {}{side} |", cell(x.success_rate, x.ci95));
+                match our_cell(r, g) {
+                    Some((rate, text)) => {
+                        rates.push(rate);
+                        let _ = write!(md, " {text} |");
                     }
                     None => md += " – |",
                 }
             }
             let avg = if rates.is_empty() { 0.0 } else { rates.iter().sum::<f64>() / rates.len() as f64 };
-            let paper_avg = paper
-                .paper_name(r)
-                .and_then(|n| t1.rows.iter().find(|p| p.policy == n))
-                .map(|p| format!(" (paper {} {:.0})", p.policy, p.average))
-                .unwrap_or_default();
-            let _ = writeln!(md, " {}{paper_avg} |", pct(avg));
+            let _ = writeln!(md, " {} |", pct(avg));
         }
-        for p in &t1.rows {
-            let _ = write!(md, "| paper: {} |", p.policy);
-            for v in &p.values {
-                let _ = write!(md, " {v:.0} |");
-            }
-            let _ = writeln!(md, " {:.0} |", p.average);
-        }
-        md += "\nAverage: the mean of the group rates, as in the paper.\n\n";
+        md += "\nAverage: the mean of the group rates, as in the paper. One run per method of the paper (the first given); ";
+        md += "privileged references, controls and further runs follow it.\n\n";
     }
 
-    // Table 2: generalization groups (and the suites aliased to them).
+    // Table 2: generalization groups (and the suites aliased to them): a column per method of the
+    // paper (our run's cell beside its figure), then the other runs.
     let t2 = &paper.table2;
     let gen: Vec<&Results> = runs
         .iter()
@@ -283,36 +365,54 @@ pub fn build_report(runs: &[Results], sources: &[String], paper: &PaperFigures) 
         .collect();
     if !gen.is_empty() {
         let _ = writeln!(md, "## {} (layout of the paper's Table 2)\n", t2.caption);
-        md += "| axis |";
+        let mut columns: Vec<(String, Option<&Results>)> = Vec::new();
         for p in &t2.policies {
-            let _ = write!(md, " paper {p} |");
+            let r = gen.iter().find(|r| compared(r, paper).as_deref() == Some(p.as_str())).copied();
+            let head = match r {
+                Some(r) => format!("{p}: **{}** on {} (ours)", policy_label(r), r.suite),
+                None => format!("{p} (not run)"),
+            };
+            columns.push((head, r));
         }
         for r in &gen {
-            let _ = write!(md, " **{}** on {} (ours) |", policy_label(r), r.suite);
+            if !columns.iter().any(|c| c.1.is_some_and(|x| std::ptr::eq(x, *r))) {
+                columns.push((format!("**{}** on {} (ours)", policy_label(r), r.suite), Some(*r)));
+            }
+        }
+        md += "| axis |";
+        for (h, _) in &columns {
+            let _ = write!(md, " {h} |");
         }
         md += "\n|---|";
-        md += &"---|".repeat(t2.policies.len() + gen.len());
+        md += &"---|".repeat(columns.len());
         md += "\n";
         for row in &t2.rows {
             let _ = write!(md, "| {} |", row.label);
-            for v in &row.values {
-                let _ = write!(md, " {v:.0} |");
-            }
-            for r in &gen {
-                let g = r.groups.iter().find(|g| paper.aliases.get(&g.group).unwrap_or(&g.group) == &row.group);
-                match g {
-                    Some(x) => {
+            for (k, (_, r)) in columns.iter().enumerate() {
+                let g = r.and_then(|r| {
+                    r.groups
+                        .iter()
+                        .find(|g| paper.aliases.get(&g.group).unwrap_or(&g.group) == &row.group)
+                        .map(|g| (r, g))
+                });
+                match (g, row.values.get(k).filter(|_| k < t2.policies.len())) {
+                    (Some((r, x)), _) => {
                         let ceiling = ceiling_run(r, runs).and_then(|c| group_of(c, &x.group)).map(|c| c.success_rate);
                         let side = beside_text(paper.beside(r, &x.group), ceiling);
                         let _ = write!(md, " {}{side} |", cell(x.success_rate, x.ci95));
                     }
-                    None => md += " – |",
+                    (None, Some(v)) => {
+                        let _ = write!(md, " – (paper {v:.0}) |");
+                    }
+                    (None, None) => md += " – |",
                 }
             }
             md += "\n";
         }
         md += "\n";
     }
+
+    md += &agreement_section(runs, paper);
 
     // Every row of every run.
     md += "## Rows\n\n![success per row](chart.png)\n\n";
@@ -595,7 +695,12 @@ mod tests {
         let md = build_report(&runs, &["k".into(), "r".into(), "h".into()], &paper).unwrap().markdown;
         assert!(md.contains("50.0 [29.9, 70.1] (paper H2R w. KNN 90 · ceiling 90.0)"), "{md}");
         assert!(md.contains("(paper H2R 100 · ceiling 90.0)"), "{md}");
-        assert!(md.contains("| 50.0 (paper H2R w. KNN 82) |"), "{md}");
+        assert!(md.contains("| H2R w. KNN | **h2r-knn** (basic) |") && md.contains(" 50.0 (paper 82) |"), "{md}");
+        assert!(md.contains("| DP | not run | – (paper 50) |"), "every method of the paper has its line: {md}");
+        // Agreement: ours orders KNN above H2R, the paper below; the violated gap is 10 points.
+        assert!(md.contains("matches: 0 of 1") || md.contains("match: 0 of 1"), "{md}");
+        assert!(md.contains("| H2R w. KNN vs H2R | H2R w. KNN < H2R | H2R w. KNN > H2R | **no** |"), "{md}");
+        assert!(md.contains("= same order): 10.0"), "{md}");
         assert!(md.contains("| 90.0 [69.9, 97.2] (paper H2R 100) |"), "the reference beside the target: {md}");
         // One chart, two encodings.
         assert!(r.svg.contains("h2r@ckpt,ema") && r.png.starts_with(b"\x89PNG"));

@@ -160,6 +160,64 @@ fn a_resumed_decoder_run_equals_the_uninterrupted_one_and_its_export_acts() {
 }
 
 #[test]
+fn the_no_pretrain_ablation_trains_on_the_untrained_vpm_and_scores_under_its_own_name() {
+    // "H2R w/o pretrain": the decoder on the VPM of the same config at initialisation, drawn from
+    // its seed (the same network every time), not the trained one.
+    let (_, tr, _, vpm) = setup();
+    let (untrained, _, params) = h2r_train::vpm::untrained_vpm(vpm).unwrap();
+    let (again, _, params2) = h2r_train::vpm::untrained_vpm(vpm).unwrap();
+    let hash = h2r_train::vpm::params_hash(&params).unwrap();
+    assert_eq!(hash, h2r_train::vpm::params_hash(&params2).unwrap(), "the initialisation is seeded");
+    let (trained, _, tparams) = h2r_train::vpm::load_vpm(vpm).unwrap();
+    assert_ne!(hash, h2r_train::vpm::params_hash(&tparams).unwrap());
+    let set = h2r_train::frames::FrameSet::load(tr, untrained.cfg.width, untrained.cfg.height, false).unwrap();
+    let ep = &set.episodes[0];
+    let dev = candle_core::Device::Cpu;
+    let (w, h) = (untrained.cfg.width, untrained.cfg.height);
+    let frames = untrained.cfg.clip_frames;
+    let t = |f: &[&[u8]]| h2r_train::frames::to_tensor(f, w, h, &dev).unwrap();
+    let reference = t(&[ep.robot_frame(0)]);
+    let first = t(&[ep.human_frame(0)]);
+    let clip = t(&(0..frames).map(|i| ep.human_frame(4 * i)).collect::<Vec<_>>());
+    let noise = untrained.noise(frames, &mut h2r_nn::Rng::new(5), &dev).unwrap();
+    let feats = |v: &h2r_models::vpm::Vpm| {
+        h2r_train::decoder::clip_features(v, &reference, &clip, &first, &noise)
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1::<f32>()
+            .unwrap()
+    };
+    assert!(feats(&untrained) == feats(&again), "the untrained VPM's features are the same each time");
+    assert!(feats(&untrained) != feats(&trained), "the untrained VPM is not the trained one");
+
+    // Trained and scored end to end: the export names the untrained VPM; `--policy h2r` refuses
+    // it and `--policy h2r-no-pretrain` runs it (and refuses a decoder on a trained VPM).
+    let tmp = tempfile::tempdir().unwrap();
+    let run = tmp.path().join("nopre");
+    ok(&train(&run, &["--untrained-vpm"]));
+    let cfg = read_to(&run.join("export/config.toml"));
+    assert!(cfg.contains("untrained = true") && cfg.contains(&format!("hash = \"{hash}\"")), "{cfg}");
+    let eval = |policy: &str, ck: &Path, out: &str| {
+        h2r()
+            .args(["eval", "--task", "push_box", "--episodes", "1", "--policy", policy, "--checkpoint", s(ck)])
+            .args(["--out", s(&tmp.path().join(out))])
+            .output()
+            .unwrap()
+    };
+    let e = fails(&eval("h2r", &run.join("export"), "e0"));
+    assert!(e.contains("untrained") && e.contains("--policy h2r-no-pretrain"), "{e}");
+    ok(&eval("h2r-no-pretrain", &run.join("export"), "e1"));
+    let r: serde_json::Value = serde_json::from_str(&read_to(&tmp.path().join("e1/results.json"))).unwrap();
+    assert_eq!(r["policy"], "h2r-no-pretrain");
+    assert!(r.to_string().contains(&format!("vpm fnv1a:{hash}")), "{r}");
+    let plain = tmp.path().join("plain");
+    ok(&train(&plain, &[]));
+    let e = fails(&eval("h2r-no-pretrain", &plain.join("export"), "e2"));
+    assert!(e.contains("a trained VPM") && e.contains("--policy h2r`"), "{e}");
+}
+
+#[test]
 fn a_training_episodes_demonstration_re_renders_to_the_datasets_video() {
     // What KNN retrieval relies on: the human video rendered again from an episode's recorded
     // spec is the dataset's, to the byte of the H.264 file.

@@ -11,10 +11,10 @@ use h2r_sim::physics::SimConfig;
 use h2r_sim::robot::RobotModel;
 
 /// Every policy name [`make_policy`] knows, sorted.
-pub const POLICY_NAMES: &[&str] = &["h2r", "h2r-knn", "retarget", "scripted"];
+pub const POLICY_NAMES: &[&str] = &["h2r", "h2r-knn", "h2r-no-pretrain", "retarget", "scripted"];
 
 /// The policies that load trained weights (`--checkpoint DIR`).
-pub const LEARNED_POLICIES: &[&str] = &["h2r", "h2r-knn"];
+pub const LEARNED_POLICIES: &[&str] = &["h2r", "h2r-knn", "h2r-no-pretrain"];
 
 /// A fresh policy instance by name (one without weights). `model` is the robot the episodes run
 /// with (the retargeting calibrates against it).
@@ -39,9 +39,19 @@ pub fn make_policy_with(
     match (name, checkpoint) {
         ("scripted", _) => Ok(Box::new(ScriptedPolicy::new(SkillConfig::default()))),
         ("retarget", _) => Ok(Box::new(RetargetPolicy::new(model.clone(), SimConfig::default()))),
-        ("h2r", Some(dir)) => h2r_train::policy::H2rPolicy::load(dir)
-            .map(|p| Box::new(p) as Box<dyn Policy>)
-            .map_err(|e| MakePolicyError::Load(format!("{e:#}"))),
+        ("h2r" | "h2r-no-pretrain", Some(dir)) => {
+            let p = h2r_train::policy::H2rPolicy::load(dir).map_err(|e| MakePolicyError::Load(format!("{e:#}")))?;
+            // The name a run reports must say which VPM the decoder reads.
+            if p.name() != name {
+                return Err(MakePolicyError::Load(format!(
+                    "--checkpoint {}: a decoder on {} VPM, which is `--policy {}`",
+                    dir.display(),
+                    if p.name() == "h2r" { "a trained" } else { "an untrained" },
+                    p.name()
+                )));
+            }
+            Ok(Box::new(p))
+        }
         ("h2r-knn", Some(dir)) => h2r_train::knn::KnnPolicy::load(dir)
             .map(|p| Box::new(p) as Box<dyn Policy>)
             .map_err(|e| MakePolicyError::Load(format!("{e:#}"))),

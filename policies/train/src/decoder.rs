@@ -126,12 +126,29 @@ impl DecoderTrainConfig {
     }
 }
 
-/// The VPM a decoder was trained on: where it was and the FNV-1a of its weights file.
+/// The VPM a decoder was trained on: where it was and the FNV-1a of its weights file, or, with
+/// `untrained`, of the parameters of that folder's config at initialisation
+/// ([`crate::vpm::untrained_vpm`]: "H2R w/o pretrain").
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct VpmRef {
     pub path: String,
     pub hash: String,
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub untrained: bool,
+}
+
+/// The frozen VPM a decoder reads from the folder `dir`: its trained weights, or with `untrained`
+/// its config at initialisation; with its run config and hash (see [`VpmRef`]).
+pub fn open_vpm(dir: &Path, untrained: bool) -> Result<(Vpm, crate::vpm::RunConfig, String)> {
+    if untrained {
+        let (vpm, cfg, params) = crate::vpm::untrained_vpm(dir)?;
+        let hash = crate::vpm::params_hash(&params)?;
+        Ok((vpm, cfg, hash))
+    } else {
+        let (vpm, cfg, _) = load_vpm(dir)?;
+        Ok((vpm, cfg, vpm_hash(dir)?))
+    }
 }
 
 /// A decoder run's `config.toml`.
@@ -163,6 +180,9 @@ pub struct DecoderArgs {
     pub commit: String,
     pub progress: bool,
     pub stop_after: Option<usize>,
+    /// Train on the VPM of `vpm`'s config at initialisation, not its trained weights ("H2R w/o
+    /// pretrain").
+    pub untrained_vpm: bool,
 }
 
 /// The FNV-1a (hex) of a model folder's weights file (a VPM's, or a decoder's).
@@ -420,7 +440,8 @@ pub fn train_decoder(args: &DecoderArgs, on_checkpoint: crate::vpm::OnCheckpoint
     if !args.vpm.join("config.toml").exists() {
         bail!("--vpm {}: not a VPM export (no config.toml); train one with `h2r train vpm`", args.vpm.display());
     }
-    let (vpm, vpm_run, _vpm_params) = load_vpm(&args.vpm).with_context(|| format!("--vpm {}", args.vpm.display()))?;
+    let (vpm, vpm_run, hash) =
+        open_vpm(&args.vpm, args.untrained_vpm).with_context(|| format!("--vpm {}", args.vpm.display()))?;
     if !vpm.temporal {
         bail!("--vpm {}: an image-stage model; the decoder reads the video stage's clips", args.vpm.display());
     }
@@ -433,7 +454,6 @@ pub fn train_decoder(args: &DecoderArgs, on_checkpoint: crate::vpm::OnCheckpoint
     decoder_cfg.feature_channels = fc;
     decoder_cfg.feature_tokens = fh * fw;
     decoder_cfg.frames = frames;
-    let hash = vpm_hash(&args.vpm)?;
 
     // Data, and the checks that no scored episode is trained or validated on.
     let committed = committed_scenes(&args.assets)?;
@@ -455,7 +475,7 @@ pub fn train_decoder(args: &DecoderArgs, on_checkpoint: crate::vpm::OnCheckpoint
     let cfg = DecoderRunConfig {
         model: "decoder".into(),
         preset: args.preset.clone(),
-        vpm: VpmRef { path: args.vpm.display().to_string(), hash: hash.clone() },
+        vpm: VpmRef { path: args.vpm.display().to_string(), hash: hash.clone(), untrained: args.untrained_vpm },
         actions: norm.clone(),
         decoder: decoder_cfg,
         train,
@@ -547,7 +567,7 @@ pub fn train_decoder(args: &DecoderArgs, on_checkpoint: crate::vpm::OnCheckpoint
             "seed": cfg.train.seed,
             "best_val": state.best_val.map(|(l, s)| serde_json::json!({"pos_mm": l, "step": s})),
             "selection": "lowest validation position error of sampled chunks",
-            "vpm": {"path": cfg.vpm.path, "hash": cfg.vpm.hash, "preset": vpm_run.preset},
+            "vpm": {"path": cfg.vpm.path, "hash": cfg.vpm.hash, "preset": vpm_run.preset, "untrained": cfg.vpm.untrained},
             "dataset": dataset_meta(&train_prov, &train_set),
             "validation": dataset_meta(&val_prov, &val_set),
             "clips": {"train": train_clips.index.len(), "validation": val_clips.index.len(), "sampled": sampled.len()},

@@ -28,12 +28,13 @@ use h2r_policy::{
 };
 
 use crate::actions::{self, ActionNorm};
-use crate::decoder::{clip_features, load_decoder, vpm_hash, DecoderRunConfig};
+use crate::decoder::{clip_features, load_decoder, open_vpm, vpm_hash, DecoderRunConfig};
 use crate::frames::{from_tensor, to_tensor};
-use crate::vpm::load_vpm;
 
 /// The trained policy's parts, shared by every episode.
 pub struct H2rPolicy {
+    /// `h2r`, or `h2r-no-pretrain` for a decoder on an untrained VPM.
+    name: &'static str,
     vpm: Vpm,
     decoder: ActionDecoder,
     norm: ActionNorm,
@@ -53,19 +54,21 @@ impl std::fmt::Debug for H2rPolicy {
     }
 }
 
-/// The VPM folder a decoder names: its recorded path, else a sibling folder of the decoder's with
-/// the same name (a committed checkpoint moved with its VPM).
-fn find_vpm(dir: &Path, cfg: &DecoderRunConfig) -> Result<PathBuf> {
+/// The VPM a decoder names: its recorded folder, else a sibling folder of the decoder's with the
+/// same name (a committed checkpoint moved with its VPM); its weights (or, for an untrained VPM,
+/// its initial parameters) checked by hash.
+fn find_vpm(dir: &Path, cfg: &DecoderRunConfig) -> Result<(Vpm, PathBuf)> {
     let named = PathBuf::from(&cfg.vpm.path);
     let sibling = named.file_name().map(|n| dir.join("..").join(n));
     for p in std::iter::once(named.clone()).chain(sibling) {
         if p.join("config.toml").exists() {
-            let h = vpm_hash(&p)?;
+            let (vpm, _, h) = open_vpm(&p, cfg.vpm.untrained).with_context(|| format!("the VPM {}", p.display()))?;
             if h == cfg.vpm.hash {
-                return Ok(p);
+                return Ok((vpm, p));
             }
+            let what = if cfg.vpm.untrained { "the untrained VPM of the config" } else { "the VPM" };
             bail!(
-                "--checkpoint {}: the decoder was trained on the VPM with weights hash {}, and {} has {h} (another VPM)",
+                "--checkpoint {}: the decoder was trained on {what} with hash {}, and {} gives {h} (another VPM)",
                 dir.display(),
                 cfg.vpm.hash,
                 p.display()
@@ -75,6 +78,9 @@ fn find_vpm(dir: &Path, cfg: &DecoderRunConfig) -> Result<PathBuf> {
     bail!("--checkpoint {}: its VPM {} is not there (nor beside the decoder)", dir.display(), named.display())
 }
 
+/// The policy name of a decoder trained on an untrained VPM (the paper's "H2R w/o pretrain").
+pub const NO_PRETRAIN: &str = "h2r-no-pretrain";
+
 impl H2rPolicy {
     /// Loads a decoder folder (`config.toml`, `model.safetensors`, `meta.json`) and the VPM it
     /// names, checked by hash.
@@ -83,8 +89,7 @@ impl H2rPolicy {
             bail!("--checkpoint {}: no decoder here (no config.toml)", dir.display());
         }
         let (decoder, cfg, _) = load_decoder(dir)?;
-        let vdir = find_vpm(dir, &cfg)?;
-        let (vpm, _, _) = load_vpm(&vdir).with_context(|| format!("the VPM {}", vdir.display()))?;
+        let (vpm, vdir) = find_vpm(dir, &cfg)?;
         if vpm.cfg.clip_frames != decoder.cfg.frames {
             bail!(
                 "--checkpoint {}: the decoder reads clips of {} frames, the VPM {} makes {}",
@@ -96,6 +101,7 @@ impl H2rPolicy {
         }
         let identity = format!("decoder fnv1a:{} vpm fnv1a:{}", vpm_hash(dir)?, cfg.vpm.hash);
         Ok(Self {
+            name: if cfg.vpm.untrained { NO_PRETRAIN } else { "h2r" },
             vpm,
             decoder,
             norm: cfg.actions,
@@ -222,7 +228,7 @@ fn lerp(a: &([f64; 3], [f64; 4], f64), b: &([f64; 3], [f64; 4], f64), t: f64) ->
 
 impl Policy for H2rPolicy {
     fn name(&self) -> &str {
-        "h2r"
+        self.name
     }
 
     fn inputs(&self) -> PolicyInputs {
@@ -240,10 +246,11 @@ impl Policy for H2rPolicy {
         ctx: &EpisodeContext<'_>,
         _privileged: Option<&PrivilegedEpisode<'_>>,
     ) -> Result<(), PolicyError> {
-        let video = ctx.human_video.ok_or(PolicyError::MissingInput { policy: "h2r".into(), input: "human_video" })?;
+        let name = self.name;
+        let video = ctx.human_video.ok_or(PolicyError::MissingInput { policy: name.into(), input: "human_video" })?;
         if video.len == 0 || video.frame(0).is_none() {
             return Err(PolicyError::Failed {
-                policy: "h2r".into(),
+                policy: name.into(),
                 message: "the human demonstration has no frames".into(),
             });
         }
@@ -255,11 +262,12 @@ impl Policy for H2rPolicy {
     }
 
     fn act(&mut self, obs: &Observation<'_>) -> Result<Vec<Action>, PolicyError> {
-        let fail = |e: anyhow::Error| PolicyError::Failed { policy: "h2r".into(), message: format!("{e:#}") };
-        let rgb = obs.robot_rgb.ok_or(PolicyError::MissingInput { policy: "h2r".into(), input: "robot_rgb" })?;
-        let p = obs.proprio.ok_or(PolicyError::MissingInput { policy: "h2r".into(), input: "proprio" })?;
+        let name = self.name;
+        let fail = |e: anyhow::Error| PolicyError::Failed { policy: name.into(), message: format!("{e:#}") };
+        let rgb = obs.robot_rgb.ok_or(PolicyError::MissingInput { policy: name.into(), input: "robot_rgb" })?;
+        let p = obs.proprio.ok_or(PolicyError::MissingInput { policy: name.into(), input: "proprio" })?;
         if self.human.is_empty() {
-            return Err(PolicyError::Failed { policy: "h2r".into(), message: "act before reset".into() });
+            return Err(PolicyError::Failed { policy: name.into(), message: "act before reset".into() });
         }
         let targets = self.chunk(obs.frame as usize, rgb, &p.tcp, p.gripper).map_err(fail)?;
         let stride = self.vpm.cfg.clip_stride;

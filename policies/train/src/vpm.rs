@@ -553,8 +553,8 @@ pub(crate) fn clip_grads(
     Ok(())
 }
 
-/// A trained VPM loaded from an export (or checkpoint) folder: `config.toml` and the weights.
-pub fn load_vpm(dir: &Path) -> Result<(Vpm, RunConfig, VarStore)> {
+/// A VPM folder's run config (`config.toml`, or the run's beside a checkpoint folder).
+fn read_run_config(dir: &Path) -> Result<(RunConfig, PathBuf)> {
     let cfg_path = dir.join("config.toml");
     let cfg_path = if cfg_path.exists() { cfg_path } else { dir.join("../../config.toml") };
     let text = std::fs::read_to_string(&cfg_path)
@@ -563,6 +563,12 @@ pub fn load_vpm(dir: &Path) -> Result<(Vpm, RunConfig, VarStore)> {
     if cfg.model != "vpm" {
         bail!("{}: a `{}` checkpoint, not a VPM", cfg_path.display(), cfg.model);
     }
+    Ok((cfg, cfg_path))
+}
+
+/// A trained VPM loaded from an export (or checkpoint) folder: `config.toml` and the weights.
+pub fn load_vpm(dir: &Path) -> Result<(Vpm, RunConfig, VarStore)> {
+    let (cfg, cfg_path) = read_run_config(dir)?;
     let params = VarStore::new(0, &Device::Cpu);
     let vpm = Vpm::new(&cfg.vpm, cfg.train.stage == Stage::Video, params.var_builder())?;
     let w = weights_file(dir);
@@ -571,4 +577,31 @@ pub fn load_vpm(dir: &Path) -> Result<(Vpm, RunConfig, VarStore)> {
         .load_matching(&w, |n| !vpm.is_unused_param(n))
         .with_context(|| format!("cannot load {} into the config of {}", w.display(), cfg_path.display()))?;
     Ok((vpm, cfg, params))
+}
+
+/// The VPM of a folder's config *at its initialisation*, its weights file unread: the video-stage
+/// network (temporal layers included) drawn from the training config's seed, as `h2r train vpm`
+/// draws it before its first step, so the behavior extractors' last convolutions and the temporal
+/// layers' outputs are zero and every other layer is random. It is the frozen VPM of the paper's
+/// "H2R w/o pretrain" ablation (from scratch here: no Stable Diffusion weights).
+pub fn untrained_vpm(dir: &Path) -> Result<(Vpm, RunConfig, VarStore)> {
+    let (cfg, _) = read_run_config(dir)?;
+    let params = VarStore::new(cfg.train.seed, &Device::Cpu);
+    let vpm = Vpm::new(&cfg.vpm, true, params.var_builder())?;
+    Ok((vpm, cfg, params))
+}
+
+/// The FNV-1a (hex) of a network's parameters in memory: every tensor's name and its f32 values,
+/// by name. It identifies an untrained VPM, which has no weights file.
+pub fn params_hash(params: &VarStore) -> Result<String> {
+    let mut named = params.named();
+    named.sort_by(|a, b| a.0.cmp(&b.0));
+    let mut bytes = Vec::new();
+    for (name, var) in named {
+        bytes.extend_from_slice(name.as_bytes());
+        for v in var.as_tensor().flatten_all()?.to_dtype(candle_core::DType::F32)?.to_vec1::<f32>()? {
+            bytes.extend_from_slice(&v.to_le_bytes());
+        }
+    }
+    Ok(format!("{:016x}", h2r_types::fnv1a(&bytes)))
 }
