@@ -10,6 +10,8 @@
 //!   and a frame [`codec`] (exact pixel-unshuffle, or SD's VAE from [`vae`]);
 //! - [`decoder`]: the action decoder (Video Former and diffusion-transformer head, EDM) that
 //!   samples action chunks from the VPM's features;
+//! - [`resnet`]: a ResNet18-layout image encoder with GroupNorm, truncated after a stage (the
+//!   human-video encoder of the "Action Decoder w. Human" baseline);
 //! - [`bench`]: the VPM's step and feature-pass times (`h2r bench vpm`).
 
 #![forbid(unsafe_code)]
@@ -19,6 +21,7 @@ pub mod bench;
 pub mod blocks;
 pub mod codec;
 pub mod decoder;
+pub mod resnet;
 pub mod schedulers;
 pub mod unet;
 pub mod vae;
