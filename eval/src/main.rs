@@ -38,8 +38,8 @@ enum Command {
         /// Glyphs for writing tasks, e.g. H,R [default: the suite's, else H,R].
         #[arg(long, value_delimiter = ',')]
         glyphs: Vec<String>,
-        /// Policy name: scripted, retarget (privileged references), h2r, h2r-knn or
-        /// h2r-no-pretrain (learned; need --checkpoint).
+        /// Policy name: scripted, retarget (privileged references), h2r, h2r-knn, h2r-no-pretrain
+        /// or ad-human (learned; need --checkpoint).
         #[arg(long, default_value = "scripted")]
         policy: String,
         /// The learned policy's trained decoder folder (config.toml, model.safetensors, meta.json;
@@ -349,9 +349,10 @@ enum TrainWhat {
     /// Human2Robot's action decoder (Video Former + diffusion-transformer head, EDM) on a frozen
     /// VPM's one-step features, cached on disk in --out/features.
     Decoder {
-        /// The trained VPM (video stage): an export folder such as assets/checkpoints/vpm_cpu.
+        /// The trained VPM (video stage): an export folder such as assets/checkpoints/vpm_cpu
+        /// (not with --human-encoder).
         #[arg(long)]
-        vpm: PathBuf,
+        vpm: Option<PathBuf>,
         /// The training dataset (seen-axis episodes; refused if it holds a committed episode).
         #[arg(long)]
         dataset: PathBuf,
@@ -387,6 +388,11 @@ enum TrainWhat {
         /// Score the result as `--policy h2r-no-pretrain`.
         #[arg(long)]
         untrained_vpm: bool,
+        /// "Action Decoder w. Human": no VPM; the human clip (the VPM preset's frames) through the
+        /// preset's ResNet18-layout encoder, trained from scratch with the decoder. Score the result
+        /// as `--policy ad-human`.
+        #[arg(long)]
+        human_encoder: bool,
     },
 }
 
@@ -838,6 +844,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                     val_every,
                     stop_after,
                     untrained_vpm,
+                    human_encoder,
                 },
         } => {
             let args = h2r_train::decoder::DecoderArgs {
@@ -856,6 +863,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 progress: true,
                 stop_after,
                 untrained_vpm,
+                human_encoder,
             };
             let mut hook = |run: &std::path::Path| h2r_eval::train_cmd::draw_loss_curve(run);
             let s = h2r_train::decoder::train_decoder(&args, &mut hook)?;

@@ -218,6 +218,77 @@ fn the_no_pretrain_ablation_trains_on_the_untrained_vpm_and_scores_under_its_own
 }
 
 #[test]
+fn the_action_decoder_with_human_trains_its_own_encoder_and_reads_no_robot_camera() {
+    // "Action Decoder w. Human": no VPM; the human clip through a ResNet trained with the decoder.
+    let (_, tr, va, vpm) = setup();
+    let tmp = tempfile::tempdir().unwrap();
+    let ad = |out: &Path, extra: &[&str]| {
+        h2r()
+            .args([
+                "train",
+                "decoder",
+                "--preset",
+                "tiny",
+                "--human-encoder",
+                "--dataset",
+                s(tr),
+                "--validation",
+                s(va),
+            ])
+            .args(["--out", s(out), "--steps", "8", "--checkpoint-every", "4", "--val-every", "4"])
+            .args(extra)
+            .output()
+            .unwrap()
+    };
+    let (a, b) = (tmp.path().join("a"), tmp.path().join("b"));
+    ok(&ad(&a, &[]));
+    // Same command, same bytes; an interrupted run resumes to them.
+    ok(&ad(&b, &["--stop-after", "5"]));
+    ok(&ad(&b, &["--resume"]));
+    let weights = |p: &Path| std::fs::read(p.join("export/model.safetensors")).unwrap();
+    assert_eq!(weights(&a), weights(&b));
+    let cfg = read_to(&a.join("export/config.toml"));
+    assert!(cfg.contains("[human_encoder]") && !cfg.contains("[vpm]"), "{cfg}");
+    let meta = read_to(&a.join("export/meta.json"));
+    assert!(meta.contains("\"human_encoder\"") && meta.contains("\"vpm\": null"), "{meta}");
+    // Its parameters hold the encoder's, under their prefix.
+    let st = candle_core::safetensors::load(a.join("export/model.safetensors"), &candle_core::Device::Cpu).unwrap();
+    assert!(st.keys().any(|k| k.starts_with("human_encoder.layer1.0.conv1")), "{:?}", st.keys().collect::<Vec<_>>());
+
+    // Conflicting sources are refused by flag.
+    let e = fails(&ad(&tmp.path().join("c"), &["--vpm", s(vpm)]));
+    assert!(e.contains("--human-encoder") && e.contains("--vpm"), "{e}");
+    let e = fails(&ad(&tmp.path().join("d"), &["--untrained-vpm"]));
+    assert!(e.contains("--untrained-vpm"), "{e}");
+
+    // Scored as `ad-human`, without the robot camera; the other names refuse it.
+    let eval = |policy: &str, out: &str| {
+        h2r()
+            .args(["eval", "--task", "push_box", "--episodes", "2", "--policy", policy])
+            .args(["--checkpoint", s(&a.join("export")), "--out", s(&tmp.path().join(out))])
+            .output()
+            .unwrap()
+    };
+    ok(&eval("ad-human", "e1"));
+    let r: serde_json::Value = serde_json::from_str(&read_to(&tmp.path().join("e1/results.json"))).unwrap();
+    assert_eq!(r["policy"], "ad-human");
+    assert_eq!(r["privileged"], false);
+    assert!(r.to_string().contains("its own human-video encoder"), "{r}");
+    for (name, want) in [("h2r", "--policy ad-human"), ("h2r-knn", "no VPM")] {
+        let e = fails(&eval(name, &format!("x-{name}")));
+        assert!(e.contains(want), "{name}: {e}");
+    }
+    let e = fails(
+        &h2r().args(["train", "index", "--checkpoint", s(&a.join("export")), "--dataset", s(tr)]).output().unwrap(),
+    );
+    assert!(e.contains("no VPM"), "{e}");
+    // The decoder's inputs: the human video and proprioception; the robot camera is not read.
+    let p = h2r_train::policy::H2rPolicy::load(&a.join("export")).unwrap();
+    let inputs = h2r_policies::Policy::inputs(&p);
+    assert!(inputs.human_video && inputs.proprio && !inputs.robot_rgb, "{inputs:?}");
+}
+
+#[test]
 fn a_training_episodes_demonstration_re_renders_to_the_datasets_video() {
     // What KNN retrieval relies on: the human video rendered again from an episode's recorded
     // spec is the dataset's, to the byte of the H.264 file.

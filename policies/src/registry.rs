@@ -11,10 +11,10 @@ use h2r_sim::physics::SimConfig;
 use h2r_sim::robot::RobotModel;
 
 /// Every policy name [`make_policy`] knows, sorted.
-pub const POLICY_NAMES: &[&str] = &["h2r", "h2r-knn", "h2r-no-pretrain", "retarget", "scripted"];
+pub const POLICY_NAMES: &[&str] = &["ad-human", "h2r", "h2r-knn", "h2r-no-pretrain", "retarget", "scripted"];
 
 /// The policies that load trained weights (`--checkpoint DIR`).
-pub const LEARNED_POLICIES: &[&str] = &["h2r", "h2r-knn", "h2r-no-pretrain"];
+pub const LEARNED_POLICIES: &[&str] = &["ad-human", "h2r", "h2r-knn", "h2r-no-pretrain"];
 
 /// A fresh policy instance by name (one without weights). `model` is the robot the episodes run
 /// with (the retargeting calibrates against it).
@@ -39,14 +39,18 @@ pub fn make_policy_with(
     match (name, checkpoint) {
         ("scripted", _) => Ok(Box::new(ScriptedPolicy::new(SkillConfig::default()))),
         ("retarget", _) => Ok(Box::new(RetargetPolicy::new(model.clone(), SimConfig::default()))),
-        ("h2r" | "h2r-no-pretrain", Some(dir)) => {
+        ("h2r" | "h2r-no-pretrain" | "ad-human", Some(dir)) => {
             let p = h2r_train::policy::H2rPolicy::load(dir).map_err(|e| MakePolicyError::Load(format!("{e:#}")))?;
-            // The name a run reports must say which VPM the decoder reads.
+            // The name a run reports must say what the decoder reads.
             if p.name() != name {
+                let what = match p.name() {
+                    "h2r" => "a decoder on a trained VPM",
+                    "h2r-no-pretrain" => "a decoder on an untrained VPM",
+                    _ => "a decoder on its own human-video encoder (no VPM)",
+                };
                 return Err(MakePolicyError::Load(format!(
-                    "--checkpoint {}: a decoder on {} VPM, which is `--policy {}`",
+                    "--checkpoint {}: {what}, which is `--policy {}`",
                     dir.display(),
-                    if p.name() == "h2r" { "a trained" } else { "an untrained" },
                     p.name()
                 )));
             }

@@ -23,7 +23,8 @@ use candle_core::{DType, Device, Tensor};
 use candle_nn::{Optimizer, ParamsAdamW};
 use h2r_data::dataset::DatasetReader;
 use h2r_models::decoder::{ActionDecoder, DecoderConfig};
-use h2r_models::vpm::Vpm;
+use h2r_models::resnet::{ResNet, ResNetConfig};
+use h2r_models::vpm::{Vpm, VpmConfig};
 use h2r_nn::optim::FusedAdamW;
 use h2r_nn::{Rng, VarStore};
 use serde::{Deserialize, Serialize};
@@ -157,16 +158,62 @@ pub fn open_vpm(dir: &Path, untrained: bool) -> Result<(Vpm, crate::vpm::RunConf
 pub struct DecoderRunConfig {
     pub model: String,
     pub preset: String,
-    pub vpm: VpmRef,
+    /// The frozen VPM whose features the decoder reads (Human2Robot and its ablation w/o
+    /// pretrain); absent for the "Action Decoder w. Human" baseline.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub vpm: Option<VpmRef>,
+    /// "Action Decoder w. Human": the human clip through this encoder, trained with the decoder,
+    /// in place of the VPM's features.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub human_encoder: Option<HumanEncoderRef>,
     pub actions: ActionNorm,
     pub decoder: DecoderConfig,
     pub train: DecoderTrainConfig,
 }
 
+/// The "Action Decoder w. Human" encoder and the clips it reads: frames of `width` × `height`,
+/// `clip_frames` of them `clip_stride` apart (the VPM preset's clip geometry, so that the two
+/// decoders read the same human frames).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct HumanEncoderRef {
+    pub width: usize,
+    pub height: usize,
+    pub clip_frames: usize,
+    pub clip_stride: usize,
+    pub resnet: ResNetConfig,
+}
+
+impl HumanEncoderRef {
+    /// The preset's encoder (`cpu`: half-width ResNet18 to `layer2`; `paper`: full width; `tiny`)
+    /// with the same preset's VPM clip geometry.
+    pub fn preset(preset: &str) -> Result<Self> {
+        let v = VpmConfig::preset(preset).map_err(|e| anyhow::anyhow!("--preset: {e}"))?;
+        let resnet = match preset {
+            "cpu" => ResNetConfig::cpu(),
+            "paper" => ResNetConfig::paper(),
+            _ => ResNetConfig::tiny(),
+        };
+        let s = resnet.stride();
+        if v.width % s != 0 || v.height % s != 0 {
+            bail!(
+                "--preset {preset}: frames of {}×{} are not a multiple of the encoder's stride {s}",
+                v.width,
+                v.height
+            );
+        }
+        Ok(Self { width: v.width, height: v.height, clip_frames: v.clip_frames, clip_stride: v.clip_stride, resnet })
+    }
+}
+
+/// The name of the encoder's parameters' prefix in a checkpoint.
+pub const HUMAN_ENCODER_PREFIX: &str = "human_encoder";
+
 /// What `h2r train decoder` was asked.
 #[derive(Clone, Debug)]
 pub struct DecoderArgs {
-    pub vpm: PathBuf,
+    /// The frozen VPM (required unless `human_encoder`).
+    pub vpm: Option<PathBuf>,
     pub dataset: PathBuf,
     pub validation: PathBuf,
     pub preset: String,
@@ -183,6 +230,9 @@ pub struct DecoderArgs {
     /// Train on the VPM of `vpm`'s config at initialisation, not its trained weights ("H2R w/o
     /// pretrain").
     pub untrained_vpm: bool,
+    /// "Action Decoder w. Human": no VPM; the human clip through the preset's ResNet encoder,
+    /// trained with the decoder.
+    pub human_encoder: bool,
 }
 
 /// The FNV-1a (hex) of a model folder's weights file (a VPM's, or a decoder's).
@@ -213,7 +263,8 @@ pub fn clip_features(vpm: &Vpm, reference: &Tensor, human: &Tensor, first: &Tens
     Ok(vpm.features(&r, &beh, noise, frames)?.detach())
 }
 
-/// One split's clips in memory: features per episode (f16), states and encoded targets per clip.
+/// One split's clips in memory: the VPM's features per episode (f16; none for the human-video
+/// encoder, which computes its own), states and encoded targets per clip.
 pub struct ClipSet {
     pub features: Vec<Tensor>,
     /// Per episode, per clip: the encoded state and the encoded chunk.
@@ -222,6 +273,9 @@ pub struct ClipSet {
     /// (episode position, clip) of every clip.
     pub index: Vec<(usize, usize)>,
     pub frames: usize,
+    pub stride: usize,
+    pub start_stride: usize,
+    pub chunk: usize,
 }
 
 /// An episode's `observation.state` and `action` rows.
@@ -243,27 +297,30 @@ fn vector_rows(root: &Path) -> Result<Vec<EpisodeRows>> {
         .collect()
 }
 
-/// Computes (or reads from `cache`) the features of every clip of a split.
+/// The clips of a split: their states and targets, and with a VPM (and its hash) its features,
+/// computed once or read from `cache`.
 #[allow(clippy::too_many_arguments)]
 fn build_clips(
-    vpm: &Vpm,
-    vpm_hash: &str,
+    vpm: Option<(&Vpm, &str)>,
     set: &FrameSet,
     rows: &[EpisodeRows],
     norm: &ActionNorm,
     cfg: &DecoderRunConfig,
+    (frames, stride): (usize, usize),
     cache: &Path,
     progress: bool,
 ) -> Result<ClipSet> {
-    let (frames, stride, chunk) = (vpm.cfg.clip_frames, vpm.cfg.clip_stride, cfg.decoder.chunk);
+    let chunk = cfg.decoder.chunk;
     let key = serde_json::json!({
-        "vpm": vpm_hash, "dataset": format!("{:016x}", set.hash), "start_stride": cfg.train.start_stride,
+        "vpm": vpm.map(|v| v.1), "dataset": format!("{:016x}", set.hash), "start_stride": cfg.train.start_stride,
         "frames": frames, "stride": stride, "noise_seed": cfg.train.seed, "format": 1,
     });
-    std::fs::create_dir_all(cache).with_context(|| format!("cannot create {}", cache.display()))?;
     let key_path = cache.join("key.json");
+    if vpm.is_some() {
+        std::fs::create_dir_all(cache).with_context(|| format!("cannot create {}", cache.display()))?;
+    }
     let old = std::fs::read_to_string(&key_path).ok().and_then(|t| serde_json::from_str::<serde_json::Value>(&t).ok());
-    if old.as_ref() != Some(&key) {
+    if vpm.is_some() && old.as_ref() != Some(&key) {
         for e in std::fs::read_dir(cache)? {
             let p = e?.path();
             if p.extension().is_some_and(|x| x == "safetensors") {
@@ -283,7 +340,16 @@ fn build_clips(
     );
     let dev = Device::Cpu;
     let (w, h) = (set.width, set.height);
-    let mut out = ClipSet { features: Vec::new(), states: Vec::new(), targets: Vec::new(), index: Vec::new(), frames };
+    let mut out = ClipSet {
+        features: Vec::new(),
+        states: Vec::new(),
+        targets: Vec::new(),
+        index: Vec::new(),
+        frames,
+        stride,
+        start_stride: cfg.train.start_stride,
+        chunk,
+    };
     let started = Instant::now();
     for (pos, ep) in set.episodes.iter().enumerate() {
         let (state_rows, action_rows) = &rows[pos];
@@ -298,9 +364,11 @@ fn build_clips(
         }
         let starts: Vec<usize> = (0..ep.len).step_by(cfg.train.start_stride).collect();
         let file = cache.join(format!("episode_{:06}.safetensors", ep.episode));
-        let feats = match candle_core::safetensors::load(&file, &dev).ok().and_then(|mut m| m.remove("features")) {
-            Some(t) if t.dim(0).ok() == Some(starts.len() * frames) => t,
-            _ => {
+        let cached = || candle_core::safetensors::load(&file, &dev).ok().and_then(|mut m| m.remove("features"));
+        let feats = match (vpm, cached().filter(|t| t.dim(0).ok() == Some(starts.len() * frames))) {
+            (None, _) => None,
+            (Some(_), Some(t)) => Some(t),
+            (Some((vpm, _)), None) => {
                 let mut parts = Vec::new();
                 for group in starts.chunks(4) {
                     let mut refs = Vec::new();
@@ -333,7 +401,7 @@ fn build_clips(
                 )
                 .with_context(|| format!("cannot write {}", tmp.display()))?;
                 std::fs::rename(&tmp, &file).with_context(|| format!("cannot write {}", file.display()))?;
-                t
+                Some(t)
             }
         };
         let mut st = Vec::new();
@@ -344,7 +412,7 @@ fn build_clips(
             tg.push(targets.iter().map(|&i| actions::encode(&action_rows[i], norm)).collect());
             out.index.push((pos, c));
         }
-        out.features.push(feats);
+        out.features.extend(feats);
         out.states.push(st);
         out.targets.push(tg);
         bar.inc(1);
@@ -360,19 +428,35 @@ fn build_clips(
 }
 
 impl ClipSet {
-    /// Features `[B·frames, C, h, w]` (f32), states `[B, 10]` and targets `[B, chunk, 10]` of the
-    /// given clips.
-    pub fn batch(&self, clips: &[(usize, usize)], dev: &Device) -> Result<(Tensor, Tensor, Tensor)> {
+    /// The cached VPM features `[B·frames, C, h, w]` (f32) of the given clips.
+    pub fn cached_features(&self, clips: &[(usize, usize)]) -> Result<Tensor> {
+        if self.features.is_empty() {
+            bail!("no cached features: this decoder reads the human video through its own encoder");
+        }
         let f: Vec<Tensor> = clips
             .iter()
             .map(|&(e, c)| self.features[e].narrow(0, c * self.frames, self.frames))
             .collect::<candle_core::Result<_>>()?;
-        let f = Tensor::cat(&f, 0)?.to_dtype(DType::F32)?;
+        Ok(Tensor::cat(&f, 0)?.to_dtype(DType::F32)?)
+    }
+
+    /// The human frames `[B·frames, 3, H, W]` (in [0, 1]) each of the given clips reads.
+    pub fn human_frames(&self, set: &FrameSet, clips: &[(usize, usize)], dev: &Device) -> Result<Tensor> {
+        let mut frames: Vec<&[u8]> = Vec::with_capacity(clips.len() * self.frames);
+        for &(e, c) in clips {
+            let ep = &set.episodes[e];
+            let (hf, _) = clip_frames(c * self.start_stride, ep.len, self.frames, self.stride, self.chunk);
+            frames.extend(hf.iter().map(|&i| ep.human_frame(i)));
+        }
+        to_tensor(&frames, set.width, set.height, dev)
+    }
+
+    /// States `[B, 10]` and targets `[B, chunk, 10]` of the given clips.
+    pub fn labels(&self, clips: &[(usize, usize)], dev: &Device) -> Result<(Tensor, Tensor)> {
         let s: Vec<f32> = clips.iter().flat_map(|&(e, c)| self.states[e][c]).collect();
         let chunk = self.targets[clips[0].0][clips[0].1].len();
         let t: Vec<f32> = clips.iter().flat_map(|&(e, c)| self.targets[e][c].iter().flatten().copied()).collect();
         Ok((
-            f,
             Tensor::from_vec(s, (clips.len(), ACTION_DIM), dev)?,
             Tensor::from_vec(t, (clips.len(), chunk, ACTION_DIM), dev)?,
         ))
@@ -388,9 +472,11 @@ pub struct ActionError {
     pub grip_acc: f64,
 }
 
-/// Samples the chunks of `clips` and compares them with their targets.
+/// Samples the chunks of `clips` (their features from `features`) and compares them with their
+/// targets.
 pub fn action_error(
     dec: &ActionDecoder,
+    features: &dyn Fn(&[(usize, usize)]) -> Result<Tensor>,
     set: &ClipSet,
     clips: &[(usize, usize)],
     norm: &ActionNorm,
@@ -399,7 +485,8 @@ pub fn action_error(
     let dev = Device::Cpu;
     let (mut pos, mut rot, mut grip, mut n) = (0f64, 0f64, 0f64, 0f64);
     for (b, group) in clips.chunks(16).enumerate() {
-        let (f, s, t) = set.batch(group, &dev)?;
+        let f = features(group)?;
+        let (s, t) = set.labels(group, &dev)?;
         let state = (dec.cfg.proprio > 0).then_some(&s);
         let a = dec.sample(&f, state, &mut Rng::derive(seed, &["decoder-val-sample", &b.to_string()]))?;
         let a = a.flatten_all()?.to_vec1::<f32>()?;
@@ -437,30 +524,60 @@ pub fn train_decoder(args: &DecoderArgs, on_checkpoint: crate::vpm::OnCheckpoint
         train.val_every = v;
     }
     train.check()?;
-    if !args.vpm.join("config.toml").exists() {
-        bail!("--vpm {}: not a VPM export (no config.toml); train one with `h2r train vpm`", args.vpm.display());
-    }
-    let (vpm, vpm_run, hash) =
-        open_vpm(&args.vpm, args.untrained_vpm).with_context(|| format!("--vpm {}", args.vpm.display()))?;
-    if !vpm.temporal {
-        bail!("--vpm {}: an image-stage model; the decoder reads the video stage's clips", args.vpm.display());
-    }
-    // The decoder reads the VPM's F_VPM: its channels, grid and clip length, from one pass.
-    let frames = vpm.cfg.clip_frames;
-    let blank = Tensor::zeros((1, 3, vpm.cfg.height, vpm.cfg.width), DType::F32, &dev)?;
-    let human = Tensor::zeros((frames, 3, vpm.cfg.height, vpm.cfg.width), DType::F32, &dev)?;
-    let probe = clip_features(&vpm, &blank, &human, &blank, &vpm.noise(frames, &mut Rng::new(0), &dev)?)?;
-    let (_, fc, fh, fw) = probe.dims4()?;
+    // The feature source: a frozen VPM's F_VPM (its channels, grid and clip length from one pass),
+    // or the human-video encoder trained with the decoder.
+    let (vpm, human_encoder) = match (&args.vpm, args.human_encoder) {
+        (Some(_), true) => bail!("--human-encoder reads no VPM: leave out --vpm"),
+        (None, false) => {
+            bail!("--vpm: the frozen VPM to read features from (or --human-encoder for the baseline without one)")
+        }
+        (None, true) => {
+            if args.untrained_vpm {
+                bail!("--untrained-vpm needs --vpm (the VPM config to initialise)");
+            }
+            (None, Some(HumanEncoderRef::preset(&args.preset)?))
+        }
+        (Some(dir), false) => {
+            if !dir.join("config.toml").exists() {
+                bail!("--vpm {}: not a VPM export (no config.toml); train one with `h2r train vpm`", dir.display());
+            }
+            let (vpm, run, hash) =
+                open_vpm(dir, args.untrained_vpm).with_context(|| format!("--vpm {}", dir.display()))?;
+            if !vpm.temporal {
+                bail!("--vpm {}: an image-stage model; the decoder reads the video stage's clips", dir.display());
+            }
+            (Some((vpm, run, hash)), None)
+        }
+    };
+    let (width, height, frames, stride) = match (&vpm, &human_encoder) {
+        (Some((v, _, _)), _) => (v.cfg.width, v.cfg.height, v.cfg.clip_frames, v.cfg.clip_stride),
+        (None, Some(h)) => (h.width, h.height, h.clip_frames, h.clip_stride),
+        (None, None) => bail!("no feature source"),
+    };
+    let (fc, tokens) = match (&vpm, &human_encoder) {
+        (Some((v, _, _)), _) => {
+            let blank = Tensor::zeros((1, 3, height, width), DType::F32, &dev)?;
+            let human = Tensor::zeros((frames, 3, height, width), DType::F32, &dev)?;
+            let probe = clip_features(v, &blank, &human, &blank, &v.noise(frames, &mut Rng::new(0), &dev)?)?;
+            let (_, fc, fh, fw) = probe.dims4()?;
+            (fc, fh * fw)
+        }
+        (None, Some(h)) => {
+            let s = h.resnet.stride();
+            (h.resnet.out_channels(), (height / s) * (width / s))
+        }
+        (None, None) => bail!("no feature source"),
+    };
     decoder_cfg.feature_channels = fc;
-    decoder_cfg.feature_tokens = fh * fw;
+    decoder_cfg.feature_tokens = tokens;
     decoder_cfg.frames = frames;
 
     // Data, and the checks that no scored episode is trained or validated on.
     let committed = committed_scenes(&args.assets)?;
-    let train_set = FrameSet::load(&args.dataset, vpm.cfg.width, vpm.cfg.height, args.progress)?;
+    let train_set = FrameSet::load(&args.dataset, width, height, args.progress)?;
     let ids: Vec<u32> = train_set.episodes.iter().map(|e| e.episode).collect();
     let (train_prov, train_scenes) = check_dataset(&args.dataset, &ids, &committed, &Default::default())?;
-    let val_set = FrameSet::load(&args.validation, vpm.cfg.width, vpm.cfg.height, args.progress)?;
+    let val_set = FrameSet::load(&args.validation, width, height, args.progress)?;
     let vids: Vec<u32> = val_set.episodes.iter().map(|e| e.episode).collect();
     let (val_prov, _) = check_dataset(&args.validation, &vids, &committed, &train_scenes)?;
     if val_prov.seeds.iter().any(|s| train_prov.seeds.contains(s)) {
@@ -475,7 +592,12 @@ pub fn train_decoder(args: &DecoderArgs, on_checkpoint: crate::vpm::OnCheckpoint
     let cfg = DecoderRunConfig {
         model: "decoder".into(),
         preset: args.preset.clone(),
-        vpm: VpmRef { path: args.vpm.display().to_string(), hash: hash.clone(), untrained: args.untrained_vpm },
+        vpm: vpm.as_ref().zip(args.vpm.as_ref()).map(|((_, _, hash), dir)| VpmRef {
+            path: dir.display().to_string(),
+            hash: hash.clone(),
+            untrained: args.untrained_vpm,
+        }),
+        human_encoder,
         actions: norm.clone(),
         decoder: decoder_cfg,
         train,
@@ -509,26 +631,29 @@ pub fn train_decoder(args: &DecoderArgs, on_checkpoint: crate::vpm::OnCheckpoint
     h2r_types::fsutil::write_atomic(&cfg_path, cfg_text.as_bytes())
         .with_context(|| format!("cannot write {}", cfg_path.display()))?;
 
+    let source = vpm.as_ref().map(|(v, _, h)| (v, h.as_str()));
+    let geometry = (frames, stride);
     let train_clips = build_clips(
-        &vpm,
-        &hash,
+        source,
         &train_set,
         &train_rows,
         &norm,
         &cfg,
+        geometry,
         &args.out.join("features/train"),
         args.progress,
     )?;
     let val_clips = build_clips(
-        &vpm,
-        &hash,
+        source,
         &val_set,
         &val_rows,
         &norm,
         &cfg,
+        geometry,
         &args.out.join("features/validation"),
         args.progress,
     )?;
+    let vpm_preset = vpm.as_ref().map(|(_, run, _)| run.preset.clone());
     drop(vpm);
     if train_clips.index.is_empty() || val_clips.index.is_empty() {
         bail!("no clips: the datasets are empty");
@@ -540,6 +665,18 @@ pub fn train_decoder(args: &DecoderArgs, on_checkpoint: crate::vpm::OnCheckpoint
 
     let params = VarStore::new(cfg.train.seed, &dev);
     let dec = ActionDecoder::new(&cfg.decoder, params.var_builder())?;
+    // Made after the decoder, so that the decoder starts as Human2Robot's does from the same seed.
+    let encoder = cfg
+        .human_encoder
+        .as_ref()
+        .map(|h| ResNet::new(&h.resnet, cfg.decoder.kernels, params.var_builder().pp(HUMAN_ENCODER_PREFIX)))
+        .transpose()?;
+    let features = |clips: &ClipSet, set: &FrameSet, picks: &[(usize, usize)]| -> Result<Tensor> {
+        match &encoder {
+            None => clips.cached_features(picks),
+            Some(enc) => Ok(enc.forward(&clips.human_frames(set, picks, &dev)?)?),
+        }
+    };
     let mut opt = FusedAdamW::new(
         params.trainable_vars(),
         ParamsAdamW { lr: cfg.train.lr, weight_decay: cfg.train.weight_decay, ..Default::default() },
@@ -567,7 +704,8 @@ pub fn train_decoder(args: &DecoderArgs, on_checkpoint: crate::vpm::OnCheckpoint
             "seed": cfg.train.seed,
             "best_val": state.best_val.map(|(l, s)| serde_json::json!({"pos_mm": l, "step": s})),
             "selection": "lowest validation position error of sampled chunks",
-            "vpm": {"path": cfg.vpm.path, "hash": cfg.vpm.hash, "preset": vpm_run.preset, "untrained": cfg.vpm.untrained},
+            "vpm": cfg.vpm.as_ref().map(|v| serde_json::json!({"path": v.path, "hash": v.hash, "preset": vpm_preset, "untrained": v.untrained})),
+            "human_encoder": cfg.human_encoder,
             "dataset": dataset_meta(&train_prov, &train_set),
             "validation": dataset_meta(&val_prov, &val_set),
             "clips": {"train": train_clips.index.len(), "validation": val_clips.index.len(), "sampled": sampled.len()},
@@ -608,7 +746,8 @@ pub fn train_decoder(args: &DecoderArgs, on_checkpoint: crate::vpm::OnCheckpoint
         let picks: Vec<(usize, usize)> = (0..cfg.train.batch)
             .map(|_| train_clips.index[rng.below(train_clips.index.len() as u64) as usize])
             .collect();
-        let (f, st, t) = train_clips.batch(&picks, &dev)?;
+        let f = features(&train_clips, &train_set, &picks)?;
+        let (st, t) = train_clips.labels(&picks, &dev)?;
         let loss = dec.loss(&f, with_state.then_some(&st), &t, &mut rng)?;
         let mut grads = loss.backward()?;
         clip_grads(&mut grads, &vars, cfg.train.grad_clip)?;
@@ -638,11 +777,13 @@ pub fn train_decoder(args: &DecoderArgs, on_checkpoint: crate::vpm::OnCheckpoint
                 let picks: Vec<(usize, usize)> = (0..cfg.train.batch)
                     .map(|_| val_clips.index[rng.below(val_clips.index.len() as u64) as usize])
                     .collect();
-                let (f, st, t) = val_clips.batch(&picks, &dev)?;
+                let f = features(&val_clips, &val_set, &picks)?.detach();
+                let (st, t) = val_clips.labels(&picks, &dev)?;
                 v += f64::from(dec.loss(&f, with_state.then_some(&st), &t, &mut rng)?.to_scalar::<f32>()?);
             }
             v /= cfg.train.val_batches.max(1) as f64;
-            let e = action_error(&dec, &val_clips, &sampled, &norm, cfg.train.seed)?;
+            let val_features = |picks: &[(usize, usize)]| Ok(features(&val_clips, &val_set, picks)?.detach());
+            let e = action_error(&dec, &val_features, &val_clips, &sampled, &norm, cfg.train.seed)?;
             let line = serde_json::json!({"step": state.step, "val_loss": v, "pos_mm": e.pos_mm, "rot_deg": e.rot_deg, "grip_acc": e.grip_acc});
             writeln!(log_file, "{line}")?;
             errors.push(line);
@@ -697,9 +838,9 @@ pub fn train_decoder(args: &DecoderArgs, on_checkpoint: crate::vpm::OnCheckpoint
     })
 }
 
-/// A trained decoder from its export (or checkpoint) folder, with the VPM it names, checked
-/// against the VPM's hash.
-pub fn load_decoder(dir: &Path) -> Result<(ActionDecoder, DecoderRunConfig, VarStore)> {
+/// A trained decoder from its export (or checkpoint) folder, with its human-video encoder where it
+/// has one ("Action Decoder w. Human"). The VPM it names is loaded (and checked) by the policy.
+pub fn load_decoder(dir: &Path) -> Result<(ActionDecoder, Option<ResNet>, DecoderRunConfig, VarStore)> {
     let cfg_path = dir.join("config.toml");
     let cfg_path = if cfg_path.exists() { cfg_path } else { dir.join("../../config.toml") };
     let text = std::fs::read_to_string(&cfg_path)
@@ -709,11 +850,22 @@ pub fn load_decoder(dir: &Path) -> Result<(ActionDecoder, DecoderRunConfig, VarS
     if cfg.model != "decoder" {
         bail!("{}: a `{}` checkpoint, not an action decoder", cfg_path.display(), cfg.model);
     }
+    if cfg.vpm.is_some() == cfg.human_encoder.is_some() {
+        bail!(
+            "{}: a decoder reads either a VPM ([vpm]) or a human-video encoder ([human_encoder])",
+            cfg_path.display()
+        );
+    }
     let params = VarStore::new(0, &Device::Cpu);
     let dec = ActionDecoder::new(&cfg.decoder, params.var_builder())?;
+    let encoder = cfg
+        .human_encoder
+        .as_ref()
+        .map(|h| ResNet::new(&h.resnet, cfg.decoder.kernels, params.var_builder().pp(HUMAN_ENCODER_PREFIX)))
+        .transpose()?;
     let w = weights_file(dir);
     params
         .load(&w)
         .with_context(|| format!("cannot load {} into the config of {}", w.display(), cfg_path.display()))?;
-    Ok((dec, cfg, params))
+    Ok((dec, encoder, cfg, params))
 }

@@ -159,6 +159,13 @@ impl KnnPolicy {
     /// The decoder folder and its `index.json`, checked against the VPM's hash.
     pub fn load(dir: &Path) -> Result<Self> {
         let inner = H2rPolicy::load(dir)?;
+        if inner.vpm().is_none() {
+            bail!(
+                "--checkpoint {}: `{}` has no VPM to retrieve with; KNN runs on a Human2Robot decoder",
+                dir.display(),
+                inner.name()
+            );
+        }
         let p = dir.join("index.json");
         let text = std::fs::read_to_string(&p).with_context(|| {
             format!("{}: no KNN index; build it with `h2r train index --checkpoint {}`", p.display(), dir.display())
@@ -184,7 +191,7 @@ impl Policy for KnnPolicy {
 
     fn retrieve(&mut self, first_frame: &RgbImage) -> Result<Option<DemoRequest>, PolicyError> {
         let fail = |e: anyhow::Error| PolicyError::Failed { policy: "h2r-knn".into(), message: format!("{e:#}") };
-        let vpm = self.inner.vpm();
+        let vpm = self.inner.vpm().ok_or_else(|| fail(anyhow::anyhow!("no VPM to retrieve with")))?;
         let frame = resize_area(first_frame, vpm.cfg.width, vpm.cfg.height);
         let r = embed(vpm, &frame).and_then(|e| self.index.query(&e)).map_err(fail)?;
         let entry = &self.index.entries[r.entry];
@@ -239,7 +246,14 @@ pub fn write_index(decoder: &Path, dataset: &Path) -> Result<usize> {
     )
     .with_context(|| format!("{}: not JSON", meta_path.display()))?;
     let policy = H2rPolicy::load(decoder)?;
-    let index = build_index(policy.vpm(), policy.vpm_hash(), dataset, true)?;
+    let vpm = policy.vpm().with_context(|| {
+        format!(
+            "--checkpoint {}: `{}` has no VPM to embed with; KNN runs on a Human2Robot decoder",
+            decoder.display(),
+            policy.name()
+        )
+    })?;
+    let index = build_index(vpm, policy.vpm_hash(), dataset, true)?;
     let trained_on = meta["dataset"]["hash"].as_str().unwrap_or_default();
     if index.dataset_hash != trained_on {
         bail!(

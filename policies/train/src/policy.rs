@@ -1,6 +1,9 @@
 //! `--policy h2r`: the trained Human2Robot policy (a frozen VPM and its action decoder) behind the
 //! harness's `Policy` seam. Inputs: the robot camera, proprioception and the episode's human
-//! demonstration video — nothing privileged.
+//! demonstration video — nothing privileged. The same code runs the paper's two variants of it:
+//! `h2r-no-pretrain` (the decoder on an untrained VPM) and `ad-human` ("Action Decoder w. Human":
+//! no VPM; the human clip through a ResNet encoder trained with the decoder, so the robot camera
+//! is not read).
 //!
 //! Every `stride · chunk` control frames (32 with the cpu presets), at frame s:
 //! 1. the current robot image is the VPM's reference frame; the human frames s + k·stride
@@ -20,6 +23,7 @@ use anyhow::{bail, Context, Result};
 use candle_core::{Device, Tensor};
 use h2r_data::frames::resize_area;
 use h2r_models::decoder::ActionDecoder;
+use h2r_models::resnet::ResNet;
 use h2r_models::vpm::Vpm;
 use h2r_nn::Rng;
 use h2r_policy::{
@@ -28,14 +32,16 @@ use h2r_policy::{
 };
 
 use crate::actions::{self, ActionNorm};
-use crate::decoder::{clip_features, load_decoder, open_vpm, vpm_hash, DecoderRunConfig};
+use crate::decoder::{clip_features, load_decoder, open_vpm, vpm_hash, VpmRef};
 use crate::frames::{from_tensor, to_tensor};
 
 /// The trained policy's parts, shared by every episode.
 pub struct H2rPolicy {
-    /// `h2r`, or `h2r-no-pretrain` for a decoder on an untrained VPM.
+    /// `h2r`, `h2r-no-pretrain` (a decoder on an untrained VPM) or `ad-human`.
     name: &'static str,
-    vpm: Vpm,
+    source: Source,
+    /// Frame width and height, clip frames and their stride.
+    geometry: (usize, usize, usize, usize),
     decoder: ActionDecoder,
     norm: ActionNorm,
     identity: String,
@@ -57,20 +63,20 @@ impl std::fmt::Debug for H2rPolicy {
 /// The VPM a decoder names: its recorded folder, else a sibling folder of the decoder's with the
 /// same name (a committed checkpoint moved with its VPM); its weights (or, for an untrained VPM,
 /// its initial parameters) checked by hash.
-fn find_vpm(dir: &Path, cfg: &DecoderRunConfig) -> Result<(Vpm, PathBuf)> {
-    let named = PathBuf::from(&cfg.vpm.path);
+fn find_vpm(dir: &Path, v: &VpmRef) -> Result<(Vpm, PathBuf)> {
+    let named = PathBuf::from(&v.path);
     let sibling = named.file_name().map(|n| dir.join("..").join(n));
     for p in std::iter::once(named.clone()).chain(sibling) {
         if p.join("config.toml").exists() {
-            let (vpm, _, h) = open_vpm(&p, cfg.vpm.untrained).with_context(|| format!("the VPM {}", p.display()))?;
-            if h == cfg.vpm.hash {
+            let (vpm, _, h) = open_vpm(&p, v.untrained).with_context(|| format!("the VPM {}", p.display()))?;
+            if h == v.hash {
                 return Ok((vpm, p));
             }
-            let what = if cfg.vpm.untrained { "the untrained VPM of the config" } else { "the VPM" };
+            let what = if v.untrained { "the untrained VPM of the config" } else { "the VPM" };
             bail!(
                 "--checkpoint {}: the decoder was trained on {what} with hash {}, and {} gives {h} (another VPM)",
                 dir.display(),
-                cfg.vpm.hash,
+                v.hash,
                 p.display()
             );
         }
@@ -81,6 +87,16 @@ fn find_vpm(dir: &Path, cfg: &DecoderRunConfig) -> Result<(Vpm, PathBuf)> {
 /// The policy name of a decoder trained on an untrained VPM (the paper's "H2R w/o pretrain").
 pub const NO_PRETRAIN: &str = "h2r-no-pretrain";
 
+/// The policy name of a decoder on its own human-video encoder (the paper's "Action Decoder w.
+/// Human").
+pub const AD_HUMAN: &str = "ad-human";
+
+/// Where the decoder's features come from.
+enum Source {
+    Vpm(Vpm),
+    Human(ResNet),
+}
+
 impl H2rPolicy {
     /// Loads a decoder folder (`config.toml`, `model.safetensors`, `meta.json`) and the VPM it
     /// names, checked by hash.
@@ -88,25 +104,38 @@ impl H2rPolicy {
         if !dir.join("config.toml").exists() {
             bail!("--checkpoint {}: no decoder here (no config.toml)", dir.display());
         }
-        let (decoder, cfg, _) = load_decoder(dir)?;
-        let (vpm, vdir) = find_vpm(dir, &cfg)?;
-        if vpm.cfg.clip_frames != decoder.cfg.frames {
-            bail!(
-                "--checkpoint {}: the decoder reads clips of {} frames, the VPM {} makes {}",
-                dir.display(),
-                decoder.cfg.frames,
-                vdir.display(),
-                vpm.cfg.clip_frames
-            );
-        }
-        let identity = format!("decoder fnv1a:{} vpm fnv1a:{}", vpm_hash(dir)?, cfg.vpm.hash);
+        let (decoder, encoder, cfg, _) = load_decoder(dir)?;
+        let (name, source, geometry, identity, vhash) = match (&cfg.vpm, encoder, &cfg.human_encoder) {
+            (Some(v), _, _) => {
+                let (vpm, vdir) = find_vpm(dir, v)?;
+                if vpm.cfg.clip_frames != decoder.cfg.frames {
+                    bail!(
+                        "--checkpoint {}: the decoder reads clips of {} frames, the VPM {} makes {}",
+                        dir.display(),
+                        decoder.cfg.frames,
+                        vdir.display(),
+                        vpm.cfg.clip_frames
+                    );
+                }
+                let g = (vpm.cfg.width, vpm.cfg.height, vpm.cfg.clip_frames, vpm.cfg.clip_stride);
+                let identity = format!("decoder fnv1a:{} vpm fnv1a:{}", vpm_hash(dir)?, v.hash);
+                (if v.untrained { NO_PRETRAIN } else { "h2r" }, Source::Vpm(vpm), g, identity, v.hash.clone())
+            }
+            (None, Some(enc), Some(h)) => {
+                let g = (h.width, h.height, h.clip_frames, h.clip_stride);
+                let identity = format!("decoder fnv1a:{} (its own human-video encoder)", vpm_hash(dir)?);
+                (AD_HUMAN, Source::Human(enc), g, identity, String::new())
+            }
+            _ => bail!("--checkpoint {}: the decoder names no feature source", dir.display()),
+        };
         Ok(Self {
-            name: if cfg.vpm.untrained { NO_PRETRAIN } else { "h2r" },
-            vpm,
+            name,
+            source,
+            geometry,
             decoder,
             norm: cfg.actions,
             identity,
-            vpm_hash: cfg.vpm.hash,
+            vpm_hash: vhash,
             human: Vec::new(),
             noise_seed: 0,
             last: None,
@@ -115,10 +144,13 @@ impl H2rPolicy {
         })
     }
 
-    /// The frozen VPM.
+    /// The frozen VPM (none for `ad-human`).
     #[must_use]
-    pub fn vpm(&self) -> &Vpm {
-        &self.vpm
+    pub fn vpm(&self) -> Option<&Vpm> {
+        match &self.source {
+            Source::Vpm(v) => Some(v),
+            Source::Human(_) => None,
+        }
     }
 
     /// The FNV-1a (hex) of the VPM's weights file.
@@ -136,7 +168,7 @@ impl H2rPolicy {
     /// Control frames per chunk.
     #[must_use]
     pub fn frames_per_chunk(&self) -> usize {
-        self.vpm.cfg.clip_stride * self.decoder.cfg.chunk
+        self.geometry.3 * self.decoder.cfg.chunk
     }
 
     /// The sampled chunk at frame `s` as (position, quaternion, gripper) targets, one per
@@ -144,15 +176,18 @@ impl H2rPolicy {
     pub fn chunk(
         &mut self,
         s: usize,
-        rgb: &h2r_policy::RgbImage,
+        rgb: Option<&h2r_policy::RgbImage>,
         tcp: &Pose,
         gripper: f64,
     ) -> Result<Vec<actions::Target>> {
-        let (w, h) = (self.vpm.cfg.width, self.vpm.cfg.height);
-        let (frames, stride) = (self.vpm.cfg.clip_frames, self.vpm.cfg.clip_stride);
+        let (w, h, frames, stride) = self.geometry;
         let dev = Device::Cpu;
         let last = self.human.len() - 1;
-        let reference = resize_area(rgb, w, h);
+        let reference = match rgb {
+            Some(rgb) => resize_area(rgb, w, h),
+            None if matches!(self.source, Source::Human(_)) => vec![0; w * h * 3],
+            None => bail!("the robot camera image is needed (the VPM's reference frame)"),
+        };
         let at = |i: usize| {
             self.human[i].as_deref().with_context(|| {
                 format!("human frame {i} was not rendered (the policy reads every {stride}th; asked at frame {s})")
@@ -160,14 +195,19 @@ impl H2rPolicy {
         };
         let human = (0..frames).map(|k| at((s + k * stride).min(last))).collect::<Result<Vec<&[u8]>>>()?;
         let first = at(s.min(last))?;
-        let noise =
-            self.vpm.noise(frames, &mut Rng::derive(self.noise_seed, &["h2r-features", &s.to_string()]), &dev)?;
         let (reference_t, human_t, first_t) = (
             to_tensor(&[reference.as_slice()], w, h, &dev)?,
             to_tensor(&human, w, h, &dev)?,
             to_tensor(&[first], w, h, &dev)?,
         );
-        let f = clip_features(&self.vpm, &reference_t, &human_t, &first_t, &noise)?;
+        let f = match &self.source {
+            Source::Vpm(vpm) => {
+                let noise =
+                    vpm.noise(frames, &mut Rng::derive(self.noise_seed, &["h2r-features", &s.to_string()]), &dev)?;
+                clip_features(vpm, &reference_t, &human_t, &first_t, &noise)?
+            }
+            Source::Human(enc) => enc.forward(&human_t)?,
+        };
         let row: Vec<f32> =
             tcp.position.iter().chain(tcp.quat_wxyz.iter()).map(|&v| v as f32).chain([gripper as f32]).collect();
         let state = Tensor::from_vec(actions::encode(&row, &self.norm).to_vec(), (1, actions::ACTION_DIM), &dev)?;
@@ -182,14 +222,20 @@ impl H2rPolicy {
         if self.tracing {
             // For recordings: the human frames read and the robot video the VPM predicts from them
             // (fully sampled; the actions above came from one pass), at the frames they stand for.
-            let (_, predicted) = self.vpm.predict(
-                &reference_t,
-                &human_t,
-                &first_t,
-                frames,
-                h2r_models::vpm::PREDICT_DDIM_STEPS,
-                &mut Rng::derive(self.noise_seed, &["h2r-trace", &s.to_string()]),
-            )?;
+            let predicted = match &self.source {
+                Source::Vpm(vpm) => Some(
+                    vpm.predict(
+                        &reference_t,
+                        &human_t,
+                        &first_t,
+                        frames,
+                        h2r_models::vpm::PREDICT_DDIM_STEPS,
+                        &mut Rng::derive(self.noise_seed, &["h2r-trace", &s.to_string()]),
+                    )?
+                    .1,
+                ),
+                Source::Human(_) => None,
+            };
             let image = |data: Vec<u8>| RgbImage { width: w as u32, height: h as u32, data };
             let frame_of = |k: usize| (s + k * stride) as u32;
             let mut images: Vec<TraceImage> = human
@@ -197,11 +243,13 @@ impl H2rPolicy {
                 .enumerate()
                 .map(|(k, f)| TraceImage { name: "human_clip".into(), frame: frame_of(k), image: image(f.to_vec()) })
                 .collect();
-            images.extend(from_tensor(&predicted)?.into_iter().enumerate().map(|(k, f)| TraceImage {
-                name: "predicted".into(),
-                frame: frame_of(k),
-                image: image(f),
-            }));
+            if let Some(predicted) = predicted {
+                images.extend(from_tensor(&predicted)?.into_iter().enumerate().map(|(k, f)| TraceImage {
+                    name: "predicted".into(),
+                    frame: frame_of(k),
+                    image: image(f),
+                }));
+            }
             let planned = targets
                 .iter()
                 .enumerate()
@@ -233,10 +281,11 @@ impl Policy for H2rPolicy {
 
     fn inputs(&self) -> PolicyInputs {
         PolicyInputs {
-            robot_rgb: true,
+            // "Action Decoder w. Human" reads the human video alone.
+            robot_rgb: matches!(self.source, Source::Vpm(_)),
             proprio: true,
             human_video: true,
-            human_video_every: self.vpm.cfg.clip_stride,
+            human_video_every: self.geometry.3,
             ..Default::default()
         }
     }
@@ -254,7 +303,7 @@ impl Policy for H2rPolicy {
                 message: "the human demonstration has no frames".into(),
             });
         }
-        let (w, h) = (self.vpm.cfg.width, self.vpm.cfg.height);
+        let (w, h, _, _) = self.geometry;
         self.human = (0..video.len).map(|i| video.frame(i).map(|f| resize_area(f, w, h))).collect();
         self.noise_seed = ctx.noise_seed;
         self.last = None;
@@ -264,13 +313,18 @@ impl Policy for H2rPolicy {
     fn act(&mut self, obs: &Observation<'_>) -> Result<Vec<Action>, PolicyError> {
         let name = self.name;
         let fail = |e: anyhow::Error| PolicyError::Failed { policy: name.into(), message: format!("{e:#}") };
-        let rgb = obs.robot_rgb.ok_or(PolicyError::MissingInput { policy: name.into(), input: "robot_rgb" })?;
+        let rgb = match (&self.source, obs.robot_rgb) {
+            (Source::Vpm(_), None) => {
+                return Err(PolicyError::MissingInput { policy: name.into(), input: "robot_rgb" });
+            }
+            (_, rgb) => rgb,
+        };
         let p = obs.proprio.ok_or(PolicyError::MissingInput { policy: name.into(), input: "proprio" })?;
         if self.human.is_empty() {
             return Err(PolicyError::Failed { policy: name.into(), message: "act before reset".into() });
         }
         let targets = self.chunk(obs.frame as usize, rgb, &p.tcp, p.gripper).map_err(fail)?;
-        let stride = self.vpm.cfg.clip_stride;
+        let stride = self.geometry.3;
         let mut prev = self.last.unwrap_or((p.tcp.position, p.tcp.quat_wxyz, p.gripper));
         let mut out = Vec::with_capacity(targets.len() * stride);
         for t in &targets {
