@@ -211,6 +211,13 @@ pub fn run_episode(task: &TaskSpec, spec: &EpisodeSpec, policy: &mut dyn Policy,
     run_episode_recorded(task, spec, policy, env, &mut NoRecorder)
 }
 
+/// The bundled instruction paraphrases, read once.
+fn paraphrases() -> Result<&'static h2r_scenes::instructions::Instructions, h2r_types::tomlfile::TomlError> {
+    static P: std::sync::OnceLock<Result<h2r_scenes::instructions::Instructions, h2r_types::tomlfile::TomlError>> =
+        std::sync::OnceLock::new();
+    P.get_or_init(h2r_scenes::instructions::Instructions::bundled).as_ref().map_err(Clone::clone)
+}
+
 /// How the frame loop ended, when it ended without a failure.
 enum LoopEnd {
     Policy,
@@ -312,11 +319,16 @@ fn start_episode(
         None if inputs.human_video => Some(env.human_video_every(inputs.human_video_every)?),
         None => None,
     };
-    let ctx = EpisodeContext {
-        instruction: inputs.instruction.then_some(task.instruction.as_str()),
-        human_video: human_video.as_ref(),
-        noise_seed: env.noise_seed()?,
+    let noise_seed = env.noise_seed()?;
+    // A policy that reads the instruction is scored on a held-out paraphrase of it (one per
+    // episode; `assets/instructions.toml`), never the text it may have trained on.
+    let instruction = if inputs.instruction {
+        let all = paraphrases().map_err(|e| Failure::Policy(e.to_string()))?;
+        Some(all.held_out(&task.name.0, noise_seed).map_err(|e| Failure::Policy(e.to_string()))?)
+    } else {
+        None
     };
+    let ctx = EpisodeContext { instruction, human_video: human_video.as_ref(), noise_seed };
     let facts = inputs.privileged_state.then(|| EpisodeFacts { task: task.clone(), spec: spec.clone() });
     let privileged = facts.as_ref().map(PrivilegedEpisode::new);
     policy.reset(&ctx, privileged.as_ref()).map_err(|e| Failure::Policy(e.to_string()))?;

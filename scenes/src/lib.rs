@@ -12,6 +12,7 @@
 pub mod demo;
 pub mod episode;
 pub mod glyph;
+pub mod instructions;
 pub mod library;
 pub mod monitor;
 pub mod predicate;

@@ -152,6 +152,13 @@ fn an_unprivileged_policy_receives_no_placement_and_a_privileged_one_does() {
     assert!(seen.human_frames > 30, "the human video: {} frames", seen.human_frames);
     assert!(seen.text.contains("instruction Some("), "{}", &seen.text[..200.min(seen.text.len())]);
     assert_eq!(holds_sentinels(&seen), Vec::<String>::new(), "{}", seen.text);
+    // The instruction is one of the task's held-out paraphrases, never a text trained on.
+    let ins = h2r_scenes::instructions::Instructions::bundled().unwrap();
+    let p = ins.of("push_box").unwrap();
+    let (task, _) = sentinel_episode();
+    assert!(p.held_out.iter().any(|h| seen.text.contains(&format!("instruction Some({h:?})"))), "{}", seen.text);
+    assert!(!seen.text.contains(&format!("{:?}", task.instruction)));
+    assert!(!p.train.iter().any(|t| seen.text.contains(&format!("{t:?}"))));
 
     // Undeclared inputs are withheld: no images, no human video, no instruction.
     let proprio_only = PolicyInputs { proprio: true, ..PolicyInputs::default() };

@@ -1,0 +1,53 @@
+#!/usr/bin/env bash
+# Rebuilds docs/paper_tables/: the paper's Table 1 and Table 2 with every method that has a
+# committed checkpoint here, each scored on the committed `basic` and `generalization` episode sets
+# (seed 0, 20 episodes per row), the privileged `retarget` reference as the ceiling, and the
+# agreement with the paper's figures (Pearson r, MMRV, pairwise orderings). Each run goes to
+# runs/<name> and resumes if interrupted; finished runs are kept (the names are those of
+# docs/make_h2r_report.sh, so runs made there are reused). A method without its checkpoint is
+# listed as not run. docs/paper_tables/README.md reads the results.
+set -euo pipefail
+root="$(cd "$(dirname "$0")/.." && pwd)"
+cd "$root"
+run() { # name, then the eval flags
+  local name=$1
+  shift
+  if [ -f "runs/$name/results.json" ]; then return; fi
+  local resume=()
+  if [ -f "runs/$name/run.json" ]; then resume=(--resume); fi
+  scripts/h2r eval "$@" --workers 2 --out "runs/$name" "${resume[@]}"
+}
+# policy name, run-name prefix, checkpoint (Table 1's order of methods).
+methods=(
+  "dp dp assets/checkpoints/dp_cpu"
+  "xskill xskill assets/checkpoints/xskill_cpu"
+  "vpp vpp assets/checkpoints/vpp_cpu"
+  "ad-human ad_human assets/checkpoints/ad_human_cpu"
+  "h2r-no-pretrain h2r_no_pretrain assets/checkpoints/h2r_no_pretrain_cpu"
+  "h2r-knn h2r_knn assets/checkpoints/h2r_cpu"
+  "h2r h2r assets/checkpoints/h2r_cpu"
+)
+dirs=()
+for suite in basic generalization; do
+  run "retarget_$suite" --suite "$suite" --policy retarget --no-render
+done
+for m in "${methods[@]}"; do
+  read -r policy prefix ck <<<"$m"
+  if [ ! -f "$ck/config.toml" ]; then
+    echo "$policy: no checkpoint at $ck (not run)" >&2
+    continue
+  fi
+  for suite in basic generalization; do
+    run "${prefix}_$suite" --suite "$suite" --policy "$policy" --checkpoint "$ck"
+    dirs+=("runs/${prefix}_$suite")
+  done
+done
+
+out=docs/paper_tables
+# The generated files only (README.md, the written account of these runs, stays).
+rm -rf "$out"/results-*.json "$out"/report.* "$out"/chart.*
+mkdir -p "$out"
+scripts/h2r report "${dirs[@]}" runs/retarget_basic runs/retarget_generalization --out "$out"
+for d in "${dirs[@]}" runs/retarget_basic runs/retarget_generalization; do
+  cp "$d/results.json" "$out/results-$(basename "$d").json"
+done
