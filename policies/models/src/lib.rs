@@ -12,6 +12,8 @@
 //!   samples action chunks from the VPM's features;
 //! - [`resnet`]: a ResNet18-layout image encoder with GroupNorm, truncated after a stage (the
 //!   human-video encoder of the "Action Decoder w. Human" baseline);
+//! - [`text`]: a small text encoder (hashed word and trigram embeddings, transformer layers)
+//!   for the language-conditioned baselines;
 //! - [`bench`]: the VPM's step and feature-pass times (`h2r bench vpm`).
 
 #![forbid(unsafe_code)]
@@ -23,6 +25,7 @@ pub mod codec;
 pub mod decoder;
 pub mod resnet;
 pub mod schedulers;
+pub mod text;
 pub mod unet;
 pub mod vae;
 pub mod vpm;
