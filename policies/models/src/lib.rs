@@ -14,6 +14,7 @@
 //!   human-video encoder of the "Action Decoder w. Human" baseline);
 //! - [`text`]: a small text encoder (hashed word and trigram embeddings, transformer layers)
 //!   for the language-conditioned baselines;
+//! - [`unet1d`]: Diffusion Policy's conditional 1-D UNet over action sequences;
 //! - [`bench`]: the VPM's step and feature-pass times (`h2r bench vpm`).
 
 #![forbid(unsafe_code)]
@@ -27,5 +28,6 @@ pub mod resnet;
 pub mod schedulers;
 pub mod text;
 pub mod unet;
+pub mod unet1d;
 pub mod vae;
 pub mod vpm;
