@@ -10,6 +10,8 @@
 //!   and a frame [`codec`] (exact pixel-unshuffle, or SD's VAE from [`vae`]);
 //! - [`decoder`]: the action decoder (Video Former and diffusion-transformer head, EDM) that
 //!   samples action chunks from the VPM's features;
+//! - [`dp`]: Diffusion Policy with a language condition (the paper's DP baseline), of [`resnet`],
+//!   [`text`] and [`unet1d`];
 //! - [`resnet`]: a ResNet18-layout image encoder with GroupNorm, truncated after a stage (the
 //!   human-video encoder of the "Action Decoder w. Human" baseline);
 //! - [`text`]: a small text encoder (hashed word and trigram embeddings, transformer layers)
@@ -24,6 +26,7 @@ pub mod bench;
 pub mod blocks;
 pub mod codec;
 pub mod decoder;
+pub mod dp;
 pub mod resnet;
 pub mod schedulers;
 pub mod text;

@@ -126,7 +126,7 @@ pub struct ResNet {
 fn max_pool_3x3_s2(x: &Tensor) -> Result<Tensor> {
     let (n, c, h, w) = x.dims4()?;
     if h % 2 != 0 || w % 2 != 0 {
-        bail!("resnet: max pool on odd sides {h}×{w}");
+        bail!("resnet: the stem's output {h}×{w} has an odd side (give frames whose sides are multiples of 4)");
     }
     let (ho, wo) = (h / 2, w / 2);
     let p = x.pad_with_same(2, 1, 1)?.pad_with_same(3, 1, 1)?;
@@ -177,9 +177,8 @@ impl ResNet {
 
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
         let (_, c, h, w) = x.dims4()?;
-        let s = self.cfg.stride();
-        if c != 3 || h % s != 0 || w % s != 0 {
-            bail!("resnet: input [N, 3, H, W] with sides divisible by {s}, got [_, {c}, {h}, {w}]");
+        if c != 3 {
+            bail!("resnet: input [N, 3, H, W], got [_, {c}, {h}, {w}]");
         }
         let k = self.kernels;
         let dev = x.device();

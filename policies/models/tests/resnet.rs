@@ -27,8 +27,10 @@ fn presets_give_the_decoders_grid_under_torchvisions_names() {
     let n = vs.count();
     // ResNet18's first two stages at half width: ≈ 0.17 M parameters.
     assert!((100_000..300_000).contains(&n), "{n} parameters");
-    let e = r.forward(&Tensor::zeros((1, 3, 60, 112), DType::F32, &dev).unwrap()).unwrap_err().to_string();
-    assert!(e.contains("divisible by 8"), "{e}");
+    let e = r.forward(&Tensor::zeros((1, 3, 58, 112), DType::F32, &dev).unwrap()).unwrap_err().to_string();
+    assert!(e.contains("multiples of 4"), "{e}");
+    let e = r.forward(&Tensor::zeros((1, 1, 64, 112), DType::F32, &dev).unwrap()).unwrap_err().to_string();
+    assert!(e.contains("[N, 3, H, W]"), "{e}");
     let e = ResNet::new(&ResNetConfig { stages: vec![], ..ResNetConfig::cpu() }, Kernels::Fast, vs.var_builder())
         .unwrap_err()
         .to_string();

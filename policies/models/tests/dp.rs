@@ -1,0 +1,94 @@
+//! Diffusion Policy: the presets' shapes, the same seed giving the same policy, bad input refused,
+//! and a tiny batch overfit end to end (image encoder, text encoder and UNet trained together).
+
+use candle_core::{DType, Device, Tensor};
+use candle_nn::Optimizer;
+use h2r_models::dp::{DiffusionPolicy, DpConfig};
+use h2r_nn::optim::FusedAdamW;
+use h2r_nn::{Rng, TensorRng, VarStore};
+
+#[allow(clippy::unwrap_used)]
+fn batch(cfg: &DpConfig, b: usize, (w, h): (usize, usize)) -> (Tensor, Tensor) {
+    let dev = Device::Cpu;
+    let mut rng = Rng::new(5);
+    let images = rng.uniform_tensor(&[b * cfg.n_obs, 3, h, w], 0.5, &dev).unwrap().affine(1.0, 0.5).unwrap();
+    let states = rng.randn(&[b, cfg.n_obs, cfg.state_dim], &dev).unwrap();
+    (images, states)
+}
+
+#[test]
+#[allow(clippy::unwrap_used)]
+fn presets_give_the_stated_shapes() {
+    let dev = Device::Cpu;
+    let cfg = DpConfig::cpu();
+    let vs = VarStore::new(0, &dev);
+    let p = DiffusionPolicy::new(&cfg, vs.var_builder()).unwrap();
+    let (images, states) = batch(&cfg, 2, (112, 64));
+    let cond = p.condition(&images, &states, &["push the box", "pull the plate up"]).unwrap();
+    assert_eq!(cond.dims(), &[2, cfg.global_cond()]);
+    assert_eq!(cfg.global_cond(), (64 + 10) * 2 + 64);
+    let a = p.sample(&cond, &mut Rng::new(1)).unwrap();
+    assert_eq!(a.dims(), &[2, 16, 10]);
+    // learned_policies.md §3.4 estimates about 17 M for the cpu preset.
+    let n = vs.count();
+    assert!((8_000_000..25_000_000).contains(&n), "{n} parameters");
+    let bad = Tensor::zeros((2, 8, 10), DType::F32, &dev).unwrap();
+    let e = p.loss(&cond, &bad, &mut Rng::new(0)).unwrap_err().to_string();
+    assert!(e.contains("[B, 16, 10]"), "{e}");
+}
+
+#[test]
+#[allow(clippy::unwrap_used)]
+fn the_same_seed_gives_the_same_samples() {
+    let dev = Device::Cpu;
+    let cfg = DpConfig::tiny();
+    let (images, states) = batch(&cfg, 2, (24, 16));
+    let run = |seed: u64, noise: u64| {
+        let p = DiffusionPolicy::new(&cfg, VarStore::new(seed, &dev).var_builder()).unwrap();
+        let c = p.condition(&images, &states, &["a", "b c"]).unwrap();
+        p.sample(&c, &mut Rng::new(noise)).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap()
+    };
+    assert_eq!(run(1, 2), run(1, 2));
+    assert_ne!(run(1, 2), run(1, 3));
+    assert_ne!(run(1, 2), run(4, 2));
+}
+
+#[test]
+#[allow(clippy::unwrap_used)]
+fn a_tiny_batch_is_overfit_end_to_end() {
+    // 8 samples, the same timesteps and noise every step: the loss must fall to 5 % of its start
+    // within 300 steps.
+    let dev = Device::Cpu;
+    let cfg = DpConfig::tiny();
+    let vs = VarStore::new(3, &dev);
+    let p = DiffusionPolicy::new(&cfg, vs.var_builder()).unwrap();
+    let (images, states) = batch(&cfg, 8, (24, 16));
+    let texts = [
+        "push the box",
+        "pull the plate",
+        "push the plate",
+        "pick the cube",
+        "lift the cup",
+        "write",
+        "hold the brush",
+        "place the pencil",
+    ];
+    let a: Vec<f32> = (0..8 * cfg.horizon * cfg.action_dim)
+        .map(|k| 0.6 * ((k / (cfg.horizon * cfg.action_dim)) as f32 * 0.9 + (k % cfg.action_dim) as f32 * 0.4).sin())
+        .collect();
+    let a = Tensor::from_vec(a, (8, cfg.horizon, cfg.action_dim), &dev).unwrap();
+    let mut opt = FusedAdamW::new(vs.vars(), candle_nn::ParamsAdamW { lr: 3e-3, ..Default::default() }).unwrap();
+    let (mut first, mut reached) = (None, false);
+    for _ in 0..300 {
+        let cond = p.condition(&images, &states, &texts).unwrap();
+        let loss = p.loss(&cond, &a, &mut Rng::new(99)).unwrap();
+        opt.backward_step(&loss).unwrap();
+        let l = loss.to_scalar::<f32>().unwrap();
+        let f0 = *first.get_or_insert(l);
+        if l <= 0.05 * f0 {
+            reached = true;
+            break;
+        }
+    }
+    assert!(reached, "the loss did not fall to 5 % of its start ({first:?}) in 300 steps");
+}
