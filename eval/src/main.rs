@@ -38,8 +38,8 @@ enum Command {
         /// Glyphs for writing tasks, e.g. H,R [default: the suite's, else H,R].
         #[arg(long, value_delimiter = ',')]
         glyphs: Vec<String>,
-        /// Policy name: scripted, retarget (privileged references), h2r, h2r-knn, h2r-no-pretrain
-        /// or ad-human (learned; need --checkpoint).
+        /// Policy name: scripted, retarget (privileged references), h2r, h2r-knn, h2r-no-pretrain,
+        /// ad-human or dp (learned; need --checkpoint).
         #[arg(long, default_value = "scripted")]
         policy: String,
         /// The learned policy's trained decoder folder (config.toml, model.safetensors, meta.json;
@@ -332,6 +332,35 @@ enum TrainWhat {
         /// Override the preset's training seed.
         #[arg(long)]
         seed: Option<u64>,
+        /// Stop after this many steps, as an interrupted run would (for trying --resume).
+        #[arg(long, hide = true)]
+        stop_after: Option<usize>,
+    },
+    /// The paper's Diffusion Policy baseline with a language condition (`--policy dp`): the robot
+    /// camera, proprioception and the instruction (trained on the task's canonical text and its
+    /// `train` paraphrases in assets/instructions.toml; scored on held-out ones).
+    Dp {
+        /// The training dataset (seen-axis episodes; refused if it holds a committed episode).
+        #[arg(long)]
+        dataset: PathBuf,
+        /// The validation dataset (another seed): checkpoint selection and all tuning.
+        #[arg(long)]
+        validation: PathBuf,
+        /// Model size: cpu, paper or tiny (tests).
+        #[arg(long, default_value = "cpu")]
+        preset: String,
+        /// The run folder (new or empty; with --resume, the interrupted run).
+        #[arg(long)]
+        out: PathBuf,
+        /// Continue the run in --out from its last checkpoint.
+        #[arg(long)]
+        resume: bool,
+        /// Override the preset's step count.
+        #[arg(long)]
+        steps: Option<usize>,
+        /// Override the preset's batch size.
+        #[arg(long)]
+        batch: Option<usize>,
         /// Stop after this many steps, as an interrupted run would (for trying --resume).
         #[arg(long, hide = true)]
         stop_after: Option<usize>,
@@ -822,6 +851,48 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 s.export.display()
             );
             eprintln!("loss curve {}/loss.png, log {}/losses.jsonl", out.display(), out.display());
+            Ok(())
+        }
+        Command::Train {
+            what: TrainWhat::Dp { dataset, validation, preset, out, resume, steps, batch, stop_after },
+        } => {
+            let instructions = h2r_scenes::instructions::Instructions::bundled()?;
+            let dir = h2r_scenes::tasks_dir();
+            let mut texts = std::collections::BTreeMap::new();
+            for name in h2r_scenes::task::task_names(&dir) {
+                let task = h2r_scenes::load_task(&dir, &name)?;
+                let mut v = vec![task.instruction.clone()];
+                v.extend(instructions.of(&name)?.train.iter().cloned());
+                texts.insert(name, v);
+            }
+            let args = h2r_train::dp::DpArgs {
+                dataset,
+                validation,
+                preset,
+                out: out.clone(),
+                resume,
+                steps,
+                batch,
+                assets: h2r_sim::assets_dir(),
+                commit: h2r_eval::results::GIT_COMMIT.into(),
+                progress: true,
+                stop_after,
+                texts,
+            };
+            let mut hook = |run: &std::path::Path| h2r_eval::train_cmd::draw_loss_curve(run);
+            let s = h2r_train::dp::train_dp(&args, &mut hook)?;
+            if s.export.as_os_str().is_empty() {
+                eprintln!("stopped at step {} (--stop-after); continue with --resume", s.steps);
+                return Ok(());
+            }
+            let best = s.best_val.map_or("none".to_string(), |(l, st)| format!("{l:.1} mm at step {st}"));
+            eprintln!(
+                "trained {} steps in {:.0} s this session (last loss {:.5}, best validation position error {best}); export in {}",
+                s.steps,
+                s.wall_s,
+                s.last_loss,
+                s.export.display()
+            );
             Ok(())
         }
         Command::Train { what: TrainWhat::Index { checkpoint, dataset } } => {

@@ -289,6 +289,59 @@ fn the_action_decoder_with_human_trains_its_own_encoder_and_reads_no_robot_camer
 }
 
 #[test]
+fn diffusion_policy_trains_resumes_and_is_scored_on_held_out_instructions() {
+    let (_, tr, va, vpm) = setup();
+    let tmp = tempfile::tempdir().unwrap();
+    let dp = |out: &Path, extra: &[&str]| {
+        h2r()
+            .args(["train", "dp", "--preset", "tiny", "--dataset", s(tr), "--validation", s(va), "--out", s(out)])
+            .args(extra)
+            .output()
+            .unwrap()
+    };
+    let (a, b) = (tmp.path().join("a"), tmp.path().join("b"));
+    ok(&dp(&a, &[]));
+    ok(&dp(&b, &["--stop-after", "5"]));
+    ok(&dp(&b, &["--resume"]));
+    assert_eq!(read_to(&a.join("losses.jsonl")), read_to(&b.join("losses.jsonl")));
+    assert_eq!(
+        std::fs::read(a.join("export/model.safetensors")).unwrap(),
+        std::fs::read(b.join("export/model.safetensors")).unwrap()
+    );
+    let meta: serde_json::Value = serde_json::from_str(&read_to(&a.join("export/meta.json"))).unwrap();
+    assert_eq!(meta["model"], "dp");
+    assert_eq!(meta["dataset"]["seeds"], serde_json::json!([920]));
+    assert!(meta["validation_errors"].as_array().unwrap().iter().all(|v| v["pos_mm"].as_f64().unwrap().is_finite()));
+    // A validation set of the training seed is refused, by flag.
+    let e = fails(
+        &h2r()
+            .args(["train", "dp", "--preset", "tiny", "--dataset", s(tr), "--validation", s(tr)])
+            .args(["--out", s(&tmp.path().join("d"))])
+            .output()
+            .unwrap(),
+    );
+    assert!(e.contains("validation must be disjoint"), "{e}");
+
+    // Scored: the same episodes on 1 and 2 workers; the checkpoint under another name is refused.
+    let eval = |policy: &str, ck: &Path, out: &str, workers: &str| {
+        h2r()
+            .args(["eval", "--task", "push_box", "--episodes", "2", "--policy", policy, "--workers", workers])
+            .args(["--checkpoint", s(ck), "--out", s(&tmp.path().join(out))])
+            .output()
+            .unwrap()
+    };
+    ok(&eval("dp", &a.join("export"), "e1", "1"));
+    ok(&eval("dp", &a.join("export"), "e2", "2"));
+    assert_eq!(read_to(&tmp.path().join("e1/episodes.jsonl")), read_to(&tmp.path().join("e2/episodes.jsonl")));
+    let r: serde_json::Value = serde_json::from_str(&read_to(&tmp.path().join("e1/results.json"))).unwrap();
+    assert_eq!((r["policy"].as_str(), r["privileged"].as_bool()), (Some("dp"), Some(false)));
+    let e = fails(&eval("h2r", &a.join("export"), "x1", "1"));
+    assert!(e.contains("config.toml") && e.contains("a `dp` checkpoint, not an action decoder"), "{e}");
+    let e = fails(&eval("dp", vpm, "x2", "1"));
+    assert!(e.contains("config.toml") && e.contains("a `vpm` checkpoint, not Diffusion Policy"), "{e}");
+}
+
+#[test]
 fn a_training_episodes_demonstration_re_renders_to_the_datasets_video() {
     // What KNN retrieval relies on: the human video rendered again from an episode's recorded
     // spec is the dataset's, to the byte of the H.264 file.

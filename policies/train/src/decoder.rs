@@ -282,7 +282,7 @@ pub struct ClipSet {
 type EpisodeRows = (Vec<Vec<f32>>, Vec<Vec<f32>>);
 
 /// The rows (state, action) of every episode of a dataset, in the reader's order.
-fn vector_rows(root: &Path) -> Result<Vec<EpisodeRows>> {
+pub(crate) fn vector_rows(root: &Path) -> Result<Vec<EpisodeRows>> {
     let reader = DatasetReader::open(root).with_context(|| format!("cannot open {}", root.display()))?;
     reader
         .episodes()
@@ -845,11 +845,12 @@ pub fn load_decoder(dir: &Path) -> Result<(ActionDecoder, Option<ResNet>, Decode
     let cfg_path = if cfg_path.exists() { cfg_path } else { dir.join("../../config.toml") };
     let text = std::fs::read_to_string(&cfg_path)
         .with_context(|| format!("--checkpoint {}: no config.toml", dir.display()))?;
+    let model = toml::from_str::<toml::Value>(&text).ok().and_then(|v| v.get("model")?.as_str().map(str::to_string));
+    if let Some(m) = model.filter(|m| m != "decoder") {
+        bail!("{}: a `{m}` checkpoint, not an action decoder", cfg_path.display());
+    }
     let cfg: DecoderRunConfig =
         toml::from_str(&text).with_context(|| format!("{}: not a decoder config", cfg_path.display()))?;
-    if cfg.model != "decoder" {
-        bail!("{}: a `{}` checkpoint, not an action decoder", cfg_path.display(), cfg.model);
-    }
     if cfg.vpm.is_some() == cfg.human_encoder.is_some() {
         bail!(
             "{}: a decoder reads either a VPM ([vpm]) or a human-video encoder ([human_encoder])",

@@ -10,13 +10,15 @@
 //! - [`actions`], [`decoder`]: the action decoder's action parametrisation, feature cache and
 //!   training on the frozen VPM (`h2r train decoder`);
 //! - [`policy`]: the trained Human2Robot policy behind the harness's `Policy` seam (`--policy h2r`);
-//! - [`knn`]: its KNN variant (`--policy h2r-knn`, `h2r train index`).
+//! - [`knn`]: its KNN variant (`--policy h2r-knn`, `h2r train index`);
+//! - [`dp`]: the Diffusion Policy baseline with a language condition (`h2r train dp`, `--policy dp`).
 
 #![forbid(unsafe_code)]
 
 pub mod actions;
 pub mod checkpoint;
 pub mod decoder;
+pub mod dp;
 pub mod frames;
 pub mod knn;
 pub mod policy;

@@ -265,7 +265,7 @@ impl H2rPolicy {
 }
 
 /// Linear interpolation of positions and gripper, normalised linear of quaternions (sign-aligned).
-fn lerp(a: &([f64; 3], [f64; 4], f64), b: &([f64; 3], [f64; 4], f64), t: f64) -> ([f64; 3], [f64; 4], f64) {
+pub(crate) fn lerp(a: &([f64; 3], [f64; 4], f64), b: &([f64; 3], [f64; 4], f64), t: f64) -> ([f64; 3], [f64; 4], f64) {
     let p = [0, 1, 2].map(|i| a.0[i] + (b.0[i] - a.0[i]) * t);
     let dot: f64 = (0..4).map(|i| a.1[i] * b.1[i]).sum();
     let sb = if dot < 0.0 { -1.0 } else { 1.0 };

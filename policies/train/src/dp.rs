@@ -1,0 +1,711 @@
+//! `h2r train dp` and `--policy dp`: the paper's Diffusion Policy baseline with a language
+//! condition ([`h2r_models::dp`]), trained on the same datasets as Human2Robot.
+//!
+//! - **Samples.** A sample starts every `start_stride` frames of an episode. At frame s it reads
+//!   the robot image and the TCP state at s and at s − `obs_stride`·k (k < n_obs; clamped at 0),
+//!   where `obs_stride` is the frames between two of the policy's decisions (a chunked policy is
+//!   shown only the frames it decides at, so its earlier observation is its previous decision's),
+//!   one instruction text and the targets at s + (j + 1)·`action_stride` (j < horizon; clamped at
+//!   the episode's last frame). The text is the task's canonical instruction or one of its `train`
+//!   paraphrases (`assets/instructions.toml`), drawn per sample; scoring reads held-out ones.
+//! - **Images**: 112×64, a random crop of 100×56 in training and the centre crop when acting
+//!   (Chi et al.'s crop augmentation).
+//! - **Training**: DDPM ε-loss, AdamW (0.95, 0.999) with warm-up and cosine decay, checkpoints
+//!   with exact resume, validation loss and the offline action error of sampled sequences; the
+//!   export is the checkpoint with the lowest validation position error (as Human2Robot's
+//!   decoder). No EMA of the weights (the public code keeps one).
+
+use std::io::{IsTerminal, Write};
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use anyhow::{bail, Context, Result};
+use candle_core::{Device, Tensor};
+use candle_nn::{Optimizer, ParamsAdamW};
+use h2r_data::frames::resize_area;
+use h2r_models::dp::{DiffusionPolicy, DpConfig};
+use h2r_nn::optim::FusedAdamW;
+use h2r_nn::{Rng, VarStore};
+use h2r_policy::{
+    Action, EpisodeContext, Observation, Policy, PolicyError, PolicyInputs, PolicyTrace, Pose, PrivilegedEpisode,
+};
+use serde::{Deserialize, Serialize};
+
+use crate::actions::{self, ActionNorm, ACTION_DIM};
+use crate::checkpoint::{self, TrainState};
+use crate::decoder::vector_rows;
+use crate::frames::{to_tensor, FrameSet};
+use crate::provenance::{check_dataset, committed_scenes};
+use crate::vpm::{clip_grads, dataset_meta, truncate_log, warmup_cosine, weights_file, OnCheckpoint, TrainSummary};
+
+/// Optimisation and data settings.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct DpTrainConfig {
+    pub steps: usize,
+    pub batch: usize,
+    pub lr: f64,
+    pub warmup: usize,
+    pub min_lr_ratio: f64,
+    pub weight_decay: f64,
+    pub grad_clip: f64,
+    pub seed: u64,
+    pub checkpoint_every: usize,
+    pub val_every: usize,
+    pub val_batches: usize,
+    pub val_sampled_clips: usize,
+    pub start_stride: usize,
+    /// Frames between the targets of a sequence (Human2Robot's chunk: 4).
+    pub action_stride: usize,
+}
+
+impl DpTrainConfig {
+    /// Chi et al.'s optimiser (AdamW 1e-4, wd 1e-6, cosine, warm-up 500) at Human2Robot's budget
+    /// here (2500 steps of 32: the same samples seen as its decoder).
+    #[must_use]
+    pub fn cpu() -> Self {
+        Self {
+            steps: 2500,
+            batch: 32,
+            lr: 1e-4,
+            warmup: 500,
+            min_lr_ratio: 0.0,
+            weight_decay: 1e-6,
+            grad_clip: 1.0,
+            seed: 5,
+            checkpoint_every: 250,
+            val_every: 250,
+            val_batches: 4,
+            val_sampled_clips: 64,
+            start_stride: 8,
+            action_stride: 4,
+        }
+    }
+
+    #[must_use]
+    pub fn preset(preset: &str) -> Self {
+        match preset {
+            "tiny" => Self {
+                steps: 8,
+                batch: 4,
+                lr: 1e-3,
+                warmup: 2,
+                checkpoint_every: 4,
+                val_every: 4,
+                val_batches: 1,
+                val_sampled_clips: 4,
+                ..Self::cpu()
+            },
+            _ => Self::cpu(),
+        }
+    }
+
+    fn check(&self) -> Result<()> {
+        if self.steps == 0 || self.batch == 0 || self.checkpoint_every == 0 || self.val_every == 0 {
+            bail!("train config: steps, batch, checkpoint_every and val_every must be positive");
+        }
+        if self.start_stride == 0 || self.action_stride == 0 {
+            bail!("train config: start_stride and action_stride must be positive");
+        }
+        Ok(())
+    }
+}
+
+/// A DP run's `config.toml`.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct DpRunConfig {
+    pub model: String,
+    pub preset: String,
+    /// Frames as stored (the VPM's size), and the crop the network reads.
+    pub width: usize,
+    pub height: usize,
+    pub crop_width: usize,
+    pub crop_height: usize,
+    pub actions: ActionNorm,
+    pub dp: DpConfig,
+    pub train: DpTrainConfig,
+}
+
+impl DpRunConfig {
+    /// Frames between two decisions of the policy (its observations' spacing).
+    #[must_use]
+    pub fn obs_stride(&self) -> usize {
+        self.train.action_stride * self.dp.n_action
+    }
+}
+
+/// What `h2r train dp` was asked.
+#[derive(Clone, Debug)]
+pub struct DpArgs {
+    pub dataset: PathBuf,
+    pub validation: PathBuf,
+    pub preset: String,
+    pub out: PathBuf,
+    pub resume: bool,
+    pub steps: Option<usize>,
+    pub batch: Option<usize>,
+    pub assets: PathBuf,
+    pub commit: String,
+    pub progress: bool,
+    pub stop_after: Option<usize>,
+    /// Each task's training texts, its canonical instruction first (the caller reads them from the
+    /// task files and `assets/instructions.toml`: this crate knows no tasks).
+    pub texts: std::collections::BTreeMap<String, Vec<String>>,
+}
+
+/// One split in memory: per episode its frames, encoded states and targets, task name.
+struct Split {
+    frames: FrameSet,
+    states: Vec<Vec<[f32; ACTION_DIM]>>,
+    /// Encoded action rows (targets) per frame.
+    actions: Vec<Vec<[f32; ACTION_DIM]>>,
+    tasks: Vec<String>,
+    index: Vec<(usize, usize)>,
+}
+
+fn episode_task(root: &Path, episode: u32) -> Result<String> {
+    let p = root.join("h2r").join(format!("episode_{episode:06}.json"));
+    let v: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(&p)
+            .with_context(|| format!("cannot read {} (an h2r dataset's episode record)", p.display()))?,
+    )
+    .with_context(|| format!("{}: not JSON", p.display()))?;
+    v["task"].as_str().map(str::to_string).with_context(|| format!("{}: no `task`", p.display()))
+}
+
+fn load_split(root: &Path, frames: FrameSet, norm: &ActionNorm, start_stride: usize) -> Result<Split> {
+    let rows = vector_rows(root)?;
+    let mut s = Split { states: Vec::new(), actions: Vec::new(), tasks: Vec::new(), index: Vec::new(), frames };
+    for (pos, ep) in s.frames.episodes.iter().enumerate() {
+        let (st, ac) = &rows[pos];
+        if st.len() != ep.len {
+            bail!("{}: episode {} has {} frames of video and {} rows", root.display(), ep.episode, ep.len, st.len());
+        }
+        s.states.push(st.iter().map(|r| actions::encode(r, norm)).collect());
+        s.actions.push(ac.iter().map(|r| actions::encode(r, norm)).collect());
+        s.tasks.push(episode_task(root, ep.episode)?);
+        s.index.extend((0..ep.len).step_by(start_stride).map(|f| (pos, f)));
+    }
+    Ok(s)
+}
+
+/// The frames a sample at `s` observes, oldest first.
+fn obs_frames(s: usize, n_obs: usize, obs_stride: usize) -> Vec<usize> {
+    (0..n_obs).rev().map(|k| s.saturating_sub(k * obs_stride)).collect()
+}
+
+/// A crop of `w`×`h` from `[N, 3, H, W]` at (x, y).
+fn crop(t: &Tensor, x: usize, y: usize, w: usize, h: usize) -> Result<Tensor> {
+    Ok(t.narrow(2, y, h)?.narrow(3, x, w)?)
+}
+
+struct Batch {
+    images: Tensor,
+    states: Tensor,
+    texts: Vec<String>,
+    targets: Tensor,
+}
+
+/// Samples `picks` of a split; `rng` draws the crops and texts (`None`: centre crops, canonical
+/// texts' first training paraphrase is not used — the task's canonical instruction).
+fn make_batch(
+    split: &Split,
+    picks: &[(usize, usize)],
+    cfg: &DpRunConfig,
+    texts: &TextPool,
+    rng: Option<&mut Rng>,
+) -> Result<Batch> {
+    let dev = Device::Cpu;
+    let (n_obs, horizon, stride) = (cfg.dp.n_obs, cfg.dp.horizon, cfg.train.action_stride);
+    let mut imgs = Vec::new();
+    let mut states = Vec::new();
+    let mut targets = Vec::new();
+    let mut out_texts = Vec::new();
+    let mut rng = rng;
+    for &(e, s) in picks {
+        let ep = &split.frames.episodes[e];
+        let last = ep.len - 1;
+        let obs = obs_frames(s, n_obs, cfg.obs_stride());
+        let t = to_tensor(&obs.iter().map(|&f| ep.robot_frame(f)).collect::<Vec<_>>(), cfg.width, cfg.height, &dev)?;
+        let (dx, dy) = (cfg.width - cfg.crop_width, cfg.height - cfg.crop_height);
+        let (x, y) = match rng.as_deref_mut() {
+            Some(r) => (r.below(dx as u64 + 1) as usize, r.below(dy as u64 + 1) as usize),
+            None => (dx / 2, dy / 2),
+        };
+        imgs.push(crop(&t, x, y, cfg.crop_width, cfg.crop_height)?);
+        for &f in &obs {
+            states.extend_from_slice(&split.states[e][f]);
+        }
+        for j in 0..horizon {
+            targets.extend_from_slice(&split.actions[e][(s + (j + 1) * stride).min(last)]);
+        }
+        out_texts.push(texts.draw(&split.tasks[e], rng.as_deref_mut())?.to_string());
+    }
+    let b = picks.len();
+    Ok(Batch {
+        images: Tensor::cat(&imgs, 0)?,
+        states: Tensor::from_vec(states, (b, n_obs, ACTION_DIM), &dev)?,
+        texts: out_texts,
+        targets: Tensor::from_vec(targets, (b, horizon, ACTION_DIM), &dev)?,
+    })
+}
+
+/// The training texts of every task: its canonical instruction and its `train` paraphrases.
+struct TextPool {
+    by_task: std::collections::BTreeMap<String, Vec<String>>,
+}
+
+impl TextPool {
+    fn new(tasks: &[String], texts: &std::collections::BTreeMap<String, Vec<String>>) -> Result<Self> {
+        let mut by_task = std::collections::BTreeMap::new();
+        for t in tasks {
+            match texts.get(t) {
+                Some(v) if !v.is_empty() => {
+                    by_task.insert(t.clone(), v.clone());
+                }
+                _ => bail!("no instruction texts for the dataset's task `{t}`"),
+            }
+        }
+        Ok(Self { by_task })
+    }
+
+    /// A drawn training text of `task`, or (no rng) its canonical instruction.
+    fn draw(&self, task: &str, rng: Option<&mut Rng>) -> Result<&str> {
+        let v = self.by_task.get(task).with_context(|| format!("no texts for task {task}"))?;
+        Ok(match rng {
+            Some(r) => &v[r.below(v.len() as u64) as usize],
+            None => &v[0],
+        })
+    }
+}
+
+fn action_error(
+    dp: &DiffusionPolicy,
+    split: &Split,
+    picks: &[(usize, usize)],
+    cfg: &DpRunConfig,
+    texts: &TextPool,
+) -> Result<crate::decoder::ActionError> {
+    let (mut pos, mut rot, mut grip, mut n) = (0f64, 0f64, 0f64, 0f64);
+    for (b, group) in picks.chunks(16).enumerate() {
+        let batch = make_batch(split, group, cfg, texts, None)?;
+        let t: Vec<&str> = batch.texts.iter().map(String::as_str).collect();
+        let cond = dp.condition(&batch.images, &batch.states, &t)?;
+        let a = dp.sample(&cond, &mut Rng::derive(cfg.train.seed, &["dp-val-sample", &b.to_string()]))?;
+        // The executed part only: the first n_action targets.
+        let a = a.narrow(1, 0, cfg.dp.n_action)?.flatten_all()?.to_vec1::<f32>()?;
+        let tg = batch.targets.narrow(1, 0, cfg.dp.n_action)?.flatten_all()?.to_vec1::<f32>()?;
+        for (pa, ta) in a.chunks_exact(ACTION_DIM).zip(tg.chunks_exact(ACTION_DIM)) {
+            let (pp, pq, pg) = actions::decode(pa, &cfg.actions);
+            let (tp, tq, tgg) = actions::decode(ta, &cfg.actions);
+            pos += ((pp[0] - tp[0]).powi(2) + (pp[1] - tp[1]).powi(2) + (pp[2] - tp[2]).powi(2)).sqrt() * 1e3;
+            rot += actions::angle_deg(pq, tq);
+            grip += f64::from(u8::from((pg > 0.5) == (tgg > 0.5)));
+            n += 1.0;
+        }
+    }
+    let n = n.max(1.0);
+    Ok(crate::decoder::ActionError { pos_mm: pos / n, rot_deg: rot / n, grip_acc: grip / n })
+}
+
+/// Trains (or resumes) Diffusion Policy.
+pub fn train_dp(args: &DpArgs, on_checkpoint: OnCheckpoint) -> Result<TrainSummary> {
+    let started = Instant::now();
+    let dev = Device::Cpu;
+    h2r_nn::keep_large_allocations();
+    let dp_cfg = DpConfig::preset(&args.preset).map_err(|e| anyhow::anyhow!("--preset: {e}"))?;
+    let geometry = h2r_models::vpm::VpmConfig::preset(&args.preset).map_err(|e| anyhow::anyhow!("--preset: {e}"))?;
+    let mut train = DpTrainConfig::preset(&args.preset);
+    if let Some(v) = args.steps {
+        train.steps = v;
+    }
+    if let Some(v) = args.batch {
+        train.batch = v;
+    }
+    train.check()?;
+    let (width, height) = (geometry.width, geometry.height);
+    // Chi et al. crop about 90 %; sides kept multiples of 4 for the ResNet's stem.
+    let (crop_width, crop_height) = ((width * 9 / 10) / 4 * 4, (height * 9 / 10) / 4 * 4);
+
+    let committed = committed_scenes(&args.assets)?;
+    let train_frames = FrameSet::load(&args.dataset, width, height, args.progress)?;
+    let ids: Vec<u32> = train_frames.episodes.iter().map(|e| e.episode).collect();
+    let (train_prov, train_scenes) = check_dataset(&args.dataset, &ids, &committed, &Default::default())?;
+    let val_frames = FrameSet::load(&args.validation, width, height, args.progress)?;
+    let vids: Vec<u32> = val_frames.episodes.iter().map(|e| e.episode).collect();
+    let (val_prov, _) = check_dataset(&args.validation, &vids, &committed, &train_scenes)?;
+    if val_prov.seeds.iter().any(|s| train_prov.seeds.contains(s)) {
+        bail!(
+            "--validation {}: its seed is the training set's; generate it with another --seed",
+            args.validation.display()
+        );
+    }
+    let rows = vector_rows(&args.dataset)?;
+    let norm = ActionNorm::fit(rows.iter().flat_map(|(_, a)| a.iter().map(Vec::as_slice)));
+    drop(rows);
+    let cfg = DpRunConfig {
+        model: "dp".into(),
+        preset: args.preset.clone(),
+        width,
+        height,
+        crop_width,
+        crop_height,
+        actions: norm.clone(),
+        dp: dp_cfg,
+        train,
+    };
+    let train_split = load_split(&args.dataset, train_frames, &norm, cfg.train.start_stride)?;
+    let val_split = load_split(&args.validation, val_frames, &norm, cfg.train.start_stride)?;
+    if train_split.index.is_empty() || val_split.index.is_empty() {
+        bail!("no samples: the datasets are empty");
+    }
+    let texts = TextPool::new(&[train_split.tasks.clone(), val_split.tasks.clone()].concat(), &args.texts)?;
+
+    let cfg_path = args.out.join("config.toml");
+    let cfg_text = toml::to_string(&cfg).context("cannot serialise the run config")?;
+    let resume_from = if args.resume {
+        let old = std::fs::read_to_string(&cfg_path)
+            .with_context(|| format!("--resume: {} is not a training run (no config.toml)", args.out.display()))?;
+        let old: DpRunConfig =
+            toml::from_str(&old).with_context(|| format!("{}: not a DP run config", cfg_path.display()))?;
+        if old != cfg {
+            bail!("--resume: {} was started with other settings (preset, overrides or data)", cfg_path.display());
+        }
+        checkpoint::latest(&args.out)?
+    } else {
+        if args.out.exists() && std::fs::read_dir(&args.out).map(|mut r| r.next().is_some()).unwrap_or(false) {
+            bail!(
+                "--out {}: the folder is not empty; choose a new one, or add --resume to continue the run there",
+                args.out.display()
+            );
+        }
+        None
+    };
+    std::fs::create_dir_all(args.out.join("checkpoints"))
+        .with_context(|| format!("cannot create {}", args.out.display()))?;
+    h2r_types::fsutil::write_atomic(&cfg_path, cfg_text.as_bytes())
+        .with_context(|| format!("cannot write {}", cfg_path.display()))?;
+
+    let sampled: Vec<(usize, usize)> = {
+        let n = cfg.train.val_sampled_clips.min(val_split.index.len()).max(1);
+        (0..n).map(|i| val_split.index[i * val_split.index.len() / n]).collect()
+    };
+    let params = VarStore::new(cfg.train.seed, &dev);
+    let dp = DiffusionPolicy::new(&cfg.dp, params.var_builder())?;
+    let mut opt = FusedAdamW::new(
+        params.trainable_vars(),
+        ParamsAdamW {
+            lr: cfg.train.lr,
+            weight_decay: cfg.train.weight_decay,
+            beta1: 0.95,
+            beta2: 0.999,
+            ..Default::default()
+        },
+    )?;
+    let mut state = TrainState { step: 0, seed: cfg.train.seed, data_cursor: 0, best_val: None };
+    if let Some(dir) = &resume_from {
+        let (o, s) = checkpoint::load(dir, &params)?;
+        opt.set_state(o)?;
+        state = s;
+    }
+    let log_path = args.out.join("losses.jsonl");
+    truncate_log(&log_path, if resume_from.is_some() { state.step } else { 0 })?;
+    let mut log_file = std::fs::OpenOptions::new()
+        .create(true)
+        .append(true)
+        .open(&log_path)
+        .with_context(|| format!("cannot open {}", log_path.display()))?;
+    let mut errors: Vec<serde_json::Value> = std::fs::read_to_string(&log_path)
+        .unwrap_or_default()
+        .lines()
+        .filter_map(|l| serde_json::from_str::<serde_json::Value>(l).ok())
+        .filter(|v| v.get("pos_mm").is_some())
+        .collect();
+    let meta = |state: &TrainState, wall: f64, errors: &[serde_json::Value]| {
+        serde_json::json!({
+            "model": "dp",
+            "preset": cfg.preset,
+            "step": state.step,
+            "steps": cfg.train.steps,
+            "seed": cfg.train.seed,
+            "best_val": state.best_val.map(|(l, s)| serde_json::json!({"pos_mm": l, "step": s})),
+            "selection": "lowest validation position error of sampled sequences (executed part)",
+            "dataset": dataset_meta(&train_prov, &train_split.frames),
+            "validation": dataset_meta(&val_prov, &val_split.frames),
+            "samples": {"train": train_split.index.len(), "validation": val_split.index.len(), "sampled": sampled.len()},
+            "texts": "canonical instruction and assets/instructions.toml `train` paraphrases",
+            "commit": args.commit,
+            "parameters": params.count(),
+            "threads": rayon::current_num_threads(),
+            "wall_s_this_session": wall,
+            "validation_errors": errors,
+        })
+    };
+    let vars = params.trainable_vars();
+    let mut last_loss = f64::NAN;
+    let (first_step, started_loop) = (state.step, Instant::now());
+    let stop_at = args.stop_after.map_or(cfg.train.steps, |n| (state.step + n).min(cfg.train.steps));
+    let step_loss = |b: &Batch, rng: &mut Rng| -> Result<Tensor> {
+        let t: Vec<&str> = b.texts.iter().map(String::as_str).collect();
+        let cond = dp.condition(&b.images, &b.states, &t)?;
+        Ok(dp.loss(&cond, &b.targets, rng)?)
+    };
+    while state.step < stop_at {
+        let s = state.step;
+        let lr = warmup_cosine(s, cfg.train.lr, cfg.train.warmup, cfg.train.steps, cfg.train.min_lr_ratio);
+        opt.set_learning_rate(lr);
+        let mut rng = Rng::derive(cfg.train.seed, &["dp", &s.to_string()]);
+        let picks: Vec<(usize, usize)> = (0..cfg.train.batch)
+            .map(|_| train_split.index[rng.below(train_split.index.len() as u64) as usize])
+            .collect();
+        let batch = make_batch(&train_split, &picks, &cfg, &texts, Some(&mut rng))?;
+        let loss = step_loss(&batch, &mut rng)?;
+        let mut grads = loss.backward()?;
+        clip_grads(&mut grads, &vars, cfg.train.grad_clip)?;
+        opt.step(&grads)?;
+        last_loss = f64::from(loss.to_scalar::<f32>()?);
+        if !last_loss.is_finite() {
+            bail!("step {s}: the loss is {last_loss}; the run stops (the last checkpoint is intact)");
+        }
+        state.step = s + 1;
+        state.data_cursor = state.step;
+        writeln!(log_file, "{}", serde_json::json!({"step": state.step, "loss": last_loss, "lr": lr}))?;
+        if args.progress && state.step.is_multiple_of(if std::io::stderr().is_terminal() { 10 } else { 100 }) {
+            let rate = (state.step - first_step) as f64 / started_loop.elapsed().as_secs_f64().max(1e-9);
+            eprintln!(
+                "dp step {}/{} loss {last_loss:.4} {rate:.2} steps/s eta {:.0} s",
+                state.step,
+                cfg.train.steps,
+                (cfg.train.steps - state.step) as f64 / rate.max(1e-9)
+            );
+        }
+        let done = state.step == cfg.train.steps;
+        if state.step.is_multiple_of(cfg.train.val_every) || done {
+            let mut v = 0.0;
+            for b in 0..cfg.train.val_batches {
+                let mut rng = Rng::derive(cfg.train.seed, &["dp-val", &b.to_string()]);
+                let picks: Vec<(usize, usize)> = (0..cfg.train.batch)
+                    .map(|_| val_split.index[rng.below(val_split.index.len() as u64) as usize])
+                    .collect();
+                let batch = make_batch(&val_split, &picks, &cfg, &texts, None)?;
+                v += f64::from(step_loss(&batch, &mut rng)?.to_scalar::<f32>()?);
+            }
+            v /= cfg.train.val_batches.max(1) as f64;
+            let e = action_error(&dp, &val_split, &sampled, &cfg, &texts)?;
+            let line = serde_json::json!({"step": state.step, "val_loss": v, "pos_mm": e.pos_mm, "rot_deg": e.rot_deg, "grip_acc": e.grip_acc});
+            writeln!(log_file, "{line}")?;
+            errors.push(line);
+            if args.progress {
+                eprintln!(
+                    "step {}: validation loss {v:.4}, position {:.1} mm, rotation {:.1}°, gripper {:.1} %",
+                    state.step,
+                    e.pos_mm,
+                    e.rot_deg,
+                    100.0 * e.grip_acc
+                );
+            }
+            if state.best_val.is_none_or(|(b, _)| e.pos_mm < b) {
+                state.best_val = Some((e.pos_mm, state.step));
+            }
+        }
+        if state.step.is_multiple_of(cfg.train.checkpoint_every) || done {
+            log_file.flush()?;
+            checkpoint::save(&args.out, &params, &opt.state()?, &state)?;
+            let mut keep = vec![state.step];
+            if let Some((_, b)) = state.best_val {
+                keep.push(b);
+            }
+            checkpoint::prune(&args.out, &keep)?;
+            let text = serde_json::to_string_pretty(&meta(&state, started.elapsed().as_secs_f64(), &errors))?;
+            h2r_types::fsutil::write_atomic(&args.out.join("meta.json"), format!("{text}\n").as_bytes())?;
+            on_checkpoint(&args.out)?;
+        }
+    }
+    log_file.flush()?;
+    if state.step < cfg.train.steps {
+        return Ok(TrainSummary {
+            steps: state.step,
+            last_loss,
+            best_val: state.best_val,
+            export: PathBuf::new(),
+            wall_s: started.elapsed().as_secs_f64(),
+        });
+    }
+    let best_step = state.best_val.map_or(state.step, |(_, s)| s);
+    let from = checkpoint::step_dir(&args.out, best_step);
+    let mut m = meta(&state, started.elapsed().as_secs_f64(), &errors);
+    m["exported_step"] = serde_json::json!(best_step);
+    let export = checkpoint::export(&args.out, &from, &params, |_| false, &m)?;
+    Ok(TrainSummary {
+        steps: state.step,
+        last_loss,
+        best_val: state.best_val,
+        export,
+        wall_s: started.elapsed().as_secs_f64(),
+    })
+}
+
+/// A trained DP from its export (or checkpoint) folder.
+pub fn load_dp(dir: &Path) -> Result<(DiffusionPolicy, DpRunConfig)> {
+    let cfg_path = dir.join("config.toml");
+    let cfg_path = if cfg_path.exists() { cfg_path } else { dir.join("../../config.toml") };
+    let text = std::fs::read_to_string(&cfg_path)
+        .with_context(|| format!("--checkpoint {}: no config.toml", dir.display()))?;
+    let model = toml::from_str::<toml::Value>(&text).ok().and_then(|v| v.get("model")?.as_str().map(str::to_string));
+    if let Some(m) = model.filter(|m| m != "dp") {
+        bail!("{}: a `{m}` checkpoint, not Diffusion Policy", cfg_path.display());
+    }
+    let cfg: DpRunConfig = toml::from_str(&text).with_context(|| format!("{}: not a DP config", cfg_path.display()))?;
+    let params = VarStore::new(0, &Device::Cpu);
+    let dp = DiffusionPolicy::new(&cfg.dp, params.var_builder())?;
+    let w = weights_file(dir);
+    params
+        .load(&w)
+        .with_context(|| format!("cannot load {} into the config of {}", w.display(), cfg_path.display()))?;
+    Ok((dp, cfg))
+}
+
+/// `--policy dp`: reads the robot camera, proprioception and the instruction (a held-out
+/// paraphrase when scored); no human video.
+pub struct DpPolicy {
+    dp: DiffusionPolicy,
+    cfg: DpRunConfig,
+    identity: String,
+    instruction: String,
+    noise_seed: u64,
+    /// The previous decision's image (resized) and encoded state.
+    history: Vec<(Vec<u8>, [f32; ACTION_DIM])>,
+    last: Option<actions::Target>,
+    tracing: bool,
+    trace: Option<PolicyTrace>,
+}
+
+impl std::fmt::Debug for DpPolicy {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("DpPolicy").field("checkpoint", &self.identity).finish_non_exhaustive()
+    }
+}
+
+impl DpPolicy {
+    pub fn load(dir: &Path) -> Result<Self> {
+        if !dir.join("config.toml").exists() {
+            bail!("--checkpoint {}: no DP checkpoint here (no config.toml)", dir.display());
+        }
+        let (dp, cfg) = load_dp(dir)?;
+        let identity = format!("dp fnv1a:{}", crate::decoder::vpm_hash(dir)?);
+        Ok(Self {
+            dp,
+            cfg,
+            identity,
+            instruction: String::new(),
+            noise_seed: 0,
+            history: Vec::new(),
+            last: None,
+            tracing: false,
+            trace: None,
+        })
+    }
+}
+
+impl Policy for DpPolicy {
+    fn name(&self) -> &str {
+        "dp"
+    }
+
+    fn inputs(&self) -> PolicyInputs {
+        PolicyInputs { robot_rgb: true, proprio: true, instruction: true, ..Default::default() }
+    }
+
+    fn reset(
+        &mut self,
+        ctx: &EpisodeContext<'_>,
+        _privileged: Option<&PrivilegedEpisode<'_>>,
+    ) -> Result<(), PolicyError> {
+        let text = ctx.instruction.ok_or(PolicyError::MissingInput { policy: "dp".into(), input: "instruction" })?;
+        self.instruction = text.to_string();
+        self.noise_seed = ctx.noise_seed;
+        self.history.clear();
+        self.last = None;
+        Ok(())
+    }
+
+    fn act(&mut self, obs: &Observation<'_>) -> Result<Vec<Action>, PolicyError> {
+        let fail = |e: anyhow::Error| PolicyError::Failed { policy: "dp".into(), message: format!("{e:#}") };
+        let rgb = obs.robot_rgb.ok_or(PolicyError::MissingInput { policy: "dp".into(), input: "robot_rgb" })?;
+        let p = obs.proprio.ok_or(PolicyError::MissingInput { policy: "dp".into(), input: "proprio" })?;
+        if self.instruction.is_empty() {
+            return Err(PolicyError::Failed { policy: "dp".into(), message: "act before reset".into() });
+        }
+        let cfg = &self.cfg;
+        let image = resize_area(rgb, cfg.width, cfg.height);
+        let row: Vec<f32> =
+            p.tcp.position.iter().chain(p.tcp.quat_wxyz.iter()).map(|&v| v as f32).chain([p.gripper as f32]).collect();
+        let state = actions::encode(&row, &cfg.actions);
+        // Oldest first; before the first decision the current observation stands in.
+        let mut steps: Vec<(Vec<u8>, [f32; ACTION_DIM])> = self.history.clone();
+        steps.push((image, state));
+        while steps.len() < cfg.dp.n_obs {
+            steps.insert(0, steps[0].clone());
+        }
+        let steps = steps.split_off(steps.len() - cfg.dp.n_obs);
+        let run = || -> Result<Vec<actions::Target>> {
+            let dev = Device::Cpu;
+            let imgs: Vec<&[u8]> = steps.iter().map(|s| s.0.as_slice()).collect();
+            let t = to_tensor(&imgs, cfg.width, cfg.height, &dev)?;
+            let t = crop(
+                &t,
+                (cfg.width - cfg.crop_width) / 2,
+                (cfg.height - cfg.crop_height) / 2,
+                cfg.crop_width,
+                cfg.crop_height,
+            )?;
+            let st: Vec<f32> = steps.iter().flat_map(|s| s.1).collect();
+            let st = Tensor::from_vec(st, (1, cfg.dp.n_obs, ACTION_DIM), &dev)?;
+            let cond = self.dp.condition(&t, &st, &[self.instruction.as_str()])?;
+            let a =
+                self.dp.sample(&cond, &mut Rng::derive(self.noise_seed, &["dp-actions", &obs.frame.to_string()]))?;
+            let a = a.narrow(1, 0, cfg.dp.n_action)?.flatten_all()?.to_vec1::<f32>()?;
+            Ok(a.chunks_exact(ACTION_DIM).map(|c| actions::decode(c, &cfg.actions)).collect())
+        };
+        let targets = run().map_err(fail)?;
+        self.history = steps[1..].to_vec();
+        let stride = cfg.train.action_stride;
+        let mut prev = self.last.unwrap_or((p.tcp.position, p.tcp.quat_wxyz, p.gripper));
+        let mut out = Vec::with_capacity(targets.len() * stride);
+        let mut planned = Vec::new();
+        for (j, t) in targets.iter().enumerate() {
+            for i in 1..=stride {
+                let (pos, q, g) = crate::policy::lerp(&prev, t, i as f64 / stride as f64);
+                out.push(Action { tcp: Pose { position: pos, quat_wxyz: q }, gripper: g as f32 });
+            }
+            planned.push((
+                obs.frame + ((j + 1) * stride) as u32,
+                Action { tcp: Pose { position: t.0, quat_wxyz: t.1 }, gripper: t.2 as f32 },
+            ));
+            prev = *t;
+        }
+        self.last = Some(prev);
+        if self.tracing {
+            self.trace = Some(PolicyTrace {
+                targets: planned,
+                images: Vec::new(),
+                notes: vec![format!("instruction: {}", self.instruction)],
+            });
+        }
+        Ok(out)
+    }
+
+    fn set_tracing(&mut self, on: bool) {
+        self.tracing = on;
+        self.trace = None;
+    }
+
+    fn take_trace(&mut self) -> Option<PolicyTrace> {
+        self.trace.take()
+    }
+
+    fn checkpoint(&self) -> Option<String> {
+        Some(self.identity.clone())
+    }
+}
