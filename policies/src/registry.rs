@@ -103,9 +103,13 @@ mod tests {
             assert_eq!(p.name(), *name);
         }
         let e = make_policy("nope", &model).err().map(|e| e.to_string()).unwrap_or_default();
-        assert_eq!(e, "unknown policy `nope`; known policies: h2r, h2r-knn, retarget, scripted");
-        let e = make_policy("h2r", &model).err().map(|e| e.to_string()).unwrap_or_default();
-        assert!(e.contains("--checkpoint"), "{e}");
+        assert_eq!(e, format!("unknown policy `nope`; known policies: {}", POLICY_NAMES.join(", ")));
+        for name in LEARNED_POLICIES {
+            let e = make_policy(name, &model).err().map(|e| e.to_string()).unwrap_or_default();
+            assert!(e.contains("--checkpoint"), "{name}: {e}");
+            let e = make_policy_with(name, Some(Path::new("/nonexistent/ck")), &model).err().map(|e| e.to_string());
+            assert!(e.unwrap_or_default().contains("/nonexistent/ck"), "{name}");
+        }
         let e = make_policy_with("h2r", Some(Path::new("/nonexistent/dec")), &model).err().map(|e| e.to_string());
         assert!(e.unwrap_or_default().contains("/nonexistent/dec"));
     }
