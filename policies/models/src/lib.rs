@@ -17,6 +17,8 @@
 //! - [`text`]: a small text encoder (hashed word and trigram embeddings, transformer layers)
 //!   for the language-conditioned baselines;
 //! - [`unet1d`]: Diffusion Policy's conditional 1-D UNet over action sequences;
+//! - [`xskill`]: XSkill's skill discovery (clip encoder, prototypes, swapped-prediction and
+//!   time-contrastive losses);
 //! - [`bench`]: the VPM's step and feature-pass times (`h2r bench vpm`).
 
 #![forbid(unsafe_code)]
@@ -34,3 +36,4 @@ pub mod unet;
 pub mod unet1d;
 pub mod vae;
 pub mod vpm;
+pub mod xskill;
