@@ -216,7 +216,7 @@ fn report_lays_runs_side_by_side_in_the_papers_layout() {
     ]));
     let md = std::fs::read_to_string(a.join("report.md")).unwrap();
     assert!(md.contains("layout of the paper's Table 1"), "{md}");
-    assert!(md.contains("| paper: DP | 50 | 20 | 15 | 28 |"), "{md}");
+    assert!(md.contains("| DP | not run | – (paper 50) | – (paper 20) | – (paper 15) | – (paper 28) |"), "{md}");
     assert!(md.contains("(paper H2R 100)"), "{md}");
     let results: serde_json::Value = serde_json::from_slice(&std::fs::read(a.join("results.json")).unwrap()).unwrap();
     for key in ["harness_version", "git_commit", "seed", "episode_set", "adapter", "policy_checkpoint"] {
