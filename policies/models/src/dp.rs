@@ -67,7 +67,9 @@ impl DpConfig {
                 rescale_zero_snr: false,
                 prediction_type: PredictionType::Epsilon,
                 timestep_spacing: TimestepSpacing::Leading,
-                clip_sample: Some(1.0),
+                // The public code clips x₀ to [−1, 1], its actions being min-max scaled there;
+                // ours are standardised (positions reach several deviations), so no clip.
+                clip_sample: None,
             },
             inference_steps: 10,
             kernels: Kernels::Fast,
