@@ -34,7 +34,10 @@ fn unknown_task_lists_known_tasks() {
 fn unknown_policy_lists_known_policies() {
     let d = tempfile::tempdir().unwrap();
     let out = h2r(&["eval", "--policy", "oracle", "--out", d.path().to_str().unwrap()]);
-    assert_clean_error(&out, "unknown policy `oracle`; known policies: ad-human, dp, h2r, h2r-knn, h2r-no-pretrain, retarget, scripted");
+    assert_clean_error(
+        &out,
+        "unknown policy `oracle`; known policies: ad-human, dp, h2r, h2r-knn, h2r-no-pretrain, retarget, scripted",
+    );
     no_results(d.path());
 }
 
