@@ -427,6 +427,33 @@ fn build_clips(
     Ok(out)
 }
 
+/// Running sums of [`ActionError`] over sampled and target actions (encoded rows).
+#[derive(Clone, Copy, Debug, Default)]
+pub(crate) struct ErrorSums {
+    pos: f64,
+    rot: f64,
+    grip: f64,
+    n: f64,
+}
+
+impl ErrorSums {
+    pub(crate) fn add(&mut self, sampled: &[f32], targets: &[f32], norm: &ActionNorm) {
+        for (pa, ta) in sampled.chunks_exact(ACTION_DIM).zip(targets.chunks_exact(ACTION_DIM)) {
+            let (pp, pq, pg) = actions::decode(pa, norm);
+            let (tp, tq, tg) = actions::decode(ta, norm);
+            self.pos += ((pp[0] - tp[0]).powi(2) + (pp[1] - tp[1]).powi(2) + (pp[2] - tp[2]).powi(2)).sqrt() * 1e3;
+            self.rot += actions::angle_deg(pq, tq);
+            self.grip += f64::from(u8::from((pg > 0.5) == (tg > 0.5)));
+            self.n += 1.0;
+        }
+    }
+
+    pub(crate) fn mean(&self) -> ActionError {
+        let n = self.n.max(1.0);
+        ActionError { pos_mm: self.pos / n, rot_deg: self.rot / n, grip_acc: self.grip / n }
+    }
+}
+
 impl ClipSet {
     /// The cached VPM features `[B·frames, C, h, w]` (f32) of the given clips.
     pub fn cached_features(&self, clips: &[(usize, usize)]) -> Result<Tensor> {
@@ -483,25 +510,15 @@ pub fn action_error(
     seed: u64,
 ) -> Result<ActionError> {
     let dev = Device::Cpu;
-    let (mut pos, mut rot, mut grip, mut n) = (0f64, 0f64, 0f64, 0f64);
+    let mut sums = ErrorSums::default();
     for (b, group) in clips.chunks(16).enumerate() {
         let f = features(group)?;
         let (s, t) = set.labels(group, &dev)?;
         let state = (dec.cfg.proprio > 0).then_some(&s);
         let a = dec.sample(&f, state, &mut Rng::derive(seed, &["decoder-val-sample", &b.to_string()]))?;
-        let a = a.flatten_all()?.to_vec1::<f32>()?;
-        let t = t.flatten_all()?.to_vec1::<f32>()?;
-        for (pa, ta) in a.chunks_exact(ACTION_DIM).zip(t.chunks_exact(ACTION_DIM)) {
-            let (pp, pq, pg) = actions::decode(pa, norm);
-            let (tp, tq, tg) = actions::decode(ta, norm);
-            pos += ((pp[0] - tp[0]).powi(2) + (pp[1] - tp[1]).powi(2) + (pp[2] - tp[2]).powi(2)).sqrt() * 1e3;
-            rot += actions::angle_deg(pq, tq);
-            grip += f64::from(u8::from((pg > 0.5) == (tg > 0.5)));
-            n += 1.0;
-        }
+        sums.add(&a.flatten_all()?.to_vec1::<f32>()?, &t.flatten_all()?.to_vec1::<f32>()?, norm);
     }
-    let n = n.max(1.0);
-    Ok(ActionError { pos_mm: pos / n, rot_deg: rot / n, grip_acc: grip / n })
+    Ok(sums.mean())
 }
 
 /// Trains (or resumes) the decoder. Returns when the run is complete (or stopped).

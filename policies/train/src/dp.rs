@@ -287,7 +287,7 @@ fn action_error(
     cfg: &DpRunConfig,
     texts: &TextPool,
 ) -> Result<crate::decoder::ActionError> {
-    let (mut pos, mut rot, mut grip, mut n) = (0f64, 0f64, 0f64, 0f64);
+    let mut sums = crate::decoder::ErrorSums::default();
     for (b, group) in picks.chunks(16).enumerate() {
         let batch = make_batch(split, group, cfg, texts, None)?;
         let t: Vec<&str> = batch.texts.iter().map(String::as_str).collect();
@@ -296,17 +296,9 @@ fn action_error(
         // The executed part only: the first n_action targets.
         let a = a.narrow(1, 0, cfg.dp.n_action)?.flatten_all()?.to_vec1::<f32>()?;
         let tg = batch.targets.narrow(1, 0, cfg.dp.n_action)?.flatten_all()?.to_vec1::<f32>()?;
-        for (pa, ta) in a.chunks_exact(ACTION_DIM).zip(tg.chunks_exact(ACTION_DIM)) {
-            let (pp, pq, pg) = actions::decode(pa, &cfg.actions);
-            let (tp, tq, tgg) = actions::decode(ta, &cfg.actions);
-            pos += ((pp[0] - tp[0]).powi(2) + (pp[1] - tp[1]).powi(2) + (pp[2] - tp[2]).powi(2)).sqrt() * 1e3;
-            rot += actions::angle_deg(pq, tq);
-            grip += f64::from(u8::from((pg > 0.5) == (tgg > 0.5)));
-            n += 1.0;
-        }
+        sums.add(&a, &tg, &cfg.actions);
     }
-    let n = n.max(1.0);
-    Ok(crate::decoder::ActionError { pos_mm: pos / n, rot_deg: rot / n, grip_acc: grip / n })
+    Ok(sums.mean())
 }
 
 /// Trains (or resumes) Diffusion Policy.
@@ -671,21 +663,17 @@ impl Policy for DpPolicy {
         let targets = run().map_err(fail)?;
         self.history = steps[1..].to_vec();
         let stride = cfg.train.action_stride;
-        let mut prev = self.last.unwrap_or((p.tcp.position, p.tcp.quat_wxyz, p.gripper));
-        let mut out = Vec::with_capacity(targets.len() * stride);
-        let mut planned = Vec::new();
-        for (j, t) in targets.iter().enumerate() {
-            for i in 1..=stride {
-                let (pos, q, g) = crate::policy::lerp(&prev, t, i as f64 / stride as f64);
-                out.push(Action { tcp: Pose { position: pos, quat_wxyz: q }, gripper: g as f32 });
-            }
-            planned.push((
-                obs.frame + ((j + 1) * stride) as u32,
-                Action { tcp: Pose { position: t.0, quat_wxyz: t.1 }, gripper: t.2 as f32 },
-            ));
-            prev = *t;
-        }
-        self.last = Some(prev);
+        let start = self.last.unwrap_or((p.tcp.position, p.tcp.quat_wxyz, p.gripper));
+        let (out, last) = crate::policy::interpolate_chunk(start, &targets, stride);
+        self.last = Some(last);
+        let planned = targets
+            .iter()
+            .enumerate()
+            .map(|(j, t)| {
+                let tcp = Pose { position: t.0, quat_wxyz: t.1 };
+                (obs.frame + ((j + 1) * stride) as u32, Action { tcp, gripper: t.2 as f32 })
+            })
+            .collect();
         if self.tracing {
             self.trace = Some(PolicyTrace {
                 targets: planned,

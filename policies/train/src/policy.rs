@@ -264,8 +264,27 @@ impl H2rPolicy {
     }
 }
 
+/// A chunk of targets `stride` frames apart as one action per control frame, interpolated from
+/// `start` (the previous chunk's last target, or the measured TCP); with the chunk's last target.
+pub(crate) fn interpolate_chunk(
+    start: actions::Target,
+    targets: &[actions::Target],
+    stride: usize,
+) -> (Vec<Action>, actions::Target) {
+    let mut prev = start;
+    let mut out = Vec::with_capacity(targets.len() * stride);
+    for t in targets {
+        for i in 1..=stride {
+            let (pos, q, g) = lerp(&prev, t, i as f64 / stride as f64);
+            out.push(Action { tcp: Pose { position: pos, quat_wxyz: q }, gripper: g as f32 });
+        }
+        prev = *t;
+    }
+    (out, prev)
+}
+
 /// Linear interpolation of positions and gripper, normalised linear of quaternions (sign-aligned).
-pub(crate) fn lerp(a: &([f64; 3], [f64; 4], f64), b: &([f64; 3], [f64; 4], f64), t: f64) -> ([f64; 3], [f64; 4], f64) {
+fn lerp(a: &([f64; 3], [f64; 4], f64), b: &([f64; 3], [f64; 4], f64), t: f64) -> ([f64; 3], [f64; 4], f64) {
     let p = [0, 1, 2].map(|i| a.0[i] + (b.0[i] - a.0[i]) * t);
     let dot: f64 = (0..4).map(|i| a.1[i] * b.1[i]).sum();
     let sb = if dot < 0.0 { -1.0 } else { 1.0 };
@@ -324,17 +343,9 @@ impl Policy for H2rPolicy {
             return Err(PolicyError::Failed { policy: name.into(), message: "act before reset".into() });
         }
         let targets = self.chunk(obs.frame as usize, rgb, &p.tcp, p.gripper).map_err(fail)?;
-        let stride = self.geometry.3;
-        let mut prev = self.last.unwrap_or((p.tcp.position, p.tcp.quat_wxyz, p.gripper));
-        let mut out = Vec::with_capacity(targets.len() * stride);
-        for t in &targets {
-            for i in 1..=stride {
-                let (pos, q, g) = lerp(&prev, t, i as f64 / stride as f64);
-                out.push(Action { tcp: Pose { position: pos, quat_wxyz: q }, gripper: g as f32 });
-            }
-            prev = *t;
-        }
-        self.last = Some(prev);
+        let start = self.last.unwrap_or((p.tcp.position, p.tcp.quat_wxyz, p.gripper));
+        let (out, last) = interpolate_chunk(start, &targets, self.geometry.3);
+        self.last = Some(last);
         Ok(out)
     }
 
