@@ -5,7 +5,7 @@
 use std::path::PathBuf;
 use std::process::ExitCode;
 
-use clap::{Parser, Subcommand};
+use clap::{Args, Parser, Subcommand};
 use h2r_eval::bench::{run_physics_bench, run_render_bench};
 use h2r_eval::render_cmd::{run_render, RenderOptions};
 use h2r_eval::{run_eval, EvalOptions};
@@ -283,6 +283,35 @@ enum Command {
     },
 }
 
+/// `h2r train dp` and `h2r train xskill`'s shared flags.
+#[derive(Args, Debug)]
+struct DpCli {
+    /// The training dataset (seen-axis episodes; refused if it holds a committed episode).
+    #[arg(long)]
+    dataset: PathBuf,
+    /// The validation dataset (another seed): checkpoint selection and all tuning.
+    #[arg(long)]
+    validation: PathBuf,
+    /// Model size: cpu, paper or tiny (tests).
+    #[arg(long, default_value = "cpu")]
+    preset: String,
+    /// The run folder (new or empty; with --resume, the interrupted run).
+    #[arg(long)]
+    out: PathBuf,
+    /// Continue the run in --out from its last checkpoint.
+    #[arg(long)]
+    resume: bool,
+    /// Override the preset's step count.
+    #[arg(long)]
+    steps: Option<usize>,
+    /// Override the preset's batch size.
+    #[arg(long)]
+    batch: Option<usize>,
+    /// Stop after this many steps, as an interrupted run would (for trying --resume).
+    #[arg(long, hide = true)]
+    stop_after: Option<usize>,
+}
+
 #[derive(Subcommand, Debug)]
 enum TrainWhat {
     /// Human2Robot's video prediction model: stage `image` (S-UNet, ST-UNet without temporal
@@ -339,14 +368,17 @@ enum TrainWhat {
     /// The paper's Diffusion Policy baseline with a language condition (`--policy dp`): the robot
     /// camera, proprioception and the instruction (trained on the task's canonical text and its
     /// `train` paraphrases in assets/instructions.toml; scored on held-out ones).
-    Dp {
+    Dp(DpCli),
+    /// XSkill's skill discovery (its first stage): a clip encoder and skill prototypes learnt on
+    /// the human and the robot videos (swapped prediction + time-contrastive loss).
+    Skills {
         /// The training dataset (seen-axis episodes; refused if it holds a committed episode).
         #[arg(long)]
         dataset: PathBuf,
         /// The validation dataset (another seed): checkpoint selection and all tuning.
         #[arg(long)]
         validation: PathBuf,
-        /// Model size: cpu, paper or tiny (tests).
+        /// Model size: cpu, paper (the same: no larger public default is used) or tiny (tests).
         #[arg(long, default_value = "cpu")]
         preset: String,
         /// The run folder (new or empty; with --resume, the interrupted run).
@@ -358,12 +390,20 @@ enum TrainWhat {
         /// Override the preset's step count.
         #[arg(long)]
         steps: Option<usize>,
-        /// Override the preset's batch size.
-        #[arg(long)]
-        batch: Option<usize>,
         /// Stop after this many steps, as an interrupted run would (for trying --resume).
         #[arg(long, hide = true)]
         stop_after: Option<usize>,
+    },
+    /// XSkill's policy (`--policy xskill`, its second stage): Diffusion Policy's backbone
+    /// conditioned on the skill its Skill Alignment Transformer predicts from the observation and
+    /// the demonstration's skills (the robot video's own in training, the human video's when
+    /// scored), read by the frozen encoder of `h2r train skills`.
+    Xskill {
+        /// The skill encoder (`h2r train skills`'s export folder).
+        #[arg(long)]
+        skills: PathBuf,
+        #[command(flatten)]
+        common: DpCli,
     },
     /// The KNN index of `--policy h2r-knn`: every training episode's first robot frame embedded
     /// with the decoder's VPM, written to index.json beside the decoder.
@@ -838,62 +878,26 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 stop_after,
             };
             let s = h2r_eval::train_cmd::run_train_vpm(&args)?;
-            if s.export.as_os_str().is_empty() {
-                eprintln!("stopped at step {} (--stop-after); continue with --resume", s.steps);
-                return Ok(());
-            }
-            let best = s.best_val.map_or("none".to_string(), |(l, st)| format!("{l:.5} at step {st}"));
-            eprintln!(
-                "trained {} steps in {:.0} s this session (last loss {:.5}, best validation {best}); export in {}",
-                s.steps,
-                s.wall_s,
-                s.last_loss,
-                s.export.display()
-            );
-            eprintln!("loss curve {}/loss.png, log {}/losses.jsonl", out.display(), out.display());
-            Ok(())
+            report_trained(&s, "validation", |l| format!("{l:.5}"), &out)
         }
-        Command::Train {
-            what: TrainWhat::Dp { dataset, validation, preset, out, resume, steps, batch, stop_after },
-        } => {
-            let instructions = h2r_scenes::instructions::Instructions::bundled()?;
-            let dir = h2r_scenes::tasks_dir();
-            let mut texts = std::collections::BTreeMap::new();
-            for name in h2r_scenes::task::task_names(&dir) {
-                let task = h2r_scenes::load_task(&dir, &name)?;
-                let mut v = vec![task.instruction.clone()];
-                v.extend(instructions.of(&name)?.train.iter().cloned());
-                texts.insert(name, v);
-            }
-            let args = h2r_train::dp::DpArgs {
+        Command::Train { what: TrainWhat::Dp(c) } => train_dp(c, None),
+        Command::Train { what: TrainWhat::Xskill { skills, common } } => train_dp(common, Some(skills)),
+        Command::Train { what: TrainWhat::Skills { dataset, validation, preset, out, resume, steps, stop_after } } => {
+            let args = h2r_train::xskill::SkillArgs {
                 dataset,
                 validation,
                 preset,
                 out: out.clone(),
                 resume,
                 steps,
-                batch,
                 assets: h2r_sim::assets_dir(),
                 commit: h2r_eval::results::GIT_COMMIT.into(),
                 progress: true,
                 stop_after,
-                texts,
             };
             let mut hook = |run: &std::path::Path| h2r_eval::train_cmd::draw_loss_curve(run);
-            let s = h2r_train::dp::train_dp(&args, &mut hook)?;
-            if s.export.as_os_str().is_empty() {
-                eprintln!("stopped at step {} (--stop-after); continue with --resume", s.steps);
-                return Ok(());
-            }
-            let best = s.best_val.map_or("none".to_string(), |(l, st)| format!("{l:.1} mm at step {st}"));
-            eprintln!(
-                "trained {} steps in {:.0} s this session (last loss {:.5}, best validation position error {best}); export in {}",
-                s.steps,
-                s.wall_s,
-                s.last_loss,
-                s.export.display()
-            );
-            Ok(())
+            let s = h2r_train::xskill::train_skills(&args, &mut hook)?;
+            report_trained(&s, "validation loss", |l| format!("{l:.4}"), &out)
         }
         Command::Train { what: TrainWhat::Index { checkpoint, dataset } } => {
             let n = h2r_train::knn::write_index(&checkpoint, &dataset)?;
@@ -938,20 +942,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             };
             let mut hook = |run: &std::path::Path| h2r_eval::train_cmd::draw_loss_curve(run);
             let s = h2r_train::decoder::train_decoder(&args, &mut hook)?;
-            if s.export.as_os_str().is_empty() {
-                eprintln!("stopped at step {} (--stop-after); continue with --resume", s.steps);
-                return Ok(());
-            }
-            let best = s.best_val.map_or("none".to_string(), |(l, st)| format!("{l:.1} mm at step {st}"));
-            eprintln!(
-                "trained {} steps in {:.0} s this session (last loss {:.5}, best validation position error {best}); export in {}",
-                s.steps,
-                s.wall_s,
-                s.last_loss,
-                s.export.display()
-            );
-            eprintln!("loss curve {}/loss.png, log {}/losses.jsonl", out.display(), out.display());
-            Ok(())
+            report_trained(&s, "validation position error", |l| format!("{l:.1} mm"), &out)
         }
         Command::Predict { checkpoint, dataset, episodes, out, steps, min_mask_change, grid_clips, validation } => {
             if steps == 0 || steps > 1000 {
@@ -1051,4 +1042,58 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             Ok(())
         }
     }
+}
+
+/// `h2r train dp` (`skills` None) and `h2r train xskill`.
+fn train_dp(c: DpCli, skills: Option<PathBuf>) -> anyhow::Result<()> {
+    let instructions = h2r_scenes::instructions::Instructions::bundled()?;
+    let dir = h2r_scenes::tasks_dir();
+    let mut texts = std::collections::BTreeMap::new();
+    for name in h2r_scenes::task::task_names(&dir) {
+        let task = h2r_scenes::load_task(&dir, &name)?;
+        let mut v = vec![task.instruction.clone()];
+        v.extend(instructions.of(&name)?.train.iter().cloned());
+        texts.insert(name, v);
+    }
+    let args = h2r_train::dp::DpArgs {
+        dataset: c.dataset,
+        validation: c.validation,
+        preset: c.preset,
+        out: c.out.clone(),
+        resume: c.resume,
+        steps: c.steps,
+        batch: c.batch,
+        assets: h2r_sim::assets_dir(),
+        commit: h2r_eval::results::GIT_COMMIT.into(),
+        progress: true,
+        stop_after: c.stop_after,
+        texts,
+        skills,
+    };
+    let mut hook = |run: &std::path::Path| h2r_eval::train_cmd::draw_loss_curve(run);
+    let s = h2r_train::dp::train_dp(&args, &mut hook)?;
+    report_trained(&s, "validation position error", |l| format!("{l:.1} mm"), &c.out)
+}
+
+/// The closing lines of a training command.
+fn report_trained(
+    s: &h2r_train::vpm::TrainSummary,
+    what: &str,
+    fmt: impl Fn(f64) -> String,
+    out: &std::path::Path,
+) -> anyhow::Result<()> {
+    if s.export.as_os_str().is_empty() {
+        eprintln!("stopped at step {} (--stop-after); continue with --resume", s.steps);
+        return Ok(());
+    }
+    let best = s.best_val.map_or("none".to_string(), |(l, st)| format!("{} at step {st}", fmt(l)));
+    eprintln!(
+        "trained {} steps in {:.0} s this session (last loss {:.5}, best {what} {best}); export in {}",
+        s.steps,
+        s.wall_s,
+        s.last_loss,
+        s.export.display()
+    );
+    eprintln!("loss curve {}/loss.png, log {}/losses.jsonl", out.display(), out.display());
+    Ok(())
 }

@@ -342,6 +342,82 @@ fn diffusion_policy_trains_resumes_and_is_scored_on_held_out_instructions() {
 }
 
 #[test]
+fn xskill_discovers_skills_on_both_videos_and_its_policy_reads_the_human_video() {
+    let (_, tr, va, _) = setup();
+    let tmp = tempfile::tempdir().unwrap();
+    let skills = |out: &Path, extra: &[&str]| {
+        h2r()
+            .args(["train", "skills", "--preset", "tiny", "--dataset", s(tr), "--validation", s(va), "--out", s(out)])
+            .args(extra)
+            .output()
+            .unwrap()
+    };
+    // Skill discovery: an interrupted and resumed run equals the uninterrupted one.
+    let (a, b) = (tmp.path().join("sa"), tmp.path().join("sb"));
+    let log = ok(&skills(&a, &[]));
+    assert!(log.contains("human/robot alignment"), "{log}");
+    ok(&skills(&b, &["--stop-after", "4"]));
+    ok(&skills(&b, &["--resume"]));
+    assert_eq!(read_to(&a.join("losses.jsonl")), read_to(&b.join("losses.jsonl")));
+    assert_eq!(
+        std::fs::read(a.join("export/model.safetensors")).unwrap(),
+        std::fs::read(b.join("export/model.safetensors")).unwrap()
+    );
+    let meta: serde_json::Value = serde_json::from_str(&read_to(&a.join("export/meta.json"))).unwrap();
+    assert_eq!(meta["model"], "xskill-skills");
+    let v = meta["validations"].as_array().unwrap();
+    assert!(!v.is_empty() && v.iter().all(|v| (0.0..=1.0).contains(&v["alignment"].as_f64().unwrap())), "{v:?}");
+
+    // The policy on the frozen skills: exact resume.
+    let xskill = |out: &Path, extra: &[&str]| {
+        h2r()
+            .args(["train", "xskill", "--preset", "tiny", "--skills", s(&a.join("export"))])
+            .args(["--dataset", s(tr), "--validation", s(va), "--out", s(out)])
+            .args(extra)
+            .output()
+            .unwrap()
+    };
+    let (x, y) = (tmp.path().join("xa"), tmp.path().join("xb"));
+    ok(&xskill(&x, &[]));
+    ok(&xskill(&y, &["--stop-after", "3"]));
+    ok(&xskill(&y, &["--resume"]));
+    assert_eq!(
+        std::fs::read(x.join("export/model.safetensors")).unwrap(),
+        std::fs::read(y.join("export/model.safetensors")).unwrap()
+    );
+    let cfg = read_to(&x.join("export/config.toml"));
+    assert!(cfg.contains("model = \"xskill\"") && cfg.contains("[skills]") && !cfg.contains("[dp.text]"), "{cfg}");
+
+    // Scored: it reads the human video (no instruction); the same on 1 and 2 workers.
+    let eval = |policy: &str, ck: &Path, out: &str, workers: &str| {
+        h2r()
+            .args(["eval", "--task", "push_box", "--episodes", "2", "--policy", policy, "--workers", workers])
+            .args(["--checkpoint", s(ck), "--out", s(&tmp.path().join(out))])
+            .output()
+            .unwrap()
+    };
+    ok(&eval("xskill", &x.join("export"), "e1", "1"));
+    ok(&eval("xskill", &x.join("export"), "e2", "2"));
+    assert_eq!(read_to(&tmp.path().join("e1/episodes.jsonl")), read_to(&tmp.path().join("e2/episodes.jsonl")));
+    let r: serde_json::Value = serde_json::from_str(&read_to(&tmp.path().join("e1/results.json"))).unwrap();
+    assert_eq!((r["policy"].as_str(), r["privileged"].as_bool()), (Some("xskill"), Some(false)));
+    // Each name refuses the other's checkpoint; the policy refuses a moved-away or changed encoder.
+    let e = fails(&eval("dp", &x.join("export"), "x1", "1"));
+    assert!(e.contains("XSkill's skill-conditioned policy, which is `--policy xskill`"), "{e}");
+    let e = fails(
+        &h2r()
+            .args(["train", "xskill", "--preset", "tiny", "--skills", s(&x.join("export"))])
+            .args(["--dataset", s(tr), "--validation", s(va), "--out", s(&tmp.path().join("xc"))])
+            .output()
+            .unwrap(),
+    );
+    assert!(e.contains("a `xskill` checkpoint, not XSkill's skill encoder"), "{e}");
+    std::fs::rename(a.join("export"), tmp.path().join("moved")).unwrap();
+    let e = fails(&eval("xskill", &x.join("export"), "x2", "1"));
+    assert!(e.contains("its skill encoder") && e.contains("is not there"), "{e}");
+}
+
+#[test]
 fn a_training_episodes_demonstration_re_renders_to_the_datasets_video() {
     // What KNN retrieval relies on: the human video rendered again from an episode's recorded
     // spec is the dataset's, to the byte of the H.264 file.

@@ -11,10 +11,11 @@ use h2r_sim::physics::SimConfig;
 use h2r_sim::robot::RobotModel;
 
 /// Every policy name [`make_policy`] knows, sorted.
-pub const POLICY_NAMES: &[&str] = &["ad-human", "dp", "h2r", "h2r-knn", "h2r-no-pretrain", "retarget", "scripted"];
+pub const POLICY_NAMES: &[&str] =
+    &["ad-human", "dp", "h2r", "h2r-knn", "h2r-no-pretrain", "retarget", "scripted", "xskill"];
 
 /// The policies that load trained weights (`--checkpoint DIR`).
-pub const LEARNED_POLICIES: &[&str] = &["ad-human", "dp", "h2r", "h2r-knn", "h2r-no-pretrain"];
+pub const LEARNED_POLICIES: &[&str] = &["ad-human", "dp", "h2r", "h2r-knn", "h2r-no-pretrain", "xskill"];
 
 /// A fresh policy instance by name (one without weights). `model` is the robot the episodes run
 /// with (the retargeting calibrates against it).
@@ -56,9 +57,22 @@ pub fn make_policy_with(
             }
             Ok(Box::new(p))
         }
-        ("dp", Some(dir)) => h2r_train::dp::DpPolicy::load(dir)
-            .map(|p| Box::new(p) as Box<dyn Policy>)
-            .map_err(|e| MakePolicyError::Load(format!("{e:#}"))),
+        ("dp" | "xskill", Some(dir)) => {
+            let p = h2r_train::dp::DpPolicy::load(dir).map_err(|e| MakePolicyError::Load(format!("{e:#}")))?;
+            if p.name() != name {
+                let what = if p.name() == "xskill" {
+                    "XSkill's skill-conditioned policy"
+                } else {
+                    "Diffusion Policy with an instruction"
+                };
+                return Err(MakePolicyError::Load(format!(
+                    "--checkpoint {}: {what}, which is `--policy {}`",
+                    dir.display(),
+                    p.name()
+                )));
+            }
+            Ok(Box::new(p))
+        }
         ("h2r-knn", Some(dir)) => h2r_train::knn::KnnPolicy::load(dir)
             .map(|p| Box::new(p) as Box<dyn Policy>)
             .map_err(|e| MakePolicyError::Load(format!("{e:#}"))),

@@ -29,7 +29,12 @@ pub struct DpConfig {
     pub keypoints: usize,
     /// The image feature's width (LeRobot: 64).
     pub image_feature: usize,
-    pub text: TextEncoderConfig,
+    /// The instruction's encoder (the paper's DP); absent for XSkill's policy, whose goal is a
+    /// skill vector of width `skill` instead.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub text: Option<TextEncoderConfig>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub skill: Option<usize>,
     pub unet: Unet1dConfig,
     /// Observation steps read (the current and earlier ones).
     pub n_obs: usize,
@@ -52,7 +57,8 @@ impl DpConfig {
             resnet: ResNetConfig { stem: 32, stages: vec![32, 64, 128, 256], blocks: 2 },
             keypoints: 32,
             image_feature: 64,
-            text: TextEncoderConfig::cpu(),
+            text: Some(TextEncoderConfig::cpu()),
+            skill: None,
             unet: Unet1dConfig::cpu(),
             n_obs: 2,
             horizon: 16,
@@ -67,9 +73,9 @@ impl DpConfig {
                 rescale_zero_snr: false,
                 prediction_type: PredictionType::Epsilon,
                 timestep_spacing: TimestepSpacing::Leading,
-                // The public code clips x₀ to [−1, 1], its actions being min-max scaled there;
-                // ours are standardised (positions reach several deviations), so no clip.
-                clip_sample: None,
+                // The public code clips x₀ to [−1, 1], its actions being min-max scaled there (the
+                // training crate scales the targets so).
+                clip_sample: Some(1.0),
             },
             inference_steps: 10,
             kernels: Kernels::Fast,
@@ -93,7 +99,7 @@ impl DpConfig {
             resnet: ResNetConfig::tiny(),
             keypoints: 4,
             image_feature: 8,
-            text: TextEncoderConfig::tiny(),
+            text: Some(TextEncoderConfig::tiny()),
             unet: Unet1dConfig::tiny(),
             horizon: 8,
             n_action: 4,
@@ -114,7 +120,19 @@ impl DpConfig {
     /// The UNet's global condition width.
     #[must_use]
     pub fn global_cond(&self) -> usize {
-        (self.image_feature + self.state_dim) * self.n_obs + self.text.out_dim
+        self.obs_dim() + self.text.as_ref().map_or(0, |t| t.out_dim) + self.skill.unwrap_or(0)
+    }
+
+    /// The observation part of the global condition: image feature and state per step.
+    #[must_use]
+    pub fn obs_dim(&self) -> usize {
+        (self.image_feature + self.state_dim) * self.n_obs
+    }
+
+    /// XSkill's policy: this backbone with a skill vector of width `skill` for the instruction.
+    #[must_use]
+    pub fn with_skill(self, skill: usize) -> Self {
+        Self { text: None, skill: Some(skill), ..self }
     }
 }
 
@@ -159,7 +177,7 @@ pub struct DiffusionPolicy {
     pub backbone: ResNet,
     pub pool: SpatialSoftmax,
     pub image_out: Linear,
-    pub text: TextEncoder,
+    pub text: Option<TextEncoder>,
     pub unet: ConditionalUnet1d,
     pub schedule: NoiseSchedule,
 }
@@ -172,23 +190,46 @@ impl DiffusionPolicy {
         let backbone = ResNet::new(&cfg.resnet, cfg.kernels, vb.pp("rgb_encoder.backbone"))?;
         let pool = SpatialSoftmax::new(vb.pp("rgb_encoder.pool"), cfg.resnet.out_channels(), cfg.keypoints)?;
         let image_out = Linear::new(vb.pp("rgb_encoder.out"), 2 * cfg.keypoints, cfg.image_feature)?;
-        let text = TextEncoder::new(&cfg.text, cfg.kernels, vb.pp("text_encoder"))?;
+        if cfg.text.is_some() == cfg.skill.is_some() {
+            bail!("diffusion policy: its goal is either an instruction ([text]) or a skill (skill), one of them");
+        }
+        let text = cfg.text.as_ref().map(|t| TextEncoder::new(t, cfg.kernels, vb.pp("text_encoder"))).transpose()?;
         let unet = ConditionalUnet1d::new(&cfg.unet, cfg.action_dim, cfg.global_cond(), vb.pp("unet"))?;
         let schedule = NoiseSchedule::new(&cfg.schedule)?;
         Ok(Self { cfg: cfg.clone(), backbone, pool, image_out, text, unet, schedule })
     }
 
-    /// Robot images `[B·n_obs, 3, H, W]` in [0, 1] (each sample's steps oldest first), states
-    /// `[B, n_obs, state_dim]` and one instruction per sample → the global condition `[B, G]`.
-    pub fn condition(&self, images: &Tensor, states: &Tensor, texts: &[&str]) -> Result<Tensor> {
-        let b = texts.len();
+    /// Robot images `[B·n_obs, 3, H, W]` in [0, 1] (each sample's steps oldest first) and states
+    /// `[B, n_obs, state_dim]` → the observation feature `[B, obs_dim]`.
+    pub fn observe(&self, images: &Tensor, states: &Tensor) -> Result<Tensor> {
+        let b = states.dim(0)?;
         let k = self.cfg.kernels;
         let f = self.pool.forward(&self.backbone.forward(images)?, k)?;
         let f = self.image_out.forward(&f, k)?.relu()?;
         let f = f.reshape((b, self.cfg.n_obs, self.cfg.image_feature))?;
-        let obs = Tensor::cat(&[&f, states], D::Minus1)?.reshape((b, ()))?;
-        let t = self.text.encode_all(texts)?;
-        Tensor::cat(&[&obs, &t], D::Minus1)
+        Tensor::cat(&[&f, states], D::Minus1)?.reshape((b, ()))
+    }
+
+    /// The global condition `[B, G]` of observation features and one instruction per sample.
+    pub fn condition_text(&self, obs: &Tensor, texts: &[&str]) -> Result<Tensor> {
+        let Some(enc) = &self.text else { bail!("diffusion policy: this one reads a skill, not an instruction") };
+        if texts.len() != obs.dim(0)? {
+            bail!("diffusion policy: {} texts for {} observations", texts.len(), obs.dim(0)?);
+        }
+        Tensor::cat(&[obs, &enc.encode_all(texts)?], D::Minus1)
+    }
+
+    /// The global condition `[B, G]` of observation features and skill vectors `[B, skill]`.
+    pub fn condition_skill(&self, obs: &Tensor, skill: &Tensor) -> Result<Tensor> {
+        if self.cfg.skill != Some(skill.dim(D::Minus1)?) {
+            bail!("diffusion policy: a skill of width {:?}, got {:?}", self.cfg.skill, skill.dims());
+        }
+        Tensor::cat(&[obs, skill], D::Minus1)
+    }
+
+    /// [`Self::observe`] then [`Self::condition_text`].
+    pub fn condition(&self, images: &Tensor, states: &Tensor, texts: &[&str]) -> Result<Tensor> {
+        self.condition_text(&self.observe(images, states)?, texts)
     }
 
     /// The ε-prediction loss of clean action sequences `[B, horizon, action_dim]`, timesteps and

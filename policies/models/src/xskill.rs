@@ -8,6 +8,7 @@
 //!   then a transformer over [a learned representation token, the frame tokens + sinusoidal
 //!   positions]; the representation token's output, L2-normalised.
 //! - Prototypes: a linear map without bias whose rows are L2-normalised before use.
+//!
 //! One change: our transformer layers' MLP is 4× the width (XSkill's: 512 at width 256).
 
 use candle_core::{bail, Device, Result, Tensor, D};
@@ -19,8 +20,10 @@ use serde::{Deserialize, Serialize};
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct XSkillConfig {
-    /// The CNN's widths (XSkill: 32, 64, 64).
+    /// The CNN's widths (XSkill: 32, 64, 64), kernels (8, 4, 3) and strides (4, 2, 1).
     pub cnn: [usize; 3],
+    pub cnn_kernels: [usize; 3],
+    pub cnn_strides: [usize; 3],
     /// Token width of the temporal transformer and the skill representation (XSkill: 256).
     pub width: usize,
     pub layers: usize,
@@ -41,6 +44,8 @@ impl XSkillConfig {
     pub fn cpu() -> Self {
         Self {
             cnn: [32, 64, 64],
+            cnn_kernels: [8, 4, 3],
+            cnn_strides: [4, 2, 1],
             width: 256,
             layers: 4,
             heads: 4,
@@ -54,7 +59,16 @@ impl XSkillConfig {
 
     #[must_use]
     pub fn tiny() -> Self {
-        Self { cnn: [8, 8, 8], width: 16, layers: 1, heads: 2, prototypes: 4, ..Self::cpu() }
+        Self {
+            cnn: [8, 8, 8],
+            cnn_kernels: [4, 3, 3],
+            cnn_strides: [2, 2, 1],
+            width: 16,
+            layers: 1,
+            heads: 2,
+            prototypes: 4,
+            ..Self::cpu()
+        }
     }
 }
 
@@ -71,25 +85,27 @@ pub struct SkillEncoder {
     pub size: (usize, usize),
 }
 
-fn conv_out(n: usize, k: usize, s: usize) -> usize {
-    (n - k) / s + 1
+/// The CNN's output side for an input side of `n` (None where it shrinks to nothing).
+fn cnn_out(cfg: &XSkillConfig, n: usize) -> Option<usize> {
+    cfg.cnn_kernels.iter().zip(&cfg.cnn_strides).try_fold(n, |n, (&k, &s)| (n >= k && s > 0).then(|| (n - k) / s + 1))
 }
 
 impl SkillEncoder {
     /// For frames of `width` × `height`.
     pub fn new(cfg: &XSkillConfig, (width, height): (usize, usize), vb: VarBuilder) -> Result<Self> {
         let [a, b, c] = cfg.cnn;
-        if width < 36 || height < 36 {
-            bail!("xskill: frames of at least 36×36 (the CNN's receptive field), got {width}×{height}");
-        }
-        let (w, h) = (
-            conv_out(conv_out(conv_out(width, 8, 4), 4, 2), 3, 1),
-            conv_out(conv_out(conv_out(height, 8, 4), 4, 2), 3, 1),
-        );
+        let (Some(w), Some(h)) = (cnn_out(cfg, width), cnn_out(cfg, height)) else {
+            bail!(
+                "xskill: frames of {width}×{height} are smaller than the CNN's receptive field (kernels {:?}, strides {:?})",
+                cfg.cnn_kernels,
+                cfg.cnn_strides
+            );
+        };
+        let (k, st) = (cfg.cnn_kernels, cfg.cnn_strides);
         let convs = [
-            Conv2d::new(vb.pp("cnn.0"), 3, a, 8, 4, 0)?,
-            Conv2d::new(vb.pp("cnn.2"), a, b, 4, 2, 0)?,
-            Conv2d::new(vb.pp("cnn.4"), b, c, 3, 1, 0)?,
+            Conv2d::new(vb.pp("cnn.0"), 3, a, k[0], st[0], 0)?,
+            Conv2d::new(vb.pp("cnn.2"), a, b, k[1], st[1], 0)?,
+            Conv2d::new(vb.pp("cnn.4"), b, c, k[2], st[2], 0)?,
         ];
         let layers = (0..cfg.layers)
             .map(|i| TransformerLayer::new(vb.pp("transformer").pp(i), cfg.width, cfg.heads))
@@ -165,12 +181,104 @@ impl SkillEncoder {
     }
 }
 
+/// XSkill's Skill Alignment Transformer (`TorchTransformerProtoPredictor`): from the policy's
+/// observation feature and a demonstration's skill sequence it predicts the skill to execute now.
+/// Tokens: [Linear(observation feature) ; the demonstration's skill representations], scaled by
+/// √width, plus sinusoidal positions; the first token's output through a linear map.
+#[derive(Clone, Debug)]
+pub struct SkillPredictor {
+    pub encoder: Linear,
+    pub layers: Vec<TransformerLayer>,
+    pub decoder: Linear,
+    pub width: usize,
+    pub kernels: Kernels,
+}
+
+/// The Skill Alignment Transformer's settings.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SkillPredictorConfig {
+    /// Token width, the skill representation's (256).
+    pub width: usize,
+    /// Layers (XSkill: 16; the `cpu` preset: 4) and heads (4).
+    pub layers: usize,
+    pub heads: usize,
+    /// Skill tokens of the demonstration read (XSkill: 100 frames drawn; `cpu`: 50).
+    pub snap: usize,
+}
+
+impl SkillPredictorConfig {
+    #[must_use]
+    pub fn cpu() -> Self {
+        Self { width: 256, layers: 4, heads: 4, snap: 50 }
+    }
+
+    #[must_use]
+    pub fn tiny() -> Self {
+        Self { width: 16, layers: 1, heads: 2, snap: 6 }
+    }
+}
+
+impl SkillPredictor {
+    pub fn new(cfg: &SkillPredictorConfig, obs_dim: usize, kernels: Kernels, vb: VarBuilder) -> Result<Self> {
+        let layers = (0..cfg.layers)
+            .map(|i| TransformerLayer::new(vb.pp("transformer").pp(i), cfg.width, cfg.heads))
+            .collect::<Result<Vec<_>>>()?;
+        Ok(Self {
+            encoder: Linear::new(vb.pp("encoder"), obs_dim, cfg.width)?,
+            layers,
+            decoder: Linear::new(vb.pp("decoder"), cfg.width, cfg.width)?,
+            width: cfg.width,
+            kernels,
+        })
+    }
+
+    /// Observation features `[B, obs_dim]` and skill sequences `[B, S, width]` → `[B, width]`.
+    pub fn forward(&self, obs: &Tensor, snap: &Tensor) -> Result<Tensor> {
+        let (b, s, w) = snap.dims3()?;
+        if w != self.width || obs.dim(0)? != b {
+            bail!(
+                "skill predictor: skills [{}, S, {}], got {:?} for observations {:?}",
+                obs.dim(0)?,
+                self.width,
+                snap.dims(),
+                obs.dims()
+            );
+        }
+        let k = self.kernels;
+        let q = self.encoder.forward(obs, k)?.unsqueeze(1)?;
+        let x = (Tensor::cat(&[&q, snap], 1)? * (w as f64).sqrt())?;
+        let mut x = x.broadcast_add(&sinusoidal_positions(s + 1, w, snap.device())?)?;
+        for l in &self.layers {
+            x = l.forward(&x, k)?;
+        }
+        self.decoder.forward(&x.narrow(1, 0, 1)?.squeeze(1)?, k)
+    }
+}
+
 /// The time-contrastive loss (InfoNCE): each anchor `[B, D]` against its positive `[B, D]` and its
 /// negatives `[B, M, D]`, cosine similarities over `temperature`.
 pub fn tcn_loss(anchor: &Tensor, positive: &Tensor, negatives: &Tensor, temperature: f64) -> Result<Tensor> {
     let pos = (anchor * positive)?.sum_keepdim(D::Minus1)?;
     let neg = negatives.matmul(&anchor.unsqueeze(2)?)?.squeeze(2)?;
     let logits = (Tensor::cat(&[&pos, &neg], 1)? / temperature)?;
+    let logp = candle_nn::ops::log_softmax(&logits, D::Minus1)?;
+    logp.narrow(1, 0, 1)?.mean_all()?.neg()
+}
+
+/// The time-contrastive loss with a pool of candidate negatives: each anchor `[N, D]` against its
+/// positive `[N, D]` and the rows of `pool` `[M, D]` that `mask` `[N, M]` admits (0 admits, a
+/// large negative number excludes: XSkill draws negatives from the same video, far in time).
+pub fn tcn_loss_masked(
+    anchor: &Tensor,
+    positive: &Tensor,
+    pool: &Tensor,
+    mask: &Tensor,
+    temperature: f64,
+) -> Result<Tensor> {
+    let pos = (anchor * positive)?.sum_keepdim(D::Minus1)?;
+    let neg = anchor.matmul(&pool.t()?)?;
+    let logits = Tensor::cat(&[&(pos / temperature)?, &((neg / temperature)? + mask)?], 1)?;
     let logp = candle_nn::ops::log_softmax(&logits, D::Minus1)?;
     logp.narrow(1, 0, 1)?.mean_all()?.neg()
 }
@@ -228,6 +336,25 @@ mod tests {
         assert_eq!(e.scores(&z).unwrap().dims(), &[3, 32]);
         let bad = Tensor::zeros((1, 2, 3, 64, 100), candle_core::DType::F32, &dev).unwrap();
         assert!(e.encode(&bad).unwrap_err().to_string().contains("xskill"));
+    }
+
+    #[test]
+    fn the_masked_time_contrastive_loss_reads_only_the_admitted_negatives() {
+        let dev = Device::Cpu;
+        let mut rng = Rng::new(9);
+        let unit = |r: &mut Rng, n: usize| l2_normalise(&r.randn(&[n, 8], &dev).unwrap()).unwrap();
+        let (a, p, pool) = (unit(&mut rng, 3), unit(&mut rng, 3), unit(&mut rng, 5));
+        // Anchor i admits pool rows i and i + 2 only.
+        let mask: Vec<f32> =
+            (0..3).flat_map(|i| (0..5).map(move |j| if j == i || j == i + 2 { 0.0 } else { -1e4 })).collect();
+        let mask = Tensor::from_vec(mask, (3, 5), &dev).unwrap();
+        let got = tcn_loss_masked(&a, &p, &pool, &mask, 0.1).unwrap().to_scalar::<f32>().unwrap();
+        let negs: Vec<Tensor> = (0..3)
+            .map(|i| Tensor::cat(&[pool.narrow(0, i, 1).unwrap(), pool.narrow(0, i + 2, 1).unwrap()], 0).unwrap())
+            .collect();
+        let negs = Tensor::stack(&negs, 0).unwrap();
+        let want = tcn_loss(&a, &p, &negs, 0.1).unwrap().to_scalar::<f32>().unwrap();
+        assert!((got - want).abs() < 1e-4, "{got} vs {want}");
     }
 
     #[test]

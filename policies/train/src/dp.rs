@@ -10,6 +10,9 @@
 //!   paraphrases (`assets/instructions.toml`), drawn per sample; scoring reads held-out ones.
 //! - **Images**: 112×64, a random crop of 100×56 in training and the centre crop when acting
 //!   (Chi et al.'s crop augmentation).
+//! - **Targets** are the encoded actions ([`crate::actions`]) min-max scaled to [−1, 1] per
+//!   dimension over the training set ([`TargetScale`]), as the public code scales them; the
+//!   sampler clips x₀ to that range.
 //! - **Training**: DDPM ε-loss, AdamW (0.95, 0.999) with warm-up and cosine decay, checkpoints
 //!   with exact resume, validation loss and the offline action error of sampled sequences; the
 //!   export is the checkpoint with the lowest validation position error (as Human2Robot's
@@ -24,6 +27,7 @@ use candle_core::{Device, Tensor};
 use candle_nn::{Optimizer, ParamsAdamW};
 use h2r_data::frames::resize_area;
 use h2r_models::dp::{DiffusionPolicy, DpConfig};
+use h2r_models::xskill::{SkillEncoder, SkillPredictor, SkillPredictorConfig};
 use h2r_nn::optim::FusedAdamW;
 use h2r_nn::{Rng, VarStore};
 use h2r_policy::{
@@ -37,6 +41,7 @@ use crate::decoder::vector_rows;
 use crate::frames::{to_tensor, FrameSet};
 use crate::provenance::{check_dataset, committed_scenes};
 use crate::vpm::{clip_grads, dataset_meta, truncate_log, warmup_cosine, weights_file, OnCheckpoint, TrainSummary};
+use crate::xskill::{spread_starts, Side, SkillRunConfig};
 
 /// Optimisation and data settings.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -123,8 +128,73 @@ pub struct DpRunConfig {
     pub crop_width: usize,
     pub crop_height: usize,
     pub actions: ActionNorm,
+    /// The min-max scale of the encoded targets to [−1, 1], fitted on the training set (Chi et
+    /// al. and LeRobot scale DP's actions so; the sampler clips x₀ there).
+    pub target_scale: TargetScale,
+    /// XSkill's policy: the frozen skill encoder whose skills condition it, and its Skill
+    /// Alignment Transformer; absent for the paper's DP (an instruction).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub skills: Option<SkillsRef>,
     pub dp: DpConfig,
     pub train: DpTrainConfig,
+}
+
+/// The skill encoder (`h2r train skills`) an XSkill policy reads: its folder, the FNV-1a of its
+/// weights, and the policy's skill predictor.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SkillsRef {
+    pub path: String,
+    pub hash: String,
+    pub predictor: SkillPredictorConfig,
+}
+
+/// The parameters' prefix of XSkill's skill predictor in a policy checkpoint.
+pub const PREDICTOR_PREFIX: &str = "skill_predictor";
+
+/// Per dimension of the encoded actions, the training set's range; `scale` maps it to [−1, 1].
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TargetScale {
+    pub min: [f32; ACTION_DIM],
+    pub max: [f32; ACTION_DIM],
+}
+
+impl TargetScale {
+    /// The least and greatest value of each dimension of `rows`; a range under 0.02 is widened to
+    /// 0.02 about its centre (a dimension that never moves is not blown up).
+    #[must_use]
+    pub fn fit<'a>(rows: impl Iterator<Item = &'a [f32; ACTION_DIM]>) -> Self {
+        let (mut min, mut max) = ([f32::INFINITY; ACTION_DIM], [f32::NEG_INFINITY; ACTION_DIM]);
+        for r in rows {
+            for i in 0..ACTION_DIM {
+                min[i] = min[i].min(r[i]);
+                max[i] = max[i].max(r[i]);
+            }
+        }
+        for i in 0..ACTION_DIM {
+            if !min[i].is_finite() || !max[i].is_finite() {
+                (min[i], max[i]) = (-1.0, 1.0);
+            } else if max[i] - min[i] < 0.02 {
+                let c = 0.5 * (min[i] + max[i]);
+                (min[i], max[i]) = (c - 0.01, c + 0.01);
+            }
+        }
+        Self { min, max }
+    }
+
+    #[must_use]
+    pub fn scale(&self, a: &[f32; ACTION_DIM]) -> [f32; ACTION_DIM] {
+        std::array::from_fn(|i| 2.0 * (a[i] - self.min[i]) / (self.max[i] - self.min[i]) - 1.0)
+    }
+
+    /// The inverse of [`Self::scale`], over rows of `ACTION_DIM` in place.
+    pub fn unscale(&self, a: &mut [f32]) {
+        for (j, v) in a.iter_mut().enumerate() {
+            let i = j % ACTION_DIM;
+            *v = (*v + 1.0) * 0.5 * (self.max[i] - self.min[i]) + self.min[i];
+        }
+    }
 }
 
 impl DpRunConfig {
@@ -152,6 +222,8 @@ pub struct DpArgs {
     /// Each task's training texts, its canonical instruction first (the caller reads them from the
     /// task files and `assets/instructions.toml`: this crate knows no tasks).
     pub texts: std::collections::BTreeMap<String, Vec<String>>,
+    /// XSkill's policy: the skill encoder folder (`h2r train skills`) in place of the instruction.
+    pub skills: Option<PathBuf>,
 }
 
 /// One split in memory: per episode its frames, encoded states and targets, task name.
@@ -162,6 +234,44 @@ struct Split {
     actions: Vec<Vec<[f32; ACTION_DIM]>>,
     tasks: Vec<String>,
     index: Vec<(usize, usize)>,
+    /// XSkill: per episode the skill of the robot window at each sample start (`[n, W]`, row
+    /// s / start_stride) and the demonstration's skill sequence (`[snap, W]`).
+    skills: Option<Vec<(Tensor, Tensor)>>,
+}
+
+/// Which video a split's demonstration skills come from: the robot's own in training (XSkill's),
+/// the human one for validation (as when scored).
+#[derive(Clone, Copy)]
+enum SnapFrom {
+    Robot,
+    Human,
+}
+
+/// The skills of a split's episodes (see [`Split::skills`]).
+fn split_skills(
+    split: &Split,
+    enc: &SkillEncoder,
+    scfg: &SkillRunConfig,
+    snap: usize,
+    start_stride: usize,
+    from: SnapFrom,
+) -> Result<Vec<(Tensor, Tensor)>> {
+    split
+        .frames
+        .episodes
+        .iter()
+        .map(|ep| {
+            let starts: Vec<usize> = (0..ep.len).step_by(start_stride).collect();
+            let current = crate::xskill::encode_video(enc, scfg, ep, Side::Robot, &starts)?;
+            let side = match from {
+                SnapFrom::Robot => Side::Robot,
+                SnapFrom::Human => Side::Human,
+            };
+            let snap =
+                crate::xskill::encode_video(enc, scfg, ep, side, &spread_starts(ep.len, snap, scfg.train.stride))?;
+            Ok((current, snap))
+        })
+        .collect()
 }
 
 fn episode_task(root: &Path, episode: u32) -> Result<String> {
@@ -176,7 +286,8 @@ fn episode_task(root: &Path, episode: u32) -> Result<String> {
 
 fn load_split(root: &Path, frames: FrameSet, norm: &ActionNorm, start_stride: usize) -> Result<Split> {
     let rows = vector_rows(root)?;
-    let mut s = Split { states: Vec::new(), actions: Vec::new(), tasks: Vec::new(), index: Vec::new(), frames };
+    let mut s =
+        Split { states: Vec::new(), actions: Vec::new(), tasks: Vec::new(), index: Vec::new(), frames, skills: None };
     for (pos, ep) in s.frames.episodes.iter().enumerate() {
         let (st, ac) = &rows[pos];
         if st.len() != ep.len {
@@ -205,6 +316,8 @@ struct Batch {
     states: Tensor,
     texts: Vec<String>,
     targets: Tensor,
+    /// XSkill: the samples' current skills `[B, W]` and demonstration skills `[B, snap, W]`.
+    skills: Option<(Tensor, Tensor)>,
 }
 
 /// Samples `picks` of a split; `rng` draws the crops and texts (`None`: centre crops, canonical
@@ -222,6 +335,7 @@ fn make_batch(
     let mut states = Vec::new();
     let mut targets = Vec::new();
     let mut out_texts = Vec::new();
+    let (mut current, mut snaps) = (Vec::new(), Vec::new());
     let mut rng = rng;
     for &(e, s) in picks {
         let ep = &split.frames.episodes[e];
@@ -238,16 +352,22 @@ fn make_batch(
             states.extend_from_slice(&split.states[e][f]);
         }
         for j in 0..horizon {
-            targets.extend_from_slice(&split.actions[e][(s + (j + 1) * stride).min(last)]);
+            targets.extend_from_slice(&cfg.target_scale.scale(&split.actions[e][(s + (j + 1) * stride).min(last)]));
         }
         out_texts.push(texts.draw(&split.tasks[e], rng.as_deref_mut())?.to_string());
+        if let Some(sk) = &split.skills {
+            current.push(sk[e].0.narrow(0, s / cfg.train.start_stride, 1)?);
+            snaps.push(sk[e].1.unsqueeze(0)?);
+        }
     }
     let b = picks.len();
+    let skills = if split.skills.is_some() { Some((Tensor::cat(&current, 0)?, Tensor::cat(&snaps, 0)?)) } else { None };
     Ok(Batch {
         images: Tensor::cat(&imgs, 0)?,
         states: Tensor::from_vec(states, (b, n_obs, ACTION_DIM), &dev)?,
         texts: out_texts,
         targets: Tensor::from_vec(targets, (b, horizon, ACTION_DIM), &dev)?,
+        skills,
     })
 }
 
@@ -282,6 +402,7 @@ impl TextPool {
 
 fn action_error(
     dp: &DiffusionPolicy,
+    predictor: Option<&SkillPredictor>,
     split: &Split,
     picks: &[(usize, usize)],
     cfg: &DpRunConfig,
@@ -290,15 +411,48 @@ fn action_error(
     let mut sums = crate::decoder::ErrorSums::default();
     for (b, group) in picks.chunks(16).enumerate() {
         let batch = make_batch(split, group, cfg, texts, None)?;
-        let t: Vec<&str> = batch.texts.iter().map(String::as_str).collect();
-        let cond = dp.condition(&batch.images, &batch.states, &t)?;
+        let cond = sampling_condition(dp, predictor, &batch)?;
         let a = dp.sample(&cond, &mut Rng::derive(cfg.train.seed, &["dp-val-sample", &b.to_string()]))?;
         // The executed part only: the first n_action targets.
-        let a = a.narrow(1, 0, cfg.dp.n_action)?.flatten_all()?.to_vec1::<f32>()?;
-        let tg = batch.targets.narrow(1, 0, cfg.dp.n_action)?.flatten_all()?.to_vec1::<f32>()?;
+        let mut a = a.narrow(1, 0, cfg.dp.n_action)?.flatten_all()?.to_vec1::<f32>()?;
+        let mut tg = batch.targets.narrow(1, 0, cfg.dp.n_action)?.flatten_all()?.to_vec1::<f32>()?;
+        cfg.target_scale.unscale(&mut a);
+        cfg.target_scale.unscale(&mut tg);
         sums.add(&a, &tg, &cfg.actions);
     }
     Ok(sums.mean())
+}
+
+/// The condition a policy samples from: the instruction, or (XSkill) the skill its predictor reads
+/// off the observation and the demonstration's skills.
+fn sampling_condition(dp: &DiffusionPolicy, predictor: Option<&SkillPredictor>, b: &Batch) -> Result<Tensor> {
+    let obs = dp.observe(&b.images, &b.states)?;
+    match (predictor, &b.skills) {
+        (Some(p), Some((_, snap))) => Ok(dp.condition_skill(&obs, &p.forward(&obs, snap)?)?),
+        (None, _) => {
+            let t: Vec<&str> = b.texts.iter().map(String::as_str).collect();
+            Ok(dp.condition_text(&obs, &t)?)
+        }
+        (Some(_), None) => bail!("an XSkill batch without skills"),
+    }
+}
+
+/// The training loss of a batch: DDPM's ε-loss, and for XSkill (conditioned on the sample's own
+/// skill) plus the skill predictor's squared error (XSkill's sum).
+fn batch_loss(dp: &DiffusionPolicy, predictor: Option<&SkillPredictor>, b: &Batch, rng: &mut Rng) -> Result<Tensor> {
+    let obs = dp.observe(&b.images, &b.states)?;
+    match (predictor, &b.skills) {
+        (Some(p), Some((skill, snap))) => {
+            let cond = dp.condition_skill(&obs, skill)?;
+            let pred = p.forward(&obs, snap)?;
+            Ok((dp.loss(&cond, &b.targets, rng)? + (pred - skill)?.sqr()?.mean_all()?)?)
+        }
+        (None, _) => {
+            let t: Vec<&str> = b.texts.iter().map(String::as_str).collect();
+            Ok(dp.loss(&dp.condition_text(&obs, &t)?, &b.targets, rng)?)
+        }
+        (Some(_), None) => bail!("an XSkill batch without skills"),
+    }
 }
 
 /// Trains (or resumes) Diffusion Policy.
@@ -306,7 +460,26 @@ pub fn train_dp(args: &DpArgs, on_checkpoint: OnCheckpoint) -> Result<TrainSumma
     let started = Instant::now();
     let dev = Device::Cpu;
     h2r_nn::keep_large_allocations();
-    let dp_cfg = DpConfig::preset(&args.preset).map_err(|e| anyhow::anyhow!("--preset: {e}"))?;
+    let mut dp_cfg = DpConfig::preset(&args.preset).map_err(|e| anyhow::anyhow!("--preset: {e}"))?;
+    let skills = match &args.skills {
+        Some(dir) => {
+            let (enc, scfg, hash) = crate::xskill::load_skills(dir)?;
+            let predictor =
+                if args.preset == "tiny" { SkillPredictorConfig::tiny() } else { SkillPredictorConfig::cpu() };
+            if predictor.width != scfg.xskill.width {
+                bail!(
+                    "--skills {}: skills of width {}, the preset's skill predictor reads {}",
+                    dir.display(),
+                    scfg.xskill.width,
+                    predictor.width
+                );
+            }
+            dp_cfg = dp_cfg.with_skill(scfg.xskill.width);
+            Some((enc, scfg, SkillsRef { path: dir.display().to_string(), hash, predictor }))
+        }
+        None => None,
+    };
+    let model = if skills.is_some() { "xskill" } else { "dp" };
     let geometry = h2r_models::vpm::VpmConfig::preset(&args.preset).map_err(|e| anyhow::anyhow!("--preset: {e}"))?;
     let mut train = DpTrainConfig::preset(&args.preset);
     if let Some(v) = args.steps {
@@ -336,19 +509,41 @@ pub fn train_dp(args: &DpArgs, on_checkpoint: OnCheckpoint) -> Result<TrainSumma
     let rows = vector_rows(&args.dataset)?;
     let norm = ActionNorm::fit(rows.iter().flat_map(|(_, a)| a.iter().map(Vec::as_slice)));
     drop(rows);
+    let mut train_split = load_split(&args.dataset, train_frames, &norm, train.start_stride)?;
+    let mut val_split = load_split(&args.validation, val_frames, &norm, train.start_stride)?;
+    if let Some((enc, scfg, r)) = &skills {
+        if (scfg.width, scfg.height) != (width, height) {
+            bail!(
+                "the skill encoder reads frames of {}×{}, this preset's are {width}×{height}",
+                scfg.width,
+                scfg.height
+            );
+        }
+        if args.progress {
+            eprintln!(
+                "encoding the skills of {} + {} episodes",
+                train_split.frames.episodes.len(),
+                val_split.frames.episodes.len()
+            );
+        }
+        let n = r.predictor.snap;
+        train_split.skills = Some(split_skills(&train_split, enc, scfg, n, train.start_stride, SnapFrom::Robot)?);
+        val_split.skills = Some(split_skills(&val_split, enc, scfg, n, train.start_stride, SnapFrom::Human)?);
+    }
+    let target_scale = TargetScale::fit(train_split.actions.iter().flatten());
     let cfg = DpRunConfig {
-        model: "dp".into(),
+        model: model.into(),
         preset: args.preset.clone(),
         width,
         height,
         crop_width,
         crop_height,
         actions: norm.clone(),
+        target_scale,
+        skills: skills.as_ref().map(|s| s.2.clone()),
         dp: dp_cfg,
         train,
     };
-    let train_split = load_split(&args.dataset, train_frames, &norm, cfg.train.start_stride)?;
-    let val_split = load_split(&args.validation, val_frames, &norm, cfg.train.start_stride)?;
     if train_split.index.is_empty() || val_split.index.is_empty() {
         bail!("no samples: the datasets are empty");
     }
@@ -385,6 +580,18 @@ pub fn train_dp(args: &DpArgs, on_checkpoint: OnCheckpoint) -> Result<TrainSumma
     };
     let params = VarStore::new(cfg.train.seed, &dev);
     let dp = DiffusionPolicy::new(&cfg.dp, params.var_builder())?;
+    let predictor = cfg
+        .skills
+        .as_ref()
+        .map(|r| {
+            SkillPredictor::new(
+                &r.predictor,
+                cfg.dp.obs_dim(),
+                cfg.dp.kernels,
+                params.var_builder().pp(PREDICTOR_PREFIX),
+            )
+        })
+        .transpose()?;
     let mut opt = FusedAdamW::new(
         params.trainable_vars(),
         ParamsAdamW {
@@ -416,7 +623,7 @@ pub fn train_dp(args: &DpArgs, on_checkpoint: OnCheckpoint) -> Result<TrainSumma
         .collect();
     let meta = |state: &TrainState, wall: f64, errors: &[serde_json::Value]| {
         serde_json::json!({
-            "model": "dp",
+            "model": model,
             "preset": cfg.preset,
             "step": state.step,
             "steps": cfg.train.steps,
@@ -438,11 +645,7 @@ pub fn train_dp(args: &DpArgs, on_checkpoint: OnCheckpoint) -> Result<TrainSumma
     let mut last_loss = f64::NAN;
     let (first_step, started_loop) = (state.step, Instant::now());
     let stop_at = args.stop_after.map_or(cfg.train.steps, |n| (state.step + n).min(cfg.train.steps));
-    let step_loss = |b: &Batch, rng: &mut Rng| -> Result<Tensor> {
-        let t: Vec<&str> = b.texts.iter().map(String::as_str).collect();
-        let cond = dp.condition(&b.images, &b.states, &t)?;
-        Ok(dp.loss(&cond, &b.targets, rng)?)
-    };
+    let step_loss = |b: &Batch, rng: &mut Rng| batch_loss(&dp, predictor.as_ref(), b, rng);
     while state.step < stop_at {
         let s = state.step;
         let lr = warmup_cosine(s, cfg.train.lr, cfg.train.warmup, cfg.train.steps, cfg.train.min_lr_ratio);
@@ -484,7 +687,7 @@ pub fn train_dp(args: &DpArgs, on_checkpoint: OnCheckpoint) -> Result<TrainSumma
                 v += f64::from(step_loss(&batch, &mut rng)?.to_scalar::<f32>()?);
             }
             v /= cfg.train.val_batches.max(1) as f64;
-            let e = action_error(&dp, &val_split, &sampled, &cfg, &texts)?;
+            let e = action_error(&dp, predictor.as_ref(), &val_split, &sampled, &cfg, &texts)?;
             let line = serde_json::json!({"step": state.step, "val_loss": v, "pos_mm": e.pos_mm, "rot_deg": e.rot_deg, "grip_acc": e.grip_acc});
             writeln!(log_file, "{line}")?;
             errors.push(line);
@@ -538,30 +741,76 @@ pub fn train_dp(args: &DpArgs, on_checkpoint: OnCheckpoint) -> Result<TrainSumma
     })
 }
 
-/// A trained DP from its export (or checkpoint) folder.
-pub fn load_dp(dir: &Path) -> Result<(DiffusionPolicy, DpRunConfig)> {
+/// A trained DP (or XSkill policy, with its skill predictor) from its export (or checkpoint)
+/// folder.
+pub fn load_dp(dir: &Path) -> Result<(DiffusionPolicy, Option<SkillPredictor>, DpRunConfig)> {
     let cfg_path = dir.join("config.toml");
     let cfg_path = if cfg_path.exists() { cfg_path } else { dir.join("../../config.toml") };
     let text = std::fs::read_to_string(&cfg_path)
         .with_context(|| format!("--checkpoint {}: no config.toml", dir.display()))?;
     let model = toml::from_str::<toml::Value>(&text).ok().and_then(|v| v.get("model")?.as_str().map(str::to_string));
-    if let Some(m) = model.filter(|m| m != "dp") {
+    if let Some(m) = model.filter(|m| m != "dp" && m != "xskill") {
         bail!("{}: a `{m}` checkpoint, not Diffusion Policy", cfg_path.display());
     }
     let cfg: DpRunConfig = toml::from_str(&text).with_context(|| format!("{}: not a DP config", cfg_path.display()))?;
     let params = VarStore::new(0, &Device::Cpu);
     let dp = DiffusionPolicy::new(&cfg.dp, params.var_builder())?;
+    let predictor = cfg
+        .skills
+        .as_ref()
+        .map(|r| {
+            SkillPredictor::new(
+                &r.predictor,
+                cfg.dp.obs_dim(),
+                cfg.dp.kernels,
+                params.var_builder().pp(PREDICTOR_PREFIX),
+            )
+        })
+        .transpose()?;
     let w = weights_file(dir);
     params
         .load(&w)
         .with_context(|| format!("cannot load {} into the config of {}", w.display(), cfg_path.display()))?;
-    Ok((dp, cfg))
+    Ok((dp, predictor, cfg))
+}
+
+/// The skill encoder an XSkill policy names: its recorded folder, else a sibling folder of the
+/// policy's with the same name (a committed checkpoint moved with it), checked by hash.
+fn find_skills(dir: &Path, r: &SkillsRef) -> Result<(SkillEncoder, SkillRunConfig)> {
+    let named = PathBuf::from(&r.path);
+    let sibling = named.file_name().map(|n| dir.join("..").join(n));
+    let same = |p: &Path| p.canonicalize().ok().is_some_and(|p| dir.canonicalize().is_ok_and(|d| d == p));
+    for p in std::iter::once(named.clone()).chain(sibling).filter(|p| !same(p)) {
+        if p.join("config.toml").exists() {
+            let (enc, cfg, h) = crate::xskill::load_skills(&p)?;
+            if h != r.hash {
+                bail!(
+                    "--checkpoint {}: the policy was trained on the skill encoder with hash {}, and {} gives {h} (another one)",
+                    dir.display(),
+                    r.hash,
+                    p.display()
+                );
+            }
+            return Ok((enc, cfg));
+        }
+    }
+    bail!("--checkpoint {}: its skill encoder {} is not there (nor beside the policy)", dir.display(), named.display())
+}
+
+/// XSkill's parts of a policy: its predictor, the skill encoder and the encoder's run config.
+struct Skills {
+    predictor: SkillPredictor,
+    encoder: SkillEncoder,
+    cfg: SkillRunConfig,
+    /// The episode's demonstration skills `[1, snap, W]` (set at reset).
+    snap: Option<Tensor>,
 }
 
 /// `--policy dp`: reads the robot camera, proprioception and the instruction (a held-out
 /// paraphrase when scored); no human video.
 pub struct DpPolicy {
     dp: DiffusionPolicy,
+    skills: Option<Skills>,
     cfg: DpRunConfig,
     identity: String,
     instruction: String,
@@ -584,10 +833,18 @@ impl DpPolicy {
         if !dir.join("config.toml").exists() {
             bail!("--checkpoint {}: no DP checkpoint here (no config.toml)", dir.display());
         }
-        let (dp, cfg) = load_dp(dir)?;
-        let identity = format!("dp fnv1a:{}", crate::decoder::vpm_hash(dir)?);
+        let (dp, predictor, cfg) = load_dp(dir)?;
+        let skills = match (predictor, &cfg.skills) {
+            (Some(predictor), Some(r)) => {
+                let (encoder, scfg) = find_skills(dir, r)?;
+                Some(Skills { predictor, encoder, cfg: scfg, snap: None })
+            }
+            _ => None,
+        };
+        let identity = format!("{} fnv1a:{}", cfg.model, crate::decoder::vpm_hash(dir)?);
         Ok(Self {
             dp,
+            skills,
             cfg,
             identity,
             instruction: String::new(),
@@ -602,11 +859,26 @@ impl DpPolicy {
 
 impl Policy for DpPolicy {
     fn name(&self) -> &str {
-        "dp"
+        if self.skills.is_some() {
+            "xskill"
+        } else {
+            "dp"
+        }
     }
 
     fn inputs(&self) -> PolicyInputs {
-        PolicyInputs { robot_rgb: true, proprio: true, instruction: true, ..Default::default() }
+        match &self.skills {
+            // XSkill: the human video in place of the instruction; its windows start at multiples
+            // of the skill stride and end there or at the last frame.
+            Some(s) => PolicyInputs {
+                robot_rgb: true,
+                proprio: true,
+                human_video: true,
+                human_video_every: s.cfg.train.stride,
+                ..Default::default()
+            },
+            None => PolicyInputs { robot_rgb: true, proprio: true, instruction: true, ..Default::default() },
+        }
     }
 
     fn reset(
@@ -614,20 +886,45 @@ impl Policy for DpPolicy {
         ctx: &EpisodeContext<'_>,
         _privileged: Option<&PrivilegedEpisode<'_>>,
     ) -> Result<(), PolicyError> {
-        let text = ctx.instruction.ok_or(PolicyError::MissingInput { policy: "dp".into(), input: "instruction" })?;
-        self.instruction = text.to_string();
         self.noise_seed = ctx.noise_seed;
         self.history.clear();
         self.last = None;
+        let snap_n = self.cfg.skills.as_ref().map_or(0, |r| r.predictor.snap);
+        if let Some(sk) = &mut self.skills {
+            let fail = |e: anyhow::Error| PolicyError::Failed { policy: "xskill".into(), message: format!("{e:#}") };
+            let video =
+                ctx.human_video.ok_or(PolicyError::MissingInput { policy: "xskill".into(), input: "human_video" })?;
+            let (w, h) = (sk.cfg.width, sk.cfg.height);
+            let starts = spread_starts(video.len, snap_n, sk.cfg.train.stride);
+            let mut frames = Vec::with_capacity(2 * starts.len());
+            for &t in &starts {
+                for i in [t, crate::xskill::window_end(t, video.len, sk.cfg.span())] {
+                    let f = video.frame(i).ok_or_else(|| PolicyError::Failed {
+                        policy: "xskill".into(),
+                        message: format!("frame {i} of the human video was not rendered"),
+                    })?;
+                    frames.push(resize_area(f, w, h));
+                }
+            }
+            let pairs: Vec<(&[u8], &[u8])> =
+                frames.chunks_exact(2).map(|p| (p[0].as_slice(), p[1].as_slice())).collect();
+            let z = crate::xskill::encode_windows(&sk.encoder, &sk.cfg, &pairs).map_err(fail)?;
+            sk.snap = Some(z.unsqueeze(0).map_err(|e| fail(e.into()))?);
+            self.instruction = "(human video)".into();
+            return Ok(());
+        }
+        let text = ctx.instruction.ok_or(PolicyError::MissingInput { policy: "dp".into(), input: "instruction" })?;
+        self.instruction = text.to_string();
         Ok(())
     }
 
     fn act(&mut self, obs: &Observation<'_>) -> Result<Vec<Action>, PolicyError> {
-        let fail = |e: anyhow::Error| PolicyError::Failed { policy: "dp".into(), message: format!("{e:#}") };
-        let rgb = obs.robot_rgb.ok_or(PolicyError::MissingInput { policy: "dp".into(), input: "robot_rgb" })?;
-        let p = obs.proprio.ok_or(PolicyError::MissingInput { policy: "dp".into(), input: "proprio" })?;
+        let name = self.name().to_string();
+        let fail = |e: anyhow::Error| PolicyError::Failed { policy: name.clone(), message: format!("{e:#}") };
+        let rgb = obs.robot_rgb.ok_or(PolicyError::MissingInput { policy: name.clone(), input: "robot_rgb" })?;
+        let p = obs.proprio.ok_or(PolicyError::MissingInput { policy: name.clone(), input: "proprio" })?;
         if self.instruction.is_empty() {
-            return Err(PolicyError::Failed { policy: "dp".into(), message: "act before reset".into() });
+            return Err(PolicyError::Failed { policy: name.clone(), message: "act before reset".into() });
         }
         let cfg = &self.cfg;
         let image = resize_area(rgb, cfg.width, cfg.height);
@@ -654,10 +951,18 @@ impl Policy for DpPolicy {
             )?;
             let st: Vec<f32> = steps.iter().flat_map(|s| s.1).collect();
             let st = Tensor::from_vec(st, (1, cfg.dp.n_obs, ACTION_DIM), &dev)?;
-            let cond = self.dp.condition(&t, &st, &[self.instruction.as_str()])?;
+            let o = self.dp.observe(&t, &st)?;
+            let cond = match &self.skills {
+                Some(Skills { predictor, snap: Some(snap), .. }) => {
+                    self.dp.condition_skill(&o, &predictor.forward(&o, snap)?)?
+                }
+                Some(_) => bail!("act before reset"),
+                None => self.dp.condition_text(&o, &[self.instruction.as_str()])?,
+            };
             let a =
                 self.dp.sample(&cond, &mut Rng::derive(self.noise_seed, &["dp-actions", &obs.frame.to_string()]))?;
-            let a = a.narrow(1, 0, cfg.dp.n_action)?.flatten_all()?.to_vec1::<f32>()?;
+            let mut a = a.narrow(1, 0, cfg.dp.n_action)?.flatten_all()?.to_vec1::<f32>()?;
+            cfg.target_scale.unscale(&mut a);
             Ok(a.chunks_exact(ACTION_DIM).map(|c| actions::decode(c, &cfg.actions)).collect())
         };
         let targets = run().map_err(fail)?;
@@ -695,5 +1000,34 @@ impl Policy for DpPolicy {
 
     fn checkpoint(&self) -> Option<String> {
         Some(self.identity.clone())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_target_scale_maps_the_training_range_to_minus_one_one_and_back() {
+        let rows = [
+            [0.5, -2.0, 3.0, 1.0, 0.0, 0.0, 0.0, 1.0, 0.0, -1.0],
+            [-1.5, 2.0, 3.0, 0.0, 1.0, 0.0, 0.0, 1.0, 0.0, 1.0],
+            [0.0, 0.0, 3.005, 0.5, 0.5, 0.0, 0.0, 1.0, 0.0, 1.0],
+        ];
+        let s = TargetScale::fit(rows.iter());
+        for r in &rows {
+            let y = s.scale(r);
+            assert!(y.iter().all(|v| (-1.0 - 1e-6..=1.0 + 1e-6).contains(v)), "{y:?}");
+            let mut back = y.to_vec();
+            s.unscale(&mut back);
+            for (a, b) in back.iter().zip(r) {
+                assert!((a - b).abs() < 1e-5, "{back:?} vs {r:?}");
+            }
+        }
+        // Extremes land on ±1; a dimension that barely moves is widened, not blown up.
+        assert!((s.scale(&rows[0])[0] - 1.0).abs() < 1e-6 && (s.scale(&rows[1])[0] + 1.0).abs() < 1e-6);
+        assert!((s.max[2] - s.min[2] - 0.02).abs() < 1e-6);
+        assert!(s.scale(&rows[2])[2].abs() < 0.3);
+        assert!((s.max[5] - s.min[5] - 0.02).abs() < 1e-6 && s.scale(&rows[0])[5].abs() < 1e-6);
     }
 }

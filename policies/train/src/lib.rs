@@ -11,7 +11,9 @@
 //!   training on the frozen VPM (`h2r train decoder`);
 //! - [`policy`]: the trained Human2Robot policy behind the harness's `Policy` seam (`--policy h2r`);
 //! - [`knn`]: its KNN variant (`--policy h2r-knn`, `h2r train index`);
-//! - [`dp`]: the Diffusion Policy baseline with a language condition (`h2r train dp`, `--policy dp`).
+//! - [`dp`]: the Diffusion Policy baseline with a language condition (`h2r train dp`, `--policy dp`),
+//!   and with a skill condition, XSkill's policy (`--skills`, `--policy xskill`);
+//! - [`xskill`]: XSkill's skill discovery on the human and robot videos (`h2r train skills`).
 
 #![forbid(unsafe_code)]
 
@@ -24,3 +26,4 @@ pub mod knn;
 pub mod policy;
 pub mod provenance;
 pub mod vpm;
+pub mod xskill;
