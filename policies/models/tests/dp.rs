@@ -92,3 +92,50 @@ fn a_tiny_batch_is_overfit_end_to_end() {
     }
     assert!(reached, "the loss did not fall to 5 % of its start ({first:?}) in 300 steps");
 }
+
+#[test]
+#[allow(clippy::unwrap_used)]
+fn xskills_policy_a_skill_goal_and_its_predictor_overfit_a_tiny_batch() {
+    // XSkill's policy: the DP backbone with a skill goal in place of the instruction, and the
+    // Skill Alignment Transformer predicting the skill from the observation and a demonstration's
+    // skills; their summed loss falls to 5 % of its start within 300 steps on 8 samples.
+    use h2r_models::xskill::{SkillPredictor, SkillPredictorConfig};
+    let dev = Device::Cpu;
+    let sat = SkillPredictorConfig::tiny();
+    let cfg = DpConfig::tiny().with_skill(sat.width);
+    assert_eq!(cfg.global_cond(), cfg.obs_dim() + sat.width);
+    let vs = VarStore::new(4, &dev);
+    let p = DiffusionPolicy::new(&cfg, vs.var_builder()).unwrap();
+    let pred = SkillPredictor::new(&sat, cfg.obs_dim(), cfg.kernels, vs.var_builder().pp("skill_predictor")).unwrap();
+    let (images, states) = batch(&cfg, 8, (24, 16));
+    let mut rng = Rng::new(8);
+    let snap = rng.randn(&[8, sat.snap, sat.width], &dev).unwrap();
+    let skill = rng.randn(&[8, sat.width], &dev).unwrap().affine(0.5, 0.0).unwrap();
+    let a = rng.randn(&[8, cfg.horizon, cfg.action_dim], &dev).unwrap().affine(0.5, 0.0).unwrap();
+    // Shapes; an instruction is refused by a skill-goal policy, and a skill of the wrong width.
+    let obs = p.observe(&images, &states).unwrap();
+    assert_eq!(pred.forward(&obs, &snap).unwrap().dims(), &[8, sat.width]);
+    assert!(p.condition_text(&obs, &["a"; 8]).unwrap_err().to_string().contains("reads a skill"));
+    assert!(p
+        .condition_skill(&obs, &snap.narrow(1, 0, 1).unwrap().squeeze(1).unwrap().narrow(1, 0, 3).unwrap())
+        .is_err());
+    let both = DpConfig { skill: Some(4), ..DpConfig::tiny() };
+    let e = DiffusionPolicy::new(&both, VarStore::new(0, &dev).var_builder()).unwrap_err().to_string();
+    assert!(e.contains("either an instruction"), "{e}");
+    let mut opt = FusedAdamW::new(vs.vars(), candle_nn::ParamsAdamW { lr: 3e-3, ..Default::default() }).unwrap();
+    let (mut first, mut reached) = (None, false);
+    for _ in 0..300 {
+        let obs = p.observe(&images, &states).unwrap();
+        let l_act = p.loss(&p.condition_skill(&obs, &skill).unwrap(), &a, &mut Rng::new(99)).unwrap();
+        let l_skill = (pred.forward(&obs, &snap).unwrap() - &skill).unwrap().sqr().unwrap().mean_all().unwrap();
+        let loss = (l_act + l_skill).unwrap();
+        opt.backward_step(&loss).unwrap();
+        let l = loss.to_scalar::<f32>().unwrap();
+        let f0 = *first.get_or_insert(l);
+        if l <= 0.05 * f0 {
+            reached = true;
+            break;
+        }
+    }
+    assert!(reached, "the loss did not fall to 5 % of its start ({first:?}) in 300 steps");
+}
