@@ -1,11 +1,12 @@
-//! The CI success-rate regression test of the committed Human2Robot checkpoint
-//! (`assets/checkpoints/h2r_cpu`): 10 episodes each of two seen tasks (seed 0), judged by
-//! `h2r gate --exact` against the committed `regression.jsonl`: no row may drop by the gate's
-//! statistical rule, and since the simulation and the policy are deterministic every episode's
-//! outcome (success, failure, frames, predicates) must equal the file's. A damaged checkpoint (its
-//! action head's output layer zeroed) fails the statistical rule alone.
+//! The CI success-rate regression tests of committed checkpoints: Human2Robot's
+//! (`assets/checkpoints/h2r_cpu`) and the Diffusion Policy baseline's (`assets/checkpoints/dp_cpu`),
+//! 10 episodes each of two seen tasks (seed 0), judged by `h2r gate --exact` against the
+//! checkpoint's committed `regression.jsonl`: no row may drop by the gate's statistical rule, and
+//! since the simulation and the policies are deterministic every episode's outcome (success,
+//! failure, frames, predicates) must equal the file's. A damaged H2R checkpoint (its action head's
+//! output layer zeroed) fails the statistical rule alone.
 //!
-//! After a deliberate change of the checkpoint, rewrite the file with
+//! After a deliberate change of a checkpoint, rewrite its file with
 //! `H2R_WRITE_REGRESSION=1 cargo test --release -p h2r-eval --test h2r_regression`.
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
@@ -16,17 +17,26 @@ use std::process::Command;
 const TASKS: [&str; 2] = ["push_box", "pull_plate"];
 const EPISODES: &str = "10";
 
+fn checkpoint_of(name: &str) -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../assets/checkpoints").join(name)
+}
+
 fn checkpoint() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("../assets/checkpoints/h2r_cpu")
+    checkpoint_of("h2r_cpu")
 }
 
 /// Runs the regression set with the decoder in `ck`; the episodes' lines, task after task.
 fn run(ck: &Path, tmp: &Path, tasks: &[&str]) -> Vec<String> {
+    run_policy("h2r", ck, tmp, tasks)
+}
+
+/// Runs the regression set with `policy` on `ck`; the episodes' lines, task after task.
+fn run_policy(policy: &str, ck: &Path, tmp: &Path, tasks: &[&str]) -> Vec<String> {
     let mut lines = Vec::new();
     for t in tasks {
         let out = tmp.join(t);
         let o = Command::new(env!("CARGO_BIN_EXE_h2r"))
-            .args(["eval", "--task", t, "--episodes", EPISODES, "--seed", "0", "--policy", "h2r", "--workers", "2"])
+            .args(["eval", "--task", t, "--episodes", EPISODES, "--seed", "0", "--policy", policy, "--workers", "2"])
             .arg("--checkpoint")
             .arg(ck)
             .arg("--out")
@@ -59,21 +69,37 @@ fn gate(tmp: &Path, run: &[String], baseline: &[String], extra: &[&str]) -> (i32
     )
 }
 
-fn expected() -> Vec<String> {
-    let p = checkpoint().join("regression.jsonl");
+fn expected_of(ck: &Path) -> Vec<String> {
+    let p = ck.join("regression.jsonl");
     std::fs::read_to_string(&p).unwrap_or_else(|e| panic!("{}: {e}", p.display())).lines().map(String::from).collect()
+}
+
+fn expected() -> Vec<String> {
+    expected_of(&checkpoint())
+}
+
+/// The committed checkpoint of `policy` repeats its committed outcomes (or, with
+/// `H2R_WRITE_REGRESSION`, writes them).
+fn repeats_its_outcomes(policy: &str, name: &str) {
+    let tmp = tempfile::tempdir().unwrap();
+    let ck = checkpoint_of(name);
+    let got = run_policy(policy, &ck, tmp.path(), &TASKS);
+    if std::env::var_os("H2R_WRITE_REGRESSION").is_some() {
+        std::fs::write(ck.join("regression.jsonl"), got.join("\n") + "\n").unwrap();
+        return;
+    }
+    let (code, text) = gate(tmp.path(), &got, &expected_of(&ck), &["--exact"]);
+    assert_eq!(code, 0, "the committed {policy} checkpoint regressed:\n{text}");
 }
 
 #[test]
 fn the_committed_checkpoint_repeats_its_committed_outcomes() {
-    let tmp = tempfile::tempdir().unwrap();
-    let got = run(&checkpoint(), tmp.path(), &TASKS);
-    if std::env::var_os("H2R_WRITE_REGRESSION").is_some() {
-        std::fs::write(checkpoint().join("regression.jsonl"), got.join("\n") + "\n").unwrap();
-        return;
-    }
-    let (code, text) = gate(tmp.path(), &got, &expected(), &["--exact"]);
-    assert_eq!(code, 0, "the committed checkpoint regressed:\n{text}");
+    repeats_its_outcomes("h2r", "h2r_cpu");
+}
+
+#[test]
+fn the_committed_diffusion_policy_repeats_its_committed_outcomes() {
+    repeats_its_outcomes("dp", "dp_cpu");
 }
 
 #[test]

@@ -49,7 +49,7 @@ pub struct DpConfig {
 }
 
 impl DpConfig {
-    /// learned_policies.md §3.4's `cpu` preset: half-width ResNet18, UNet (128, 256, 512),
+    /// learned_policies.md §3.4's `cpu` preset, its UNet at ¾ width: half-width ResNet18, UNet (96, 192, 384),
     /// DDPM 100 / DDIM 10.
     #[must_use]
     pub fn cpu() -> Self {

@@ -26,7 +26,11 @@ pub struct Unet1dConfig {
 impl Unet1dConfig {
     #[must_use]
     pub fn cpu() -> Self {
-        Self { down_dims: vec![128, 256, 512], kernel_size: 5, n_groups: 8, step_embed_dim: 64 }
+        // learned_policies.md §3.4 proposed (128, 256, 512): 17 M parameters in the UNet, a 41 MB
+        // f16 checkpoint, over the repository's 25 MB per checkpoint. At half the width (64, 128,
+        // 256) the policy trained to twice the validation error (165.7 against 83.3 mm at the same
+        // budget); three quarters is the widest that fits (≈ 26 MB).
+        Self { down_dims: vec![96, 192, 384], kernel_size: 5, n_groups: 8, step_embed_dim: 64 }
     }
 
     #[must_use]

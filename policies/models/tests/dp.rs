@@ -29,9 +29,10 @@ fn presets_give_the_stated_shapes() {
     assert_eq!(cfg.global_cond(), (64 + 10) * 2 + 64);
     let a = p.sample(&cond, &mut Rng::new(1)).unwrap();
     assert_eq!(a.dims(), &[2, 16, 10]);
-    // learned_policies.md §3.4 estimates about 17 M for the cpu preset.
+    // About 13 M: an f16 checkpoint of about the repository's 25 MB (learned_policies.md §3.4's
+    // UNet of 4/3 the width made 20 M, 41 MB).
     let n = vs.count();
-    assert!((8_000_000..25_000_000).contains(&n), "{n} parameters");
+    assert!((11_000_000..14_000_000).contains(&n), "{n} parameters");
     let bad = Tensor::zeros((2, 8, 10), DType::F32, &dev).unwrap();
     let e = p.loss(&cond, &bad, &mut Rng::new(0)).unwrap_err().to_string();
     assert!(e.contains("[B, 16, 10]"), "{e}");
