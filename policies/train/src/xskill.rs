@@ -603,7 +603,7 @@ mod tests {
 
     #[test]
     fn spread_starts_are_even_multiples_of_the_stride_within_the_video() {
-        assert_eq!(spread_starts(101, 5, 4), vec![0, 24, 48, 76, 100]);
+        assert_eq!(spread_starts(101, 5, 4), vec![0, 24, 52, 76, 100]); // 25, 50, 75 rounded to strides
         let s = spread_starts(30, 50, 4);
         assert_eq!(s.len(), 50);
         assert!(s.iter().all(|t| t % 4 == 0 && *t <= 28) && s.windows(2).all(|w| w[0] <= w[1]));
