@@ -669,7 +669,7 @@ pub fn train_dp(args: &DpArgs, on_checkpoint: OnCheckpoint) -> Result<TrainSumma
         if args.progress && state.step.is_multiple_of(if std::io::stderr().is_terminal() { 10 } else { 100 }) {
             let rate = (state.step - first_step) as f64 / started_loop.elapsed().as_secs_f64().max(1e-9);
             eprintln!(
-                "dp step {}/{} loss {last_loss:.4} {rate:.2} steps/s eta {:.0} s",
+                "{model} step {}/{} loss {last_loss:.4} {rate:.2} steps/s eta {:.0} s",
                 state.step,
                 cfg.train.steps,
                 (cfg.train.steps - state.step) as f64 / rate.max(1e-9)
