@@ -148,3 +148,52 @@ pub fn export(
     write_json(&out.join("meta.json"), meta)?;
     Ok(out)
 }
+
+/// One checkpoint round of a training loop: the checkpoint at `state.step`, the others pruned but
+/// the best one by validation, and the run's `meta.json`.
+pub fn save_round(
+    run: &Path,
+    params: &VarStore,
+    opt: &AdamWState,
+    state: &TrainState,
+    meta: &serde_json::Value,
+) -> Result<()> {
+    save(run, params, opt, state)?;
+    let mut keep = vec![state.step];
+    if let Some((_, b)) = state.best_val {
+        keep.push(b);
+    }
+    prune(run, &keep)?;
+    write_json(&run.join("meta.json"), meta)
+}
+
+/// How a training loop ends: stopped before its last step, a summary without an export; else the
+/// export of the best checkpoint by validation (the last one where there was none), its `meta`
+/// with the `exported_step`.
+#[allow(clippy::too_many_arguments)]
+pub fn finish(
+    run: &Path,
+    params: &VarStore,
+    state: &TrainState,
+    steps: usize,
+    last_loss: f64,
+    unused: impl Fn(&str) -> bool,
+    mut meta: serde_json::Value,
+    started: std::time::Instant,
+) -> Result<crate::vpm::TrainSummary> {
+    let mut summary = crate::vpm::TrainSummary {
+        steps: state.step,
+        last_loss,
+        best_val: state.best_val,
+        export: PathBuf::new(),
+        wall_s: started.elapsed().as_secs_f64(),
+    };
+    if state.step < steps {
+        return Ok(summary);
+    }
+    let best_step = state.best_val.map_or(state.step, |(_, s)| s);
+    meta["exported_step"] = serde_json::json!(best_step);
+    summary.export = export(run, &step_dir(run, best_step), params, unused, &meta)?;
+    summary.wall_s = started.elapsed().as_secs_f64();
+    Ok(summary)
+}

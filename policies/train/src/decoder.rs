@@ -819,40 +819,15 @@ pub fn train_decoder(args: &DecoderArgs, on_checkpoint: crate::vpm::OnCheckpoint
         }
         if state.step.is_multiple_of(cfg.train.checkpoint_every) || done {
             log_file.flush()?;
-            checkpoint::save(&args.out, &params, &opt.state()?, &state)?;
-            let mut keep = vec![state.step];
-            if let Some((_, b)) = state.best_val {
-                keep.push(b);
-            }
-            checkpoint::prune(&args.out, &keep)?;
-            let text = serde_json::to_string_pretty(&meta(&state, started.elapsed().as_secs_f64(), &errors))?;
-            h2r_types::fsutil::write_atomic(&args.out.join("meta.json"), format!("{text}\n").as_bytes())?;
+            let m = meta(&state, started.elapsed().as_secs_f64(), &errors);
+            checkpoint::save_round(&args.out, &params, &opt.state()?, &state, &m)?;
             on_checkpoint(&args.out)?;
         }
     }
     bar.finish_and_clear();
     log_file.flush()?;
-    if state.step < cfg.train.steps {
-        return Ok(crate::vpm::TrainSummary {
-            steps: state.step,
-            last_loss,
-            best_val: state.best_val,
-            export: PathBuf::new(),
-            wall_s: started.elapsed().as_secs_f64(),
-        });
-    }
-    let best_step = state.best_val.map_or(state.step, |(_, s)| s);
-    let from = checkpoint::step_dir(&args.out, best_step);
-    let mut m = meta(&state, started.elapsed().as_secs_f64(), &errors);
-    m["exported_step"] = serde_json::json!(best_step);
-    let export = checkpoint::export(&args.out, &from, &params, |_| false, &m)?;
-    Ok(crate::vpm::TrainSummary {
-        steps: state.step,
-        last_loss,
-        best_val: state.best_val,
-        export,
-        wall_s: started.elapsed().as_secs_f64(),
-    })
+    let m = meta(&state, started.elapsed().as_secs_f64(), &errors);
+    checkpoint::finish(&args.out, &params, &state, cfg.train.steps, last_loss, |_| false, m, started)
 }
 
 /// A trained decoder from its export (or checkpoint) folder, with its human-video encoder where it

@@ -423,6 +423,24 @@ fn action_error(
     Ok(sums.mean())
 }
 
+/// A run config's networks on `params`: the policy, and XSkill's skill predictor where it has one.
+fn networks(cfg: &DpRunConfig, params: &VarStore) -> Result<(DiffusionPolicy, Option<SkillPredictor>)> {
+    let dp = DiffusionPolicy::new(&cfg.dp, params.var_builder())?;
+    let predictor = cfg
+        .skills
+        .as_ref()
+        .map(|r| {
+            SkillPredictor::new(
+                &r.predictor,
+                cfg.dp.obs_dim(),
+                cfg.dp.kernels,
+                params.var_builder().pp(PREDICTOR_PREFIX),
+            )
+        })
+        .transpose()?;
+    Ok((dp, predictor))
+}
+
 /// The condition a policy samples from: the instruction, or (XSkill) the skill its predictor reads
 /// off the observation and the demonstration's skills.
 fn sampling_condition(dp: &DiffusionPolicy, predictor: Option<&SkillPredictor>, b: &Batch) -> Result<Tensor> {
@@ -579,19 +597,7 @@ pub fn train_dp(args: &DpArgs, on_checkpoint: OnCheckpoint) -> Result<TrainSumma
         (0..n).map(|i| val_split.index[i * val_split.index.len() / n]).collect()
     };
     let params = VarStore::new(cfg.train.seed, &dev);
-    let dp = DiffusionPolicy::new(&cfg.dp, params.var_builder())?;
-    let predictor = cfg
-        .skills
-        .as_ref()
-        .map(|r| {
-            SkillPredictor::new(
-                &r.predictor,
-                cfg.dp.obs_dim(),
-                cfg.dp.kernels,
-                params.var_builder().pp(PREDICTOR_PREFIX),
-            )
-        })
-        .transpose()?;
+    let (dp, predictor) = networks(&cfg, &params)?;
     let mut opt = FusedAdamW::new(
         params.trainable_vars(),
         ParamsAdamW {
@@ -706,39 +712,14 @@ pub fn train_dp(args: &DpArgs, on_checkpoint: OnCheckpoint) -> Result<TrainSumma
         }
         if state.step.is_multiple_of(cfg.train.checkpoint_every) || done {
             log_file.flush()?;
-            checkpoint::save(&args.out, &params, &opt.state()?, &state)?;
-            let mut keep = vec![state.step];
-            if let Some((_, b)) = state.best_val {
-                keep.push(b);
-            }
-            checkpoint::prune(&args.out, &keep)?;
-            let text = serde_json::to_string_pretty(&meta(&state, started.elapsed().as_secs_f64(), &errors))?;
-            h2r_types::fsutil::write_atomic(&args.out.join("meta.json"), format!("{text}\n").as_bytes())?;
+            let m = meta(&state, started.elapsed().as_secs_f64(), &errors);
+            checkpoint::save_round(&args.out, &params, &opt.state()?, &state, &m)?;
             on_checkpoint(&args.out)?;
         }
     }
     log_file.flush()?;
-    if state.step < cfg.train.steps {
-        return Ok(TrainSummary {
-            steps: state.step,
-            last_loss,
-            best_val: state.best_val,
-            export: PathBuf::new(),
-            wall_s: started.elapsed().as_secs_f64(),
-        });
-    }
-    let best_step = state.best_val.map_or(state.step, |(_, s)| s);
-    let from = checkpoint::step_dir(&args.out, best_step);
-    let mut m = meta(&state, started.elapsed().as_secs_f64(), &errors);
-    m["exported_step"] = serde_json::json!(best_step);
-    let export = checkpoint::export(&args.out, &from, &params, |_| false, &m)?;
-    Ok(TrainSummary {
-        steps: state.step,
-        last_loss,
-        best_val: state.best_val,
-        export,
-        wall_s: started.elapsed().as_secs_f64(),
-    })
+    let m = meta(&state, started.elapsed().as_secs_f64(), &errors);
+    checkpoint::finish(&args.out, &params, &state, cfg.train.steps, last_loss, |_| false, m, started)
 }
 
 /// A trained DP (or XSkill policy, with its skill predictor) from its export (or checkpoint)
@@ -754,19 +735,7 @@ pub fn load_dp(dir: &Path) -> Result<(DiffusionPolicy, Option<SkillPredictor>, D
     }
     let cfg: DpRunConfig = toml::from_str(&text).with_context(|| format!("{}: not a DP config", cfg_path.display()))?;
     let params = VarStore::new(0, &Device::Cpu);
-    let dp = DiffusionPolicy::new(&cfg.dp, params.var_builder())?;
-    let predictor = cfg
-        .skills
-        .as_ref()
-        .map(|r| {
-            SkillPredictor::new(
-                &r.predictor,
-                cfg.dp.obs_dim(),
-                cfg.dp.kernels,
-                params.var_builder().pp(PREDICTOR_PREFIX),
-            )
-        })
-        .transpose()?;
+    let (dp, predictor) = networks(&cfg, &params)?;
     let w = weights_file(dir);
     params
         .load(&w)

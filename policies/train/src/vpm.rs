@@ -475,41 +475,15 @@ pub fn train_vpm(args: &TrainArgs, on_checkpoint: OnCheckpoint) -> Result<TrainS
         }
         if state.step.is_multiple_of(cfg.train.checkpoint_every) || done {
             log_file.flush()?;
-            checkpoint::save(&args.out, &params, &opt.state()?, &state)?;
-            let mut keep = vec![state.step];
-            if let Some((_, b)) = state.best_val {
-                keep.push(b);
-            }
-            checkpoint::prune(&args.out, &keep)?;
-            let text = serde_json::to_string_pretty(&meta(&state, started.elapsed().as_secs_f64()))?;
-            h2r_types::fsutil::write_atomic(&args.out.join("meta.json"), format!("{text}\n").as_bytes())?;
+            let m = meta(&state, started.elapsed().as_secs_f64());
+            checkpoint::save_round(&args.out, &params, &opt.state()?, &state, &m)?;
             on_checkpoint(&args.out)?;
         }
     }
     bar.finish_and_clear();
-    if state.step < cfg.train.steps {
-        log_file.flush()?;
-        return Ok(TrainSummary {
-            steps: state.step,
-            last_loss,
-            best_val: state.best_val,
-            export: PathBuf::new(),
-            wall_s: started.elapsed().as_secs_f64(),
-        });
-    }
-    // Export the best checkpoint by validation (the last one when there was no validation).
-    let best_step = state.best_val.map_or(state.step, |(_, s)| s);
-    let from = checkpoint::step_dir(&args.out, best_step);
-    let mut m = meta(&state, started.elapsed().as_secs_f64());
-    m["exported_step"] = serde_json::json!(best_step);
-    let export = checkpoint::export(&args.out, &from, &params, |n| vpm.is_unused_param(n), &m)?;
-    Ok(TrainSummary {
-        steps: state.step,
-        last_loss,
-        best_val: state.best_val,
-        export,
-        wall_s: started.elapsed().as_secs_f64(),
-    })
+    log_file.flush()?;
+    let m = meta(&state, started.elapsed().as_secs_f64());
+    checkpoint::finish(&args.out, &params, &state, cfg.train.steps, last_loss, |n| vpm.is_unused_param(n), m, started)
 }
 
 pub(crate) fn dataset_meta(p: &Provenance, set: &FrameSet) -> serde_json::Value {
