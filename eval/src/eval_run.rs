@@ -9,7 +9,7 @@ use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
 use anyhow::{anyhow, bail, Context, Result};
-use h2r_policies::make_policy_with;
+use h2r_policies::{make_policy_full, WsOptions};
 use h2r_scenes::suite::episode_set_file;
 use h2r_scenes::{
     load_suite, load_task, sample_episode, suites_dir, tasks_dir, Axis, EpisodeSpec, GlyphSet, TaskSpec, Variants,
@@ -70,6 +70,8 @@ pub struct EvalOptions {
     pub rerun: Option<RerunSelection>,
     /// Whose human demonstration a policy that reads it gets (a control; default its own).
     pub human_video: HumanVideoSource,
+    /// How a `ws://` policy server is reached (timeouts, message limit, chunk execution, API key).
+    pub remote: WsOptions,
 }
 
 /// Whose human demonstration each episode's policy is shown.
@@ -128,6 +130,7 @@ impl EvalOptions {
             shard: None,
             rerun: None,
             human_video: HumanVideoSource::Own,
+            remote: WsOptions::default(),
         }
     }
 }
@@ -527,7 +530,7 @@ pub fn run_eval(opts: &EvalOptions) -> Result<Results> {
         );
     }
     // The policy name is checked before any work starts.
-    let probe_policy = make_policy_with(&opts.policy, opts.checkpoint.as_deref(), &model)?;
+    let probe_policy = make_policy_full(&opts.policy, opts.checkpoint.as_deref(), &opts.remote, &model)?;
     let inputs = probe_policy.inputs();
     let checkpoint = probe_policy.checkpoint();
     drop(probe_policy);
@@ -631,7 +634,7 @@ pub fn run_eval(opts: &EvalOptions) -> Result<Results> {
     let mut successes = done.iter().filter(|r| r.success).count();
     let adapter = std::sync::Mutex::new(if render { None } else { Some("none".to_string()) });
     let make_worker = || -> Result<Worker> {
-        let policy = make_policy_with(&opts.policy, opts.checkpoint.as_deref(), &model)?;
+        let policy = make_policy_full(&opts.policy, opts.checkpoint.as_deref(), &opts.remote, &model)?;
         let renderer = if render { Some(Renderer::new()?) } else { None };
         if let (Some(r), Ok(mut a)) = (&renderer, adapter.lock()) {
             a.get_or_insert_with(|| r.adapter().to_string());
@@ -678,7 +681,7 @@ pub fn run_eval(opts: &EvalOptions) -> Result<Results> {
                     .cloned()
                     .or_else(|| panic.downcast_ref::<&str>().map(|s| (*s).to_string()))
                     .unwrap_or_else(|| "unknown panic".into());
-                w.policy = make_policy_with(&opts.policy, opts.checkpoint.as_deref(), &w.env.model)?;
+                w.policy = make_policy_full(&opts.policy, opts.checkpoint.as_deref(), &opts.remote, &w.env.model)?;
                 Ok(EpisodeResult::failed(&job.spec, Failure::Panic(text)))
             }
         }

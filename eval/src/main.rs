@@ -11,6 +11,60 @@ use h2r_eval::render_cmd::{run_render, RenderOptions};
 use h2r_eval::{run_eval, EvalOptions};
 use h2r_sim::render::{CameraSpec, RenderSettings};
 
+/// How `h2r eval` reaches a `--policy ws://HOST:PORT` server.
+#[derive(Args, Debug)]
+struct WsArgs {
+    /// ws:// policies: seconds to connect, shake hands and read the server's metadata.
+    #[arg(long, default_value_t = 10.0)]
+    ws_connect_timeout: f64,
+    /// ws:// policies: seconds from sending an observation to the whole reply.
+    #[arg(long, default_value_t = 60.0)]
+    ws_timeout: f64,
+    /// ws:// policies: the largest message either way, MiB (1–4096).
+    #[arg(long, default_value_t = 64)]
+    ws_max_message_mb: usize,
+    /// ws:// policies: actions of each returned chunk to execute before asking again [default:
+    /// the server's `h2r/execute`, else the whole chunk].
+    #[arg(long)]
+    ws_execute: Option<usize>,
+    /// ws:// policies: sent as `Authorization: Api-Key KEY` [default: $H2R_API_KEY if set].
+    #[arg(long)]
+    api_key: Option<String>,
+}
+
+fn seconds(flag: &str, s: f64) -> anyhow::Result<std::time::Duration> {
+    if !(s.is_finite() && s > 0.0 && s <= 86_400.0) {
+        anyhow::bail!("--{flag} {s} is out of range: give seconds in (0, 86400]");
+    }
+    Ok(std::time::Duration::from_secs_f64(s))
+}
+
+fn mebibytes(flag: &str, mb: usize) -> anyhow::Result<usize> {
+    if !(1..=4096).contains(&mb) {
+        anyhow::bail!("--{flag} {mb} is out of range: use 1 to 4096");
+    }
+    Ok(mb << 20)
+}
+
+fn api_key(flag: Option<String>) -> Option<String> {
+    flag.or_else(|| std::env::var("H2R_API_KEY").ok()).filter(|k| !k.is_empty())
+}
+
+impl WsArgs {
+    fn options(self) -> anyhow::Result<h2r_policies::WsOptions> {
+        if self.ws_execute == Some(0) {
+            anyhow::bail!("--ws-execute 0 is out of range: execute at least 1 action of each chunk");
+        }
+        Ok(h2r_policies::WsOptions {
+            connect_timeout: seconds("ws-connect-timeout", self.ws_connect_timeout)?,
+            request_timeout: seconds("ws-timeout", self.ws_timeout)?,
+            max_message: mebibytes("ws-max-message-mb", self.ws_max_message_mb)?,
+            execute: self.ws_execute,
+            api_key: api_key(self.api_key),
+        })
+    }
+}
+
 #[derive(Parser, Debug)]
 #[command(name = "h2r", version, about = "Simulation-backed evaluation harness for Human2Robot policies")]
 struct Cli {
@@ -101,6 +155,38 @@ enum Command {
         /// the whole run); implies --rerun.
         #[arg(long, value_delimiter = ',')]
         rerun_episodes: Vec<usize>,
+        #[command(flatten)]
+        ws: WsArgs,
+    },
+    /// Serve a policy over openpi's websocket protocol (openpi-client's `WebsocketClientPolicy`
+    /// works unchanged; `h2r eval --policy ws://HOST:PORT` evaluates it): one policy state per
+    /// connection, `GET /healthz`, an optional API key. Layout: docs/openpi.md.
+    Serve {
+        /// Policy name: scripted, retarget (privileged: the client sends the episode), h2r,
+        /// h2r-no-pretrain, ad-human, dp, xskill (need --checkpoint).
+        #[arg(long)]
+        policy: String,
+        /// The learned policy's trained folder, e.g. assets/checkpoints/dp_cpu.
+        #[arg(long)]
+        checkpoint: Option<PathBuf>,
+        /// Address to bind; the default takes connections from this machine only.
+        #[arg(long, default_value = "127.0.0.1")]
+        host: String,
+        /// Port (0: any free port, printed on start).
+        #[arg(long, default_value_t = 8000)]
+        port: u16,
+        /// Require `Authorization: Api-Key KEY` from every client [default: $H2R_API_KEY if set, else none].
+        #[arg(long)]
+        api_key: Option<String>,
+        /// The largest request, MiB (1–4096).
+        #[arg(long, default_value_t = 64)]
+        max_message_mb: usize,
+        /// Connections served at once (1–1024); more are answered HTTP 503.
+        #[arg(long, default_value_t = 64)]
+        max_clients: usize,
+        /// Seconds a connection may stay silent before it is closed.
+        #[arg(long, default_value_t = 600.0)]
+        idle_timeout: f64,
     },
     /// Re-render report.md, report.csv and the chart from finished result folders; several folders
     /// are laid side by side (e.g. the full Table 1 once several policies have run).
@@ -615,13 +701,18 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             shard,
             rerun,
             rerun_episodes,
+            ws,
         } => {
+            let remote = ws.options()?;
             let camera = match camera {
                 Some(p) => load_camera(&p)?,
                 None => CameraSpec::default(),
             };
             let what = suite.clone().unwrap_or_else(|| task.clone());
-            let out = out.unwrap_or_else(|| PathBuf::from(format!("results/{what}-{policy}-seed{seed}")));
+            // A server's address makes no folder name as it is.
+            let named: String =
+                policy.chars().map(|c| if c.is_ascii_alphanumeric() || "-_.".contains(c) { c } else { '_' }).collect();
+            let out = out.unwrap_or_else(|| PathBuf::from(format!("results/{what}-{named}-seed{seed}")));
             let opts = EvalOptions {
                 task,
                 suite,
@@ -649,6 +740,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                     dir: out.join("rerun"),
                     episodes: (!rerun_episodes.is_empty()).then_some(rerun_episodes),
                 }),
+                remote,
             };
             let results = run_eval(&opts)?;
             print!("{}", results.table());
@@ -663,6 +755,50 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         }
         // Run by `main`, which turns its verdict into the exit code.
         Command::Gate { .. } => Ok(()),
+        Command::Serve { policy, checkpoint, host, port, api_key: key, max_message_mb, max_clients, idle_timeout } => {
+            if !(1..=1024).contains(&max_clients) {
+                anyhow::bail!("--max-clients {max_clients} is out of range: use 1 to 1024");
+            }
+            let opts = h2r_policies::remote::ServeOptions {
+                api_key: api_key(key),
+                max_message: mebibytes("max-message-mb", max_message_mb)?,
+                max_clients,
+                idle_timeout: seconds("idle-timeout", idle_timeout)?,
+                log: true,
+            };
+            if h2r_policies::remote::is_remote(&policy) {
+                anyhow::bail!("--policy {policy}: serve an h2r policy by name, not another server");
+            }
+            let model = std::sync::Arc::new(h2r_sim::robot::load_urdf(&h2r_sim::xarm7_urdf())?);
+            let factory = move || {
+                h2r_policies::make_policy_with(&policy, checkpoint.as_deref(), &model).map_err(|e| e.to_string())
+            };
+            let listener = std::net::TcpListener::bind((host.as_str(), port))
+                .map_err(|e| anyhow::anyhow!("--host {host} --port {port}: cannot listen: {e}"))?;
+            let keyed = opts.api_key.is_some();
+            let server = h2r_policies::remote::Server::new(listener, std::sync::Arc::new(factory), opts)
+                .map_err(|e| anyhow::anyhow!("{e}"))?;
+            let addr = server.local_addr()?;
+            let spec = server.spec();
+            let inputs: Vec<&str> = [
+                (spec.inputs.robot_rgb, "robot_rgb"),
+                (spec.inputs.proprio, "proprio"),
+                (spec.inputs.instruction, "instruction"),
+                (spec.inputs.human_video, "human_video"),
+                (spec.inputs.privileged_state, "privileged_state"),
+            ]
+            .into_iter()
+            .filter_map(|(on, n)| on.then_some(n))
+            .collect();
+            eprintln!(
+                "h2r serve: {} on ws://{addr} (reads {}{}); health check http://{addr}/healthz",
+                spec.policy.as_deref().unwrap_or("?"),
+                inputs.join(", "),
+                if keyed { "; API key required" } else { "" }
+            );
+            server.run()?;
+            Ok(())
+        }
         Command::Report { dirs, out } => {
             let out = h2r_eval::report::run_report(&dirs, out.as_deref())?;
             eprintln!("wrote {0}/report.md, report.csv, chart.png and chart.svg", out.display());

@@ -20,4 +20,8 @@ pub use h2r_policy::{
     PrivilegedEpisode, PrivilegedState, Proprio, TraceImage,
 };
 pub use h2r_policy_reference::{retarget, scripted, RetargetPolicy, ScriptedPolicy};
-pub use registry::{make_policy, make_policy_with, MakePolicyError, UnknownPolicy, LEARNED_POLICIES, POLICY_NAMES};
+pub use h2r_remote as remote;
+pub use registry::{
+    make_policy, make_policy_full, make_policy_with, MakePolicyError, UnknownPolicy, WsOptions, WsPolicy,
+    LEARNED_POLICIES, POLICY_NAMES,
+};

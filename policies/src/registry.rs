@@ -6,6 +6,7 @@ use std::sync::Arc;
 
 use h2r_policy::Policy;
 use h2r_policy_reference::{RetargetPolicy, ScriptedPolicy};
+pub use h2r_remote::{WsOptions, WsPolicy};
 use h2r_scenes::skills::SkillConfig;
 use h2r_sim::physics::SimConfig;
 use h2r_sim::robot::RobotModel;
@@ -23,12 +24,35 @@ pub fn make_policy(name: &str, model: &Arc<RobotModel>) -> Result<Box<dyn Policy
     make_policy_with(name, None, model)
 }
 
-/// A fresh policy instance by name, loading `checkpoint` for the learned ones.
+/// A fresh policy instance by name, loading `checkpoint` for the learned ones; a `ws://HOST:PORT`
+/// name is a policy server (openpi's protocol) reached with the default [`WsOptions`].
 pub fn make_policy_with(
     name: &str,
     checkpoint: Option<&Path>,
     model: &Arc<RobotModel>,
 ) -> Result<Box<dyn Policy>, MakePolicyError> {
+    make_policy_full(name, checkpoint, &WsOptions::default(), model)
+}
+
+/// [`make_policy_with`], reaching a `ws://` policy server with `remote`'s timeouts and limits (one
+/// connection per instance).
+pub fn make_policy_full(
+    name: &str,
+    checkpoint: Option<&Path>,
+    remote: &WsOptions,
+    model: &Arc<RobotModel>,
+) -> Result<Box<dyn Policy>, MakePolicyError> {
+    if h2r_remote::is_remote(name) {
+        if let Some(c) = checkpoint {
+            return Err(MakePolicyError::Load(format!(
+                "--checkpoint {} is for in-process policies; the server at {name} loads its own weights",
+                c.display()
+            )));
+        }
+        return WsPolicy::connect(name, remote.clone())
+            .map(|p| Box::new(p) as Box<dyn Policy>)
+            .map_err(MakePolicyError::Load);
+    }
     let learned = LEARNED_POLICIES.contains(&name);
     match (checkpoint, learned) {
         (None, true) => return Err(MakePolicyError::NeedsCheckpoint(name.into())),
@@ -76,7 +100,10 @@ pub fn make_policy_with(
         ("h2r-knn", Some(dir)) => h2r_train::knn::KnnPolicy::load(dir)
             .map(|p| Box::new(p) as Box<dyn Policy>)
             .map_err(|e| MakePolicyError::Load(format!("{e:#}"))),
-        _ => Err(MakePolicyError::Unknown(UnknownPolicy { name: name.into(), known: POLICY_NAMES.join(", ") })),
+        _ => Err(MakePolicyError::Unknown(UnknownPolicy {
+            name: name.into(),
+            known: format!("{}, or ws://HOST:PORT (a policy server)", POLICY_NAMES.join(", ")),
+        })),
     }
 }
 
@@ -117,7 +144,15 @@ mod tests {
             assert_eq!(p.name(), *name);
         }
         let e = make_policy("nope", &model).err().map(|e| e.to_string()).unwrap_or_default();
-        assert_eq!(e, format!("unknown policy `nope`; known policies: {}", POLICY_NAMES.join(", ")));
+        assert_eq!(
+            e,
+            format!(
+                "unknown policy `nope`; known policies: {}, or ws://HOST:PORT (a policy server)",
+                POLICY_NAMES.join(", ")
+            )
+        );
+        let e = make_policy("ws://127.0.0.1:9", &model).err().map(|e| e.to_string()).unwrap_or_default();
+        assert!(e.contains("--policy ws://127.0.0.1:9: cannot connect"), "{e}");
         for name in LEARNED_POLICIES {
             let e = make_policy(name, &model).err().map(|e| e.to_string()).unwrap_or_default();
             assert!(e.contains("--checkpoint"), "{name}: {e}");

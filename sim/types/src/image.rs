@@ -48,3 +48,81 @@ impl RgbImage {
         Ok(Self { width: w, height: h, data })
     }
 }
+
+/// Resizes by area averaging (each output pixel is the mean of the source area it covers, with
+/// fractional edge pixels weighted by their coverage): the right filter for shrinking, with no
+/// aliasing of thin edges such as the gripper's fingers.
+#[must_use]
+pub fn resize_area(img: &RgbImage, width: usize, height: usize) -> Vec<u8> {
+    let (sw, sh) = (img.width as usize, img.height as usize);
+    if sw == width && sh == height {
+        return img.data.clone();
+    }
+    // Per output column (row): the source columns it covers and their weights.
+    let spans = |src: usize, dst: usize| -> Vec<Vec<(usize, f32)>> {
+        let scale = src as f64 / dst as f64;
+        (0..dst)
+            .map(|o| {
+                let (a, b) = (o as f64 * scale, (o + 1) as f64 * scale);
+                let mut v = Vec::new();
+                let mut s = a.floor() as usize;
+                while (s as f64) < b && s < src {
+                    let lo = a.max(s as f64);
+                    let hi = b.min((s + 1) as f64);
+                    if hi > lo {
+                        v.push((s, ((hi - lo) / scale) as f32));
+                    }
+                    s += 1;
+                }
+                v
+            })
+            .collect()
+    };
+    let (cx, cy) = (spans(sw, width), spans(sh, height));
+    // Rows first into floats, then columns.
+    let mut rows = vec![0f32; height * sw * 3];
+    for (oy, ys) in cy.iter().enumerate() {
+        let out = &mut rows[oy * sw * 3..(oy + 1) * sw * 3];
+        for &(y, wy) in ys {
+            let src = &img.data[y * sw * 3..(y + 1) * sw * 3];
+            for (o, &s) in out.iter_mut().zip(src) {
+                *o += wy * f32::from(s);
+            }
+        }
+    }
+    let mut out = vec![0u8; width * height * 3];
+    for oy in 0..height {
+        let row = &rows[oy * sw * 3..(oy + 1) * sw * 3];
+        for (ox, xs) in cx.iter().enumerate() {
+            let mut acc = [0f32; 3];
+            for &(x, wx) in xs {
+                for c in 0..3 {
+                    acc[c] += wx * row[x * 3 + c];
+                }
+            }
+            for c in 0..3 {
+                out[(oy * width + ox) * 3 + c] = acc[c].round().clamp(0.0, 255.0) as u8;
+            }
+        }
+    }
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn area_resize_averages_and_keeps_constants() {
+        let img = RgbImage {
+            width: 4,
+            height: 2,
+            data: vec![10, 20, 30, 10, 20, 30, 50, 60, 70, 50, 60, 70, 10, 20, 30, 10, 20, 30, 50, 60, 70, 50, 60, 70],
+        };
+        assert_eq!(resize_area(&img, 2, 1), vec![10, 20, 30, 50, 60, 70]);
+        assert_eq!(resize_area(&img, 1, 1), vec![30, 40, 50]);
+        // A non-integer ratio keeps a flat image flat.
+        let flat = RgbImage { width: 424, height: 240, data: vec![77; 424 * 240 * 3] };
+        assert!(resize_area(&flat, 112, 64).iter().all(|&v| v == 77));
+    }
+}
