@@ -218,6 +218,13 @@ fn paraphrases() -> Result<&'static h2r_scenes::instructions::Instructions, h2r_
     P.get_or_init(h2r_scenes::instructions::Instructions::bundled).as_ref().map_err(Clone::clone)
 }
 
+/// The instruction a policy is scored on for the episode with this noise seed: one of the task's
+/// held-out paraphrases (`assets/instructions.toml`), never a text it may have trained on.
+pub fn held_out_instruction(task: &str, noise_seed: u64) -> Result<&'static str, Failure> {
+    let all = paraphrases().map_err(|e| Failure::Policy(e.to_string()))?;
+    all.held_out(task, noise_seed).map_err(|e| Failure::Policy(e.to_string()))
+}
+
 /// How the frame loop ended, when it ended without a failure.
 enum LoopEnd {
     Policy,
@@ -322,12 +329,7 @@ fn start_episode(
     let noise_seed = env.noise_seed()?;
     // A policy that reads the instruction is scored on a held-out paraphrase of it (one per
     // episode; `assets/instructions.toml`), never the text it may have trained on.
-    let instruction = if inputs.instruction {
-        let all = paraphrases().map_err(|e| Failure::Policy(e.to_string()))?;
-        Some(all.held_out(&task.name.0, noise_seed).map_err(|e| Failure::Policy(e.to_string()))?)
-    } else {
-        None
-    };
+    let instruction = if inputs.instruction { Some(held_out_instruction(&task.name.0, noise_seed)?) } else { None };
     let ctx = EpisodeContext { instruction, human_video: human_video.as_ref(), noise_seed };
     let facts = inputs.privileged_state.then(|| EpisodeFacts { task: task.clone(), spec: spec.clone() });
     let privileged = facts.as_ref().map(PrivilegedEpisode::new);
