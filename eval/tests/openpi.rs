@@ -17,7 +17,7 @@ fn root() -> PathBuf {
 }
 
 fn python() -> PathBuf {
-    if let Ok(p) = std::env::var("H2R_PYTHON") {
+    if let Ok(p) = std::env::var("H2R_VENV_PYTHON") {
         return p.into();
     }
     let out = Command::new("bash").arg(root().join("scripts/setup-python.sh")).output().expect("run setup-python.sh");

@@ -74,7 +74,7 @@ class ServedPolicy:
 
     def reset(self, info):
         self.queue = []
-        self.start = {"h2r/noise_seed": info["noise_seed"], "prompt": info["instruction"]}
+        self.start = {"h2r/noise_seed": int(info["noise_seed"]), "prompt": info["instruction"]}
         self.prompt = info["instruction"]
 
     def act(self, obs, frame):

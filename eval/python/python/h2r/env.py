@@ -101,7 +101,8 @@ class H2REnv(gymnasium.Env):
             "success_once": False,
             "frame": 0,
             "instruction": self.task_description,
-            "noise_seed": self._env.noise_seed(),
+            # uint64: vector envs stack info values into arrays, and the seed may not fit an int64.
+            "noise_seed": np.uint64(self._env.noise_seed()),
             "seed": self._seed,
             "index": self._index,
         }
