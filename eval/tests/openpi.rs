@@ -191,6 +191,34 @@ fn a_bad_server_fails_only_its_episode_and_the_run_goes_on() {
 }
 
 #[test]
+fn a_learned_policy_that_reads_the_human_video_gives_the_in_process_episode_over_the_wire() {
+    // h2r reads the robot camera, the instruction and the human video (every 4th frame, sent once
+    // with the episode's first request): served, it must give the in-process episode exactly.
+    let d = tempfile::tempdir().unwrap();
+    let ck = root().join("assets/checkpoints/h2r_cpu");
+    let ck = ck.to_str().unwrap();
+    let run = |policy: &str, out: &str, extra: &[&str]| {
+        let o = Command::new(env!("CARGO_BIN_EXE_h2r"))
+            .args(["eval", "--task", "push_box", "--episodes", "1", "--policy", policy, "--out"])
+            .arg(d.path().join(out))
+            .args(extra)
+            .output()
+            .unwrap();
+        assert!(o.status.success(), "{policy}: {}", String::from_utf8_lossy(&o.stderr));
+        std::fs::read_to_string(d.path().join(out).join("episodes.jsonl")).unwrap()
+    };
+    let own = run("h2r", "own", &["--checkpoint", ck]);
+    let (_server, url) = serve(&["--policy", "h2r", "--checkpoint", ck]);
+    let served = run(&url, "served", &[]);
+    assert_eq!(served, own, "the served h2r policy's episode differs from the in-process one");
+    let results = std::fs::read_to_string(d.path().join("served/results.json")).unwrap();
+    let own_results = std::fs::read_to_string(d.path().join("own/results.json")).unwrap();
+    let checkpoint = |r: &str| r.lines().find(|l| l.contains("\"policy_checkpoint\"")).map(str::to_string);
+    assert_eq!(checkpoint(&results), checkpoint(&own_results), "the server's checkpoint is recorded");
+    assert!(results.contains("\"privileged\": false"));
+}
+
+#[test]
 fn openpi_client_gets_actions_from_a_learned_policy() {
     let ck = root().join("assets/checkpoints/dp_cpu");
     let (_server, url) = serve(&["--policy", "dp", "--checkpoint", ck.to_str().unwrap()]);

@@ -107,11 +107,15 @@ def serve(args):
     raise RuntimeError("h2r serve did not start")
 
 
-def test_a_learned_policy_driven_from_python_gives_the_in_process_episode():
+def test_a_learned_policy_driven_from_python_gives_the_clis_episode(tmp_path):
     pytest.importorskip("openpi_client")
     ck = str(ROOT / "assets/checkpoints/dp_cpu")
     task, seed, index = "push_plate", 0, 0
     actions, _states, line = h2r.reference_episode(task, "dp", seed, index, checkpoint=ck)
+    cli = tmp_path / "cli"
+    subprocess.run([str(H2R), "eval", "--task", task, "--seed", str(seed), "--episodes", "1", "--policy", "dp",
+                    "--checkpoint", ck, "--out", str(cli)], check=True, capture_output=True)
+    assert line == (cli / "episodes.jsonl").read_text().splitlines()[0], "the reference loop is not the CLI's"
     ref = json.loads(line)
     proc, url = serve(["--policy", "dp", "--checkpoint", ck])
     try:
