@@ -93,7 +93,8 @@ enum Command {
         #[arg(long, value_delimiter = ',')]
         glyphs: Vec<String>,
         /// Policy name: scripted, retarget (privileged references), h2r, h2r-knn, h2r-no-pretrain,
-        /// ad-human or dp (learned; need --checkpoint).
+        /// ad-human, dp or xskill (learned; need --checkpoint), or ws://HOST:PORT: a policy server
+        /// speaking openpi's websocket protocol (docs/openpi.md; the --ws-* flags).
         #[arg(long, default_value = "scripted")]
         policy: String,
         /// The learned policy's trained decoder folder (config.toml, model.safetensors, meta.json;
