@@ -15,7 +15,8 @@ set -euo pipefail
 : "${SEED:=0}"
 : "${RUN_DIR:=runs/${SUITE}-${POLICY}-seed${SEED}}"
 : "${SHARDS:?set SHARDS to the array size (submit.sh does)}"
+: "${H2R_EVAL_ARGS:=}"          # more `h2r eval` flags, e.g. "--episodes 4 --no-render"
 i="${SLURM_ARRAY_TASK_ID:?run as an array job: sbatch --array=1-N}"
 "$H2R" eval --suite "$SUITE" --policy "$POLICY" --seed "$SEED" \
   --workers "${SLURM_CPUS_PER_TASK:-1}" --shard "$i/$SHARDS" --resume \
-  --out "$RUN_DIR/shard-$i"
+  --out "$RUN_DIR/shard-$i" $H2R_EVAL_ARGS
