@@ -154,8 +154,8 @@ fn a_bad_server_fails_only_its_episode_and_the_run_goes_on() {
     let own: Vec<&str> = own.lines().collect();
     let (_server, url) = serve(&["--policy", "scripted"]);
     let cases = [
-        ("silent", "no reply within 2 s"),
-        ("late", "no reply within 2 s"),
+        ("silent", "no reply within 5 s"),
+        ("late", "no reply within 5 s"),
         ("close", "closed the connection"),
         ("nan", "is NaN"),
         ("shape", "shape [1, 7]"),
@@ -164,9 +164,9 @@ fn a_bad_server_fails_only_its_episode_and_the_run_goes_on() {
         ("garbage", "reply: not"),
     ];
     for (mode, needle) in cases {
-        let (_relay, relay_url) = relay(&url, &["--mode", mode, "--at", "5", "--delay", "4", "--size", "2000000"]);
+        let (_relay, relay_url) = relay(&url, &["--mode", mode, "--at", "5", "--delay", "12", "--size", "2000000"]);
         let out = d.path().join(mode);
-        let text = eval(&relay_url, &out, &["--ws-timeout", "2", "--ws-max-message-mb", "1"]);
+        let text = eval(&relay_url, &out, &["--ws-timeout", "5", "--ws-max-message-mb", "1"]);
         let lines: Vec<&str> = text.lines().collect();
         assert_eq!(lines.len(), 2, "{mode}: {text}");
         let first: serde_json::Value = serde_json::from_str(lines[0]).unwrap();
