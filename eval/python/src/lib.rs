@@ -22,6 +22,10 @@ fn value_error(e: impl std::fmt::Display) -> PyErr {
     PyValueError::new_err(e.to_string())
 }
 
+fn runtime_error(e: impl std::fmt::Display) -> PyErr {
+    PyRuntimeError::new_err(e.to_string())
+}
+
 /// The state vector: TCP x, y, z (m, robot base frame), quaternion w, x, y, z, gripper closure,
 /// then the 7 joint positions (rad) and velocities (rad/s): 22 values.
 fn state(p: &Proprio) -> Vec<f64> {
@@ -110,10 +114,10 @@ impl Core {
     fn reset(&mut self, seed: u64, index: u32) -> PyResult<Obs> {
         let spec = sample_episode(&self.task, self.axis, index, seed, &self.variants, self.glyph.as_deref())
             .map_err(value_error)?;
-        self.env.reset(&self.task, &spec).map_err(|e| PyRuntimeError::new_err(e.to_string()))?;
+        self.env.reset(&self.task, &spec).map_err(runtime_error)?;
         self.spec = Some(spec);
         self.failed = None;
-        self.observe().map_err(|e| PyRuntimeError::new_err(e.to_string()))
+        self.observe().map_err(runtime_error)
     }
 
     fn step(&mut self, a: &Action) -> PyResult<StepOut> {
@@ -143,8 +147,8 @@ impl Core {
                 });
             }
         };
-        let v = self.env.evaluate().map_err(|e| PyRuntimeError::new_err(e.to_string()))?;
-        let obs = self.observe().map_err(|e| PyRuntimeError::new_err(e.to_string()))?;
+        let v = self.env.evaluate().map_err(runtime_error)?;
+        let obs = self.observe().map_err(runtime_error)?;
         Ok(StepOut { obs, success: out.success, success_once: v.success_once, truncated: out.done, failure: None })
     }
 }
@@ -190,33 +194,31 @@ impl Env {
     /// The episode's human demonstration (every `every`-th frame and the last): `(frames, fps, len)`.
     #[pyo3(signature = (every = 1))]
     fn human_video<'py>(&mut self, py: Python<'py>, every: usize) -> PyResult<(Vec<Bound<'py, PyBytes>>, f64, usize)> {
-        let v = self.core.env.human_video_every(every.max(1)).map_err(|e| PyRuntimeError::new_err(e.to_string()))?;
+        let v = self.core.env.human_video_every(every.max(1)).map_err(runtime_error)?;
         // human_video re-plays the scene; the episode goes on from its start.
         Ok((v.frames.iter().map(|f| PyBytes::new(py, &f.data)).collect(), v.fps, v.len))
     }
 
     /// The instruction an in-process policy is given for this episode (a held-out paraphrase).
     fn instruction(&self) -> PyResult<String> {
-        let seed = self.core.env.noise_seed().map_err(|e| PyRuntimeError::new_err(e.to_string()))?;
-        held_out_instruction(&self.core.task.name.0, seed)
-            .map(str::to_string)
-            .map_err(|e| PyRuntimeError::new_err(e.to_string()))
+        let seed = self.core.env.noise_seed().map_err(runtime_error)?;
+        held_out_instruction(&self.core.task.name.0, seed).map(str::to_string).map_err(runtime_error)
     }
 
     /// The episode's opaque seed for a policy's own randomness.
     fn noise_seed(&self) -> PyResult<u64> {
-        self.core.env.noise_seed().map_err(|e| PyRuntimeError::new_err(e.to_string()))
+        self.core.env.noise_seed().map_err(runtime_error)
     }
 
     /// This episode's time limit in frames.
     fn episode_frames(&self) -> PyResult<u32> {
-        self.core.env.max_frames().map_err(|e| PyRuntimeError::new_err(e.to_string()))
+        self.core.env.max_frames().map_err(runtime_error)
     }
 
     /// The episode's spec as JSON (privileged: for records and comparisons, not for policies).
     fn episode_spec_json(&self) -> PyResult<String> {
         let spec = self.core.spec.as_ref().ok_or_else(|| PyRuntimeError::new_err("no episode yet; call reset"))?;
-        serde_json::to_string(spec).map_err(|e| PyRuntimeError::new_err(e.to_string()))
+        serde_json::to_string(spec).map_err(runtime_error)
     }
 
     #[getter]
@@ -320,9 +322,9 @@ impl VecEnv {
     /// Environment `i`'s instruction and noise seed for its current episode.
     fn episode_info(&self, i: usize) -> PyResult<(String, u64, u32)> {
         let c = self.cores.get(i).ok_or_else(|| value_error(format!("no environment {i}")))?;
-        let seed = c.env.noise_seed().map_err(|e| PyRuntimeError::new_err(e.to_string()))?;
-        let text = held_out_instruction(&c.task.name.0, seed).map_err(|e| PyRuntimeError::new_err(e.to_string()))?;
-        let frames = c.env.max_frames().map_err(|e| PyRuntimeError::new_err(e.to_string()))?;
+        let seed = c.env.noise_seed().map_err(runtime_error)?;
+        let text = held_out_instruction(&c.task.name.0, seed).map_err(runtime_error)?;
+        let frames = c.env.max_frames().map_err(runtime_error)?;
         Ok((text.to_string(), seed, frames))
     }
 }
@@ -380,7 +382,7 @@ fn reference_episode(
     let mut trace = Trace::default();
     let mut r = h2r_eval::runner::run_episode_recorded(&core.task, &spec, p.as_mut(), &mut core.env, &mut trace);
     r.index = index;
-    let line = serde_json::to_string(&r).map_err(|e| PyRuntimeError::new_err(e.to_string()))?;
+    let line = serde_json::to_string(&r).map_err(runtime_error)?;
     Ok((trace.actions, trace.states, line))
 }
 

@@ -128,15 +128,18 @@ impl NdArray {
         let Some(map) = v.as_map() else { return Ok(None) };
         // The marker keys are bin, as numpy's encoder writes them; a str-keyed lookalike is a dict.
         let get = |k: &[u8]| map.iter().find(|(key, _)| matches!(key, Value::Binary(b) if b == k)).map(|(_, v)| v);
+        let dtype = |what: &str| {
+            get(b"dtype")
+                .and_then(Value::as_str)
+                .ok_or_else(|| format!("{what} without a str `dtype`"))
+                .and_then(Dtype::parse)
+                .map_err(|e| format!("`{name}`: {e}"))
+        };
         if let Some(flag) = get(b"__npgeneric__") {
             if flag.as_bool() != Some(true) {
                 return Ok(None);
             }
-            let dtype = get(b"dtype")
-                .and_then(Value::as_str)
-                .ok_or_else(|| "a numpy scalar without a str `dtype`".to_string())
-                .and_then(Dtype::parse)
-                .map_err(|e| format!("`{name}`: {e}"))?;
+            let dtype = dtype("a numpy scalar")?;
             let x = get(b"data").ok_or_else(|| format!("`{name}`: a numpy scalar without `data`"))?;
             let f = scalar_f64(x).ok_or_else(|| format!("`{name}`: a numpy scalar whose `data` is not a number"))?;
             let a = match dtype {
@@ -149,11 +152,7 @@ impl NdArray {
         if flag.as_bool() != Some(true) {
             return Ok(None);
         }
-        let dtype = get(b"dtype")
-            .and_then(Value::as_str)
-            .ok_or_else(|| "an array without a str `dtype`".to_string())
-            .and_then(Dtype::parse)
-            .map_err(|e| format!("`{name}`: {e}"))?;
+        let dtype = dtype("an array")?;
         let shape = get(b"shape")
             .and_then(Value::as_array)
             .ok_or_else(|| format!("`{name}`: an array without a `shape` list"))?
