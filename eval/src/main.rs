@@ -549,6 +549,12 @@ enum TrainWhat {
         /// as `--policy ad-human`.
         #[arg(long)]
         human_encoder: bool,
+        /// With --human-encoder: start the encoder from torchvision ResNet weights instead of from
+        /// scratch, e.g. torchvision's published ImageNet file `resnet18-f37072fd.pth` (a
+        /// `torch.save(model.state_dict())` .pth, or the same tensors as .safetensors). The encoder
+        /// takes the file's widths and blocks to `layer2` and its BatchNorm, frozen.
+        #[arg(long, value_name = "FILE")]
+        resnet_weights: Option<PathBuf>,
     },
 }
 
@@ -1057,6 +1063,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                     stop_after,
                     untrained_vpm,
                     human_encoder,
+                    resnet_weights,
                 },
         } => {
             let args = h2r_train::decoder::DecoderArgs {
@@ -1076,6 +1083,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 stop_after,
                 untrained_vpm,
                 human_encoder,
+                resnet_weights,
             };
             let mut hook = |run: &std::path::Path| h2r_eval::train_cmd::draw_loss_curve(run);
             let s = h2r_train::decoder::train_decoder(&args, &mut hook)?;

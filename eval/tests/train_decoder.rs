@@ -255,6 +255,31 @@ fn the_action_decoder_with_human_trains_its_own_encoder_and_reads_no_robot_camer
     let st = candle_core::safetensors::load(a.join("export/model.safetensors"), &candle_core::Device::Cpu).unwrap();
     assert!(st.keys().any(|k| k.starts_with("human_encoder.layer1.0.conv1")), "{:?}", st.keys().collect::<Vec<_>>());
 
+    // From torchvision's published-weight format (the fixture torchvision itself wrote): the
+    // encoder takes the file's widths, its BatchNorm statistics stay as loaded, and the config
+    // records the file by path and hash.
+    let tv = Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("../policies/models/tests/fixtures/torchvision_resnet/resnet_l2.pth");
+    let p = tmp.path().join("p");
+    ok(&ad(&p, &["--resnet-weights", s(&tv)]));
+    let cfg = read_to(&p.join("export/config.toml"));
+    assert!(
+        cfg.contains("norm = \"frozen_batch\"")
+            && cfg.contains("stem = 64")
+            && cfg.contains("[human_encoder.pretrained]"),
+        "{cfg}"
+    );
+    let hash = format!("{:016x}", h2r_types::fnv1a(&std::fs::read(&tv).unwrap()));
+    assert!(cfg.contains(&hash), "{cfg}");
+    let st = candle_core::safetensors::load(p.join("export/model.safetensors"), &candle_core::Device::Cpu).unwrap();
+    let file = h2r_models::resnet::read_torchvision(&tv).unwrap();
+    let vec = |t: &candle_core::Tensor| t.to_dtype(candle_core::DType::F32).unwrap().to_vec1::<f32>().unwrap();
+    let (ours, theirs) = (vec(&st["human_encoder.layer2.0.bn1.running_var"]), vec(&file["layer2.0.bn1.running_var"]));
+    assert!(ours.iter().zip(&theirs).all(|(a, b)| (a - b).abs() <= 1e-3 * b.abs()), "{ours:?} vs {theirs:?}");
+    h2r_train::policy::H2rPolicy::load(&p.join("export")).unwrap();
+    let e = fails(&ad(&tmp.path().join("q"), &["--resnet-weights", s(&tmp.path().join("none.pth"))]));
+    assert!(e.contains("--resnet-weights") && e.contains("none.pth"), "{e}");
+
     // Conflicting sources are refused by flag.
     let e = fails(&ad(&tmp.path().join("c"), &["--vpm", s(vpm)]));
     assert!(e.contains("--human-encoder") && e.contains("--vpm"), "{e}");

@@ -15,7 +15,7 @@ use candle_nn::VarBuilder;
 use h2r_nn::{Conv2d, Kernels, Linear, Rng, TensorRng};
 use serde::{Deserialize, Serialize};
 
-use crate::resnet::{ResNet, ResNetConfig};
+use crate::resnet::{ResNet, ResNetConfig, ResNetNorm};
 use crate::schedulers::{BetaSchedule, Ddim, NoiseSchedule, NoiseScheduleConfig, PredictionType, TimestepSpacing};
 use crate::text::{TextEncoder, TextEncoderConfig};
 use crate::unet1d::{ConditionalUnet1d, Unet1dConfig};
@@ -54,7 +54,7 @@ impl DpConfig {
     #[must_use]
     pub fn cpu() -> Self {
         Self {
-            resnet: ResNetConfig { stem: 32, stages: vec![32, 64, 128, 256], blocks: 2 },
+            resnet: ResNetConfig { stem: 32, stages: vec![32, 64, 128, 256], blocks: 2, norm: ResNetNorm::Group },
             keypoints: 32,
             image_feature: 64,
             text: Some(TextEncoderConfig::cpu()),
@@ -86,7 +86,7 @@ impl DpConfig {
     #[must_use]
     pub fn paper() -> Self {
         Self {
-            resnet: ResNetConfig { stem: 64, stages: vec![64, 128, 256, 512], blocks: 2 },
+            resnet: ResNetConfig { stem: 64, stages: vec![64, 128, 256, 512], blocks: 2, norm: ResNetNorm::Group },
             unet: Unet1dConfig::paper(),
             inference_steps: 100,
             ..Self::cpu()

@@ -124,16 +124,27 @@ impl VarStore {
         select: impl Fn(&str) -> bool,
     ) -> Result<Vec<String>> {
         let file = candle_core::safetensors::load(path, &self.device)?;
+        self.set_prefixed(&file, &path.display().to_string(), prefix, select)
+    }
+
+    /// [`Self::load_prefixed`] from tensors already read (`source` names them in errors: a file).
+    pub fn set_prefixed(
+        &self,
+        file: &std::collections::HashMap<String, Tensor>,
+        source: &str,
+        prefix: &str,
+        select: impl Fn(&str) -> bool,
+    ) -> Result<Vec<String>> {
         let inner = self.lock();
         let mut used = std::collections::HashSet::new();
         for (name, var) in inner.vars.iter().filter(|(n, _)| select(n)) {
             let Some(local) = name.strip_prefix(prefix) else { continue };
             used.insert(local.to_string());
-            let Some(t) = file.get(local) else { bail!("{}: no tensor `{local}` (for `{name}`)", path.display()) };
+            let Some(t) = file.get(local) else { bail!("{source}: no tensor `{local}` (for `{name}`)") };
             if t.dims() != var.dims() {
-                bail!("{}: `{local}` has shape {:?}, `{name}` is {:?}", path.display(), t.dims(), var.dims());
+                bail!("{source}: `{local}` has shape {:?}, the network's `{name}` is {:?}", t.dims(), var.dims());
             }
-            var.set(&t.to_dtype(var.dtype())?)?;
+            var.set(&t.to_dtype(var.dtype())?.to_device(var.device())?)?;
         }
         let mut unused: Vec<String> = file.keys().filter(|k| !used.contains(k.as_str())).cloned().collect();
         unused.sort();

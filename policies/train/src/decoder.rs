@@ -182,6 +182,18 @@ pub struct HumanEncoderRef {
     pub clip_frames: usize,
     pub clip_stride: usize,
     pub resnet: ResNetConfig,
+    /// Published torchvision weights the encoder started from (`--resnet-weights`), by path and
+    /// FNV-1a hash; absent when it was trained from scratch.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub pretrained: Option<WeightsRef>,
+}
+
+/// A weights file by path and FNV-1a (hex) hash.
+#[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct WeightsRef {
+    pub path: String,
+    pub hash: String,
 }
 
 impl HumanEncoderRef {
@@ -202,7 +214,14 @@ impl HumanEncoderRef {
                 v.height
             );
         }
-        Ok(Self { width: v.width, height: v.height, clip_frames: v.clip_frames, clip_stride: v.clip_stride, resnet })
+        Ok(Self {
+            width: v.width,
+            height: v.height,
+            clip_frames: v.clip_frames,
+            clip_stride: v.clip_stride,
+            resnet,
+            pretrained: None,
+        })
     }
 }
 
@@ -233,6 +252,10 @@ pub struct DecoderArgs {
     /// "Action Decoder w. Human": no VPM; the human clip through the preset's ResNet encoder,
     /// trained with the decoder.
     pub human_encoder: bool,
+    /// With `human_encoder`: start the encoder from torchvision ResNet weights (a `.pth` from
+    /// `torch.save(model.state_dict())`, as torchvision publishes ImageNet's, or a `.safetensors`);
+    /// the encoder then takes the file's widths and depth to `layer2` and its frozen BatchNorm.
+    pub resnet_weights: Option<PathBuf>,
 }
 
 /// The FNV-1a (hex) of a model folder's weights file (a VPM's, or a decoder's).
@@ -545,6 +568,9 @@ pub fn train_decoder(args: &DecoderArgs, on_checkpoint: crate::vpm::OnCheckpoint
     // or the human-video encoder trained with the decoder.
     let (vpm, human_encoder) = match (&args.vpm, args.human_encoder) {
         (Some(_), true) => bail!("--human-encoder reads no VPM: leave out --vpm"),
+        (_, false) if args.resnet_weights.is_some() => {
+            bail!("--resnet-weights is for the --human-encoder baseline's encoder")
+        }
         (None, false) => {
             bail!("--vpm: the frozen VPM to read features from (or --human-encoder for the baseline without one)")
         }
@@ -552,7 +578,25 @@ pub fn train_decoder(args: &DecoderArgs, on_checkpoint: crate::vpm::OnCheckpoint
             if args.untrained_vpm {
                 bail!("--untrained-vpm needs --vpm (the VPM config to initialise)");
             }
-            (None, Some(HumanEncoderRef::preset(&args.preset)?))
+            let mut h = HumanEncoderRef::preset(&args.preset)?;
+            if let Some(path) = &args.resnet_weights {
+                let tensors =
+                    h2r_models::resnet::read_torchvision(path).map_err(|e| anyhow::anyhow!("--resnet-weights: {e}"))?;
+                let source = path.display().to_string();
+                h.resnet = ResNetConfig::from_torchvision(&tensors, h.resnet.stages.len(), &source)
+                    .map_err(|e| anyhow::anyhow!("--resnet-weights: {e}"))?;
+                let s = h.resnet.stride();
+                if h.width % s != 0 || h.height % s != 0 {
+                    bail!(
+                        "--resnet-weights {source}: frames of {}×{} are not a multiple of its stride {s}",
+                        h.width,
+                        h.height
+                    );
+                }
+                let bytes = std::fs::read(path).with_context(|| format!("--resnet-weights: cannot read {source}"))?;
+                h.pretrained = Some(WeightsRef { path: source, hash: format!("{:016x}", h2r_types::fnv1a(&bytes)) });
+            }
+            (None, Some(h))
         }
         (Some(dir), false) => {
             if !dir.join("config.toml").exists() {
@@ -688,6 +732,20 @@ pub fn train_decoder(args: &DecoderArgs, on_checkpoint: crate::vpm::OnCheckpoint
         .as_ref()
         .map(|h| ResNet::new(&h.resnet, cfg.decoder.kernels, params.var_builder().pp(HUMAN_ENCODER_PREFIX)))
         .transpose()?;
+    if let Some((h, w)) = cfg.human_encoder.as_ref().and_then(|h| h.pretrained.as_ref().map(|w| (h, w))) {
+        // A fresh start from published weights (a resumed run's checkpoint overwrites them below).
+        let tensors = h2r_models::resnet::read_torchvision(Path::new(&w.path))?;
+        let taken = h2r_models::resnet::load_torchvision(
+            &params,
+            &format!("{HUMAN_ENCODER_PREFIX}."),
+            &h.resnet,
+            &tensors,
+            &w.path,
+        )?;
+        if args.progress {
+            eprintln!("human encoder: {taken} tensors from {} (fnv1a {})", w.path, w.hash);
+        }
+    }
     let features = |clips: &ClipSet, set: &FrameSet, picks: &[(usize, usize)]| -> Result<Tensor> {
         match &encoder {
             None => clips.cached_features(picks),
