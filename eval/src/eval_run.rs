@@ -72,6 +72,9 @@ pub struct EvalOptions {
     pub human_video: HumanVideoSource,
     /// How a `ws://` policy server is reached (timeouts, message limit, chunk execution, API key).
     pub remote: WsOptions,
+    /// A learned chunk policy executes only the first N actions of each chunk before planning
+    /// again (`--execute N`; `None`: each whole chunk).
+    pub execute: Option<usize>,
 }
 
 /// Whose human demonstration each episode's policy is shown.
@@ -131,6 +134,7 @@ impl EvalOptions {
             rerun: None,
             human_video: HumanVideoSource::Own,
             remote: WsOptions::default(),
+            execute: None,
         }
     }
 }
@@ -202,6 +206,9 @@ pub struct RunManifest {
     /// A control run's source of the human videos (absent: each episode's own).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub human_video: Option<HumanVideoSource>,
+    /// `--execute N`: actions of each chunk executed before planning again (absent: whole chunks).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub execute: Option<usize>,
 }
 
 impl RunManifest {
@@ -475,6 +482,19 @@ struct Worker {
     rerun: Option<RerunRecorder>,
 }
 
+/// The run's policy: `--policy` (with `--checkpoint` and the ws options), told `--execute` when
+/// given; an error names the flag.
+fn make_policy(opts: &EvalOptions, model: &Arc<h2r_sim::robot::RobotModel>) -> Result<Box<dyn h2r_policies::Policy>> {
+    if let (Some(n), true) = (opts.execute, h2r_policies::remote::is_remote(&opts.policy)) {
+        bail!("--execute {n}: for a ws:// policy use --ws-execute {n}");
+    }
+    let mut policy = make_policy_full(&opts.policy, opts.checkpoint.as_deref(), &opts.remote, model)?;
+    if let Some(n) = opts.execute {
+        policy.set_execute(n).map_err(|e| anyhow!("--execute {n}: {e}"))?;
+    }
+    Ok(policy)
+}
+
 pub fn run_eval(opts: &EvalOptions) -> Result<Results> {
     if let Some(episodes) = opts.episodes {
         if episodes == 0 || episodes > 100_000 {
@@ -529,8 +549,8 @@ pub fn run_eval(opts: &EvalOptions) -> Result<Results> {
             model.dof()
         );
     }
-    // The policy name is checked before any work starts.
-    let probe_policy = make_policy_full(&opts.policy, opts.checkpoint.as_deref(), &opts.remote, &model)?;
+    // The policy name (and --execute) is checked before any work starts.
+    let probe_policy = make_policy(opts, &model)?;
     let inputs = probe_policy.inputs();
     let checkpoint = probe_policy.checkpoint();
     drop(probe_policy);
@@ -582,6 +602,7 @@ pub fn run_eval(opts: &EvalOptions) -> Result<Results> {
         shard: opts.shard,
         policy_checkpoint: checkpoint.clone(),
         human_video: (opts.human_video != HumanVideoSource::Own).then_some(opts.human_video),
+        execute: opts.execute,
     };
     // This shard's jobs, as (index in the set, job).
     let mine: Vec<(usize, &Job)> =
@@ -634,7 +655,7 @@ pub fn run_eval(opts: &EvalOptions) -> Result<Results> {
     let mut successes = done.iter().filter(|r| r.success).count();
     let adapter = std::sync::Mutex::new(if render { None } else { Some("none".to_string()) });
     let make_worker = || -> Result<Worker> {
-        let policy = make_policy_full(&opts.policy, opts.checkpoint.as_deref(), &opts.remote, &model)?;
+        let policy = make_policy(opts, &model)?;
         let renderer = if render { Some(Renderer::new()?) } else { None };
         if let (Some(r), Ok(mut a)) = (&renderer, adapter.lock()) {
             a.get_or_insert_with(|| r.adapter().to_string());
@@ -681,7 +702,7 @@ pub fn run_eval(opts: &EvalOptions) -> Result<Results> {
                     .cloned()
                     .or_else(|| panic.downcast_ref::<&str>().map(|s| (*s).to_string()))
                     .unwrap_or_else(|| "unknown panic".into());
-                w.policy = make_policy_full(&opts.policy, opts.checkpoint.as_deref(), &opts.remote, &w.env.model)?;
+                w.policy = make_policy(opts, &w.env.model)?;
                 Ok(EpisodeResult::failed(&job.spec, Failure::Panic(text)))
             }
         }
@@ -724,6 +745,7 @@ pub fn run_eval(opts: &EvalOptions) -> Result<Results> {
         policy_checkpoint: checkpoint,
         shard: opts.shard.map(|s| s.to_string()),
         human_video: (opts.human_video != HumanVideoSource::Own).then_some(opts.human_video),
+        execute: opts.execute,
     };
     let results = Results::from_episodes(&meta, &done, &groups);
     crate::report::write_run_outputs(&opts.out, &results)?;
@@ -763,6 +785,7 @@ mod tests {
             shard: None,
             policy_checkpoint: None,
             human_video: None,
+            execute: None,
         }
     }
 

@@ -105,6 +105,11 @@ enum Command {
         /// control: next-episode (the same task's next episode) or other-task (another task's).
         #[arg(long, value_enum, default_value = "own")]
         human_video: h2r_eval::eval_run::HumanVideoSource,
+        /// Learned chunk policies (h2r, h2r-knn, h2r-no-pretrain, ad-human): execute only the first
+        /// N actions of each planned chunk, then plan again (receding horizon; recorded in
+        /// run.json) [default: each whole chunk]. For ws:// policies, --ws-execute.
+        #[arg(long, value_name = "N")]
+        execute: Option<usize>,
         /// Episodes per task row (1–100000) [default: 50 for --task, the suite's (20) for --suite].
         #[arg(long)]
         episodes: Option<u32>,
@@ -692,6 +697,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             policy,
             checkpoint,
             human_video,
+            execute,
             episodes,
             seed,
             out,
@@ -748,6 +754,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                     episodes: (!rerun_episodes.is_empty()).then_some(rerun_episodes),
                 }),
                 remote,
+                execute,
             };
             let results = run_eval(&opts)?;
             print!("{}", results.table());

@@ -142,6 +142,7 @@ pub fn run_merge(dirs: &[PathBuf], out: &Path) -> Result<Results> {
         policy_checkpoint: r0.policy_checkpoint.clone(),
         shard: None,
         human_video: r0.human_video,
+        execute: r0.execute,
     };
     let results = Results::from_episodes(&meta, &episodes, &groups);
 

@@ -172,6 +172,10 @@ fn cell(rate: f64, ci: [f64; 2]) -> String {
 
 fn policy_label(r: &Results) -> String {
     let base = if r.privileged { format!("{} (privileged)", r.policy) } else { r.policy.clone() };
+    let base = match r.execute {
+        Some(n) => format!("{base} [execute {n}]"),
+        None => base,
+    };
     match r.human_video {
         Some(v) => format!("{base} [control: {} human video]", v.as_str()),
         None => base,
@@ -656,6 +660,7 @@ mod tests {
             policy_checkpoint: None,
             shard: None,
             human_video: None,
+            execute: None,
             groups: vec![GroupRow {
                 group: "push_pull".into(),
                 episodes: 20,

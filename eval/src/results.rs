@@ -84,6 +84,9 @@ pub struct RunMeta {
     /// A control run's source of the human videos (`--human-video`); absent: each episode's own.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub human_video: Option<HumanVideoSource>,
+    /// `--execute N`: actions of each chunk executed before planning again; absent: whole chunks.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub execute: Option<usize>,
 }
 
 /// Identifies an episode set: its name, its size and a hash of every episode spec in order.
@@ -117,6 +120,9 @@ pub struct Results {
     /// A control run's source of the human videos (`--human-video`); absent: each episode's own.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub human_video: Option<HumanVideoSource>,
+    /// `--execute N` (absent: whole chunks).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub execute: Option<usize>,
     pub rows: Vec<Row>,
     /// Rows pooled by group, in the order groups first appear (suites only).
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
@@ -210,6 +216,7 @@ impl Results {
             policy_checkpoint: meta.policy_checkpoint.clone(),
             shard: meta.shard.clone(),
             human_video: meta.human_video,
+            execute: meta.execute,
             rows,
             groups: group_rows,
             overall: Overall { episodes: n, successes: s, success_rate: r.success_rate, ci95: r.ci95 },
@@ -305,6 +312,7 @@ mod tests {
             policy_checkpoint: None,
             shard: None,
             human_video: None,
+            execute: None,
         }
     }
 

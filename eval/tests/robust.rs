@@ -295,6 +295,7 @@ fn failing_policies_are_recorded_with_their_reason_and_the_run_goes_on() {
         policy_checkpoint: None,
         shard: None,
         human_video: None,
+        execute: None,
     };
     let results = Results::from_episodes(&meta, &eps, &[None, None]);
     assert_eq!(results.failures, vec![("policy_error".to_string(), 2)]);

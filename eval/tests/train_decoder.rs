@@ -311,6 +311,62 @@ fn the_action_decoder_with_human_trains_its_own_encoder_and_reads_no_robot_camer
     let p = h2r_train::policy::H2rPolicy::load(&a.join("export")).unwrap();
     let inputs = h2r_policies::Policy::inputs(&p);
     assert!(inputs.human_video && inputs.proprio && !inputs.robot_rgb, "{inputs:?}");
+
+    // --execute N: the first N actions of each chunk, then a new plan; recorded with the run.
+    let run = |extra: &[&str], out: &str| {
+        h2r()
+            .args(["eval", "--task", "push_box", "--episodes", "1", "--policy", "ad-human"])
+            .args(["--checkpoint", s(&a.join("export")), "--out", s(&tmp.path().join(out))])
+            .args(extra)
+            .output()
+            .unwrap()
+    };
+    ok(&run(&["--execute", "2"], "x2"));
+    let run_json = read_to(&tmp.path().join("x2/run.json"));
+    assert!(run_json.contains("\"execute\": 2"), "{run_json}");
+    let r: serde_json::Value = serde_json::from_str(&read_to(&tmp.path().join("x2/results.json"))).unwrap();
+    assert_eq!(r["execute"], 2, "{r}");
+    assert!(read_to(&tmp.path().join("x2/report.md")).contains("ad-human [execute 2]"));
+    let e = fails(&run(&["--execute", "3", "--resume"], "x2"));
+    assert!(e.contains("execute"), "{e}");
+    let e = fails(&run(&["--execute", "9"], "x9"));
+    assert!(e.contains("--execute 9") && e.contains("out of range"), "{e}");
+    let e = fails(&run(&["--execute", "0"], "x0"));
+    assert!(e.contains("--execute 0"), "{e}");
+    for (policy, want) in [("scripted", "does not plan"), ("ws://127.0.0.1:9", "--ws-execute")] {
+        let e = fails(
+            &h2r()
+                .args(["eval", "--task", "push_box", "--episodes", "1", "--policy", policy, "--execute", "2"])
+                .args(["--out", s(&tmp.path().join("xs"))])
+                .output()
+                .unwrap(),
+        );
+        assert!(e.contains("--execute 2") && e.contains(want), "{policy}: {e}");
+    }
+    // In the policy: 2 of the chunk's 4 targets, `stride` control frames each.
+    let mut p = h2r_train::policy::H2rPolicy::load(&a.join("export")).unwrap();
+    let per_chunk = p.frames_per_chunk();
+    let frame = h2r_types::RgbImage { width: 56, height: 32, data: vec![128; 56 * 32 * 3] };
+    let video = h2r_policies::HumanVideo::complete(30.0, vec![frame; 40]);
+    let ctx = h2r_policies::EpisodeContext { instruction: None, human_video: Some(&video), noise_seed: 1 };
+    let proprio = h2r_policies::Proprio {
+        joint_positions: vec![0.0; 7],
+        joint_velocities: vec![0.0; 7],
+        tcp: h2r_types::Pose { position: [0.4, 0.0, 0.2], quat_wxyz: [0.0, 1.0, 0.0, 0.0] },
+        gripper: 0.0,
+    };
+    let obs =
+        h2r_policies::Observation { frame: 0, time_s: 0.0, robot_rgb: None, proprio: Some(&proprio), privileged: None };
+    let mut act = |p: &mut h2r_train::policy::H2rPolicy| {
+        h2r_policies::Policy::reset(p, &ctx, None).unwrap();
+        h2r_policies::Policy::act(p, &obs).unwrap()
+    };
+    let whole = act(&mut p);
+    assert_eq!(whole.len(), per_chunk);
+    h2r_policies::Policy::set_execute(&mut p, 2).unwrap();
+    let cut = act(&mut p);
+    assert_eq!(cut.len(), per_chunk / 2);
+    assert_eq!(cut, whole[..per_chunk / 2]);
 }
 
 #[test]
@@ -362,6 +418,15 @@ fn diffusion_policy_trains_resumes_and_is_scored_on_held_out_instructions() {
     assert_eq!((r["policy"].as_str(), r["privileged"].as_bool()), (Some("dp"), Some(false)));
     let e = fails(&eval("h2r", &a.join("export"), "x1", "1"));
     assert!(e.contains("config.toml") && e.contains("a `dp` checkpoint, not an action decoder"), "{e}");
+    // Its second observation is the previous decision's: --execute is refused with the reason.
+    let e = fails(
+        &h2r()
+            .args(["eval", "--task", "push_box", "--episodes", "1", "--policy", "dp", "--execute", "4"])
+            .args(["--checkpoint", s(&a.join("export")), "--out", s(&tmp.path().join("x4"))])
+            .output()
+            .unwrap(),
+    );
+    assert!(e.contains("--execute 4") && e.contains("previous decision"), "{e}");
     let e = fails(&eval("dp", vpm, "x2", "1"));
     assert!(e.contains("config.toml") && e.contains("a `vpm` checkpoint, not Diffusion Policy"), "{e}");
 }

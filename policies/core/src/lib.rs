@@ -262,4 +262,11 @@ pub trait Policy: Send {
     fn checkpoint(&self) -> Option<String> {
         None
     }
+    /// Execute only the first `n` planned actions of each chunk before planning again
+    /// (`h2r eval --execute N`; receding horizon). Policies that plan no chunks, or cannot re-plan
+    /// early, refuse with the reason.
+    fn set_execute(&mut self, n: usize) -> Result<(), String> {
+        let _ = n;
+        Err(format!("`{}` does not plan action chunks it could cut short", self.name()))
+    }
 }

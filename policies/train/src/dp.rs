@@ -970,6 +970,15 @@ impl Policy for DpPolicy {
     fn checkpoint(&self) -> Option<String> {
         Some(self.identity.clone())
     }
+
+    fn set_execute(&mut self, _n: usize) -> Result<(), String> {
+        Err(format!(
+            "`{}` reads the previous decision's observation as its second one, {} frames back in training; \
+             executing fewer actions would show it observations closer together than it was trained on",
+            self.name(),
+            self.cfg.dp.n_action * self.cfg.train.action_stride
+        ))
+    }
 }
 
 #[cfg(test)]

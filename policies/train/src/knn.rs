@@ -233,6 +233,10 @@ impl Policy for KnnPolicy {
     fn checkpoint(&self) -> Option<String> {
         Some(self.identity.clone())
     }
+
+    fn set_execute(&mut self, n: usize) -> Result<(), String> {
+        self.inner.set_execute(n)
+    }
 }
 
 /// `h2r train index`: indexes the decoder's training dataset with its VPM into

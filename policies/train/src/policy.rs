@@ -5,7 +5,8 @@
 //! no VPM; the human clip through a ResNet encoder trained with the decoder, so the robot camera
 //! is not read).
 //!
-//! Every `stride · chunk` control frames (32 with the cpu presets), at frame s:
+//! Every `stride · chunk` control frames (32 with the cpu presets; `stride · N` with `--execute N`),
+//! at frame s:
 //! 1. the current robot image is the VPM's reference frame; the human frames s + k·stride
 //!    (clamped at the video's end) and the human frame s are its human clip, so the human video
 //!    plays in step with the episode (as the paper's policy is run);
@@ -15,7 +16,8 @@
 //!    features and the current TCP state;
 //! 4. the chunk is executed one control frame at a time, linearly interpolated (positions,
 //!    gripper; normalised linear interpolation of the quaternions) from the previous chunk's last
-//!    target (the measured TCP at the first chunk).
+//!    executed target (the measured TCP at the first chunk). With `--execute N` only its first N
+//!    targets are executed (N · stride frames) before the next chunk is planned.
 
 use std::path::{Path, PathBuf};
 
@@ -50,6 +52,8 @@ pub struct H2rPolicy {
     human: Vec<Option<Vec<u8>>>,
     noise_seed: u64,
     last: Option<([f64; 3], [f64; 4], f64)>,
+    /// Actions of each chunk executed before planning again (`None`: the whole chunk).
+    execute: Option<usize>,
     tracing: bool,
     trace: Option<PolicyTrace>,
 }
@@ -140,6 +144,7 @@ impl H2rPolicy {
             noise_seed: 0,
             last: None,
             tracing: false,
+            execute: None,
             trace: None,
         })
     }
@@ -342,7 +347,10 @@ impl Policy for H2rPolicy {
         if self.human.is_empty() {
             return Err(PolicyError::Failed { policy: name.into(), message: "act before reset".into() });
         }
-        let targets = self.chunk(obs.frame as usize, rgb, &p.tcp, p.gripper).map_err(fail)?;
+        let mut targets = self.chunk(obs.frame as usize, rgb, &p.tcp, p.gripper).map_err(fail)?;
+        if let Some(n) = self.execute {
+            targets.truncate(n);
+        }
         let start = self.last.unwrap_or((p.tcp.position, p.tcp.quat_wxyz, p.gripper));
         let (out, last) = interpolate_chunk(start, &targets, self.geometry.3);
         self.last = Some(last);
@@ -360,5 +368,14 @@ impl Policy for H2rPolicy {
 
     fn checkpoint(&self) -> Option<String> {
         Some(self.identity.clone())
+    }
+
+    fn set_execute(&mut self, n: usize) -> Result<(), String> {
+        let chunk = self.decoder.cfg.chunk;
+        if n == 0 || n > chunk {
+            return Err(format!("{n} is out of range: its chunks hold {chunk} actions (execute 1 to {chunk})"));
+        }
+        self.execute = (n < chunk).then_some(n);
+        Ok(())
     }
 }
