@@ -17,6 +17,8 @@
 //!   the reference frame's grid is concatenated to the ST-UNet's noisy input
 //!   ([`VpmConfig::reference_concat`], as Stable Video Diffusion conditions on its first frame),
 //!   and the diffusion runs on the difference to the reference frame ([`VpmConfig::residual`]).
+//! - With [`VpmConfig::text`] the same network is the paper's VPP baseline: the instruction, not
+//!   the human video, says what happens (see [`TextCondition`]).
 
 use candle_core::{bail, DType, Device, Result, Tensor};
 use candle_nn::VarBuilder;
@@ -27,6 +29,7 @@ use crate::behavior_extractor::{BehaviorExtractor, BehaviorExtractorConfig, Refe
 use crate::blocks::{Bank, TemporalConfig};
 use crate::codec::{Codec, CodecConfig};
 use crate::schedulers::{Ddim, NoiseSchedule, NoiseScheduleConfig, PredictionType};
+use crate::text::{TextEncoder, TextEncoderConfig};
 use crate::unet::{Stop, UNet, UNetConfig, UNetInput};
 use crate::vae::VaeConfig;
 
@@ -104,6 +107,11 @@ pub struct VpmConfig {
     /// lower-noise steps showed as colour noise over the frame).
     #[serde(default)]
     pub motion_weight_predicted: bool,
+    /// VPP, the paper's language-conditioned video prediction baseline: the instruction in place
+    /// of the human video, through this text encoder (trained with the model; see
+    /// [`TextCondition`]); the behavior extractors are then not read. `None`: Human2Robot's VPM.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub text: Option<TextEncoderConfig>,
     /// Fast custom ops or candle's reference ops.
     #[serde(default)]
     pub kernels: Kernels,
@@ -174,6 +182,7 @@ impl VpmConfig {
             timestep_min: 0,
             motion_weight: 20.0,
             motion_weight_predicted: true,
+            text: None,
             kernels: Kernels::Fast,
         }
     }
@@ -244,6 +253,7 @@ impl VpmConfig {
             timestep_min: 0,
             motion_weight: 0.0,
             motion_weight_predicted: false,
+            text: None,
             kernels: Kernels::Fast,
         }
     }
@@ -252,6 +262,13 @@ impl VpmConfig {
     pub const PRESETS: [&'static str; 3] = ["cpu", "paper", "tiny"];
 
     /// A preset by name.
+    /// The same model conditioned on the instruction instead of the human video (VPP): the text
+    /// encoder's preset of the same name, no human-frame input.
+    #[must_use]
+    pub fn language(self, text: TextEncoderConfig) -> Self {
+        Self { text: Some(text), human_concat: false, ..self }
+    }
+
     pub fn preset(name: &str) -> Result<Self> {
         match name {
             "cpu" => Ok(Self::cpu()),
@@ -306,6 +323,9 @@ impl VpmConfig {
                 self.schedule.num_train_timesteps
             );
         }
+        if self.text.is_some() && self.human_concat {
+            bail!("vpm config: a language-conditioned VPM (text) reads no human frames: human_concat must be off");
+        }
         if let Some(t) = &self.unet.temporal {
             if self.clip_frames > t.max_frames {
                 bail!(
@@ -331,6 +351,27 @@ pub struct Reference {
     pub latent: Option<Tensor>,
 }
 
+/// What tells the model what happens in a clip: Human2Robot's human video, or VPP's instruction.
+#[derive(Clone, Copy, Debug)]
+pub enum Cue<'a> {
+    /// The human frame at each predicted time `[clips·frames, 3, H, W]` and each clip's first
+    /// human frame `[clips, 3, H, W]`.
+    Human { frames: &'a Tensor, first: &'a Tensor },
+    /// One instruction per clip.
+    Text(&'a [String]),
+}
+
+/// VPP's language condition ([`VpmConfig::text`]): the instruction's vector from the text encoder
+/// becomes one more cross-attention token (after the reference frame's) and, through a
+/// zero-initialised projection, a per-channel bias added after `conv_in` where Human2Robot adds
+/// the behavior features, so that the finest level, which has no attention, reads it too.
+#[derive(Clone, Debug)]
+pub struct TextCondition {
+    pub encoder: TextEncoder,
+    pub token: h2r_nn::Linear,
+    pub bias: h2r_nn::Linear,
+}
+
 /// A training batch: `clips` clips of `frames` frames, RGB in [0, 1].
 #[derive(Clone, Debug)]
 pub struct VpmBatch {
@@ -343,6 +384,9 @@ pub struct VpmBatch {
     /// `[clips·frames, 3, H, W]`: the robot frames to predict.
     pub target: Tensor,
     pub frames: usize,
+    /// A language-conditioned VPM's instruction per clip (its `human` frames are not read);
+    /// empty for Human2Robot's.
+    pub texts: Vec<String>,
 }
 
 /// How far (on the coded grid's [−1, 1] scale) an element must differ from the reference frame's
@@ -365,6 +409,8 @@ pub struct Vpm {
     pub image_encoder: ReferenceEncoder,
     /// With [`VpmConfig::human_concat`]: the human frame's grid to the ST-UNet's first width.
     pub human_in: Option<h2r_nn::Conv2d>,
+    /// With [`VpmConfig::text`]: the language condition (VPP).
+    pub text: Option<TextCondition>,
     pub schedule: NoiseSchedule,
     /// Whether the ST-UNet has its motion modules (the video stage).
     pub temporal: bool,
@@ -398,8 +444,12 @@ impl Vpm {
             bail!("vpm: the video stage needs the UNet's temporal settings");
         }
         let reference_unet = UNet::new(&cfg.unet.spatial(), k, vb.pp("reference_unet"))?;
-        let unused_prefixes =
+        let mut unused_prefixes: Vec<String> =
             reference_unet.unused_by_last_attention().into_iter().map(|p| format!("reference_unet.{p}")).collect();
+        if cfg.text.is_some() {
+            // VPP reads the instruction, not the human frames.
+            unused_prefixes.extend(["pose_guider.".to_string(), "pose_guider2.".to_string()]);
+        }
         Ok(Self {
             cfg: cfg.clone(),
             codec: Codec::new(&cfg.codec, k, vb.clone())?,
@@ -413,6 +463,23 @@ impl Vpm {
                 Some(h2r_nn::Conv2d::new(vb.pp("human_conv_in"), cfg.codec.channels(), c0, 3, 1, 1)?)
             } else {
                 None
+            },
+            // Made last, so that Human2Robot's VPM draws the same initial values as before.
+            text: match &cfg.text {
+                Some(t) => {
+                    let c0 = cfg.unet.block_out_channels[0];
+                    let tv = vb.pp("text");
+                    let bias = tv.pp("bias");
+                    Some(TextCondition {
+                        encoder: TextEncoder::new(t, k, tv.pp("encoder"))?,
+                        token: h2r_nn::Linear::new(tv.pp("token"), t.out_dim, cfg.unet.cross_attention_dim)?,
+                        bias: h2r_nn::Linear {
+                            weight: bias.get_with_hints((c0, t.out_dim), "weight", candle_nn::Init::Const(0.0))?,
+                            bias: bias.get_with_hints(c0, "bias", candle_nn::Init::Const(0.0))?,
+                        },
+                    })
+                }
+                None => None,
             },
             schedule: NoiseSchedule::new(&cfg.schedule)?,
             temporal,
@@ -454,9 +521,59 @@ impl Vpm {
         Ok(Reference { bank: Vec::new(), context: self.denoising_unet.zero_context(clips, device)?, latent })
     }
 
+    /// The condition of a clip batch: the reference as the ST-UNet reads it (with the text token
+    /// appended for VPP) and what is added after `conv_in` (`[clips·frames, C₀, h, w]`: the behavior
+    /// features, or the text bias). `dropped`: the unconditional case of classifier-free guidance
+    /// (VPP's text token and bias are zeros; Human2Robot's human frames are read as ever).
+    pub fn condition(
+        &self,
+        reference: Reference,
+        cue: Cue<'_>,
+        frames: usize,
+        dropped: bool,
+    ) -> Result<(Reference, Tensor)> {
+        match (cue, &self.text) {
+            (Cue::Human { frames: human, first }, None) => {
+                let b = self.behavior(human, first, frames)?;
+                Ok((reference, b))
+            }
+            (Cue::Text(texts), Some(tc)) => {
+                let clips = reference.context.dim(0)?;
+                if texts.len() != clips {
+                    bail!("vpm: {} instructions for {clips} clips", texts.len());
+                }
+                let dev = reference.context.device();
+                let f = self.cfg.codec.factor();
+                let (h, w) = (self.cfg.height / f, self.cfg.width / f);
+                let c0 = self.cfg.unet.block_out_channels[0];
+                let k = self.cfg.kernels;
+                let (token, bias) = if dropped {
+                    (
+                        Tensor::zeros((clips, 1, self.cfg.unet.cross_attention_dim), DType::F32, dev)?,
+                        Tensor::zeros((clips, c0, 1, 1), DType::F32, dev)?,
+                    )
+                } else {
+                    let refs: Vec<&str> = texts.iter().map(String::as_str).collect();
+                    let v = tc.encoder.encode_all(&refs)?;
+                    (tc.token.forward(&v, k)?.unsqueeze(1)?, tc.bias.forward(&v, k)?.reshape((clips, c0, 1, 1))?)
+                };
+                let bias = repeat_frames(&bias.broadcast_as((clips, c0, h, w))?.contiguous()?, frames)?;
+                let context = Tensor::cat(&[&reference.context, &token], 1)?;
+                Ok((Reference { context, ..reference }, bias))
+            }
+            (Cue::Text(_), None) => bail!("vpm: this VPM reads the human video (Human2Robot's), not an instruction"),
+            (Cue::Human { .. }, Some(_)) => {
+                bail!("vpm: this VPM is language-conditioned (VPP): it reads the instruction, not the human video")
+            }
+        }
+    }
+
     /// The behavior features `[clips·frames, C₀, h, w]` of the human frames and each clip's first
     /// human frame.
     pub fn behavior(&self, human: &Tensor, human_first: &Tensor, frames: usize) -> Result<Tensor> {
+        if self.text.is_some() {
+            bail!("vpm: this VPM is language-conditioned (VPP): it reads the instruction, not the human video");
+        }
         self.check_frames(human, "human")?;
         self.check_frames(human_first, "first human")?;
         if human.dim(0)? != human_first.dim(0)? * frames {
@@ -530,12 +647,13 @@ impl Vpm {
         }
         let xt = self.schedule.add_noise(&x0, &noise, &t)?;
         let target = self.schedule.target(&x0, &noise, &t)?;
-        let reference = if self.cfg.uncond_ratio > 0.0 && rng.unit() < self.cfg.uncond_ratio {
-            self.null_reference(clips, dev)?
-        } else {
-            self.reference(&batch.reference)?
+        let dropped = self.cfg.uncond_ratio > 0.0 && rng.unit() < self.cfg.uncond_ratio;
+        let reference = if dropped { self.null_reference(clips, dev)? } else { self.reference(&batch.reference)? };
+        let cue = match &self.text {
+            Some(_) => Cue::Text(&batch.texts),
+            None => Cue::Human { frames: &batch.human, first: &batch.human_first },
         };
-        let behavior = self.behavior(&batch.human, &batch.human_first, frames)?;
+        let (reference, behavior) = self.condition(reference, cue, frames, dropped)?;
         let tf: Vec<f32> = t.iter().map(|&t| t as f32).collect();
         let out = self.denoise(&xt, &tf, &reference, &behavior, frames, Stop::Output)?;
         let Some(out) = out.output else { bail!("vpm: the UNet stopped early") };
@@ -602,14 +720,26 @@ impl Vpm {
         steps: usize,
         rng: &mut Rng,
     ) -> Result<(Tensor, Tensor)> {
+        self.predict_cued(reference_rgb, Cue::Human { frames: human, first: human_first }, frames, steps, rng)
+    }
+
+    /// [`Vpm::predict`] for either cue (VPP predicts from the instruction).
+    pub fn predict_cued(
+        &self,
+        reference_rgb: &Tensor,
+        cue: Cue<'_>,
+        frames: usize,
+        steps: usize,
+        rng: &mut Rng,
+    ) -> Result<(Tensor, Tensor)> {
         let reference = self.reference(reference_rgb)?;
-        let behavior = self.behavior(human, human_first, frames)?;
+        let (reference, behavior) = self.condition(reference, cue, frames, false)?;
         let base = self.base(reference_rgb, frames)?;
-        let n = human.dim(0)?;
+        let n = reference_rgb.dim(0)? * frames;
         let f = self.cfg.codec.factor();
         let shape = [n, self.cfg.codec.channels(), self.cfg.height / f, self.cfg.width / f];
         let ddim = Ddim::new(&self.schedule, steps)?;
-        let mut z = rng.randn(&shape, human.device())?;
+        let mut z = rng.randn(&shape, reference_rgb.device())?;
         let mut one_step = None;
         for (i, &t) in ddim.timesteps().iter().enumerate() {
             let ts = vec![t as f32; n];
@@ -714,6 +844,7 @@ pub fn batch_of(clips: usize, frames: usize, mut make: impl FnMut(usize) -> Resu
         human_first: make(clips)?,
         target: make(clips * frames)?,
         frames,
+        texts: Vec::new(),
     })
 }
 

@@ -34,6 +34,7 @@ fn batch(cfg: &VpmConfig, clips: usize, frames_per_clip: usize) -> VpmBatch {
         human_first: frames(cfg, clips, 0.5),
         target: frames(cfg, n, 0.0),
         frames: frames_per_clip,
+        texts: Vec::new(),
     }
 }
 
@@ -341,6 +342,7 @@ fn human_frames_reach_the_prediction(human_concat: bool) {
         human_first: blob_frames(&cfg, &vec![0.5; n]),
         target: blob_frames(&cfg, &xs),
         frames: 1,
+        texts: Vec::new(),
     };
     let (matched, mismatched) = (make(&xs), make(&rolled));
     let mut opt = FusedAdamW::new(vs.vars(), candle_nn::ParamsAdamW { lr: 2e-3, ..Default::default() }).unwrap();
@@ -413,6 +415,7 @@ fn the_motion_weight_falls_on_what_moves() {
         human_first: frames(&cfg, 2, 0.5),
         target: frames(&cfg, 2, 0.0),
         frames: 1,
+        texts: Vec::new(),
     };
     let plain = loss_with(0.0, false, &still);
     assert_eq!(loss_with(20.0, false, &still), plain);

@@ -186,5 +186,6 @@ pub fn make_batch(set: &FrameSet, samples: &[SampleIndex], device: &Device) -> R
         human_first: to_tensor(&firsts, w, h, device)?,
         target: to_tensor(&targets, w, h, device)?,
         frames,
+        texts: Vec::new(),
     })
 }
