@@ -93,7 +93,7 @@ enum Command {
         #[arg(long, value_delimiter = ',')]
         glyphs: Vec<String>,
         /// Policy name: scripted, retarget (privileged references), h2r, h2r-knn, h2r-no-pretrain,
-        /// ad-human, dp or xskill (learned; need --checkpoint), or ws://HOST:PORT: a policy server
+        /// ad-human, vpp, dp or xskill (learned; need --checkpoint), or ws://HOST:PORT: a policy server
         /// speaking openpi's websocket protocol (docs/openpi.md; the --ws-* flags).
         #[arg(long, default_value = "scripted")]
         policy: String,
@@ -105,7 +105,7 @@ enum Command {
         /// control: next-episode (the same task's next episode) or other-task (another task's).
         #[arg(long, value_enum, default_value = "own")]
         human_video: h2r_eval::eval_run::HumanVideoSource,
-        /// Learned chunk policies (h2r, h2r-knn, h2r-no-pretrain, ad-human): execute only the first
+        /// Learned chunk policies (h2r, h2r-knn, h2r-no-pretrain, ad-human, vpp): execute only the first
         /// N actions of each planned chunk, then plan again (receding horizon; recorded in
         /// run.json) [default: each whole chunk]. For ws:// policies, --ws-execute.
         #[arg(long, value_name = "N")]
@@ -169,7 +169,7 @@ enum Command {
     /// connection, `GET /healthz`, an optional API key. Layout: docs/openpi.md.
     Serve {
         /// Policy name: scripted, retarget (privileged: the client sends the episode), h2r,
-        /// h2r-no-pretrain, ad-human, dp, xskill (need --checkpoint).
+        /// h2r-no-pretrain, ad-human, vpp, dp, xskill (need --checkpoint).
         #[arg(long)]
         policy: String,
         /// The learned policy's trained folder, e.g. assets/checkpoints/dp_cpu.
@@ -456,6 +456,12 @@ enum TrainWhat {
         /// Stop after this many steps, as an interrupted run would (for trying --resume).
         #[arg(long, hide = true)]
         stop_after: Option<usize>,
+        /// VPP, the paper's language-conditioned baseline: the same VPM conditioned on the task's
+        /// instruction (the canonical one and assets/instructions.toml `train` paraphrases, drawn per
+        /// sample, through a text encoder trained with it) instead of the human video. Give it to
+        /// both stages; score the decoder trained on it as `--policy vpp`.
+        #[arg(long)]
+        language: bool,
     },
     /// The paper's Diffusion Policy baseline with a language condition (`--policy dp`): the robot
     /// camera, proprioception and the instruction (trained on the task's canonical text and its
@@ -1005,6 +1011,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                     val_every,
                     seed,
                     stop_after,
+                    language,
                 },
         } => {
             let args = h2r_train::vpm::TrainArgs {
@@ -1026,6 +1033,8 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 commit: h2r_eval::results::GIT_COMMIT.into(),
                 progress: true,
                 stop_after,
+                language,
+                texts: if language { training_texts()? } else { Default::default() },
             };
             let s = h2r_eval::train_cmd::run_train_vpm(&args)?;
             report_trained(&s, "validation", |l| format!("{l:.5}"), &out)
@@ -1091,6 +1100,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 untrained_vpm,
                 human_encoder,
                 resnet_weights,
+                texts: training_texts()?,
             };
             let mut hook = |run: &std::path::Path| h2r_eval::train_cmd::draw_loss_curve(run);
             let s = h2r_train::decoder::train_decoder(&args, &mut hook)?;
@@ -1196,8 +1206,9 @@ fn run(cli: Cli) -> anyhow::Result<()> {
     }
 }
 
-/// `h2r train dp` (`skills` None) and `h2r train xskill`.
-fn train_dp(c: DpCli, skills: Option<PathBuf>) -> anyhow::Result<()> {
+/// Each task's training texts: its canonical instruction, then its `train` paraphrases
+/// (`assets/instructions.toml`).
+fn training_texts() -> anyhow::Result<std::collections::BTreeMap<String, Vec<String>>> {
     let instructions = h2r_scenes::instructions::Instructions::bundled()?;
     let dir = h2r_scenes::tasks_dir();
     let mut texts = std::collections::BTreeMap::new();
@@ -1207,6 +1218,12 @@ fn train_dp(c: DpCli, skills: Option<PathBuf>) -> anyhow::Result<()> {
         v.extend(instructions.of(&name)?.train.iter().cloned());
         texts.insert(name, v);
     }
+    Ok(texts)
+}
+
+/// `h2r train dp` (`skills` None) and `h2r train xskill`.
+fn train_dp(c: DpCli, skills: Option<PathBuf>) -> anyhow::Result<()> {
+    let texts = training_texts()?;
     let args = h2r_train::dp::DpArgs {
         dataset: c.dataset,
         validation: c.validation,

@@ -36,7 +36,7 @@ fn unknown_policy_lists_known_policies() {
     let out = h2r(&["eval", "--policy", "oracle", "--out", d.path().to_str().unwrap()]);
     assert_clean_error(
         &out,
-        "unknown policy `oracle`; known policies: ad-human, dp, h2r, h2r-knn, h2r-no-pretrain, retarget, scripted, xskill",
+        "unknown policy `oracle`; known policies: ad-human, dp, h2r, h2r-knn, h2r-no-pretrain, retarget, scripted, vpp, xskill",
     );
     no_results(d.path());
 }

@@ -181,12 +181,17 @@ fn the_no_pretrain_ablation_trains_on_the_untrained_vpm_and_scores_under_its_own
     let clip = t(&(0..frames).map(|i| ep.human_frame(4 * i)).collect::<Vec<_>>());
     let noise = untrained.noise(frames, &mut h2r_nn::Rng::new(5), &dev).unwrap();
     let feats = |v: &h2r_models::vpm::Vpm| {
-        h2r_train::decoder::clip_features(v, &reference, &clip, &first, &noise)
-            .unwrap()
-            .flatten_all()
-            .unwrap()
-            .to_vec1::<f32>()
-            .unwrap()
+        h2r_train::decoder::clip_features(
+            v,
+            &reference,
+            h2r_models::vpm::Cue::Human { frames: &clip, first: &first },
+            &noise,
+        )
+        .unwrap()
+        .flatten_all()
+        .unwrap()
+        .to_vec1::<f32>()
+        .unwrap()
     };
     assert!(feats(&untrained) == feats(&again), "the untrained VPM's features are the same each time");
     assert!(feats(&untrained) != feats(&trained), "the untrained VPM is not the trained one");
@@ -357,7 +362,7 @@ fn the_action_decoder_with_human_trains_its_own_encoder_and_reads_no_robot_camer
     };
     let obs =
         h2r_policies::Observation { frame: 0, time_s: 0.0, robot_rgb: None, proprio: Some(&proprio), privileged: None };
-    let mut act = |p: &mut h2r_train::policy::H2rPolicy| {
+    let act = |p: &mut h2r_train::policy::H2rPolicy| {
         h2r_policies::Policy::reset(p, &ctx, None).unwrap();
         h2r_policies::Policy::act(p, &obs).unwrap()
     };
@@ -367,6 +372,75 @@ fn the_action_decoder_with_human_trains_its_own_encoder_and_reads_no_robot_camer
     let cut = act(&mut p);
     assert_eq!(cut.len(), per_chunk / 2);
     assert_eq!(cut, whole[..per_chunk / 2]);
+}
+
+#[test]
+fn vpp_predicts_from_the_instruction_and_is_scored_without_the_human_video() {
+    // VPP: the same VPM conditioned on the instruction (both stages with --language), the same
+    // decoder on its features; scored as `vpp`, it reads the robot camera and the instruction.
+    let (_, tr, va, vpm) = setup();
+    let tmp = tempfile::tempdir().unwrap();
+    let img = tmp.path().join("vpp_image");
+    let vid = tmp.path().join("vpp_video");
+    for (stage, out, init) in [("image", &img, None), ("video", &vid, Some(&img))] {
+        let mut c = h2r();
+        c.args(["train", "vpm", "--preset", "tiny", "--language", "--stage", stage, "--dataset", s(tr)]).args([
+            "--validation",
+            s(va),
+            "--out",
+            s(out),
+            "--steps",
+            "2",
+            "--checkpoint-every",
+            "2",
+            "--val-every",
+            "2",
+        ]);
+        if let Some(i) = init {
+            c.args(["--init", s(i)]);
+        }
+        ok(&c.output().unwrap());
+    }
+    let cfg = read_to(&vid.join("export/config.toml"));
+    assert!(cfg.contains("[vpm.text]") && cfg.contains("human_concat = false"), "{cfg}");
+    let meta = read_to(&vid.join("export/meta.json"));
+    assert!(meta.contains("VPP: the canonical instruction"), "{meta}");
+    // Its video stage cannot start from Human2Robot's image stage (the text condition is missing).
+    let e = fails(
+        &h2r()
+            .args(["train", "vpm", "--preset", "tiny", "--language", "--stage", "video", "--dataset", s(tr)])
+            .args(["--validation", s(va), "--out", s(&tmp.path().join("bad")), "--steps", "2"])
+            .args(["--init", s(&vpm.parent().unwrap().join("../vpm_image"))])
+            .output()
+            .unwrap(),
+    );
+    assert!(e.contains("text"), "{e}");
+
+    let dec = tmp.path().join("dec");
+    ok(&h2r()
+        .args(["train", "decoder", "--preset", "tiny", "--vpm", s(&vid.join("export")), "--dataset", s(tr)])
+        .args(["--validation", s(va), "--out", s(&dec), "--steps", "4", "--checkpoint-every", "4", "--val-every", "4"])
+        .output()
+        .unwrap());
+    let key = read_to(&dec.join("features/train/key.json"));
+    assert!(key.contains("drawn per clip"), "{key}");
+    let eval = |policy: &str, out: &str, workers: &str| {
+        h2r()
+            .args(["eval", "--task", "push_box", "--episodes", "2", "--policy", policy, "--workers", workers])
+            .args(["--checkpoint", s(&dec.join("export")), "--out", s(&tmp.path().join(out))])
+            .output()
+            .unwrap()
+    };
+    ok(&eval("vpp", "e1", "1"));
+    ok(&eval("vpp", "e2", "2"));
+    assert_eq!(read_to(&tmp.path().join("e1/episodes.jsonl")), read_to(&tmp.path().join("e2/episodes.jsonl")));
+    let r: serde_json::Value = serde_json::from_str(&read_to(&tmp.path().join("e1/results.json"))).unwrap();
+    assert_eq!((r["policy"].as_str(), r["privileged"].as_bool()), (Some("vpp"), Some(false)));
+    let e = fails(&eval("h2r", "x1", "1"));
+    assert!(e.contains("language-conditioned") && e.contains("--policy vpp"), "{e}");
+    let p = h2r_train::policy::H2rPolicy::load(&dec.join("export")).unwrap();
+    let inputs = h2r_policies::Policy::inputs(&p);
+    assert!(inputs.robot_rgb && inputs.instruction && !inputs.human_video, "{inputs:?}");
 }
 
 #[test]

@@ -13,10 +13,10 @@ use h2r_sim::robot::RobotModel;
 
 /// Every policy name [`make_policy`] knows, sorted.
 pub const POLICY_NAMES: &[&str] =
-    &["ad-human", "dp", "h2r", "h2r-knn", "h2r-no-pretrain", "retarget", "scripted", "xskill"];
+    &["ad-human", "dp", "h2r", "h2r-knn", "h2r-no-pretrain", "retarget", "scripted", "vpp", "xskill"];
 
 /// The policies that load trained weights (`--checkpoint DIR`).
-pub const LEARNED_POLICIES: &[&str] = &["ad-human", "dp", "h2r", "h2r-knn", "h2r-no-pretrain", "xskill"];
+pub const LEARNED_POLICIES: &[&str] = &["ad-human", "dp", "h2r", "h2r-knn", "h2r-no-pretrain", "vpp", "xskill"];
 
 /// A fresh policy instance by name (one without weights). `model` is the robot the episodes run
 /// with (the retargeting calibrates against it).
@@ -64,13 +64,14 @@ pub fn make_policy_full(
     match (name, checkpoint) {
         ("scripted", _) => Ok(Box::new(ScriptedPolicy::new(SkillConfig::default()))),
         ("retarget", _) => Ok(Box::new(RetargetPolicy::new(model.clone(), SimConfig::default()))),
-        ("h2r" | "h2r-no-pretrain" | "ad-human", Some(dir)) => {
+        ("h2r" | "h2r-no-pretrain" | "ad-human" | "vpp", Some(dir)) => {
             let p = h2r_train::policy::H2rPolicy::load(dir).map_err(|e| MakePolicyError::Load(format!("{e:#}")))?;
             // The name a run reports must say what the decoder reads.
             if p.name() != name {
                 let what = match p.name() {
                     "h2r" => "a decoder on a trained VPM",
                     "h2r-no-pretrain" => "a decoder on an untrained VPM",
+                    "vpp" => "a decoder on a language-conditioned VPM (VPP)",
                     _ => "a decoder on its own human-video encoder (no VPM)",
                 };
                 return Err(MakePolicyError::Load(format!(

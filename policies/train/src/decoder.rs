@@ -24,7 +24,7 @@ use candle_nn::{Optimizer, ParamsAdamW};
 use h2r_data::dataset::DatasetReader;
 use h2r_models::decoder::{ActionDecoder, DecoderConfig};
 use h2r_models::resnet::{ResNet, ResNetConfig};
-use h2r_models::vpm::{Vpm, VpmConfig};
+use h2r_models::vpm::{Cue, Vpm, VpmConfig};
 use h2r_nn::optim::FusedAdamW;
 use h2r_nn::{Rng, VarStore};
 use serde::{Deserialize, Serialize};
@@ -33,6 +33,7 @@ use crate::actions::{self, ActionNorm, ACTION_DIM};
 use crate::checkpoint::{self, TrainState};
 use crate::frames::{to_tensor, FrameSet};
 use crate::provenance::{check_dataset, committed_scenes};
+use crate::texts::{episode_task, TextPool};
 use crate::vpm::{clip_grads, dataset_meta, load_vpm, truncate_log, warmup_cosine, weights_file};
 
 /// The decoder's optimisation and data settings.
@@ -256,6 +257,9 @@ pub struct DecoderArgs {
     /// `torch.save(model.state_dict())`, as torchvision publishes ImageNet's, or a `.safetensors`);
     /// the encoder then takes the file's widths and depth to `layer2` and its frozen BatchNorm.
     pub resnet_weights: Option<PathBuf>,
+    /// Each task's training texts, its canonical instruction first: what a language-conditioned
+    /// VPM (VPP) reads for each clip's features.
+    pub texts: std::collections::BTreeMap<String, Vec<String>>,
 }
 
 /// The FNV-1a (hex) of a model folder's weights file (a VPM's, or a decoder's).
@@ -278,12 +282,30 @@ pub fn clip_frames(s: usize, len: usize, frames: usize, stride: usize, chunk: us
 
 /// F_VPM `[clips·frames, C, h, w]` for clips given by their reference robot frames, human frames
 /// and first human frames (packed RGB at the VPM's size), on the given noise.
-pub fn clip_features(vpm: &Vpm, reference: &Tensor, human: &Tensor, first: &Tensor, noise: &Tensor) -> Result<Tensor> {
+pub fn clip_features(vpm: &Vpm, reference: &Tensor, cue: Cue<'_>, noise: &Tensor) -> Result<Tensor> {
     let frames = vpm.cfg.clip_frames;
     let r = vpm.reference(reference)?;
-    let beh = vpm.behavior(human, first, frames)?;
+    let (r, beh) = vpm.condition(r, cue, frames, false)?;
     // Detached: the VPM is frozen, and a kept tensor would otherwise hold its whole graph.
     Ok(vpm.features(&r, &beh, noise, frames)?.detach())
+}
+
+/// A language-conditioned VPM's (VPP's) instruction for each clip of a split: the episode's task
+/// and its texts, drawn per clip from the training texts (seeded by the clip), or its canonical
+/// instruction (validation).
+pub(crate) struct ClipTexts<'a> {
+    pub pool: &'a TextPool,
+    /// The task of each episode, by position in the split.
+    pub tasks: Vec<String>,
+    pub draw: bool,
+}
+
+impl ClipTexts<'_> {
+    fn text(&self, seed: u64, pos: usize, episode: u32, start: usize) -> Result<String> {
+        let task = &self.tasks[pos];
+        let mut rng = Rng::derive(seed, &["features-text", &episode.to_string(), &start.to_string()]);
+        Ok(self.pool.draw(task, self.draw.then_some(&mut rng))?.to_string())
+    }
 }
 
 /// One split's clips in memory: the VPM's features per episode (f16; none for the human-video
@@ -332,12 +354,16 @@ fn build_clips(
     (frames, stride): (usize, usize),
     cache: &Path,
     progress: bool,
+    texts: Option<&ClipTexts>,
 ) -> Result<ClipSet> {
     let chunk = cfg.decoder.chunk;
-    let key = serde_json::json!({
+    let mut key = serde_json::json!({
         "vpm": vpm.map(|v| v.1), "dataset": format!("{:016x}", set.hash), "start_stride": cfg.train.start_stride,
         "frames": frames, "stride": stride, "noise_seed": cfg.train.seed, "format": 1,
     });
+    if let Some(t) = texts {
+        key["texts"] = serde_json::json!(if t.draw { "drawn per clip" } else { "canonical" });
+    }
     let key_path = cache.join("key.json");
     if vpm.is_some() {
         std::fs::create_dir_all(cache).with_context(|| format!("cannot create {}", cache.display()))?;
@@ -398,22 +424,28 @@ fn build_clips(
                     let mut humans = Vec::new();
                     let mut firsts = Vec::new();
                     let mut noise = Vec::new();
+                    let mut clip_texts = Vec::new();
                     for &s in group {
                         let (hf, _) = clip_frames(s, ep.len, frames, stride, chunk);
                         refs.push(ep.robot_frame(s));
-                        firsts.push(ep.human_frame(s));
-                        humans.extend(hf.iter().map(|&i| ep.human_frame(i)));
+                        if let Some(t) = texts {
+                            clip_texts.push(t.text(cfg.train.seed, pos, ep.episode, s)?);
+                        } else {
+                            firsts.push(ep.human_frame(s));
+                            humans.extend(hf.iter().map(|&i| ep.human_frame(i)));
+                        }
                         let mut rng =
                             Rng::derive(cfg.train.seed, &["features", &ep.episode.to_string(), &s.to_string()]);
                         noise.push(vpm.noise(frames, &mut rng, &dev)?);
                     }
-                    let f = clip_features(
-                        vpm,
-                        &to_tensor(&refs, w, h, &dev)?,
-                        &to_tensor(&humans, w, h, &dev)?,
-                        &to_tensor(&firsts, w, h, &dev)?,
-                        &Tensor::cat(&noise, 0)?,
-                    )?;
+                    let reference = to_tensor(&refs, w, h, &dev)?;
+                    let noise = Tensor::cat(&noise, 0)?;
+                    let f = if texts.is_some() {
+                        clip_features(vpm, &reference, Cue::Text(&clip_texts), &noise)?
+                    } else {
+                        let (human, first) = (to_tensor(&humans, w, h, &dev)?, to_tensor(&firsts, w, h, &dev)?);
+                        clip_features(vpm, &reference, Cue::Human { frames: &human, first: &first }, &noise)?
+                    };
                     parts.push(f.to_dtype(DType::F16)?);
                 }
                 let t = Tensor::cat(&parts, 0)?;
@@ -619,7 +651,10 @@ pub fn train_decoder(args: &DecoderArgs, on_checkpoint: crate::vpm::OnCheckpoint
         (Some((v, _, _)), _) => {
             let blank = Tensor::zeros((1, 3, height, width), DType::F32, &dev)?;
             let human = Tensor::zeros((frames, 3, height, width), DType::F32, &dev)?;
-            let probe = clip_features(v, &blank, &human, &blank, &v.noise(frames, &mut Rng::new(0), &dev)?)?;
+            let noise = v.noise(frames, &mut Rng::new(0), &dev)?;
+            let texts = ["probe".to_string()];
+            let cue = if v.text.is_some() { Cue::Text(&texts) } else { Cue::Human { frames: &human, first: &blank } };
+            let probe = clip_features(v, &blank, cue, &noise)?;
             let (_, fc, fh, fw) = probe.dims4()?;
             (fc, fh * fw)
         }
@@ -694,6 +729,19 @@ pub fn train_decoder(args: &DecoderArgs, on_checkpoint: crate::vpm::OnCheckpoint
 
     let source = vpm.as_ref().map(|(v, _, h)| (v, h.as_str()));
     let geometry = (frames, stride);
+    // VPP: each clip's features read an instruction of its episode's task.
+    let language = vpm.as_ref().is_some_and(|(v, _, _)| v.text.is_some());
+    let tasks_of = |root: &Path, set: &FrameSet| -> Result<Vec<String>> {
+        if language {
+            set.episodes.iter().map(|e| episode_task(root, e.episode)).collect()
+        } else {
+            Ok(Vec::new())
+        }
+    };
+    let (train_tasks, val_tasks) = (tasks_of(&args.dataset, &train_set)?, tasks_of(&args.validation, &val_set)?);
+    let pool = TextPool::new(&[train_tasks.clone(), val_tasks.clone()].concat(), &args.texts)?;
+    let train_texts = language.then_some(ClipTexts { pool: &pool, tasks: train_tasks, draw: true });
+    let val_texts = language.then_some(ClipTexts { pool: &pool, tasks: val_tasks, draw: false });
     let train_clips = build_clips(
         source,
         &train_set,
@@ -703,6 +751,7 @@ pub fn train_decoder(args: &DecoderArgs, on_checkpoint: crate::vpm::OnCheckpoint
         geometry,
         &args.out.join("features/train"),
         args.progress,
+        train_texts.as_ref(),
     )?;
     let val_clips = build_clips(
         source,
@@ -713,6 +762,7 @@ pub fn train_decoder(args: &DecoderArgs, on_checkpoint: crate::vpm::OnCheckpoint
         geometry,
         &args.out.join("features/validation"),
         args.progress,
+        val_texts.as_ref(),
     )?;
     let vpm_preset = vpm.as_ref().map(|(_, run, _)| run.preset.clone());
     drop(vpm);

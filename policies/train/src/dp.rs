@@ -40,6 +40,7 @@ use crate::checkpoint::{self, TrainState};
 use crate::decoder::vector_rows;
 use crate::frames::{to_tensor, FrameSet};
 use crate::provenance::{check_dataset, committed_scenes};
+use crate::texts::{episode_task, TextPool};
 use crate::vpm::{clip_grads, dataset_meta, truncate_log, warmup_cosine, weights_file, OnCheckpoint, TrainSummary};
 use crate::xskill::{spread_starts, Side, SkillRunConfig};
 
@@ -274,16 +275,6 @@ fn split_skills(
         .collect()
 }
 
-fn episode_task(root: &Path, episode: u32) -> Result<String> {
-    let p = root.join("h2r").join(format!("episode_{episode:06}.json"));
-    let v: serde_json::Value = serde_json::from_str(
-        &std::fs::read_to_string(&p)
-            .with_context(|| format!("cannot read {} (an h2r dataset's episode record)", p.display()))?,
-    )
-    .with_context(|| format!("{}: not JSON", p.display()))?;
-    v["task"].as_str().map(str::to_string).with_context(|| format!("{}: no `task`", p.display()))
-}
-
 fn load_split(root: &Path, frames: FrameSet, norm: &ActionNorm, start_stride: usize) -> Result<Split> {
     let rows = vector_rows(root)?;
     let mut s =
@@ -369,35 +360,6 @@ fn make_batch(
         targets: Tensor::from_vec(targets, (b, horizon, ACTION_DIM), &dev)?,
         skills,
     })
-}
-
-/// The training texts of every task: its canonical instruction and its `train` paraphrases.
-struct TextPool {
-    by_task: std::collections::BTreeMap<String, Vec<String>>,
-}
-
-impl TextPool {
-    fn new(tasks: &[String], texts: &std::collections::BTreeMap<String, Vec<String>>) -> Result<Self> {
-        let mut by_task = std::collections::BTreeMap::new();
-        for t in tasks {
-            match texts.get(t) {
-                Some(v) if !v.is_empty() => {
-                    by_task.insert(t.clone(), v.clone());
-                }
-                _ => bail!("no instruction texts for the dataset's task `{t}`"),
-            }
-        }
-        Ok(Self { by_task })
-    }
-
-    /// A drawn training text of `task`, or (no rng) its canonical instruction.
-    fn draw(&self, task: &str, rng: Option<&mut Rng>) -> Result<&str> {
-        let v = self.by_task.get(task).with_context(|| format!("no texts for task {task}"))?;
-        Ok(match rng {
-            Some(r) => &v[r.below(v.len() as u64) as usize],
-            None => &v[0],
-        })
-    }
 }
 
 fn action_error(

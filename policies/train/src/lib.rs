@@ -25,5 +25,6 @@ pub mod frames;
 pub mod knn;
 pub mod policy;
 pub mod provenance;
+pub(crate) mod texts;
 pub mod vpm;
 pub mod xskill;

@@ -26,7 +26,7 @@ use candle_core::{Device, Tensor};
 use h2r_data::frames::resize_area;
 use h2r_models::decoder::ActionDecoder;
 use h2r_models::resnet::ResNet;
-use h2r_models::vpm::Vpm;
+use h2r_models::vpm::{Cue, Vpm};
 use h2r_nn::Rng;
 use h2r_policy::{
     Action, EpisodeContext, Observation, Policy, PolicyError, PolicyInputs, PolicyTrace, Pose, PrivilegedEpisode,
@@ -50,6 +50,8 @@ pub struct H2rPolicy {
     vpm_hash: String,
     /// The human video's frames at the VPM's size, by frame index (`None`: not rendered).
     human: Vec<Option<Vec<u8>>>,
+    /// VPP: the episode's instruction (empty before reset and for the human-video policies).
+    instruction: String,
     noise_seed: u64,
     last: Option<([f64; 3], [f64; 4], f64)>,
     /// Actions of each chunk executed before planning again (`None`: the whole chunk).
@@ -95,6 +97,12 @@ pub const NO_PRETRAIN: &str = "h2r-no-pretrain";
 /// Human").
 pub const AD_HUMAN: &str = "ad-human";
 
+/// The policy name of VPP: a decoder on a language-conditioned VPM ([`VpmConfig::text`]), which
+/// reads the instruction, not the human video.
+///
+/// [`VpmConfig::text`]: h2r_models::vpm::VpmConfig::text
+pub const VPP: &str = "vpp";
+
 /// Where the decoder's features come from.
 enum Source {
     Vpm(Vpm),
@@ -123,7 +131,16 @@ impl H2rPolicy {
                 }
                 let g = (vpm.cfg.width, vpm.cfg.height, vpm.cfg.clip_frames, vpm.cfg.clip_stride);
                 let identity = format!("decoder fnv1a:{} vpm fnv1a:{}", vpm_hash(dir)?, v.hash);
-                (if v.untrained { NO_PRETRAIN } else { "h2r" }, Source::Vpm(vpm), g, identity, v.hash.clone())
+                let name = match (v.untrained, vpm.text.is_some()) {
+                    (false, false) => "h2r",
+                    (true, false) => NO_PRETRAIN,
+                    (false, true) => VPP,
+                    (true, true) => bail!(
+                        "--checkpoint {}: a decoder on an untrained language-conditioned VPM has no policy name",
+                        dir.display()
+                    ),
+                };
+                (name, Source::Vpm(vpm), g, identity, v.hash.clone())
             }
             (None, Some(enc), Some(h)) => {
                 let g = (h.width, h.height, h.clip_frames, h.clip_stride);
@@ -141,6 +158,7 @@ impl H2rPolicy {
             identity,
             vpm_hash: vhash,
             human: Vec::new(),
+            instruction: String::new(),
             noise_seed: 0,
             last: None,
             tracing: false,
@@ -187,7 +205,8 @@ impl H2rPolicy {
     ) -> Result<Vec<actions::Target>> {
         let (w, h, frames, stride) = self.geometry;
         let dev = Device::Cpu;
-        let last = self.human.len() - 1;
+        let language = self.vpm().is_some_and(|v| v.text.is_some());
+        let last = self.human.len().saturating_sub(1);
         let reference = match rgb {
             Some(rgb) => resize_area(rgb, w, h),
             None if matches!(self.source, Source::Human(_)) => vec![0; w * h * 3],
@@ -198,18 +217,26 @@ impl H2rPolicy {
                 format!("human frame {i} was not rendered (the policy reads every {stride}th; asked at frame {s})")
             })
         };
-        let human = (0..frames).map(|k| at((s + k * stride).min(last))).collect::<Result<Vec<&[u8]>>>()?;
-        let first = at(s.min(last))?;
-        let (reference_t, human_t, first_t) = (
-            to_tensor(&[reference.as_slice()], w, h, &dev)?,
-            to_tensor(&human, w, h, &dev)?,
-            to_tensor(&[first], w, h, &dev)?,
-        );
+        // VPP reads the instruction; the others the human clip in step with the episode.
+        let (human, first) = if language {
+            (Vec::new(), &[][..])
+        } else {
+            let human = (0..frames).map(|k| at((s + k * stride).min(last))).collect::<Result<Vec<&[u8]>>>()?;
+            (human, at(s.min(last))?)
+        };
+        let texts = [self.instruction.clone()];
+        let reference_t = to_tensor(&[reference.as_slice()], w, h, &dev)?;
+        let (human_t, first_t) = if language {
+            (Tensor::zeros(1, candle_core::DType::F32, &dev)?, Tensor::zeros(1, candle_core::DType::F32, &dev)?)
+        } else {
+            (to_tensor(&human, w, h, &dev)?, to_tensor(&[first], w, h, &dev)?)
+        };
+        let cue = if language { Cue::Text(&texts) } else { Cue::Human { frames: &human_t, first: &first_t } };
         let f = match &self.source {
             Source::Vpm(vpm) => {
                 let noise =
                     vpm.noise(frames, &mut Rng::derive(self.noise_seed, &["h2r-features", &s.to_string()]), &dev)?;
-                clip_features(vpm, &reference_t, &human_t, &first_t, &noise)?
+                clip_features(vpm, &reference_t, cue, &noise)?
             }
             Source::Human(enc) => enc.forward(&human_t)?,
         };
@@ -229,10 +256,9 @@ impl H2rPolicy {
             // (fully sampled; the actions above came from one pass), at the frames they stand for.
             let predicted = match &self.source {
                 Source::Vpm(vpm) => Some(
-                    vpm.predict(
+                    vpm.predict_cued(
                         &reference_t,
-                        &human_t,
-                        &first_t,
+                        cue,
                         frames,
                         h2r_models::vpm::PREDICT_DDIM_STEPS,
                         &mut Rng::derive(self.noise_seed, &["h2r-trace", &s.to_string()]),
@@ -304,6 +330,10 @@ impl Policy for H2rPolicy {
     }
 
     fn inputs(&self) -> PolicyInputs {
+        if self.name == VPP {
+            // VPP: the robot camera and the instruction, no human video.
+            return PolicyInputs { robot_rgb: true, proprio: true, instruction: true, ..Default::default() };
+        }
         PolicyInputs {
             // "Action Decoder w. Human" reads the human video alone.
             robot_rgb: matches!(self.source, Source::Vpm(_)),
@@ -320,6 +350,14 @@ impl Policy for H2rPolicy {
         _privileged: Option<&PrivilegedEpisode<'_>>,
     ) -> Result<(), PolicyError> {
         let name = self.name;
+        self.noise_seed = ctx.noise_seed;
+        self.last = None;
+        if name == VPP {
+            let text =
+                ctx.instruction.ok_or(PolicyError::MissingInput { policy: name.into(), input: "instruction" })?;
+            self.instruction = text.to_string();
+            return Ok(());
+        }
         let video = ctx.human_video.ok_or(PolicyError::MissingInput { policy: name.into(), input: "human_video" })?;
         if video.len == 0 || video.frame(0).is_none() {
             return Err(PolicyError::Failed {
@@ -344,7 +382,7 @@ impl Policy for H2rPolicy {
             (_, rgb) => rgb,
         };
         let p = obs.proprio.ok_or(PolicyError::MissingInput { policy: name.into(), input: "proprio" })?;
-        if self.human.is_empty() {
+        if self.human.is_empty() && self.instruction.is_empty() {
             return Err(PolicyError::Failed { policy: name.into(), message: "act before reset".into() });
         }
         let mut targets = self.chunk(obs.frame as usize, rgb, &p.tcp, p.gripper).map_err(fail)?;

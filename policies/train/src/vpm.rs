@@ -20,8 +20,9 @@ use h2r_nn::{Rng, VarStore};
 use serde::{Deserialize, Serialize};
 
 use crate::checkpoint::{self, TrainState};
-use crate::frames::{draw_sample, make_batch, FrameSet, Stage};
+use crate::frames::{draw_sample, make_batch, FrameSet, SampleIndex, Stage};
 use crate::provenance::{check_dataset, committed_scenes, Provenance};
+use crate::texts::{episode_task, TextPool};
 
 /// The optimisation settings of one stage.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -185,6 +186,35 @@ pub struct TrainArgs {
     /// Stop after this many steps of this call (at a checkpoint boundary or not), as an
     /// interrupted run would: no export. For testing resume.
     pub stop_after: Option<usize>,
+    /// VPP: condition on the instruction instead of the human video ([`VpmConfig::language`],
+    /// with the preset's text encoder).
+    pub language: bool,
+    /// Each task's training texts, its canonical instruction first (read by the caller from the
+    /// task files and `assets/instructions.toml`); used by language-conditioned models.
+    pub texts: std::collections::BTreeMap<String, Vec<String>>,
+}
+
+/// Per episode of a set, its task (what a language-conditioned VPM's instruction is drawn for).
+struct Instructions<'a> {
+    pool: &'a TextPool,
+    tasks: Vec<String>,
+}
+
+impl Instructions<'_> {
+    /// Sets a batch's instructions: drawn from the task's training texts (`rng`), or its canonical
+    /// instruction (`None`, validation).
+    fn fill(
+        &self,
+        batch: &mut h2r_models::vpm::VpmBatch,
+        samples: &[SampleIndex],
+        mut rng: Option<&mut Rng>,
+    ) -> Result<()> {
+        batch.texts = samples
+            .iter()
+            .map(|s| self.pool.draw(&self.tasks[s.episode], rng.as_deref_mut()).map(str::to_string))
+            .collect::<Result<_>>()?;
+        Ok(())
+    }
 }
 
 /// Called after every checkpoint with the run folder (the CLI draws the loss curve).
@@ -225,14 +255,17 @@ fn init_weights(init: &Path) -> Result<PathBuf> {
 
 /// Validation loss: the mean over `val_batches` fixed batches (samples, timesteps and noise from
 /// an RNG derived from the seed and the batch number, the same at every validation).
-fn validate(vpm: &Vpm, set: &FrameSet, cfg: &RunConfig, dev: &Device) -> Result<f64> {
+fn validate(vpm: &Vpm, set: &FrameSet, texts: Option<&Instructions>, cfg: &RunConfig, dev: &Device) -> Result<f64> {
     let mut total = 0.0;
     for b in 0..cfg.train.val_batches {
         let mut rng = Rng::derive(cfg.train.seed, &["vpm-val", stage_name(cfg.train.stage), &b.to_string()]);
         let samples = (0..cfg.train.batch)
             .map(|_| draw_sample(set, cfg.train.stage, &cfg.vpm, &mut rng))
             .collect::<Result<Vec<_>>>()?;
-        let batch = make_batch(set, &samples, dev)?;
+        let mut batch = make_batch(set, &samples, dev)?;
+        if let Some(t) = texts {
+            t.fill(&mut batch, &samples, None)?;
+        }
         total += f64::from(vpm.loss(&batch, &mut rng)?.to_scalar::<f32>()?);
     }
     Ok(total / cfg.train.val_batches as f64)
@@ -286,6 +319,14 @@ pub fn train_vpm(args: &TrainArgs, on_checkpoint: OnCheckpoint) -> Result<TrainS
     let vpm_cfg = match &args.vpm_config {
         None => VpmConfig::preset(&args.preset).map_err(|e| anyhow::anyhow!("--preset: {e}"))?,
         Some(p) => read_vpm_config(p)?,
+    };
+    let vpm_cfg = if args.language {
+        vpm_cfg.language(match args.preset.as_str() {
+            "tiny" => h2r_models::text::TextEncoderConfig::tiny(),
+            _ => h2r_models::text::TextEncoderConfig::cpu(),
+        })
+    } else {
+        vpm_cfg
     };
     let mut train = TrainConfig::preset(&args.preset, args.stage);
     if let Some(v) = args.steps {
@@ -349,6 +390,24 @@ pub fn train_vpm(args: &TrainArgs, on_checkpoint: OnCheckpoint) -> Result<TrainS
         );
     }
 
+    // A language-conditioned VPM's instructions: each episode's task, its training texts.
+    let tasks_of = |root: &Path, set: &FrameSet| -> Result<Vec<String>> {
+        set.episodes.iter().map(|e| episode_task(root, e.episode)).collect()
+    };
+    let (train_tasks, val_tasks) = if cfg.vpm.text.is_some() {
+        (tasks_of(&args.dataset, &train_set)?, tasks_of(&args.validation, &val_set)?)
+    } else {
+        (Vec::new(), Vec::new())
+    };
+    let pool = TextPool::new(&[train_tasks.clone(), val_tasks.clone()].concat(), &args.texts)?;
+    let (train_texts, val_texts) = match cfg.vpm.text {
+        Some(_) => (
+            Some(Instructions { pool: &pool, tasks: train_tasks }),
+            Some(Instructions { pool: &pool, tasks: val_tasks }),
+        ),
+        None => (None, None),
+    };
+
     std::fs::create_dir_all(args.out.join("checkpoints"))
         .with_context(|| format!("cannot create {}", args.out.display()))?;
     h2r_types::fsutil::write_atomic(&cfg_path, cfg_text.as_bytes())
@@ -407,6 +466,9 @@ pub fn train_vpm(args: &TrainArgs, on_checkpoint: OnCheckpoint) -> Result<TrainS
             "dataset": dataset_meta(&train_prov, &train_set),
             "validation": dataset_meta(&val_prov, &val_set),
             "init": init_from,
+            "texts": cfg.vpm.text.as_ref().map(|_| {
+                "VPP: the canonical instruction and assets/instructions.toml `train` paraphrases, drawn per sample; validation reads the canonical one"
+            }),
             "commit": args.commit,
             "parameters": params.count(),
             "trainable_parameters": params.trainable_vars().iter().map(|v| v.elem_count()).sum::<usize>(),
@@ -440,7 +502,10 @@ pub fn train_vpm(args: &TrainArgs, on_checkpoint: OnCheckpoint) -> Result<TrainS
         let samples = (0..cfg.train.batch)
             .map(|_| draw_sample(&train_set, cfg.train.stage, &cfg.vpm, &mut rng))
             .collect::<Result<Vec<_>>>()?;
-        let batch = make_batch(&train_set, &samples, &dev)?;
+        let mut batch = make_batch(&train_set, &samples, &dev)?;
+        if let Some(t) = &train_texts {
+            t.fill(&mut batch, &samples, Some(&mut rng))?;
+        }
         let loss = vpm.loss(&batch, &mut rng)?;
         let mut grads = loss.backward()?;
         clip_grads(&mut grads, &vars, cfg.train.grad_clip)?;
@@ -467,7 +532,7 @@ pub fn train_vpm(args: &TrainArgs, on_checkpoint: OnCheckpoint) -> Result<TrainS
         }
         let done = state.step == cfg.train.steps;
         if state.step.is_multiple_of(cfg.train.val_every) || done {
-            let v = validate(&vpm, &val_set, &cfg, &dev)?;
+            let v = validate(&vpm, &val_set, val_texts.as_ref(), &cfg, &dev)?;
             writeln!(log_file, "{}", serde_json::json!({"step": state.step, "val_loss": v}))?;
             if state.best_val.is_none_or(|(b, _)| v < b) {
                 state.best_val = Some((v, state.step));
