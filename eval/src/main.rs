@@ -81,7 +81,7 @@ enum Command {
         /// Task name (a file in assets/tasks/).
         #[arg(long, default_value = "pick_place_cube")]
         task: String,
-        /// Run a suite (a file in assets/suites/: basic, generalization, long_horizon, writing) instead
+        /// Run a suite (a file in assets/suites/: basic, generalization, long_horizon, writing, controls) instead
         /// of --task.
         #[arg(long)]
         suite: Option<String>,

@@ -163,7 +163,10 @@ fn bench_json_has_the_keys() {
 fn unknown_suite_lists_known_suites_and_unknown_glyph_lists_glyphs() {
     let d = tempfile::tempdir().unwrap();
     let out = h2r(&["eval", "--suite", "everything", "--out", d.path().to_str().unwrap()]);
-    assert_clean_error(&out, "unknown suite `everything`; known suites: basic, generalization, long_horizon, writing");
+    assert_clean_error(
+        &out,
+        "unknown suite `everything`; known suites: basic, controls, generalization, long_horizon, writing",
+    );
     no_results(d.path());
     let out = h2r(&["eval", "--suite", "writing", "--glyphs", "H,%", "--out", d.path().to_str().unwrap()]);
     assert_clean_error(&out, "no glyph `%`");

@@ -151,16 +151,48 @@ pub(crate) fn place(
     None
 }
 
+/// Applies the task's [`TaskSpec::swap`] pairs to freshly sampled placements: per pair, one coin
+/// (seeded by `parts` and the pair) decides whether the two trade places (position and yaw), and
+/// another whether they trade looks (material and colour, as overrides).
+pub(crate) fn apply_swaps(task: &TaskSpec, objects: &mut [ObjectPlacement], seed: u64, parts: &[&str]) {
+    for (k, [a, b]) in task.swap.iter().enumerate() {
+        let key = k.to_string();
+        let mut rng = Rng::derive(seed, &[parts, &["swap", key.as_str()]].concat());
+        let (Some(ia), Some(ib)) =
+            (objects.iter().position(|p| &p.name == a), objects.iter().position(|p| &p.name == b))
+        else {
+            continue;
+        };
+        if rng.below(2) == 1 {
+            let (pa, pb) =
+                ((objects[ia].x, objects[ia].y, objects[ia].yaw), (objects[ib].x, objects[ib].y, objects[ib].yaw));
+            (objects[ia].x, objects[ia].y, objects[ia].yaw) = pb;
+            (objects[ib].x, objects[ib].y, objects[ib].yaw) = pa;
+        }
+        if rng.below(2) == 1 {
+            if let (Some(oa), Some(ob)) = (task.object(a), task.object(b)) {
+                objects[ia].material = ob.material.clone();
+                objects[ia].rgba = Some(ob.rgba);
+                objects[ib].material = oa.material.clone();
+                objects[ib].rgba = Some(oa.rgba);
+            }
+        }
+    }
+}
+
 impl EpisodeSpec {
     /// Samples episode `index` of `task` on `axis` with `seed`; the RNG is derived from all four.
     /// This samples the seen placement regions and nothing else; `variant::sample_episode` applies
     /// the axes on top.
     pub fn sample(task: &TaskSpec, axis: Axis, index: u32, seed: u64) -> Result<Self, TaskError> {
-        let mut rng = Rng::derive(seed, &[task.name.0.as_str(), axis.as_str(), &index.to_string()]);
+        let idx = index.to_string();
+        let parts = [task.name.0.as_str(), axis.as_str(), idx.as_str()];
+        let mut rng = Rng::derive(seed, &parts);
         let regions: Vec<_> = task.objects.iter().map(|o| (o.name.as_str(), &o.region)).collect();
         let footprints: Vec<f64> = task.objects.iter().map(|o| o.shape.footprint_radius()).collect();
-        let objects = place(&mut rng, &regions, &footprints, task.min_separation)
+        let mut objects = place(&mut rng, &regions, &footprints, task.min_separation)
             .ok_or_else(|| TaskError::Placement { task: task.name.0.clone(), tries: MAX_PLACEMENT_TRIES })?;
+        apply_swaps(task, &mut objects, seed, &parts);
         Ok(Self {
             task: task.name.clone(),
             axis,

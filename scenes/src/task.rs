@@ -97,6 +97,12 @@ pub struct TaskSpec {
     /// Default: none.
     #[serde(default)]
     pub instance_objects: Vec<String>,
+    /// Pairs of objects of the same shape that trade places, and separately trade looks, per
+    /// episode, each on its own seeded coin: the designated-object control, where the robot
+    /// camera cannot tell which of the two the goal names (either may be in either region, in
+    /// either colour) and only the human demonstration shows it. Default: none.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub swap: Vec<[String; 2]>,
 }
 
 /// A glyph episode's time limit as `base_s + per_metre_s × L + per_run_s × R`, where `L` is the
@@ -291,6 +297,18 @@ impl TaskSpec {
             }
             if self.objects.iter().filter(|p| p.name == o.name).count() > 1 {
                 return Err(bad(format!("objects[{i}].name"), format!("`{}` is used twice", o.name)));
+            }
+        }
+        for (i, [a, b]) in self.swap.iter().enumerate() {
+            let (Some(oa), Some(ob)) = (self.object(a), self.object(b)) else {
+                let which = if self.object(a).is_none() { a } else { b };
+                return Err(bad(format!("swap[{i}]"), format!("`{which}` is not one of the task's objects")));
+            };
+            if a == b || oa.shape != ob.shape {
+                return Err(bad(
+                    format!("swap[{i}]"),
+                    format!("`{a}` and `{b}` must be two objects of the same shape (they trade places)"),
+                ));
             }
         }
         for (i, p) in self.goal.iter().enumerate() {

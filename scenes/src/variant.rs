@@ -225,6 +225,8 @@ pub fn sample_episode(
             p.object = Some(o);
         }
     }
+    // The designated-object control's swaps (before the axes: an appearance draw overrides looks).
+    crate::episode::apply_swaps(task, &mut spec.objects, seed, &parts);
 
     match axis {
         Axis::Appearance => {

@@ -46,7 +46,7 @@ fn every_paper_task_and_suite_loads() {
         assert!(!task.script.is_empty() && !task.goal.is_empty() && !task.instruction.is_empty());
     }
     let suites = suite_names(&suites_dir());
-    assert_eq!(suites, ["basic", "generalization", "long_horizon", "writing"]);
+    assert_eq!(suites, ["basic", "controls", "generalization", "long_horizon", "writing"]);
     for s in &suites {
         let suite = load_suite(&suites_dir(), s, &tasks_dir()).unwrap_or_else(|e| panic!("{e}"));
         assert_eq!(suite.episodes, 20);
@@ -130,7 +130,7 @@ fn unknown_task_and_suite_list_the_known_ones() {
     assert!(e.to_string().contains("pick_place_cube"), "{e}");
     let e = load_suite(&suites_dir(), "everything", &tasks_dir()).unwrap_err();
     assert!(matches!(e, SuiteError::Unknown { .. }));
-    assert!(e.to_string().contains("basic, generalization, long_horizon, writing"), "{e}");
+    assert!(e.to_string().contains("basic, controls, generalization, long_horizon, writing"), "{e}");
 }
 
 #[test]
@@ -271,6 +271,35 @@ fn axes_change_what_they_say() {
     // A task without a position region cannot run on the position axis.
     let e = sample_episode(&task("pick_both_cubes"), Axis::Position, 0, 0, &v, None).unwrap_err();
     assert!(e.to_string().contains("position_region"), "{e}");
+}
+
+#[test]
+fn the_designated_cube_control_draws_its_place_and_colour_per_episode() {
+    // pick_shown_cube: over 20 episodes the target sits in either cube's region and wears either
+    // colour (two coins), so the robot camera cannot tell which cube is meant.
+    let t = task("pick_shown_cube");
+    let (mut left, mut recoloured, mut both) = (0, 0, 0);
+    for i in 0..20 {
+        let s = sample_episode(&t, Axis::Seen, i, 0, &Variants::bundled().unwrap(), None).unwrap();
+        assert_eq!(s, EpisodeSpec::sample(&t, Axis::Seen, i, 0).unwrap());
+        let target = s.objects.iter().find(|p| p.name == "cube_target").unwrap();
+        let other = s.objects.iter().find(|p| p.name == "cube_other").unwrap();
+        let is_left = target.y < -0.1;
+        assert_eq!(is_left, other.y > -0.1, "episode {i}: the two share a region");
+        let red = target.material.as_deref() == Some("red_plastic");
+        assert_eq!(red, other.material.as_deref() == Some("green_plastic"), "episode {i}: looks not traded");
+        left += usize::from(is_left);
+        recoloured += usize::from(red);
+        both += usize::from(is_left && red);
+    }
+    assert!((5..=15).contains(&left) && (5..=15).contains(&recoloured) && both > 0, "{left} {recoloured} {both}");
+    // Other tasks draw exactly as before (their json is unchanged: `seen_episodes_keep_their_old_json`).
+    let bad = GOOD.replace("[[objects]]", "swap = [[\"cube\", \"ball\"]]\n[[objects]]");
+    let e = load_err(&bad);
+    assert!(e.contains("swap[0]") && e.contains("`ball`"), "{e}");
+    let bad = GOOD.replace("[[objects]]", "swap = [[\"cube\", \"cube\"]]\n[[objects]]");
+    let e = load_err(&bad);
+    assert!(e.contains("swap[0]") && e.contains("same shape"), "{e}");
 }
 
 #[test]

@@ -34,7 +34,7 @@ fn check_rows(r: &Results, episodes: u32, min_successes: u32) {
 fn scripted_solves_every_row_of_every_suite() {
     let d = tempfile::tempdir().unwrap();
     // 5 episodes per row: at most one failure a row (the full runs reach >= 95 % at 20).
-    for suite in ["basic", "long_horizon", "generalization"] {
+    for suite in ["basic", "controls", "long_horizon", "generalization"] {
         let r = run_eval(&opts(suite, 5, 2, &d.path().join(suite))).unwrap();
         check_rows(&r, 5, 4);
         assert!(!r.groups.is_empty());
@@ -58,7 +58,7 @@ fn fixed_episode_sets_replay_to_the_same_results() {
     }
     // Each spec of a committed set replays alone to its line: one episode of every row of every suite.
     let mut env = Env::bundled(false).unwrap();
-    for name in ["basic", "generalization", "long_horizon", "writing"] {
+    for name in ["basic", "controls", "generalization", "long_horizon", "writing"] {
         let suite = load_suite(&suites_dir(), name, &tasks_dir()).unwrap();
         let tasks = suite.tasks(&tasks_dir()).unwrap();
         let set = suite.read_episode_set(&episode_set_file(name)).unwrap();
