@@ -28,6 +28,10 @@ run h2r_knn_basic_s300 --suite basic --seed 300 --policy h2r-knn --checkpoint "$
 # The other-task control on the first 5 episodes of every basic row (35 episodes).
 run h2r_basic_othertask5 --suite basic --episodes 5 --policy h2r --checkpoint "$ck" --human-video other-task
 run h2r_long_horizon_nextep --suite long_horizon --policy h2r --checkpoint "$ck" --human-video next-episode
+# The designated-object control: which cube is meant is drawn per episode; own and next video.
+run retarget_controls --suite controls --policy retarget --no-render
+run h2r_controls --suite controls --policy h2r --checkpoint "$ck"
+run h2r_controls_nextep --suite controls --policy h2r --checkpoint "$ck" --human-video next-episode
 
 out=docs/h2r_report
 # The generated files only (README.md, the written account of these runs, stays).
@@ -45,4 +49,5 @@ report "$out" h2r_basic h2r_knn_basic retarget_basic h2r_generalization h2r_knn_
   retarget_generalization h2r_long_horizon h2r_knn_long_horizon retarget_long_horizon h2r_writing \
   h2r_knn_writing retarget_writing
 report "$out/heldout_s300" h2r_basic_s300 h2r_knn_basic_s300 retarget_basic_s300
-report "$out/controls" h2r_basic h2r_basic_othertask5 h2r_long_horizon h2r_long_horizon_nextep
+report "$out/controls" h2r_basic h2r_basic_othertask5 h2r_long_horizon h2r_long_horizon_nextep \
+  h2r_controls h2r_controls_nextep retarget_controls
