@@ -441,6 +441,21 @@ fn vpp_predicts_from_the_instruction_and_is_scored_without_the_human_video() {
     let p = h2r_train::policy::H2rPolicy::load(&dec.join("export")).unwrap();
     let inputs = h2r_policies::Policy::inputs(&p);
     assert!(inputs.robot_rgb && inputs.instruction && !inputs.human_video, "{inputs:?}");
+    // Its recording: the video it predicts from the instruction, and the instruction it read.
+    let rec = tmp.path().join("rec");
+    ok(&h2r()
+        .args(["eval", "--task", "push_box", "--episodes", "1", "--policy", "vpp", "--rerun"])
+        .args(["--checkpoint", s(&dec.join("export")), "--out", s(&rec)])
+        .output()
+        .unwrap());
+    let rrd: Vec<_> = std::fs::read_dir(rec.join("rerun"))
+        .unwrap()
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| p.extension().is_some_and(|x| x == "rrd"))
+        .collect();
+    assert_eq!(rrd.len(), 1, "{rrd:?}");
+    let bytes = std::fs::read(&rrd[0]).unwrap();
+    assert!(bytes.windows(12).any(|w| w == b"instruction:"), "the recording does not hold the instruction note");
 }
 
 #[test]

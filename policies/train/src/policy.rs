@@ -289,7 +289,9 @@ impl H2rPolicy {
                     (frame_of(j + 1), Action { tcp, gripper: *g as f32 })
                 })
                 .collect();
-            self.trace = Some(PolicyTrace { targets: planned, images, notes: Vec::new() });
+            // VPP's recordings say what it read in place of the human video.
+            let notes = if language { vec![format!("instruction: {}", self.instruction)] } else { Vec::new() };
+            self.trace = Some(PolicyTrace { targets: planned, images, notes });
         }
         Ok(targets)
     }
