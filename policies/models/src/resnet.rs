@@ -329,7 +329,12 @@ pub fn read_torchvision(path: &Path) -> Result<HashMap<String, Tensor>> {
             .collect()
     } else {
         candle_core::pickle::read_all(path)
-            .map_err(|e| candle_core::Error::Msg(format!("{}not a PyTorch state_dict file: {e}", what())))?
+            .map_err(|e| {
+                candle_core::Error::Msg(format!(
+                    "{}not a PyTorch state_dict file in the zip format torch.save writes since 1.6 (re-save it, or convert it to .safetensors): {e}",
+                    what()
+                ))
+            })?
     };
     let map: HashMap<String, Tensor> =
         tensors.into_iter().filter(|(n, _)| !n.ends_with("num_batches_tracked")).collect();
