@@ -399,6 +399,10 @@ struct DpCli {
     /// Override the preset's batch size.
     #[arg(long)]
     batch: Option<usize>,
+    /// The 1-D UNet's widths in place of the preset's (cpu: 96,192,384), e.g. 72,144,288 to keep
+    /// an XSkill checkpoint (the same UNet plus its Skill Alignment Transformer) near 25 MB.
+    #[arg(long, value_delimiter = ',', value_name = "W,W,…")]
+    unet_widths: Option<Vec<usize>>,
     /// Stop after this many steps, as an interrupted run would (for trying --resume).
     #[arg(long, hide = true)]
     stop_after: Option<usize>,
@@ -1238,6 +1242,7 @@ fn train_dp(c: DpCli, skills: Option<PathBuf>) -> anyhow::Result<()> {
         stop_after: c.stop_after,
         texts,
         skills,
+        unet_widths: c.unet_widths,
     };
     let mut hook = |run: &std::path::Path| h2r_eval::train_cmd::draw_loss_curve(run);
     let s = h2r_train::dp::train_dp(&args, &mut hook)?;

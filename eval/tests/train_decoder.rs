@@ -491,6 +491,15 @@ fn diffusion_policy_trains_resumes_and_is_scored_on_held_out_instructions() {
             .unwrap(),
     );
     assert!(e.contains("validation must be disjoint"), "{e}");
+    // Another UNet width, recorded in the run's config; widths that do not fit are refused by flag.
+    let narrow = tmp.path().join("narrow");
+    ok(&dp(&narrow, &["--unet-widths", "8,16", "--steps", "2"]));
+    let cfg = read_to(&narrow.join("config.toml"));
+    assert!(cfg.contains("down_dims = [8, 16]"), "{cfg}");
+    for bad in ["6,12", "8"] {
+        let e = fails(&dp(&tmp.path().join(format!("w{bad}")), &["--unet-widths", bad]));
+        assert!(e.contains(&format!("--unet-widths {bad}")), "{e}");
+    }
 
     // Scored: the same episodes on 1 and 2 workers; the checkpoint under another name is refused.
     let eval = |policy: &str, ck: &Path, out: &str, workers: &str| {

@@ -225,6 +225,8 @@ pub struct DpArgs {
     pub texts: std::collections::BTreeMap<String, Vec<String>>,
     /// XSkill's policy: the skill encoder folder (`h2r train skills`) in place of the instruction.
     pub skills: Option<PathBuf>,
+    /// The 1-D UNet's widths in place of the preset's (`--unet-widths`; recorded in the run config).
+    pub unet_widths: Option<Vec<usize>>,
 }
 
 /// One split in memory: per episode its frames, encoded states and targets, task name.
@@ -441,6 +443,16 @@ pub fn train_dp(args: &DpArgs, on_checkpoint: OnCheckpoint) -> Result<TrainSumma
     let dev = Device::Cpu;
     h2r_nn::keep_large_allocations();
     let mut dp_cfg = DpConfig::preset(&args.preset).map_err(|e| anyhow::anyhow!("--preset: {e}"))?;
+    if let Some(w) = &args.unet_widths {
+        let groups = dp_cfg.unet.n_groups;
+        if w.len() < 2 || w.iter().any(|&c| c == 0 || c % groups != 0) {
+            bail!(
+                "--unet-widths {}: give two or more widths, each a positive multiple of the GroupNorm groups ({groups})",
+                w.iter().map(ToString::to_string).collect::<Vec<_>>().join(",")
+            );
+        }
+        dp_cfg.unet.down_dims.clone_from(w);
+    }
     let skills = match &args.skills {
         Some(dir) => {
             let (enc, scfg, hash) = crate::xskill::load_skills(dir)?;
