@@ -11,7 +11,7 @@
 use std::collections::HashMap;
 use std::path::Path;
 
-use candle_core::{bail, DType, Result, Tensor};
+use candle_core::{bail, Result, Tensor};
 use candle_nn::{Init, VarBuilder};
 use h2r_nn::{Conv2d, GroupNorm, Kernels, VarStore};
 use serde::{Deserialize, Serialize};
@@ -157,7 +157,7 @@ impl Norm2d {
 }
 
 /// A convolution as the normalisation wants it: with a trained bias before GroupNorm, without one
-/// (a fixed zero, not a parameter) before BatchNorm, as torchvision's.
+/// before BatchNorm, as torchvision's.
 fn conv(
     vb: VarBuilder,
     norm: ResNetNorm,
@@ -169,15 +169,7 @@ fn conv(
 ) -> Result<Conv2d> {
     match norm {
         ResNetNorm::Group => Conv2d::new(vb, cin, cout, k, stride, pad),
-        ResNetNorm::FrozenBatch => {
-            if cin == 0 || cout == 0 || k == 0 || stride == 0 {
-                bail!("conv {}: channels, kernel and stride must be positive", vb.prefix());
-            }
-            let bound = 1.0 / ((cin * k * k) as f64).sqrt();
-            let weight = vb.get_with_hints((cout, cin, k, k), "weight", Init::Uniform { lo: -bound, up: bound })?;
-            let bias = Tensor::zeros(cout, DType::F32, weight.device())?;
-            Ok(Conv2d { weight, bias, stride, pad })
-        }
+        ResNetNorm::FrozenBatch => Conv2d::without_bias(vb, cin, cout, k, stride, pad),
     }
 }
 

@@ -42,6 +42,14 @@ pub struct Conv2d {
 
 impl Conv2d {
     pub fn new(vb: VarBuilder, cin: usize, cout: usize, k: usize, stride: usize, pad: usize) -> Result<Self> {
+        Self::build(vb, cin, cout, k, stride, pad, true)
+    }
+    /// `nn.Conv2d(..., bias=False)`: the bias is a fixed zero, not a parameter (as torchvision's
+    /// convolutions before BatchNorm).
+    pub fn without_bias(vb: VarBuilder, cin: usize, cout: usize, k: usize, stride: usize, pad: usize) -> Result<Self> {
+        Self::build(vb, cin, cout, k, stride, pad, false)
+    }
+    fn build(vb: VarBuilder, cin: usize, cout: usize, k: usize, stride: usize, pad: usize, bias: bool) -> Result<Self> {
         if cin == 0 || cout == 0 || k == 0 || stride == 0 {
             bail!(
                 "conv {}: channels, kernel and stride must be positive ({cin}->{cout}, k {k}, stride {stride})",
@@ -51,7 +59,11 @@ impl Conv2d {
         let bound = 1.0 / ((cin * k * k) as f64).sqrt();
         let init = Init::Uniform { lo: -bound, up: bound };
         let weight = vb.get_with_hints((cout, cin, k, k), "weight", init)?;
-        let bias = vb.get_with_hints(cout, "bias", init)?;
+        let bias = if bias {
+            vb.get_with_hints(cout, "bias", init)?
+        } else {
+            Tensor::zeros(cout, weight.dtype(), weight.device())?
+        };
         Ok(Conv2d { weight, bias, stride, pad })
     }
     pub fn forward(&self, x: &Tensor, kernels: Kernels) -> Result<Tensor> {

@@ -226,19 +226,20 @@ impl H2rPolicy {
         };
         let texts = [self.instruction.clone()];
         let reference_t = to_tensor(&[reference.as_slice()], w, h, &dev)?;
-        let (human_t, first_t) = if language {
-            (Tensor::zeros(1, candle_core::DType::F32, &dev)?, Tensor::zeros(1, candle_core::DType::F32, &dev)?)
-        } else {
-            (to_tensor(&human, w, h, &dev)?, to_tensor(&[first], w, h, &dev)?)
+        let human_t =
+            if language { None } else { Some((to_tensor(&human, w, h, &dev)?, to_tensor(&[first], w, h, &dev)?)) };
+        let cue = match &human_t {
+            Some((frames, first)) => Cue::Human { frames, first },
+            None => Cue::Text(&texts),
         };
-        let cue = if language { Cue::Text(&texts) } else { Cue::Human { frames: &human_t, first: &first_t } };
-        let f = match &self.source {
-            Source::Vpm(vpm) => {
+        let f = match (&self.source, &human_t) {
+            (Source::Vpm(vpm), _) => {
                 let noise =
                     vpm.noise(frames, &mut Rng::derive(self.noise_seed, &["h2r-features", &s.to_string()]), &dev)?;
                 clip_features(vpm, &reference_t, cue, &noise)?
             }
-            Source::Human(enc) => enc.forward(&human_t)?,
+            (Source::Human(enc), Some((clip, _))) => enc.forward(clip)?,
+            (Source::Human(_), None) => bail!("the human-video encoder needs the human clip"),
         };
         let row: Vec<f32> =
             tcp.position.iter().chain(tcp.quat_wxyz.iter()).map(|&v| v as f32).chain([gripper as f32]).collect();
