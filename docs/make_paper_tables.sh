@@ -4,19 +4,14 @@
 # (seed 0, 20 episodes per row), the privileged `retarget` reference as the ceiling, and the
 # agreement with the paper's figures (Pearson r, MMRV, pairwise orderings). Each run goes to
 # runs/<name> and resumes if interrupted; finished runs are kept (the names are those of
-# docs/make_h2r_report.sh, so runs made there are reused). A method without its checkpoint is
+# docs/make_h2r_report.sh, so runs made there are reused), and so are the committed results of
+# runs whose checkpoint and episodes have not changed (docs/runs.sh). A method without its checkpoint is
 # listed as not run. docs/paper_tables/README.md reads the results.
 set -euo pipefail
 root="$(cd "$(dirname "$0")/.." && pwd)"
 cd "$root"
-run() { # name, then the eval flags
-  local name=$1
-  shift
-  if [ -f "runs/$name/results.json" ]; then return; fi
-  local resume=()
-  if [ -f "runs/$name/run.json" ]; then resume=(--resume); fi
-  scripts/h2r eval "$@" --workers 2 --out "runs/$name" "${resume[@]}"
-}
+kept_dir=docs/paper_tables
+source docs/runs.sh
 # policy name, run-name prefix, checkpoint (Table 1's order of methods).
 methods=(
   "dp dp assets/checkpoints/dp_cpu"
@@ -29,7 +24,7 @@ methods=(
 )
 dirs=()
 for suite in basic generalization; do
-  run "retarget_$suite" --suite "$suite" --policy retarget --no-render
+  run "retarget_$suite" - "$suite" --suite "$suite" --policy retarget --no-render
 done
 for m in "${methods[@]}"; do
   read -r policy prefix ck <<<"$m"
@@ -38,7 +33,7 @@ for m in "${methods[@]}"; do
     continue
   fi
   for suite in basic generalization; do
-    run "${prefix}_$suite" --suite "$suite" --policy "$policy" --checkpoint "$ck"
+    run "${prefix}_$suite" "$ck" "$suite" --suite "$suite" --policy "$policy" --checkpoint "$ck"
     dirs+=("runs/${prefix}_$suite")
   done
 done
