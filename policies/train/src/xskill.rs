@@ -260,7 +260,10 @@ pub fn spread_starts(len: usize, n: usize, stride: usize) -> Vec<usize> {
 }
 
 /// Windows given by their (first, last) frames, packed RGB at the run's frame size → skill
-/// representations `[n, width]` (centre crops, no augmentation), in batches of 64.
+/// representations `[n, width]` (centre crops, no augmentation), in batches of 64. The encoder is
+/// frozen wherever this is called, so the result is detached: it carries no graph back into the
+/// encoder (a policy's backward pass would otherwise walk every sampled episode's encoding again,
+/// and every episode's activations would stay in memory).
 pub fn encode_windows(enc: &SkillEncoder, cfg: &SkillRunConfig, windows: &[(&[u8], &[u8])]) -> Result<Tensor> {
     let dev = Device::Cpu;
     let (cw, ch) = (cfg.crop_width, cfg.crop_height);
@@ -276,7 +279,7 @@ pub fn encode_windows(enc: &SkillEncoder, cfg: &SkillRunConfig, windows: &[(&[u8
             }
         }
         let t = Tensor::from_vec(v, (group.len(), 2, 3, ch, cw), &dev)?;
-        out.push(enc.encode(&t)?);
+        out.push(enc.encode(&t)?.detach());
     }
     if out.is_empty() {
         bail!("no windows to encode");
@@ -575,6 +578,46 @@ pub fn load_skills(dir: &Path) -> Result<(SkillEncoder, SkillRunConfig, String)>
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn encoded_windows_carry_no_gradient_back_into_the_frozen_encoder() {
+        let xskill = XSkillConfig::tiny();
+        let train = SkillTrainConfig::preset("tiny");
+        let cfg = SkillRunConfig {
+            model: "xskill-skills".into(),
+            preset: "tiny".into(),
+            width: 44,
+            height: 28,
+            crop_width: 40,
+            crop_height: 24,
+            xskill,
+            train,
+        };
+        let params = VarStore::new(0, &Device::Cpu);
+        let enc = SkillEncoder::new(&cfg.xskill, (cfg.crop_width, cfg.crop_height), params.var_builder()).unwrap();
+        let frames: Vec<Vec<u8>> = (0..4u8).map(|k| vec![k * 40; 3 * cfg.width * cfg.height]).collect();
+        let windows: Vec<(&[u8], &[u8])> = (0..3).map(|i| (&frames[i][..], &frames[i + 1][..])).collect();
+        let z = encode_windows(&enc, &cfg, &windows).unwrap();
+        assert_eq!(z.dims(), &[3, cfg.xskill.width]);
+        // The same windows through the encoder directly do reach its weights (the check can fail).
+        let direct = {
+            let mut v = Vec::new();
+            for (a, b) in &windows {
+                for f in [a, b] {
+                    push_frame(&mut v, f, &cfg, Aug::centre(&cfg));
+                }
+            }
+            enc.encode(&Tensor::from_vec(v, (3, 2, 3, cfg.crop_height, cfg.crop_width), &Device::Cpu).unwrap()).unwrap()
+        };
+        let reached = |t: &Tensor| {
+            let grads = t.sqr().unwrap().sum_all().unwrap().backward().unwrap();
+            params.trainable_vars().iter().filter(|v| grads.get(v.as_tensor()).is_some()).count()
+        };
+        assert!(reached(&direct) > 0);
+        assert_eq!(reached(&z), 0, "encode_windows' skills must be detached from the encoder");
+        let (a, b) = (z.to_vec2::<f32>().unwrap(), direct.to_vec2::<f32>().unwrap());
+        assert_eq!(a, b, "detaching changes no value");
+    }
 
     #[test]
     fn spread_starts_are_even_multiples_of_the_stride_within_the_video() {
