@@ -6,11 +6,12 @@ Usage: committed_results.py RESULTS_JSON CHECKPOINT_DIR|- SUITE
 Exits 0 when RESULTS_JSON (a copy of a finished run's results.json kept under docs/) was scored on
 the committed episode set SUITE as it is now (its hash) and with the checkpoint as it is now: every
 `fnv1a:` hash of its `policy_checkpoint` identity matches, in order, the checkpoint's weights, the
-video model its meta.json names (where it names one) and its KNN index (where the identity has
-one); `-` for a policy without a checkpoint (the references). Exits 1, saying why on stderr,
-otherwise. The physics and the renderer are not part of the check: a change to either alters
-episodes, and the runs must then be scored again (delete the copies under docs/). The table scripts use it to reuse a scored run
-instead of scoring it again on a machine that has lost its runs/ folder.
+video model's hash its meta.json records (where it names one) and its KNN index (where the
+identity has one); `-` for a policy without a checkpoint (the references). Exits 1, saying why on
+stderr, otherwise. The physics and the renderer are not part of the check: a change to either
+alters episodes, and the runs must then be scored again (delete the copies under docs/). The table
+scripts use it to reuse a scored run instead of scoring it again on a machine that has lost its
+runs/ folder.
 """
 import json
 import sys
@@ -39,11 +40,11 @@ def main() -> int:
     if not results.is_file():
         return 1
     r = json.loads(results.read_text())
-    want_set = r.get("episode_set", {}).get("hash")
-    if episode_set_hash(suite) is None:
+    want_set, have_set = r.get("episode_set", {}).get("hash"), episode_set_hash(suite)
+    if have_set is None:
         print(f"{results}: `{suite}` is not a committed episode set; scoring it", file=sys.stderr)
         return 1
-    if want_set != episode_set_hash(suite):
+    if want_set != have_set:
         print(f"{results}: scored on another `{suite}` episode set ({want_set})", file=sys.stderr)
         return 1
     identity = r.get("policy_checkpoint") or ""

@@ -1,8 +1,9 @@
 # Sourced by docs/make_*.sh: `run NAME CHECKPOINT|- SUITE EVAL_FLAGS...` scores one run into
 # runs/NAME with 2 workers, resuming an interrupted one and keeping a finished one. A run whose
-# results are committed under $kept_dir (results-NAME.json, or in a folder below) is reused instead, while its checkpoint
-# and episode set are still the ones it was scored with (docs/committed_results.py checks the
-# hashes), so a fresh machine does not score again what the repository already holds.
+# results are committed under $kept_dir (results-NAME.json, or in a folder below) is reused
+# instead while its checkpoint and episode set are still the ones it was scored with
+# (docs/committed_results.py checks the hashes), so a fresh machine does not score again what the
+# repository already holds.
 run() {
   local name=$1 ck=$2 suite=$3
   shift 3
