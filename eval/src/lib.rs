@@ -9,6 +9,7 @@ pub mod chart;
 pub mod env;
 pub mod eval_run;
 pub mod failure;
+pub mod fingerprint;
 pub mod frames;
 pub mod gate;
 pub mod generate;

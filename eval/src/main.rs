@@ -367,6 +367,15 @@ enum Command {
         #[arg(long)]
         validation: bool,
     },
+    /// This machine's numerics fingerprint: hashes of what the network kernels, the renderer,
+    /// physics, the C library's maths and the H.264 encoder compute on fixed inputs. Machines with
+    /// the same fingerprint repeat each other's episodes bit for bit; across fingerprints the
+    /// outcomes of borderline episodes may differ (the CI regression tests say which applies).
+    Fingerprint {
+        /// Print one JSON object instead of a table.
+        #[arg(long)]
+        json: bool,
+    },
     /// Throughput on this machine: physics and rendering (wall-clock figures; compare them as
     /// ratios against the MuJoCo reference measured in the same sitting).
     Bench {
@@ -849,6 +858,27 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         Command::View { episode, policy, connect, out } => {
             let wrote = h2r_eval::view::run_view(&episode, &policy, connect.as_deref(), out.as_deref())?;
             eprintln!("{wrote}");
+            Ok(())
+        }
+        Command::Fingerprint { json } => {
+            let f = h2r_eval::fingerprint::fingerprint()?;
+            if json {
+                println!("{}", serde_json::to_string(&f)?);
+            } else {
+                println!("numerics fingerprint  {}", f.fingerprint);
+                let p = &f.parts;
+                for (name, h) in [
+                    ("nn", &p.nn),
+                    ("render", &p.render),
+                    ("physics", &p.physics),
+                    ("libm", &p.libm),
+                    ("h264", &p.h264),
+                ] {
+                    println!("  {name:<8}            {h}");
+                }
+                println!("cpu                   {}", f.cpu);
+                println!("kernels               {}", f.simd);
+            }
             Ok(())
         }
         Command::Bench { what: BenchWhat::Eval { json, episodes, workers } } => {

@@ -216,3 +216,29 @@ fn suite_rows_carry_groups_and_glyphs() {
     let stdout = String::from_utf8_lossy(&out.stdout);
     assert!(stdout.contains("write_glyph [L]") && stdout.contains("group brand_new"), "{stdout}");
 }
+
+/// `h2r fingerprint --json`: one object with five 16-digit probe hashes and their 16-digit hash,
+/// the same bits with one kernel thread as with four (the fingerprint names a machine, not a
+/// thread count).
+#[test]
+fn the_numerics_fingerprint_repeats_for_any_thread_count() {
+    let run = |threads: &str| {
+        let o = Command::new(env!("CARGO_BIN_EXE_h2r"))
+            .args(["fingerprint", "--json"])
+            .env("RAYON_NUM_THREADS", threads)
+            .output()
+            .unwrap();
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+        v
+    };
+    let (one, four) = (run("1"), run("4"));
+    let hex16 =
+        |v: &serde_json::Value| v.as_str().is_some_and(|s| s.len() == 16 && s.chars().all(|c| c.is_ascii_hexdigit()));
+    assert!(hex16(&one["fingerprint"]), "{one}");
+    for part in ["nn", "render", "physics", "libm", "h264"] {
+        assert!(hex16(&one["parts"][part]), "{part}: {one}");
+    }
+    assert_eq!(one["fingerprint"], four["fingerprint"], "1 thread: {one}\n4 threads: {four}");
+    assert_eq!(one["parts"], four["parts"]);
+}

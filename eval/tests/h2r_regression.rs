@@ -1,13 +1,23 @@
 //! The CI success-rate regression tests of committed checkpoints: Human2Robot's
 //! (`assets/checkpoints/h2r_cpu`) and the Diffusion Policy baseline's (`assets/checkpoints/dp_cpu`),
-//! 10 episodes each of two seen tasks (seed 0; push & pull tasks, where each scores best), judged by `h2r gate --exact` against the
-//! checkpoint's committed `regression.jsonl`: no row may drop by the gate's statistical rule, and
-//! since the simulation and the policies are deterministic every episode's outcome (success,
-//! failure, frames, predicates) must equal the file's. A damaged H2R checkpoint (its action head's
-//! output layer zeroed) fails the statistical rule alone.
+//! 10 episodes each of two seen tasks (seed 0; push & pull tasks, where each scores best), judged by
+//! `h2r gate` against the checkpoint's committed outcomes:
 //!
-//! After a deliberate change of a checkpoint, rewrite its file with
-//! `H2R_WRITE_REGRESSION=1 cargo test --release -p h2r-eval --test h2r_regression`.
+//! - no row may drop below `regression.jsonl` (the outcomes committed with the checkpoint) by the
+//!   gate's statistical rule (one-sided Fisher exact test, alpha 0.05), on any machine;
+//! - every episode's outcome (success, frames, predicates) must equal
+//!   `regression.FINGERPRINT.jsonl` (`h2r gate --exact`) where one was recorded for this machine's
+//!   numerics fingerprint (`h2r fingerprint`): on one machine the simulation and the policies are
+//!   bitwise deterministic, but across CPUs the kernels' and the rasteriser's bits differ, and so
+//!   do borderline episodes (3 of H2R's 20 between the machine that recorded `regression.jsonl`
+//!   and an AVX2 AMD EPYC). On a machine without its file the test says so and checks the
+//!   statistical rule alone.
+//!
+//! A damaged H2R checkpoint (its action head's output layer zeroed) fails the statistical rule.
+//!
+//! `H2R_WRITE_REGRESSION=1 cargo test --release -p h2r-eval --test h2r_regression` writes this
+//! machine's `regression.FINGERPRINT.jsonl` (and `regression.jsonl` where there is none); after a
+//! deliberate change of a checkpoint, delete its `regression*.jsonl` first.
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
 use std::path::{Path, PathBuf};
@@ -78,18 +88,45 @@ fn expected() -> Vec<String> {
     expected_of(&checkpoint())
 }
 
-/// The committed checkpoint of `policy` repeats its committed outcomes (or, with
-/// `H2R_WRITE_REGRESSION`, writes them).
+/// This machine's numerics fingerprint, as `h2r fingerprint --json` prints it: the hash, and the
+/// CPU and kernel path for messages.
+fn fingerprint() -> (String, String) {
+    let o = Command::new(env!("CARGO_BIN_EXE_h2r")).args(["fingerprint", "--json"]).output().unwrap();
+    assert!(o.status.success(), "h2r fingerprint failed: {}", String::from_utf8_lossy(&o.stderr));
+    let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    let fp = v["fingerprint"].as_str().unwrap().to_string();
+    (fp, format!("{}, kernels {}", v["cpu"].as_str().unwrap(), v["simd"].as_str().unwrap()))
+}
+
+/// The committed checkpoint of `policy` keeps its committed outcomes: the statistical rule
+/// against `regression.jsonl`, every outcome against this machine's `regression.FINGERPRINT.jsonl`
+/// where there is one (with `H2R_WRITE_REGRESSION`, writes it instead).
 fn repeats_its_outcomes(policy: &str, name: &str, tasks: &[&str]) {
     let tmp = tempfile::tempdir().unwrap();
     let ck = checkpoint_of(name);
+    let (fp, machine) = fingerprint();
+    let exact = ck.join(format!("regression.{fp}.jsonl"));
     let got = run_policy(policy, &ck, tmp.path(), tasks);
     if std::env::var_os("H2R_WRITE_REGRESSION").is_some() {
-        std::fs::write(ck.join("regression.jsonl"), got.join("\n") + "\n").unwrap();
+        std::fs::write(&exact, got.join("\n") + "\n").unwrap();
+        if !ck.join("regression.jsonl").exists() {
+            std::fs::write(ck.join("regression.jsonl"), got.join("\n") + "\n").unwrap();
+        }
         return;
     }
-    let (code, text) = gate(tmp.path(), &got, &expected_of(&ck), &["--exact"]);
+    let (code, text) = gate(tmp.path(), &got, &expected_of(&ck), &[]);
     assert_eq!(code, 0, "the committed {policy} checkpoint regressed:\n{text}");
+    if exact.exists() {
+        let want: Vec<String> = std::fs::read_to_string(&exact).unwrap().lines().map(String::from).collect();
+        let (code, text) = gate(tmp.path(), &got, &want, &["--exact"]);
+        assert_eq!(code, 0, "the committed {policy} checkpoint no longer repeats {}:\n{text}", exact.display());
+    } else {
+        let (_, text) = gate(tmp.path(), &got, &expected_of(&ck), &["--exact"]);
+        eprintln!(
+            "{name}: no exact outcomes recorded for numerics fingerprint {fp} ({machine}): judged by the \
+             statistical rule alone; against regression.jsonl:\n{text}"
+        );
+    }
 }
 
 #[test]

@@ -29,6 +29,20 @@ pub(crate) fn simd<R>(f: impl FnOnce() -> R) -> R {
     f()
 }
 
+/// The path [`simd`] takes on this CPU (see [`crate::simd_level`]).
+pub(crate) fn simd_level() -> &'static str {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if x86::has_avx512() {
+            return "avx512";
+        }
+        if x86::has_avx2() {
+            return "avx2+fma";
+        }
+    }
+    "baseline"
+}
+
 /// Whether the CPU has the AVX-512 features [`simd`] and the direct convolution use.
 pub(crate) fn has_avx512() -> bool {
     #[cfg(target_arch = "x86_64")]

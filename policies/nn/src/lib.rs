@@ -25,6 +25,15 @@ pub use layers::{
 pub use ops::Kernels;
 pub use params::VarStore;
 
+/// The vector instructions the fast kernels run with on this CPU, chosen at run time:
+/// `avx512` (AVX-512 F/BW/DQ/VL: 16-lane loops and the direct convolutions), `avx2+fma`
+/// (im2col and the `gemm` crate's AVX2 microkernels) or `baseline` (the build's target). Machines
+/// on different levels compute different bits (not different results within float tolerance).
+#[must_use]
+pub fn simd_level() -> &'static str {
+    kernels::simd_level()
+}
+
 /// Keeps large freed buffers in the process's heap instead of returning them to the kernel
 /// (glibc's `M_MMAP_THRESHOLD`, `M_TRIM_THRESHOLD`, `M_TOP_PAD`): a training step allocates and
 /// frees tens of megabytes of activations and gradients, and by default each such buffer is a
