@@ -52,10 +52,30 @@ impl Cluster {
             .any(|l| jobs.iter().any(|j| l.split_whitespace().any(|w| w == j || w.starts_with(&format!("{j}_")))))
     }
 
+    /// The queue (with the pending reasons), the node and the daemons' last log lines, for a
+    /// failure message.
+    fn state(&self) -> String {
+        let run = |p: &str, a: &[&str]| {
+            self.cmd(p).args(a).output().map(|o| String::from_utf8_lossy(&o.stdout).into_owned()).unwrap_or_default()
+        };
+        let tail = |f: &str| {
+            let t = std::fs::read_to_string(self.dir.join(f)).unwrap_or_default();
+            let lines: Vec<&str> = t.lines().collect();
+            lines[lines.len().saturating_sub(15)..].join("\n")
+        };
+        format!(
+            "squeue:\n{}\nsinfo:\n{}\nslurmctld.log:\n{}\nslurmd.log:\n{}",
+            run("squeue", &["-h", "-t", "all", "-o", "%A %i %T %r"]),
+            run("sinfo", &["-h", "-o", "%N %t %C %E"]),
+            tail("slurmctld.log"),
+            tail("slurmd.log")
+        )
+    }
+
     fn wait(&self, jobs: &[String], limit: Duration) {
         let t0 = Instant::now();
         while self.busy(jobs) {
-            assert!(t0.elapsed() < limit, "jobs {jobs:?} still in the queue after {limit:?}");
+            assert!(t0.elapsed() < limit, "jobs {jobs:?} still in the queue after {limit:?}:\n{}", self.state());
             std::thread::sleep(Duration::from_millis(500));
         }
     }
