@@ -21,7 +21,7 @@ use h2r_nn::ops::{self, Kernels};
 use h2r_policies::{Action, Proprio};
 use h2r_scenes::{load_task, tasks_dir, Axis, EpisodeSpec};
 use h2r_sim::video::Mp4Writer;
-use h2r_types::rng::fnv1a;
+use h2r_types::rng::{fnv1a, Rng};
 use serde::Serialize;
 
 use crate::env::Env;
@@ -53,15 +53,10 @@ fn hex(h: u64) -> String {
     format!("{h:016x}")
 }
 
-/// Deterministic values in [-1, 1) (a 64-bit LCG), the probes' inputs.
+/// Deterministic values in [-1, 1) (the project's seeded generator), the probes' inputs.
 fn values(n: usize, seed: u64) -> Vec<f32> {
-    let mut s = seed.wrapping_mul(6_364_136_223_846_793_005).wrapping_add(1_442_695_040_888_963_407);
-    (0..n)
-        .map(|_| {
-            s = s.wrapping_mul(6_364_136_223_846_793_005).wrapping_add(1_442_695_040_888_963_407);
-            ((s >> 40) as f32 / (1u64 << 24) as f32) * 2.0 - 1.0
-        })
-        .collect()
+    let mut rng = Rng::new(seed);
+    (0..n).map(|_| rng.uniform(-1.0, 1.0) as f32).collect()
 }
 
 fn tensor(shape: &[usize], seed: u64, scale: f32) -> Result<Tensor> {
