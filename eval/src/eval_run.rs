@@ -197,7 +197,8 @@ pub struct RunManifest {
     pub seed: u64,
     pub episodes_per_row: u32,
     pub episode_set: EpisodeSetInfo,
-    /// FNV-1a 64 of the camera spec, the URDF path and the tasks folder.
+    /// FNV-1a 64 of what the episodes are set up from: the camera spec, the URDF's text and the
+    /// task specs the jobs use (contents, not paths: two clones of one commit give one hash).
     pub setup_hash: String,
     pub shard: Option<Shard>,
     /// The learned policy's weights (`Policy::checkpoint`: the decoder's and VPM's hashes).
@@ -409,6 +410,25 @@ fn suite_jobs(
 }
 
 /// Hash of a list of episode specs (their JSON lines, in order).
+/// The bytes `setup_hash` is taken of: the camera spec, the URDF file's text and each task spec
+/// the jobs use (and each task a control run borrows a human video from), in first-use order.
+/// Contents rather than paths, so a run sharded over clones of one checkout (Slurm nodes, CI's
+/// clean clone) merges and resumes, and an edited task or URDF stops a resume.
+fn setup_bytes(opts: &EvalOptions, jobs: &[Job]) -> Result<Vec<u8>> {
+    let mut bytes = serde_json::to_vec(&opts.camera)?;
+    bytes.push(b'\n');
+    bytes.extend(std::fs::read(&opts.urdf).with_context(|| format!("cannot read {}", opts.urdf.display()))?);
+    let mut seen: Vec<&str> = Vec::new();
+    for t in jobs.iter().flat_map(|j| std::iter::once(&j.task).chain(j.human_from.as_ref().map(|(t, _)| t))) {
+        if !seen.contains(&t.name.0.as_str()) {
+            seen.push(&t.name.0);
+            bytes.push(b'\n');
+            serde_json::to_writer(&mut bytes, &**t)?;
+        }
+    }
+    Ok(bytes)
+}
+
 fn episode_set_hash(jobs: &[Job]) -> Result<String> {
     let mut bytes = Vec::new();
     for j in jobs {
@@ -585,7 +605,7 @@ pub fn run_eval(opts: &EvalOptions) -> Result<Results> {
 
     let suite = opts.suite.clone().unwrap_or_else(|| "single_task".into());
     let episode_set = EpisodeSetInfo { name: set_name, episodes: jobs.len() as u32, hash: episode_set_hash(&jobs)? };
-    let setup = serde_json::to_vec(&(&opts.camera, &opts.urdf, &opts.tasks_dir))?;
+    let setup = setup_bytes(opts, &jobs)?;
     let manifest = RunManifest {
         schema: RUN_SCHEMA.into(),
         harness_version: env!("CARGO_PKG_VERSION").into(),

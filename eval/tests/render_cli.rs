@@ -160,7 +160,7 @@ fn camera_files_are_validated_and_jitter_is_seeded() {
     let cam = d.path().join("cam.toml");
     let out = d.path().join("out");
     let run = |extra: &[&str]| {
-        let mut a = vec!["eval", "--episodes", "1", "--no-render", "--out", out.to_str().unwrap()];
+        let mut a = vec!["eval", "--task", "push_box", "--episodes", "1", "--no-render", "--out", out.to_str().unwrap()];
         a.extend_from_slice(extra);
         h2r(&a)
     };
@@ -189,4 +189,34 @@ fn camera_files_are_validated_and_jitter_is_seeded() {
     let first = |e: u32| std::fs::read(frames.join(format!("pick_place_cube-seen-{e:04}/frame_0000.png"))).unwrap();
     let (a, b) = (first(0), first(1));
     assert_ne!(a, b);
+}
+
+/// A run's `run.json` names what the episodes are set up from by content, not by path: the same
+/// assets in another folder (another clone, a Slurm node's checkout) give the same manifest, so the
+/// shards merge; an edited task stops a resume, naming `setup_hash`.
+#[test]
+fn the_setup_hash_follows_the_assets_contents_not_their_folder() {
+    let d = tempfile::tempdir().unwrap();
+    let assets = d.path().join("elsewhere/assets");
+    copy_assets(&assets);
+    let run = |out: &Path, env: &[(&str, &Path)], extra: &[&str]| {
+        let mut a = vec!["eval", "--task", "push_box", "--episodes", "1", "--no-render", "--out", out.to_str().unwrap()];
+        a.extend_from_slice(extra);
+        h2r_env(&a, env)
+    };
+    let (here, there) = (d.path().join("here"), d.path().join("there"));
+    let r = run(&here, &[], &[]);
+    assert!(r.status.success(), "{}", String::from_utf8_lossy(&r.stderr));
+    let r = run(&there, &[("H2R_ASSETS", assets.as_path())], &[]);
+    assert!(r.status.success(), "{}", String::from_utf8_lossy(&r.stderr));
+    for f in ["run.json", "episodes.jsonl", "results.json"] {
+        assert_eq!(std::fs::read(here.join(f)).unwrap(), std::fs::read(there.join(f)).unwrap(), "{f}");
+    }
+    // The task's time limit edited in the copy: the same command is another setup.
+    let task = assets.join("tasks/push_box.toml");
+    let text = std::fs::read_to_string(&task).unwrap().replace("time_limit_s = 10.0", "time_limit_s = 11.0");
+    std::fs::write(&task, text).unwrap();
+    let before = std::fs::read(here.join("run.json")).unwrap();
+    one_error_line(&run(&here, &[("H2R_ASSETS", assets.as_path())], &["--resume"]), "setup_hash");
+    assert_eq!(std::fs::read(here.join("run.json")).unwrap(), before, "the refused resume changed run.json");
 }
