@@ -160,7 +160,7 @@ fn camera_files_are_validated_and_jitter_is_seeded() {
     let cam = d.path().join("cam.toml");
     let out = d.path().join("out");
     let run = |extra: &[&str]| {
-        let mut a = vec!["eval", "--task", "push_box", "--episodes", "1", "--no-render", "--out", out.to_str().unwrap()];
+        let mut a = vec!["eval", "--episodes", "1", "--no-render", "--out", out.to_str().unwrap()];
         a.extend_from_slice(extra);
         h2r(&a)
     };
@@ -200,7 +200,8 @@ fn the_setup_hash_follows_the_assets_contents_not_their_folder() {
     let assets = d.path().join("elsewhere/assets");
     copy_assets(&assets);
     let run = |out: &Path, env: &[(&str, &Path)], extra: &[&str]| {
-        let mut a = vec!["eval", "--task", "push_box", "--episodes", "1", "--no-render", "--out", out.to_str().unwrap()];
+        let mut a =
+            vec!["eval", "--task", "push_box", "--episodes", "1", "--no-render", "--out", out.to_str().unwrap()];
         a.extend_from_slice(extra);
         h2r_env(&a, env)
     };
