@@ -408,6 +408,11 @@ struct DpCli {
     /// Override the preset's batch size.
     #[arg(long)]
     batch: Option<usize>,
+    /// The training seed in place of the preset's (cpu: 5): the weights' initialisation, the
+    /// batches, the augmentation and the diffusion noise. A second seed shows how much of a
+    /// difference between methods is training noise.
+    #[arg(long)]
+    seed: Option<u64>,
     /// The 1-D UNet's widths in place of the preset's (cpu: 96,192,384), e.g. 72,144,288 to keep
     /// an XSkill checkpoint (the same UNet plus its Skill Alignment Transformer) near 25 MB.
     #[arg(long, value_delimiter = ',', value_name = "W,W,…")]
@@ -1266,6 +1271,7 @@ fn train_dp(c: DpCli, skills: Option<PathBuf>) -> anyhow::Result<()> {
         resume: c.resume,
         steps: c.steps,
         batch: c.batch,
+        seed: c.seed,
         assets: h2r_sim::assets_dir(),
         commit: h2r_eval::results::GIT_COMMIT.into(),
         progress: true,

@@ -478,6 +478,15 @@ fn diffusion_policy_trains_resumes_and_is_scored_on_held_out_instructions() {
         std::fs::read(a.join("export/model.safetensors")).unwrap(),
         std::fs::read(b.join("export/model.safetensors")).unwrap()
     );
+    // Another training seed: recorded, other weights; a resume under another seed is refused.
+    let seeded = tmp.path().join("seeded");
+    ok(&dp(&seeded, &["--seed", "6"]));
+    assert!(read_to(&seeded.join("config.toml")).contains("seed = 6"));
+    assert_ne!(
+        std::fs::read(a.join("export/model.safetensors")).unwrap(),
+        std::fs::read(seeded.join("export/model.safetensors")).unwrap()
+    );
+    assert!(fails(&dp(&b, &["--resume", "--seed", "6"])).contains("other settings"));
     let meta: serde_json::Value = serde_json::from_str(&read_to(&a.join("export/meta.json"))).unwrap();
     assert_eq!(meta["model"], "dp");
     assert_eq!(meta["dataset"]["seeds"], serde_json::json!([920]));

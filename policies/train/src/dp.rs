@@ -216,6 +216,8 @@ pub struct DpArgs {
     pub resume: bool,
     pub steps: Option<usize>,
     pub batch: Option<usize>,
+    /// The training seed in place of the preset's (`--seed`).
+    pub seed: Option<u64>,
     pub assets: PathBuf,
     pub commit: String,
     pub progress: bool,
@@ -479,6 +481,9 @@ pub fn train_dp(args: &DpArgs, on_checkpoint: OnCheckpoint) -> Result<TrainSumma
     }
     if let Some(v) = args.batch {
         train.batch = v;
+    }
+    if let Some(v) = args.seed {
+        train.seed = v;
     }
     train.check()?;
     let (width, height) = (geometry.width, geometry.height);
