@@ -410,6 +410,29 @@ fn suite_jobs(
 }
 
 /// Hash of a list of episode specs (their JSON lines, in order).
+/// Warns when the learned policy in `checkpoint` was trained on frames another renderer drew
+/// (its `meta.json`'s `dataset.renderer`, recorded since `h2r generate` writes it): lavapipe and
+/// llvmpipe's OpenGL rasterise other bits, so the policy would be scored on images a little unlike
+/// its training data.
+fn warn_other_training_renderer(checkpoint: Option<&Path>, now: &str) {
+    let Some(ck) = checkpoint else { return };
+    let path = ck.join("meta.json");
+    let Some(meta) =
+        std::fs::read_to_string(&path).ok().and_then(|t| serde_json::from_str::<serde_json::Value>(&t).ok())
+    else {
+        return;
+    };
+    if let Some(trained) = meta.pointer("/dataset/renderer").and_then(serde_json::Value::as_str) {
+        if trained != now {
+            log::warn!(
+                "{}: the policy was trained on frames drawn by {trained}; this run renders with {now} (set \
+                 WGPU_BACKEND, or install Mesa's Vulkan driver with scripts/setup-system.sh)",
+                path.display()
+            );
+        }
+    }
+}
+
 /// The bytes `setup_hash` is taken of: the camera spec, the URDF file's text and each task spec
 /// the jobs use (and each task a control run borrows a human video from), in first-use order.
 /// Contents rather than paths, so a run sharded over clones of one checkout (Slurm nodes, CI's
@@ -678,7 +701,11 @@ pub fn run_eval(opts: &EvalOptions) -> Result<Results> {
         let policy = make_policy(opts, &model)?;
         let renderer = if render { Some(Renderer::new()?) } else { None };
         if let (Some(r), Ok(mut a)) = (&renderer, adapter.lock()) {
-            a.get_or_insert_with(|| r.adapter().to_string());
+            if a.is_none() {
+                let now = r.adapter().to_string();
+                warn_other_training_renderer(opts.checkpoint.as_deref(), &now);
+                *a = Some(now);
+            }
         }
         let env = Env::new(
             model.clone(),

@@ -72,8 +72,12 @@ fn row(f: &PairedFrame) -> FrameRow {
 
 /// The parameters that fix a dataset's contents; a resume must repeat them and a merge checks
 /// that its shards share them.
-fn generation(opts: &GenerateOptions) -> serde_json::Value {
-    let mut g = json!({"tasks": opts.tasks, "episodes_per_task": opts.episodes, "seed": opts.seed, "fps": CONTROL_HZ, "width": 424, "height": 240});
+/// The renderer is one of them: lavapipe (Vulkan) and llvmpipe's OpenGL rasterise other bits, and
+/// wgpu falls back to OpenGL where Mesa's Vulkan driver is missing (a fresh machine before
+/// `scripts/setup-system.sh`), so a dataset must not mix them, and a policy's training meta
+/// records which drew its frames.
+fn generation(opts: &GenerateOptions, renderer: &str) -> serde_json::Value {
+    let mut g = json!({"tasks": opts.tasks, "episodes_per_task": opts.episodes, "seed": opts.seed, "fps": CONTROL_HZ, "width": 424, "height": 240, "renderer": renderer});
     if opts.hdf5 {
         g["hdf5"] = json!(true);
     }
@@ -179,7 +183,9 @@ pub fn run_generate(opts: &GenerateOptions) -> Result<GenerateSummary> {
     }
     let camera = CameraSpec::default();
     let (width, height) = (camera.intrinsics.width, camera.intrinsics.height);
-    let mut writer = DatasetWriter::open(&opts.out, CONTROL_HZ, width, height, &generation(opts))
+    let mut renderer = Renderer::new()?;
+    let adapter = renderer.adapter().to_string();
+    let mut writer = DatasetWriter::open(&opts.out, CONTROL_HZ, width, height, &generation(opts, &adapter))
         .with_context(|| format!("--out {}", opts.out.display()))?;
     if opts.hdf5 {
         check_hdf5_files(&opts.out, &tasks, &jobs, |e| writer.has(e)).context("--out")?;
@@ -187,7 +193,6 @@ pub fn run_generate(opts: &GenerateOptions) -> Result<GenerateSummary> {
     // The robot side runs in the environment (no renderer of its own: both sides are rendered
     // here, from the episode's camera, in its look).
     let mut env = Env::bundled(false)?;
-    let mut renderer = Renderer::new()?;
     let total = jobs.len() as u32;
     let resumed = writer.committed() as u32;
     let bar =
@@ -283,6 +288,12 @@ pub struct MergeSummary {
     pub frames: u64,
 }
 
+/// The first key whose value differs between two `generation.json` objects.
+fn differing_field(a: &serde_json::Value, b: &serde_json::Value) -> Option<String> {
+    let (a, b) = (a.as_object()?, b.as_object()?);
+    a.keys().chain(b.keys()).find(|k| a.get(*k) != b.get(*k)).cloned()
+}
+
 fn read_generation(dir: &Path) -> Result<serde_json::Value> {
     let p = dir.join("h2r/generation.json");
     let text = std::fs::read_to_string(&p).with_context(|| format!("cannot read {}", p.display()))?;
@@ -314,12 +325,15 @@ pub fn run_merge_datasets(dirs: &[PathBuf], out: &Path, progress: bool) -> Resul
                 count = shard.count;
                 by_index = vec![None; count as usize];
             }
-            Some(b) if *b != g || shard.count != count => bail!(
-                "{} is a shard of another command ({g}, {} shards) than {} ({b}, {count} shards)",
-                d.display(),
-                shard.count,
-                dirs[0].display()
-            ),
+            Some(b) if *b != g || shard.count != count => {
+                let field = differing_field(b, &g).unwrap_or_else(|| "shards".into());
+                bail!(
+                    "{} is a shard of another command than {} (`{field}` differs: {g}, {} shards against {b}, {count} shards)",
+                    d.display(),
+                    dirs[0].display(),
+                    shard.count,
+                )
+            }
             Some(_) => {}
         }
         if let Some(prev) = by_index[shard.index as usize] {

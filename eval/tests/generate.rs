@@ -187,6 +187,22 @@ fn killed_or_sharded_generation_gives_the_uninterrupted_dataset() {
     let out = merge(&[&shards[1], &shards[0]], &m);
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     same_tree(&a, &m, "sharded and merged");
+    // The dataset records its renderer; a shard another renderer drew is refused, naming the field.
+    let g: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(a.join("h2r/generation.json")).unwrap()).unwrap();
+    assert!(g["renderer"].as_str().is_some_and(|r| r.contains("llvmpipe")), "{g}");
+    let other = d.path().join("s2_gl");
+    for (rel, bytes) in relative_files(&shards[1]) {
+        std::fs::create_dir_all(other.join(&rel).parent().unwrap()).unwrap();
+        std::fs::write(other.join(&rel), bytes).unwrap();
+    }
+    let gen = other.join("h2r/generation.json");
+    let text = std::fs::read_to_string(&gen).unwrap();
+    let r = g["renderer"].as_str().unwrap();
+    std::fs::write(&gen, text.replace(r, "another renderer")).unwrap();
+    let m2 = d.path().join("merged2");
+    one_error(&merge(&[&shards[0], &other], &m2), "`renderer` differs");
+    assert!(!m2.exists(), "a refused merge wrote {}", m2.display());
     // A committed episode whose HDF5 file was cut short stops a resume, naming the file.
     let h5 = a.join("hdf5/pick_place_cube/episode_1.hdf5");
     let full = std::fs::read(&h5).unwrap();

@@ -523,6 +523,19 @@ fn diffusion_policy_trains_resumes_and_is_scored_on_held_out_instructions() {
     assert_eq!(read_to(&tmp.path().join("e1/episodes.jsonl")), read_to(&tmp.path().join("e2/episodes.jsonl")));
     let r: serde_json::Value = serde_json::from_str(&read_to(&tmp.path().join("e1/results.json"))).unwrap();
     assert_eq!((r["policy"].as_str(), r["privileged"].as_bool()), (Some("dp"), Some(false)));
+    // Its meta records the renderer that drew the training frames; scoring it with another warns.
+    let r = meta["dataset"]["renderer"].as_str().unwrap().to_string();
+    assert!(r.contains("llvmpipe"), "{r}");
+    let moved = tmp.path().join("other_renderer");
+    std::fs::create_dir_all(&moved).unwrap();
+    for f in ["config.toml", "meta.json", "model.safetensors"] {
+        std::fs::copy(a.join("export").join(f), moved.join(f)).unwrap();
+    }
+    std::fs::write(moved.join("meta.json"), read_to(&a.join("export/meta.json")).replace(&r, "another renderer"))
+        .unwrap();
+    let log = String::from_utf8_lossy(&eval("dp", &moved, "e3", "1").stderr).to_string();
+    assert!(log.contains("trained on frames drawn by another renderer"), "{log}");
+    assert!(!String::from_utf8_lossy(&eval("dp", &a.join("export"), "e4", "1").stderr).contains("trained on frames"));
     let e = fails(&eval("h2r", &a.join("export"), "x1", "1"));
     assert!(e.contains("config.toml") && e.contains("a `dp` checkpoint, not an action decoder"), "{e}");
     // Its second observation is the previous decision's: --execute is refused with the reason.

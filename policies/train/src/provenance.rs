@@ -56,6 +56,10 @@ pub struct Provenance {
     pub specs_checked: bool,
     /// Episodes whose robot did not finish the task (kept: the videos still pair).
     pub failed_episodes: usize,
+    /// The renderer that drew the dataset's frames (`h2r/generation.json`; absent in datasets
+    /// written before it was recorded, and in other LeRobot datasets).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub renderer: Option<String>,
 }
 
 /// Reads a dataset's provenance and refuses it when an episode is one the harness scores
@@ -75,6 +79,7 @@ pub fn check_dataset(
         axes: vec![],
         specs_checked: false,
         failed_episodes: 0,
+        renderer: None,
     };
     let mut scenes = BTreeSet::new();
     if !gen_path.exists() {
@@ -88,6 +93,7 @@ pub fn check_dataset(
     if let Some(s) = gen.get("seed").and_then(Value::as_u64) {
         p.seeds.push(s);
     }
+    p.renderer = gen.get("renderer").and_then(Value::as_str).map(str::to_string);
     let (mut tasks, mut axes) = (BTreeSet::new(), BTreeSet::new());
     for &e in episodes {
         let path = root.join(format!("h2r/episode_{e:06}.json"));

@@ -562,6 +562,7 @@ pub(crate) fn dataset_meta(p: &Provenance, set: &FrameSet) -> serde_json::Value 
         "axes": p.axes,
         "specs_checked": p.specs_checked,
         "failed_episodes": p.failed_episodes,
+        "renderer": p.renderer,
     })
 }
 

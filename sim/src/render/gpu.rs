@@ -362,6 +362,15 @@ impl Renderer {
             device_type: format!("{:?}", info.device_type),
         };
         log::info!("graphics adapter: {summary}");
+        if tried.len() > 1 {
+            // Vulkan was asked for first and is missing: the OpenGL rasteriser draws other bits, so
+            // a dataset or a score made now differs from one made with Vulkan.
+            log::warn!(
+                "no Vulkan adapter: rendering with {summary}, whose images differ in their bits from Vulkan's \
+                 (datasets record their renderer); install Mesa's Vulkan driver (scripts/setup-system.sh) \
+                 or set WGPU_BACKEND=gl to choose OpenGL"
+            );
+        }
         let (device, queue) = pollster::block_on(adapter.request_device(&wgpu::DeviceDescriptor {
             label: Some("h2r"),
             required_features: wgpu::Features::empty(),
