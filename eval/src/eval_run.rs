@@ -425,8 +425,8 @@ fn warn_other_training_renderer(checkpoint: Option<&Path>, now: &str) {
     if let Some(trained) = meta.pointer("/dataset/renderer").and_then(serde_json::Value::as_str) {
         if trained != now {
             log::warn!(
-                "{}: the policy was trained on frames drawn by {trained}; this run renders with {now} (set \
-                 WGPU_BACKEND, or install Mesa's Vulkan driver with scripts/setup-system.sh)",
+                "{}: the policy was trained on frames drawn by {trained}; this run renders with {now} \
+                 (WGPU_BACKEND=vulkan or gl chooses; a dataset's renderer is in its h2r/generation.json)",
                 path.display()
             );
         }
