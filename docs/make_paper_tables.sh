@@ -21,6 +21,9 @@ methods=(
   "h2r-no-pretrain h2r_no_pretrain assets/checkpoints/h2r_no_pretrain_cpu"
   "h2r-knn h2r_knn assets/checkpoints/h2r_cpu"
   "h2r h2r assets/checkpoints/h2r_cpu"
+  # Further runs, after the paper's methods (the report's agreement reads each method's first):
+  # DP trained again under another seed (`--seed 6`), for the size of training noise.
+  "dp dp_seed6 assets/checkpoints/dp_cpu_seed6"
 )
 dirs=()
 for suite in basic generalization; do

@@ -288,6 +288,21 @@ pub fn build_report(runs: &[Results], sources: &[String], paper: &PaperFigures) 
         );
     }
     md += "\n";
+    // A run's name in the tables: its policy, and its folder where another run of the same policy
+    // and suite has other weights (a second training seed, say), so the two can be told apart.
+    let label = |r: &Results| -> String {
+        let base = policy_label(r);
+        let twin = runs.iter().any(|o| {
+            !std::ptr::eq(o, r)
+                && o.suite == r.suite
+                && policy_label(o) == base
+                && o.policy_checkpoint != r.policy_checkpoint
+        });
+        match runs.iter().position(|o| std::ptr::eq(o, r)).and_then(|i| sources.get(i)) {
+            Some(src) if twin => format!("{base} (`{src}`)"),
+            _ => base,
+        }
+    };
 
     // Table 1: the basic suite's groups, one line per method of the paper (our run's cell beside
     // the paper's figure, `–` where none ran), then the other runs.
@@ -313,7 +328,7 @@ pub fn build_report(runs: &[Results], sources: &[String], paper: &PaperFigures) 
             match ours {
                 Some(r) => {
                     shown.push(std::ptr::from_ref(*r));
-                    let _ = write!(md, "| {} | **{}** ({}) |", p.policy, policy_label(r), r.suite);
+                    let _ = write!(md, "| {} | **{}** ({}) |", p.policy, label(r), r.suite);
                     let mut rates = Vec::new();
                     for g in &t1.groups {
                         match our_cell(r, g) {
@@ -337,7 +352,7 @@ pub fn build_report(runs: &[Results], sources: &[String], paper: &PaperFigures) 
             }
         }
         for r in basic.iter().filter(|r| !shown.contains(&std::ptr::from_ref(**r))) {
-            let _ = write!(md, "| – | **{}** ({}) |", policy_label(r), r.suite);
+            let _ = write!(md, "| – | **{}** ({}) |", label(r), r.suite);
             let mut rates = Vec::new();
             for g in &t1.groups {
                 match our_cell(r, g) {
@@ -373,14 +388,14 @@ pub fn build_report(runs: &[Results], sources: &[String], paper: &PaperFigures) 
         for p in &t2.policies {
             let r = gen.iter().find(|r| compared(r, paper).as_deref() == Some(p.as_str())).copied();
             let head = match r {
-                Some(r) => format!("{p}: **{}** on {} (ours)", policy_label(r), r.suite),
+                Some(r) => format!("{p}: **{}** on {} (ours)", label(r), r.suite),
                 None => format!("{p} (not run)"),
             };
             columns.push((head, r));
         }
         for r in &gen {
             if !columns.iter().any(|c| c.1.is_some_and(|x| std::ptr::eq(x, *r))) {
-                columns.push((format!("**{}** on {} (ours)", policy_label(r), r.suite), Some(*r)));
+                columns.push((format!("**{}** on {} (ours)", label(r), r.suite), Some(*r)));
             }
         }
         md += "| axis |";
@@ -709,5 +724,19 @@ mod tests {
         assert!(md.contains("| 90.0 [69.9, 97.2] (paper H2R 100) |"), "the reference beside the target: {md}");
         // One chart, two encodings.
         assert!(r.svg.contains("h2r@ckpt,ema") && r.png.starts_with(b"\x89PNG"));
+    }
+
+    #[test]
+    fn two_runs_of_one_policy_with_other_weights_are_named_by_their_folders() {
+        let paper = PaperFigures::bundled().unwrap();
+        let (mut a, mut b) = (run("dp", false, 0.5), run("dp", false, 0.25));
+        a.policy_checkpoint = Some("fnv1a:1".into());
+        b.policy_checkpoint = Some("fnv1a:2".into());
+        let md = build_report(&[a.clone(), b], &["runs/dp".into(), "runs/dp_seed6".into()], &paper).unwrap().markdown;
+        assert!(md.contains("| DP | **dp (`runs/dp`)** (basic) |"), "{md}");
+        assert!(md.contains("| – | **dp (`runs/dp_seed6`)** (basic) |"), "{md}");
+        // The same weights twice (a rerun) keep the plain name.
+        let md = build_report(&[a.clone(), a], &["x".into(), "y".into()], &paper).unwrap().markdown;
+        assert!(md.contains("| DP | **dp** (basic) |"), "{md}");
     }
 }
