@@ -409,7 +409,6 @@ fn suite_jobs(
     Ok((jobs, use_committed, glyphs, episodes))
 }
 
-/// Hash of a list of episode specs (their JSON lines, in order).
 /// Warns when the learned policy in `checkpoint` was trained on frames another renderer drew
 /// (its `meta.json`'s `dataset.renderer`, recorded since `h2r generate` writes it): lavapipe and
 /// llvmpipe's OpenGL rasterise other bits, so the policy would be scored on images a little unlike
@@ -452,6 +451,7 @@ fn setup_bytes(opts: &EvalOptions, jobs: &[Job]) -> Result<Vec<u8>> {
     Ok(bytes)
 }
 
+/// Hash of a list of episode specs (their JSON lines, in order).
 fn episode_set_hash(jobs: &[Job]) -> Result<String> {
     let mut bytes = Vec::new();
     for j in jobs {
