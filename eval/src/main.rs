@@ -417,6 +417,12 @@ struct DpCli {
     /// an XSkill checkpoint (the same UNet plus its Skill Alignment Transformer) near 25 MB.
     #[arg(long, value_delimiter = ',', value_name = "W,W,…")]
     unet_widths: Option<Vec<usize>>,
+    /// Published CLIP weights for the instruction: a folder as transformers' save_pretrained writes
+    /// it (config.json, model.safetensors, vocab.json, merges.txt). CLIP's text tower, frozen,
+    /// replaces the text encoder trained here; the checkpoint records the folder and its hash,
+    /// and scoring loads it again. None can be downloaded here: without it the encoder is trained.
+    #[arg(long, value_name = "DIR")]
+    clip_text: Option<PathBuf>,
     /// Stop after this many steps, as an interrupted run would (for trying --resume).
     #[arg(long, hide = true)]
     stop_after: Option<usize>,
@@ -480,6 +486,11 @@ enum TrainWhat {
         /// both stages; score the decoder trained on it as `--policy vpp`.
         #[arg(long)]
         language: bool,
+        /// With --language: published CLIP weights for the instruction (a transformers
+        /// save_pretrained folder: config.json, model.safetensors, vocab.json, merges.txt), frozen,
+        /// in place of the text encoder trained here. Give it to both stages.
+        #[arg(long, value_name = "DIR")]
+        clip_text: Option<PathBuf>,
     },
     /// The paper's Diffusion Policy baseline with a language condition (`--policy dp`): the robot
     /// camera, proprioception and the instruction (trained on the task's canonical text and its
@@ -1051,6 +1062,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                     seed,
                     stop_after,
                     language,
+                    clip_text,
                 },
         } => {
             let args = h2r_train::vpm::TrainArgs {
@@ -1074,6 +1086,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 stop_after,
                 language,
                 texts: if language { training_texts()? } else { Default::default() },
+                clip_text,
             };
             let s = h2r_eval::train_cmd::run_train_vpm(&args)?;
             report_trained(&s, "validation", |l| format!("{l:.5}"), &out)
@@ -1279,6 +1292,7 @@ fn train_dp(c: DpCli, skills: Option<PathBuf>) -> anyhow::Result<()> {
         texts,
         skills,
         unet_widths: c.unet_widths,
+        clip_text: c.clip_text,
     };
     let mut hook = |run: &std::path::Path| h2r_eval::train_cmd::draw_loss_curve(run);
     let s = h2r_train::dp::train_dp(&args, &mut hook)?;

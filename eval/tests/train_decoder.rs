@@ -456,6 +456,25 @@ fn vpp_predicts_from_the_instruction_and_is_scored_without_the_human_video() {
     assert_eq!(rrd.len(), 1, "{rrd:?}");
     let bytes = std::fs::read(&rrd[0]).unwrap();
     assert!(bytes.windows(12).any(|w| w == b"instruction:"), "the recording does not hold the instruction note");
+    // With published CLIP weights for the instruction (a tiny transformers-made CLIP): recorded by
+    // folder and hash in the VPM's config, only the projection trained; refused without --language.
+    let clip = Path::new(env!("CARGO_MANIFEST_DIR")).join("../policies/models/tests/fixtures/tiny_clip");
+    let vpp_clip = |out: &Path, language: bool| {
+        let mut c = h2r();
+        c.args(["train", "vpm", "--preset", "tiny", "--stage", "image", "--dataset", s(tr), "--validation", s(va)])
+            .args(["--out", s(out), "--steps", "2", "--checkpoint-every", "2", "--val-every", "2"])
+            .args(["--clip-text", s(&clip)]);
+        if language {
+            c.arg("--language");
+        }
+        c.output().unwrap()
+    };
+    let with_clip = tmp.path().join("vpp_clip");
+    ok(&vpp_clip(&with_clip, true));
+    let cfg = read_to(&with_clip.join("export/config.toml"));
+    assert!(cfg.contains("clip]") && cfg.contains("tiny_clip") && cfg.contains("hash = "), "{cfg}");
+    let e = fails(&vpp_clip(&tmp.path().join("vpp_clip_no_language"), false));
+    assert!(e.contains("--clip-text") && e.contains("--language"), "{e}");
 }
 
 #[test]
@@ -509,6 +528,38 @@ fn diffusion_policy_trains_resumes_and_is_scored_on_held_out_instructions() {
         let e = fails(&dp(&tmp.path().join(format!("w{bad}")), &["--unet-widths", bad]));
         assert!(e.contains(&format!("--unet-widths {bad}")), "{e}");
     }
+    // With published CLIP weights (a tiny transformers-made CLIP, copied here): CLIP reads the
+    // instruction, frozen; the run config names the folder and its hash; scoring loads it again
+    // and refuses a folder whose files changed, naming it.
+    let clip = tmp.path().join("clip");
+    std::fs::create_dir_all(&clip).unwrap();
+    let fixture = Path::new(env!("CARGO_MANIFEST_DIR")).join("../policies/models/tests/fixtures/tiny_clip");
+    for f in ["config.json", "model.safetensors", "vocab.json", "merges.txt"] {
+        std::fs::copy(fixture.join(f), clip.join(f)).unwrap();
+    }
+    let with_clip = tmp.path().join("with_clip");
+    ok(&dp(&with_clip, &["--clip-text", s(&clip), "--steps", "2"]));
+    let cfg = read_to(&with_clip.join("config.toml"));
+    assert!(cfg.contains("[dp.text.clip]") && cfg.contains(&format!("dir = \"{}\"", s(&clip))), "{cfg}");
+    let names = candle_core::safetensors::load(with_clip.join("export/model.safetensors"), &candle_core::Device::Cpu)
+        .unwrap()
+        .into_keys()
+        .filter(|k| k.starts_with("text_encoder."))
+        .collect::<std::collections::BTreeSet<_>>();
+    assert_eq!(names.into_iter().collect::<Vec<_>>(), ["text_encoder.proj.bias", "text_encoder.proj.weight"]);
+    let scored = |out: &str| {
+        h2r()
+            .args(["eval", "--task", "push_box", "--episodes", "1", "--policy", "dp"])
+            .args(["--checkpoint", s(&with_clip.join("export")), "--out", s(&tmp.path().join(out))])
+            .output()
+            .unwrap()
+    };
+    ok(&scored("c1"));
+    std::fs::write(clip.join("merges.txt"), "#version: 0.2\n").unwrap();
+    let e = fails(&scored("c2"));
+    assert!(e.contains(s(&clip)) && e.contains("hash"), "{e}");
+    let e = fails(&dp(&tmp.path().join("no_clip"), &["--clip-text", s(&tmp.path().join("nowhere"))]));
+    assert!(e.contains("--clip-text") && e.contains("nowhere"), "{e}");
 
     // Scored: the same episodes on 1 and 2 workers; the checkpoint under another name is refused.
     let eval = |policy: &str, ck: &Path, out: &str, workers: &str| {

@@ -15,7 +15,8 @@
 //! - [`resnet`]: a ResNet18-layout image encoder with GroupNorm, truncated after a stage (the
 //!   human-video encoder of the "Action Decoder w. Human" baseline);
 //! - [`text`]: a small text encoder (hashed word and trigram embeddings, transformer layers)
-//!   for the language-conditioned baselines;
+//!   for the language-conditioned baselines, or [`clip`]'s CLIP text tower for users with its
+//!   published weights;
 //! - [`unet1d`]: Diffusion Policy's conditional 1-D UNet over action sequences;
 //! - [`xskill`]: XSkill's skill discovery (clip encoder, prototypes, swapped-prediction and
 //!   time-contrastive losses);
@@ -26,6 +27,7 @@
 pub mod behavior_extractor;
 pub mod bench;
 pub mod blocks;
+pub mod clip;
 pub mod codec;
 pub mod decoder;
 pub mod dp;

@@ -3,11 +3,21 @@
 //! fastText-style, as the sum of hashed embeddings of the word and its character trigrams (so a
 //! held-out paraphrase's new words still share pieces with trained ones), then a few transformer
 //! layers with learned positions, mean-pooled and projected to one vector.
+//!
+//! With [`TextEncoderConfig::clip`] (a user who has published CLIP weights: `--clip-text DIR`) the
+//! hashed embeddings and layers are replaced by CLIP's text tower ([`crate::clip`]), frozen and
+//! outside the trained variables, as the paper's baselines run it; only `proj` is trained.
+
+use std::collections::HashMap;
+use std::path::Path;
+use std::sync::{Arc, Mutex};
 
 use candle_core::{bail, Result, Tensor};
 use candle_nn::{Init, VarBuilder};
 use h2r_nn::{Kernels, Linear, TransformerLayer};
 use serde::{Deserialize, Serialize};
+
+use crate::clip::ClipText;
 
 /// The encoder's settings.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -23,17 +33,39 @@ pub struct TextEncoderConfig {
     pub max_words: usize,
     /// The output vector's width.
     pub out_dim: usize,
+    /// Published CLIP weights read instead of the hashed embeddings and layers (whose settings
+    /// above are then unused), frozen; `proj` maps CLIP's vector to `out_dim`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub clip: Option<ClipTextSource>,
+}
+
+/// A CLIP folder ([`crate::clip`]) by path and the hash of its files, as a checkpoint records it:
+/// building the encoder loads it again and refuses other files.
+#[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ClipTextSource {
+    pub dir: String,
+    /// [`ClipText::hash`].
+    pub hash: String,
+}
+
+impl ClipTextSource {
+    /// Loads `dir` and names it with its hash.
+    pub fn read(dir: &Path) -> Result<(Self, ClipText)> {
+        let clip = ClipText::load(dir)?;
+        Ok((Self { dir: dir.display().to_string(), hash: clip.hash.clone() }, clip))
+    }
 }
 
 impl TextEncoderConfig {
     #[must_use]
     pub fn cpu() -> Self {
-        Self { buckets: 4096, width: 64, layers: 2, heads: 4, max_words: 32, out_dim: 64 }
+        Self { buckets: 4096, width: 64, layers: 2, heads: 4, max_words: 32, out_dim: 64, clip: None }
     }
 
     #[must_use]
     pub fn tiny() -> Self {
-        Self { buckets: 256, width: 16, layers: 1, heads: 2, max_words: 32, out_dim: 8 }
+        Self { buckets: 256, width: 16, layers: 1, heads: 2, max_words: 32, out_dim: 8, clip: None }
     }
 }
 
@@ -68,32 +100,62 @@ pub fn word_pieces(word: &str, buckets: usize) -> Vec<u32> {
 #[derive(Clone, Debug)]
 pub struct TextEncoder {
     pub cfg: TextEncoderConfig,
-    pub table: Tensor,
-    pub positions: Tensor,
-    pub layers: Vec<TransformerLayer>,
+    body: Body,
     pub proj: Linear,
     pub kernels: Kernels,
 }
 
+#[derive(Clone, Debug)]
+enum Body {
+    Hashed {
+        table: Tensor,
+        positions: Tensor,
+        layers: Vec<TransformerLayer>,
+    },
+    /// CLIP, frozen: each text's vector is computed once.
+    Clip {
+        clip: Arc<ClipText>,
+        memo: Arc<Mutex<HashMap<String, Tensor>>>,
+    },
+}
+
 impl TextEncoder {
+    /// With [`TextEncoderConfig::clip`], loads that folder and refuses it where its files' hash is
+    /// not the recorded one.
     pub fn new(cfg: &TextEncoderConfig, kernels: Kernels, vb: VarBuilder) -> Result<Self> {
-        if cfg.buckets == 0 || cfg.width == 0 || cfg.max_words == 0 || cfg.out_dim == 0 {
-            bail!("text encoder: buckets, width, max_words and out_dim must be positive");
+        if cfg.out_dim == 0 {
+            bail!("text encoder: out_dim must be positive");
         }
-        let table = vb.get_with_hints((cfg.buckets, cfg.width), "table", Init::Randn { mean: 0.0, stdev: 0.02 })?;
-        let positions =
-            vb.get_with_hints((cfg.max_words, cfg.width), "positions", Init::Randn { mean: 0.0, stdev: 0.02 })?;
-        let layers = (0..cfg.layers)
-            .map(|i| TransformerLayer::new(vb.pp("layers").pp(i), cfg.width, cfg.heads))
-            .collect::<Result<Vec<_>>>()?;
-        Ok(Self {
-            cfg: cfg.clone(),
-            table,
-            positions,
-            layers,
-            proj: Linear::new(vb.pp("proj"), cfg.width, cfg.out_dim)?,
-            kernels,
-        })
+        let (body, width) = match &cfg.clip {
+            Some(src) => {
+                let clip = ClipText::load(Path::new(&src.dir))
+                    .map_err(|e| candle_core::Error::Msg(format!("text encoder (CLIP): {e}")))?;
+                if clip.hash != src.hash {
+                    bail!(
+                        "text encoder (CLIP): the files in {} hash to {}, the model was made with {} (other CLIP weights or tokenizer)",
+                        src.dir,
+                        clip.hash,
+                        src.hash
+                    );
+                }
+                let width = clip.model.embed_dim();
+                (Body::Clip { clip: Arc::new(clip), memo: Arc::default() }, width)
+            }
+            None => {
+                if cfg.buckets == 0 || cfg.width == 0 || cfg.max_words == 0 {
+                    bail!("text encoder: buckets, width, max_words and out_dim must be positive");
+                }
+                let table =
+                    vb.get_with_hints((cfg.buckets, cfg.width), "table", Init::Randn { mean: 0.0, stdev: 0.02 })?;
+                let positions =
+                    vb.get_with_hints((cfg.max_words, cfg.width), "positions", Init::Randn { mean: 0.0, stdev: 0.02 })?;
+                let layers = (0..cfg.layers)
+                    .map(|i| TransformerLayer::new(vb.pp("layers").pp(i), cfg.width, cfg.heads))
+                    .collect::<Result<Vec<_>>>()?;
+                (Body::Hashed { table, positions, layers }, cfg.width)
+            }
+        };
+        Ok(Self { cfg: cfg.clone(), body, proj: Linear::new(vb.pp("proj"), width, cfg.out_dim)?, kernels })
     }
 
     /// One text → `[1, out_dim]`.
@@ -102,23 +164,40 @@ impl TextEncoder {
         if ws.is_empty() {
             bail!("text encoder: the text {text:?} has no words");
         }
-        if ws.len() > self.cfg.max_words {
-            bail!("text encoder: {} words, at most {}", ws.len(), self.cfg.max_words);
-        }
-        let dev = self.table.device();
-        let mut tokens = Vec::with_capacity(ws.len());
-        for w in &ws {
-            let ids = word_pieces(w, self.cfg.buckets);
-            let n = ids.len();
-            let ids = Tensor::from_vec(ids, n, dev)?;
-            tokens.push(self.table.index_select(&ids, 0)?.sum_keepdim(0)?);
-        }
-        let x = Tensor::cat(&tokens, 0)?;
-        let mut x = (x + self.positions.narrow(0, 0, ws.len())?)?.unsqueeze(0)?;
-        for l in &self.layers {
-            x = l.forward(&x, self.kernels)?;
-        }
-        self.proj.forward(&x.mean(1)?, self.kernels)
+        let x = match &self.body {
+            Body::Clip { clip, memo } => {
+                let mut memo =
+                    memo.lock().map_err(|_| candle_core::Error::Msg("text encoder: a poisoned lock".into()))?;
+                match memo.get(text) {
+                    Some(v) => v.clone(),
+                    None => {
+                        let v = clip.embed(text)?.to_device(self.proj.weight.device())?.detach();
+                        memo.insert(text.to_string(), v.clone());
+                        v
+                    }
+                }
+            }
+            Body::Hashed { table, positions, layers } => {
+                if ws.len() > self.cfg.max_words {
+                    bail!("text encoder: {} words, at most {}", ws.len(), self.cfg.max_words);
+                }
+                let dev = table.device();
+                let mut tokens = Vec::with_capacity(ws.len());
+                for w in &ws {
+                    let ids = word_pieces(w, self.cfg.buckets);
+                    let n = ids.len();
+                    let ids = Tensor::from_vec(ids, n, dev)?;
+                    tokens.push(table.index_select(&ids, 0)?.sum_keepdim(0)?);
+                }
+                let x = Tensor::cat(&tokens, 0)?;
+                let mut x = (x + positions.narrow(0, 0, ws.len())?)?.unsqueeze(0)?;
+                for l in layers {
+                    x = l.forward(&x, self.kernels)?;
+                }
+                x.mean(1)?
+            }
+        };
+        self.proj.forward(&x, self.kernels)
     }
 
     /// Several texts → `[N, out_dim]`.

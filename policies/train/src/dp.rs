@@ -229,6 +229,9 @@ pub struct DpArgs {
     pub skills: Option<PathBuf>,
     /// The 1-D UNet's widths in place of the preset's (`--unet-widths`; recorded in the run config).
     pub unet_widths: Option<Vec<usize>>,
+    /// Published CLIP weights for the instruction (`--clip-text`, [`h2r_models::clip`]): frozen,
+    /// in place of the text encoder trained here; recorded in the run config by path and hash.
+    pub clip_text: Option<PathBuf>,
 }
 
 /// One split in memory: per episode its frames, encoded states and targets, task name.
@@ -473,6 +476,13 @@ pub fn train_dp(args: &DpArgs, on_checkpoint: OnCheckpoint) -> Result<TrainSumma
         }
         None => None,
     };
+    if let Some(dir) = &args.clip_text {
+        let Some(text) = dp_cfg.text.as_mut() else {
+            bail!("--clip-text: XSkill's policy reads skills, not an instruction")
+        };
+        text.clip =
+            Some(h2r_models::text::ClipTextSource::read(dir).map_err(|e| anyhow::anyhow!("--clip-text: {e}"))?.0);
+    }
     let model = if skills.is_some() { "xskill" } else { "dp" };
     let geometry = h2r_models::vpm::VpmConfig::preset(&args.preset).map_err(|e| anyhow::anyhow!("--preset: {e}"))?;
     let mut train = DpTrainConfig::preset(&args.preset);

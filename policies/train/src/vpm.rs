@@ -192,6 +192,9 @@ pub struct TrainArgs {
     /// Each task's training texts, its canonical instruction first (read by the caller from the
     /// task files and `assets/instructions.toml`); used by language-conditioned models.
     pub texts: std::collections::BTreeMap<String, Vec<String>>,
+    /// With `language`: published CLIP weights for the instruction (`--clip-text`,
+    /// [`h2r_models::clip`]), frozen, in place of the text encoder trained here.
+    pub clip_text: Option<PathBuf>,
 }
 
 /// Per episode of a set, its task (what a language-conditioned VPM's instruction is drawn for).
@@ -321,10 +324,17 @@ pub fn train_vpm(args: &TrainArgs, on_checkpoint: OnCheckpoint) -> Result<TrainS
         Some(p) => read_vpm_config(p)?,
     };
     let vpm_cfg = if args.language {
-        vpm_cfg.language(match args.preset.as_str() {
+        let mut text = match args.preset.as_str() {
             "tiny" => h2r_models::text::TextEncoderConfig::tiny(),
             _ => h2r_models::text::TextEncoderConfig::cpu(),
-        })
+        };
+        if let Some(dir) = &args.clip_text {
+            text.clip =
+                Some(h2r_models::text::ClipTextSource::read(dir).map_err(|e| anyhow::anyhow!("--clip-text: {e}"))?.0);
+        }
+        vpm_cfg.language(text)
+    } else if args.clip_text.is_some() {
+        bail!("--clip-text is for VPP's instruction (--language)")
     } else {
         vpm_cfg
     };
