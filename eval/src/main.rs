@@ -579,6 +579,11 @@ enum TrainWhat {
         /// Stop after this many steps, as an interrupted run would (for trying --resume).
         #[arg(long, hide = true)]
         stop_after: Option<usize>,
+        /// The training seed in place of the preset's (cpu: 3): the initialisation, the batches,
+        /// the diffusion noise and the feature pass's fixed noise (its feature cache is its own).
+        /// A second seed shows how much of a difference between methods is training noise.
+        #[arg(long)]
+        seed: Option<u64>,
         /// "H2R w/o pretrain": train on the VPM of --vpm's config at its initialisation (random
         /// layers, zero behavior and temporal outputs), frozen; its trained weights are not read.
         /// Score the result as `--policy h2r-no-pretrain`.
@@ -1128,6 +1133,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                     batch,
                     checkpoint_every,
                     val_every,
+                    seed,
                     stop_after,
                     untrained_vpm,
                     human_encoder,
@@ -1145,6 +1151,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 batch,
                 checkpoint_every,
                 val_every,
+                seed,
                 assets: h2r_sim::assets_dir(),
                 commit: h2r_eval::results::GIT_COMMIT.into(),
                 progress: true,

@@ -95,6 +95,16 @@ fn a_resumed_decoder_run_equals_the_uninterrupted_one_and_its_export_acts() {
     assert_eq!(meta["vpm"]["hash"].as_str().unwrap().len(), 16);
     assert_eq!(meta["dataset"]["seeds"], serde_json::json!([920]));
     assert!(a.join("loss.png").exists());
+    // Another training seed: recorded, its own feature cache and other weights; a resume under
+    // another seed is refused.
+    let seeded = tmp.path().join("seeded");
+    ok(&train(&seeded, &["--seed", "4"]));
+    assert!(read(&seeded.join("config.toml")).contains("seed = 4"));
+    assert_ne!(
+        std::fs::read(a.join("export/model.safetensors")).unwrap(),
+        std::fs::read(seeded.join("export/model.safetensors")).unwrap()
+    );
+    assert!(fails(&train(&b, &["--resume", "--seed", "4"])).contains("other settings"));
 
     // The export as a policy: the same episodes on 1 and 2 workers, its hashes in results.json.
     let run = |out: &Path, workers: &str| {

@@ -243,6 +243,9 @@ pub struct DecoderArgs {
     pub batch: Option<usize>,
     pub checkpoint_every: Option<usize>,
     pub val_every: Option<usize>,
+    /// The training seed in place of the preset's (`--seed`): the initialisation, the batches, the
+    /// diffusion noise and the feature pass's fixed noise (so the feature cache is its own).
+    pub seed: Option<u64>,
     pub assets: PathBuf,
     pub commit: String,
     pub progress: bool,
@@ -594,6 +597,9 @@ pub fn train_decoder(args: &DecoderArgs, on_checkpoint: crate::vpm::OnCheckpoint
     }
     if let Some(v) = args.val_every {
         train.val_every = v;
+    }
+    if let Some(v) = args.seed {
+        train.seed = v;
     }
     train.check()?;
     // The feature source: a frozen VPM's F_VPM (its channels, grid and clip length from one pass),
