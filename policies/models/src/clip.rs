@@ -9,8 +9,15 @@
 //! (`CLIPTextModel`, `CLIPTextModelWithProjection` or a whole `CLIPModel`, whose vision tower is
 //! left unread), and the tokenizer's `vocab.json` and `merges.txt`. [`ClipTokenizer`] is CLIP's
 //! byte-level BPE (OpenAI's `simple_tokenizer`, as `CLIPTokenizer` runs it) and [`ClipTextModel`]
-//! its causal pre-LayerNorm transformer under `transformers`' names. Tested against a tiny model
-//! and tokenizer made by `transformers` itself (`tests/fixtures/make_transformers_clip_fixture.py`).
+//! its causal pre-LayerNorm transformer under `transformers`' names.
+//!
+//! The image tower ([`ClipVisionModel`], [`ClipImage`]: `CLIPVisionModel`,
+//! `CLIPVisionModelWithProjection` or a `CLIPModel`'s) is the authors' frozen reference-frame
+//! encoder of the VPM (`--clip-image DIR`: its `image_embeds` in place of the trained
+//! [`crate::behavior_extractor::ReferenceEncoder`] convolutions).
+//!
+//! Both are tested against tiny models and a tokenizer made by `transformers` itself
+//! (`tests/fixtures/make_transformers_clip_fixture.py`).
 
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
@@ -280,6 +287,88 @@ impl Weights {
             bias: Some(self.take(&format!("{p}.bias"), &[fout])?),
         })
     }
+
+    /// The encoder layers under `{tower}.encoder.layers.{i}`.
+    fn layers(&mut self, tower: &str, n: usize, h: usize, m: usize, eps: f64) -> Result<Vec<Layer>> {
+        (0..n)
+            .map(|i| {
+                let p = format!("{tower}.encoder.layers.{i}");
+                Ok(Layer {
+                    ln1: self.ln(&format!("{p}.layer_norm1"), h, eps)?,
+                    q: self.dense(&format!("{p}.self_attn.q_proj"), h, h)?,
+                    k: self.dense(&format!("{p}.self_attn.k_proj"), h, h)?,
+                    v: self.dense(&format!("{p}.self_attn.v_proj"), h, h)?,
+                    out: self.dense(&format!("{p}.self_attn.out_proj"), h, h)?,
+                    ln2: self.ln(&format!("{p}.layer_norm2"), h, eps)?,
+                    fc1: self.dense(&format!("{p}.mlp.fc1"), h, m)?,
+                    fc2: self.dense(&format!("{p}.mlp.fc2"), m, h)?,
+                })
+            })
+            .collect()
+    }
+
+    /// The optional projection `name` (`[out, h]`, no bias).
+    fn projection(&mut self, name: &str, h: usize) -> Result<Option<Dense>> {
+        match self.tensors.get(name).map(|t| t.dims().to_vec()) {
+            Some(dims) if dims.len() == 2 && dims[1] == h => {
+                Ok(Some(Dense { weight: self.take(name, &dims)?, bias: None }))
+            }
+            Some(dims) => bail!("{}: `{name}` is {dims:?}, not [projection_dim, {h}]", self.what),
+            None => Ok(None),
+        }
+    }
+
+    /// Refuses tensors left unread, naming a few.
+    fn all_read(&self, layers: usize) -> Result<()> {
+        if self.tensors.is_empty() {
+            return Ok(());
+        }
+        let mut left: Vec<&String> = self.tensors.keys().collect();
+        left.sort();
+        let more = if left.len() > 3 { format!(" and {} more", left.len() - 3) } else { String::new() };
+        bail!(
+            "{}: tensors the CLIP model does not read: {}{more} (num_hidden_layers in config.json is {layers})",
+            self.what,
+            left.iter().take(3).map(|s| format!("`{s}`")).collect::<Vec<_>>().join(", ")
+        )
+    }
+}
+
+fn activate(act: ClipActivation, x: &Tensor) -> Result<Tensor> {
+    match act {
+        ClipActivation::QuickGelu => x * candle_nn::ops::sigmoid(&(x * 1.702)?)?,
+        ClipActivation::Gelu => x.gelu_erf(),
+    }
+}
+
+/// CLIP's pre-LayerNorm encoder layers on `x` `[B, T, h]`, with an additive attention mask.
+fn run_layers(
+    layers: &[Layer],
+    x: &Tensor,
+    heads: usize,
+    act: ClipActivation,
+    mask: Option<&Tensor>,
+) -> Result<Tensor> {
+    let (b, t, h) = x.dims3()?;
+    let dh = h / heads;
+    let split = |y: Tensor| -> Result<Tensor> { y.reshape((b, t, heads, dh))?.transpose(1, 2)?.contiguous() };
+    let mut x = x.clone();
+    for l in layers {
+        let y = l.ln1.forward(&x)?;
+        let q = split((l.q.forward(&y)? * (dh as f64).powf(-0.5))?)?;
+        let k = split(l.k.forward(&y)?)?;
+        let v = split(l.v.forward(&y)?)?;
+        let mut att = q.matmul(&k.t()?)?;
+        if let Some(m) = mask {
+            att = att.broadcast_add(m)?;
+        }
+        let att = candle_nn::ops::softmax_last_dim(&att)?;
+        let o = att.matmul(&v)?.transpose(1, 2)?.reshape((b, t, h))?;
+        x = (x + l.out.forward(&o)?)?;
+        let y = l.ln2.forward(&x)?;
+        x = (&x + l.fc2.forward(&activate(act, &l.fc1.forward(&y)?)?)?)?;
+    }
+    Ok(x)
 }
 
 /// What [`ClipTextModel::forward`] returns, as `transformers` names it.
@@ -324,38 +413,10 @@ impl ClipTextModel {
         let token_embedding = w.take("text_model.embeddings.token_embedding.weight", &[cfg.vocab_size, h])?;
         let position_embedding =
             w.take("text_model.embeddings.position_embedding.weight", &[cfg.max_position_embeddings, h])?;
-        let mut layers = Vec::with_capacity(cfg.num_hidden_layers);
-        for i in 0..cfg.num_hidden_layers {
-            let p = format!("text_model.encoder.layers.{i}");
-            layers.push(Layer {
-                ln1: w.ln(&format!("{p}.layer_norm1"), h, cfg.layer_norm_eps)?,
-                q: w.dense(&format!("{p}.self_attn.q_proj"), h, h)?,
-                k: w.dense(&format!("{p}.self_attn.k_proj"), h, h)?,
-                v: w.dense(&format!("{p}.self_attn.v_proj"), h, h)?,
-                out: w.dense(&format!("{p}.self_attn.out_proj"), h, h)?,
-                ln2: w.ln(&format!("{p}.layer_norm2"), h, cfg.layer_norm_eps)?,
-                fc1: w.dense(&format!("{p}.mlp.fc1"), h, m)?,
-                fc2: w.dense(&format!("{p}.mlp.fc2"), m, h)?,
-            });
-        }
+        let layers = w.layers("text_model", cfg.num_hidden_layers, h, m, cfg.layer_norm_eps)?;
         let final_ln = w.ln("text_model.final_layer_norm", h, cfg.layer_norm_eps)?;
-        let projection = match w.tensors.get("text_projection.weight").map(|t| t.dims().to_vec()) {
-            Some(dims) if dims.len() == 2 && dims[1] == h => {
-                Some(Dense { weight: w.take("text_projection.weight", &dims)?, bias: None })
-            }
-            Some(dims) => bail!("{what}: `text_projection.weight` is {dims:?}, not [projection_dim, {h}]"),
-            None => None,
-        };
-        if !w.tensors.is_empty() {
-            let mut left: Vec<&String> = w.tensors.keys().collect();
-            left.sort();
-            let more = if left.len() > 3 { format!(" and {} more", left.len() - 3) } else { String::new() };
-            bail!(
-                "{what}: tensors the CLIP text model does not read: {}{more} (num_hidden_layers in config.json is {})",
-                left.iter().take(3).map(|s| format!("`{s}`")).collect::<Vec<_>>().join(", "),
-                cfg.num_hidden_layers
-            );
-        }
+        let projection = w.projection("text_projection.weight", h)?;
+        w.all_read(cfg.num_hidden_layers)?;
         Ok(Self {
             cfg: cfg.clone(),
             token_embedding,
@@ -373,13 +434,6 @@ impl ClipTextModel {
         self.projection.as_ref().map_or(self.cfg.hidden_size, |p| p.weight.dims()[0])
     }
 
-    fn act(&self, x: &Tensor) -> Result<Tensor> {
-        match self.cfg.hidden_act {
-            ClipActivation::QuickGelu => x * candle_nn::ops::sigmoid(&(x * 1.702)?)?,
-            ClipActivation::Gelu => x.gelu_erf(),
-        }
-    }
-
     /// `ids`: `[B, T]` token ids (u32), unpadded or padded after the end-of-text token (the
     /// attention is causal, so padding after it changes nothing that is pooled).
     pub fn forward(&self, ids: &Tensor) -> Result<ClipTextOutput> {
@@ -388,25 +442,12 @@ impl ClipTextModel {
             bail!("CLIP text: {t} tokens, at most max_position_embeddings = {}", self.cfg.max_position_embeddings);
         }
         let dev = ids.device();
-        let (h, heads) = (self.cfg.hidden_size, self.cfg.num_attention_heads);
-        let dh = h / heads;
+        let h = self.cfg.hidden_size;
         let tok = self.token_embedding.index_select(&ids.flatten_all()?, 0)?.reshape((b, t, h))?;
-        let mut x = tok.broadcast_add(&self.position_embedding.narrow(0, 0, t)?)?;
+        let x = tok.broadcast_add(&self.position_embedding.narrow(0, 0, t)?)?;
         let mask: Vec<f32> = (0..t * t).map(|k| if k % t > k / t { f32::NEG_INFINITY } else { 0.0 }).collect();
         let mask = Tensor::from_vec(mask, (t, t), dev)?;
-        let split = |y: Tensor| -> Result<Tensor> { y.reshape((b, t, heads, dh))?.transpose(1, 2)?.contiguous() };
-        for l in &self.layers {
-            let y = l.ln1.forward(&x)?;
-            let q = split((l.q.forward(&y)? * (dh as f64).powf(-0.5))?)?;
-            let k = split(l.k.forward(&y)?)?;
-            let v = split(l.v.forward(&y)?)?;
-            let att = q.matmul(&k.t()?)?.broadcast_add(&mask)?;
-            let att = candle_nn::ops::softmax_last_dim(&att)?;
-            let o = att.matmul(&v)?.transpose(1, 2)?.reshape((b, t, h))?;
-            x = (x + l.out.forward(&o)?)?;
-            let y = l.ln2.forward(&x)?;
-            x = (&x + l.fc2.forward(&self.act(&l.fc1.forward(&y)?)?)?)?;
-        }
+        let x = run_layers(&self.layers, &x, self.cfg.num_attention_heads, self.cfg.hidden_act, Some(&mask))?;
         let last = self.final_ln.forward(&x)?;
         let rows = ids.to_vec2::<u32>()?;
         let mut pooled = Vec::with_capacity(b);
@@ -431,6 +472,227 @@ impl ClipTextModel {
         let out = self.forward(&ids)?;
         Ok(out.text_embeds.unwrap_or(out.pooler_output))
     }
+}
+
+/// The image tower's settings, read from `config.json` (`CLIPVisionConfig`, or a `CLIPConfig`'s
+/// `vision_config`; `transformers`' names and defaults).
+#[derive(Clone, Debug, PartialEq)]
+pub struct ClipVisionConfig {
+    pub hidden_size: usize,
+    pub intermediate_size: usize,
+    pub num_hidden_layers: usize,
+    pub num_attention_heads: usize,
+    pub num_channels: usize,
+    /// The square input's side (224 for OpenAI's models).
+    pub image_size: usize,
+    pub patch_size: usize,
+    pub hidden_act: ClipActivation,
+    pub layer_norm_eps: f64,
+}
+
+impl ClipVisionConfig {
+    pub fn from_json(json: &Value, what: &str) -> Result<Self> {
+        let t = json.get("vision_config").filter(|v| v.is_object()).unwrap_or(json);
+        let int = |k: &str, default: usize| -> Result<usize> {
+            match t.get(k) {
+                None | Some(Value::Null) => Ok(default),
+                Some(v) => match v.as_u64() {
+                    Some(n) if n > 0 => Ok(n as usize),
+                    _ => bail!("{what}: `{k}` must be a positive integer, not {v}"),
+                },
+            }
+        };
+        let hidden_act = match t.get("hidden_act").and_then(Value::as_str).unwrap_or("quick_gelu") {
+            "quick_gelu" => ClipActivation::QuickGelu,
+            "gelu" => ClipActivation::Gelu,
+            other => bail!("{what}: `hidden_act` {other:?} is not read here (quick_gelu or gelu)"),
+        };
+        let cfg = Self {
+            hidden_size: int("hidden_size", 768)?,
+            intermediate_size: int("intermediate_size", 3072)?,
+            num_hidden_layers: int("num_hidden_layers", 12)?,
+            num_attention_heads: int("num_attention_heads", 12)?,
+            num_channels: int("num_channels", 3)?,
+            image_size: int("image_size", 224)?,
+            patch_size: int("patch_size", 32)?,
+            hidden_act,
+            layer_norm_eps: t.get("layer_norm_eps").and_then(Value::as_f64).unwrap_or(1e-5),
+        };
+        if cfg.hidden_size % cfg.num_attention_heads != 0 || cfg.image_size % cfg.patch_size != 0 {
+            bail!(
+                "{what}: hidden_size {} must be a multiple of num_attention_heads {}, image_size {} of patch_size {}",
+                cfg.hidden_size,
+                cfg.num_attention_heads,
+                cfg.image_size,
+                cfg.patch_size
+            );
+        }
+        Ok(cfg)
+    }
+}
+
+/// What [`ClipVisionModel::forward`] returns, as `transformers` names it.
+#[derive(Clone, Debug)]
+pub struct ClipVisionOutput {
+    /// `[B, 1 + patches, hidden]` (before the post-LayerNorm, as `transformers` returns it).
+    pub last_hidden_state: Tensor,
+    /// `[B, hidden]`: the class token after the post-LayerNorm.
+    pub pooler_output: Tensor,
+    /// `[B, projection_dim]`, where the file has `visual_projection`.
+    pub image_embeds: Option<Tensor>,
+}
+
+/// CLIP's image tower (`CLIPVisionTransformer`, plus `visual_projection` where the file has it).
+#[derive(Clone, Debug)]
+pub struct ClipVisionModel {
+    pub cfg: ClipVisionConfig,
+    class_embedding: Tensor,
+    patch_embedding: Tensor,
+    position_embedding: Tensor,
+    pre_ln: Ln,
+    layers: Vec<Layer>,
+    post_ln: Ln,
+    projection: Option<Dense>,
+    /// How many of the file's tensors were read (all but a `CLIPModel`'s text tower).
+    pub tensors_used: usize,
+}
+
+/// A file's names that belong to a `CLIPModel`'s text side, left unread by the image tower.
+fn is_text(name: &str) -> bool {
+    name.starts_with("text_model.") || name.starts_with("text_projection.") || name == "logit_scale"
+}
+
+/// OpenAI's CLIP image normalisation (`CLIPImageProcessor`'s `image_mean` and `image_std`).
+pub const CLIP_MEAN: [f32; 3] = [0.481_454_66, 0.457_827_5, 0.408_210_73];
+pub const CLIP_STD: [f32; 3] = [0.268_629_54, 0.261_302_58, 0.275_777_11];
+
+impl ClipVisionModel {
+    /// Builds the tower from a `transformers` safetensors file's tensors; a tensor left unread
+    /// is an error naming it.
+    pub fn from_tensors(cfg: &ClipVisionConfig, tensors: HashMap<String, Tensor>, what: &str) -> Result<Self> {
+        let tensors: HashMap<String, Tensor> =
+            tensors.into_iter().filter(|(n, _)| !is_text(n) && n != "vision_model.embeddings.position_ids").collect();
+        let total = tensors.len();
+        let mut w = Weights { tensors, what: what.to_string() };
+        let (h, m, p) = (cfg.hidden_size, cfg.intermediate_size, cfg.patch_size);
+        let patches = (cfg.image_size / p).pow(2);
+        let class_embedding = w.take("vision_model.embeddings.class_embedding", &[h])?;
+        let patch_embedding = w.take("vision_model.embeddings.patch_embedding.weight", &[h, cfg.num_channels, p, p])?;
+        let position_embedding = w.take("vision_model.embeddings.position_embedding.weight", &[patches + 1, h])?;
+        // (`pre_layrnorm`: transformers' own spelling.)
+        let pre_ln = w.ln("vision_model.pre_layrnorm", h, cfg.layer_norm_eps)?;
+        let layers = w.layers("vision_model", cfg.num_hidden_layers, h, m, cfg.layer_norm_eps)?;
+        let post_ln = w.ln("vision_model.post_layernorm", h, cfg.layer_norm_eps)?;
+        let projection = w.projection("visual_projection.weight", h)?;
+        w.all_read(cfg.num_hidden_layers)?;
+        Ok(Self {
+            cfg: cfg.clone(),
+            class_embedding,
+            patch_embedding,
+            position_embedding,
+            pre_ln,
+            layers,
+            post_ln,
+            projection,
+            tensors_used: total,
+        })
+    }
+
+    /// The width of [`Self::embed`]'s vector.
+    #[must_use]
+    pub fn embed_dim(&self) -> usize {
+        self.projection.as_ref().map_or(self.cfg.hidden_size, |p| p.weight.dims()[0])
+    }
+
+    /// `pixel_values`: `[B, C, image_size, image_size]`, normalised as [`Self::preprocess`] does.
+    pub fn forward(&self, pixel_values: &Tensor) -> Result<ClipVisionOutput> {
+        let (b, c, hh, ww) = pixel_values.dims4()?;
+        let s = self.cfg.image_size;
+        if (c, hh, ww) != (self.cfg.num_channels, s, s) {
+            bail!("CLIP image: an input of {c}×{hh}×{ww}, the model reads {}×{s}×{s}", self.cfg.num_channels);
+        }
+        let h = self.cfg.hidden_size;
+        let patches = pixel_values.conv2d(&self.patch_embedding, 0, self.cfg.patch_size, 1, 1)?;
+        let patches = patches.flatten_from(2)?.transpose(1, 2)?;
+        let class = self.class_embedding.reshape((1, 1, h))?.broadcast_as((b, 1, h))?;
+        let x = Tensor::cat(&[&class, &patches], 1)?.broadcast_add(&self.position_embedding)?;
+        let x = self.pre_ln.forward(&x)?;
+        let last = run_layers(&self.layers, &x, self.cfg.num_attention_heads, self.cfg.hidden_act, None)?;
+        let pooler_output = self.post_ln.forward(&last.narrow(1, 0, 1)?.squeeze(1)?)?;
+        let image_embeds = self.projection.as_ref().map(|p| p.forward(&pooler_output)).transpose()?;
+        Ok(ClipVisionOutput { last_hidden_state: last, pooler_output, image_embeds })
+    }
+
+    /// RGB in [0, 1], `[B, 3, H, W]` of any size → the model's input: the shorter side resized
+    /// to `image_size` (bilinear; `CLIPImageProcessor` resizes bicubically, so values differ a
+    /// little), the centre `image_size` square cropped, normalised by [`CLIP_MEAN`] and
+    /// [`CLIP_STD`].
+    pub fn preprocess(&self, rgb: &Tensor) -> Result<Tensor> {
+        let (_, c, hh, ww) = rgb.dims4()?;
+        if c != 3 {
+            bail!("CLIP image: {c} channels, RGB has 3");
+        }
+        let s = self.cfg.image_size;
+        let (rh, rw) = if hh <= ww { (s, (ww * s).div_ceil(hh).max(s)) } else { ((hh * s).div_ceil(ww).max(s), s) };
+        let x = rgb.upsample_bilinear2d(rh, rw, false)?;
+        let x = x.narrow(2, (rh - s) / 2, s)?.narrow(3, (rw - s) / 2, s)?;
+        let dev = rgb.device();
+        let mean = Tensor::from_vec(CLIP_MEAN.to_vec(), (1, 3, 1, 1), dev)?;
+        let std = Tensor::from_vec(CLIP_STD.to_vec(), (1, 3, 1, 1), dev)?;
+        x.broadcast_sub(&mean)?.broadcast_div(&std)
+    }
+
+    /// RGB in [0, 1] → `[B, embed_dim]`: `image_embeds` where the file has the projection, else
+    /// `pooler_output`.
+    pub fn embed(&self, rgb: &Tensor) -> Result<Tensor> {
+        let out = self.forward(&self.preprocess(rgb)?)?;
+        Ok(out.image_embeds.unwrap_or(out.pooler_output))
+    }
+}
+
+/// A CLIP folder's image tower loaded (`config.json` and `model.safetensors` of a
+/// `CLIPVisionModel`, `CLIPVisionModelWithProjection` or whole `CLIPModel`), with the hash of the
+/// two files.
+#[derive(Clone, Debug)]
+pub struct ClipImage {
+    pub dir: PathBuf,
+    pub model: ClipVisionModel,
+    /// FNV-1a of `config.json` and the weights, as 16 hex digits.
+    pub hash: String,
+}
+
+impl ClipImage {
+    pub fn load(dir: &Path) -> Result<Self> {
+        if !dir.is_dir() {
+            bail!("{}: no such folder (a CLIP image encoder: config.json, model.safetensors)", dir.display());
+        }
+        let cfg_path = dir.join("config.json");
+        let json = read_json(&cfg_path)?;
+        let cfg = ClipVisionConfig::from_json(&json, &cfg_path.display().to_string())?;
+        let weights = weights_file(dir)?;
+        let tensors = candle_core::safetensors::load(&weights, &Device::Cpu)
+            .map_err(|e| candle_core::Error::Msg(format!("{}: not a safetensors file: {e}", weights.display())))?;
+        let model = ClipVisionModel::from_tensors(&cfg, tensors, &weights.display().to_string())?;
+        let hash = hash_files(&[cfg_path, weights])?;
+        Ok(Self { dir: dir.to_path_buf(), model, hash })
+    }
+}
+
+fn read_json(path: &Path) -> Result<Value> {
+    let bytes =
+        std::fs::read(path).map_err(|e| candle_core::Error::Msg(format!("{}: cannot read: {e}", path.display())))?;
+    serde_json::from_slice(&bytes).map_err(|e| candle_core::Error::Msg(format!("{}: not JSON: {e}", path.display())))
+}
+
+/// FNV-1a over the files' bytes in turn, as 16 hex digits.
+fn hash_files(files: &[PathBuf]) -> Result<String> {
+    let mut h = 0xCBF2_9CE4_8422_2325;
+    for f in files {
+        let bytes =
+            std::fs::read(f).map_err(|e| candle_core::Error::Msg(format!("{}: cannot read: {e}", f.display())))?;
+        h = fnv(&bytes, h);
+    }
+    Ok(format!("{h:016x}"))
 }
 
 fn fnv(bytes: &[u8], mut h: u64) -> u64 {
@@ -476,23 +738,15 @@ impl ClipText {
             );
         }
         let cfg_path = dir.join("config.json");
-        let cfg_bytes = std::fs::read(&cfg_path)
-            .map_err(|e| candle_core::Error::Msg(format!("{}: cannot read: {e}", cfg_path.display())))?;
-        let json: Value = serde_json::from_slice(&cfg_bytes)
-            .map_err(|e| candle_core::Error::Msg(format!("{}: not JSON: {e}", cfg_path.display())))?;
+        let json = read_json(&cfg_path)?;
         let cfg = ClipTextConfig::from_json(&json, &cfg_path.display().to_string())?;
         let tokenizer = ClipTokenizer::load(dir)?;
         let weights = weights_file(dir)?;
         let tensors = candle_core::safetensors::load(&weights, &Device::Cpu)
             .map_err(|e| candle_core::Error::Msg(format!("{}: not a safetensors file: {e}", weights.display())))?;
         let model = ClipTextModel::from_tensors(&cfg, tensors, &weights.display().to_string())?;
-        let mut h = 0xCBF2_9CE4_8422_2325;
-        for f in [cfg_path, weights, dir.join("vocab.json"), dir.join("merges.txt")] {
-            let bytes =
-                std::fs::read(&f).map_err(|e| candle_core::Error::Msg(format!("{}: cannot read: {e}", f.display())))?;
-            h = fnv(&bytes, h);
-        }
-        Ok(Self { dir: dir.to_path_buf(), tokenizer, model, hash: format!("{h:016x}") })
+        let hash = hash_files(&[cfg_path, weights, dir.join("vocab.json"), dir.join("merges.txt")])?;
+        Ok(Self { dir: dir.to_path_buf(), tokenizer, model, hash })
     }
 
     /// One text's vector `[1, embed_dim]`.

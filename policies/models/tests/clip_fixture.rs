@@ -143,3 +143,36 @@ fn a_text_encoder_on_clip_trains_only_its_projection_and_refuses_other_files() {
 fn toml_like(cfg: &h2r_models::text::TextEncoderConfig) -> String {
     serde_json::to_string(cfg).unwrap()
 }
+
+fn vision_fixture() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/tiny_clip_vision")
+}
+
+#[test]
+fn transformers_clip_vision_loads_and_computes_what_transformers_computed() {
+    use h2r_models::clip::ClipImage;
+    let clip = ClipImage::load(&vision_fixture()).unwrap();
+    let file = candle_core::safetensors::load(vision_fixture().join("model.safetensors"), &Device::Cpu).unwrap();
+    assert_eq!(clip.model.tensors_used, file.len(), "keys: {:?}", file.keys().collect::<Vec<_>>());
+    assert_eq!(clip.model.embed_dim(), 16);
+    let io = candle_core::safetensors::load(vision_fixture().join("io.safetensors"), &Device::Cpu).unwrap();
+    let out = clip.model.forward(&io["pixel_values"]).unwrap();
+    for (name, ours) in [
+        ("last_hidden_state", &out.last_hidden_state),
+        ("pooler_output", &out.pooler_output),
+        ("image_embeds", out.image_embeds.as_ref().unwrap()),
+    ] {
+        let d = max_diff(ours, &io[name]);
+        assert!(d <= 1e-4, "{name} differs by {d}");
+    }
+    // Any frame size: resized on its shorter side, centre-cropped, normalised.
+    let rgb = Tensor::rand(0f32, 1f32, (3, 3, 60, 106), &Device::Cpu).unwrap();
+    let x = clip.model.preprocess(&rgb).unwrap();
+    assert_eq!(x.dims(), &[3, 3, 32, 32]);
+    assert_eq!(clip.model.embed(&rgb).unwrap().dims(), &[3, 16]);
+    let e = clip.model.forward(&rgb).unwrap_err().to_string();
+    assert!(e.contains("60×106") && e.contains("3×32×32"), "{e}");
+    // A text file is not an image tower: the missing tensor is named.
+    let e = ClipImage::load(&fixture()).unwrap_err().to_string();
+    assert!(e.contains("vision_model.embeddings.class_embedding"), "{e}");
+}
