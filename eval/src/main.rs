@@ -491,6 +491,12 @@ enum TrainWhat {
         /// in place of the text encoder trained here. Give it to both stages.
         #[arg(long, value_name = "DIR")]
         clip_text: Option<PathBuf>,
+        /// Published CLIP image weights for the reference frame, as the authors run it: a folder
+        /// as transformers' save_pretrained writes it (config.json, model.safetensors of a
+        /// CLIPVisionModelWithProjection or CLIPModel). Its image_embeds, frozen, replace the
+        /// reference encoder trained here; recorded by folder and hash. Give it to both stages.
+        #[arg(long, value_name = "DIR")]
+        clip_image: Option<PathBuf>,
     },
     /// The paper's Diffusion Policy baseline with a language condition (`--policy dp`): the robot
     /// camera, proprioception and the instruction (trained on the task's canonical text and its
@@ -1068,6 +1074,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                     stop_after,
                     language,
                     clip_text,
+                    clip_image,
                 },
         } => {
             let args = h2r_train::vpm::TrainArgs {
@@ -1092,6 +1099,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 language,
                 texts: if language { training_texts()? } else { Default::default() },
                 clip_text,
+                clip_image,
             };
             let s = h2r_eval::train_cmd::run_train_vpm(&args)?;
             report_trained(&s, "validation", |l| format!("{l:.5}"), &out)

@@ -488,6 +488,64 @@ fn vpp_predicts_from_the_instruction_and_is_scored_without_the_human_video() {
 }
 
 #[test]
+fn a_vpm_on_published_clip_image_weights_reads_the_reference_frame_through_frozen_clip() {
+    // The authors' reference-frame encoder: CLIP's image_embeds (a tiny transformers-made CLIP
+    // vision tower, copied here), frozen, then a trained projection; recorded by folder and hash,
+    // and a folder whose files changed is refused when the VPM is loaded again.
+    let (_, tr, va, _) = setup();
+    let tmp = tempfile::tempdir().unwrap();
+    let clip = tmp.path().join("clip_vision");
+    std::fs::create_dir_all(&clip).unwrap();
+    let fixture = Path::new(env!("CARGO_MANIFEST_DIR")).join("../policies/models/tests/fixtures/tiny_clip_vision");
+    for f in ["config.json", "model.safetensors"] {
+        std::fs::copy(fixture.join(f), clip.join(f)).unwrap();
+    }
+    let (img, vid) = (tmp.path().join("image"), tmp.path().join("video"));
+    for (stage, out, init) in [("image", &img, None), ("video", &vid, Some(&img))] {
+        let mut c = h2r();
+        c.args(["train", "vpm", "--preset", "tiny", "--stage", stage, "--dataset", s(tr), "--validation", s(va)])
+            .args(["--out", s(out), "--steps", "2", "--checkpoint-every", "2", "--val-every", "2"])
+            .args(["--clip-image", s(&clip)]);
+        if let Some(i) = init {
+            c.args(["--init", s(i)]);
+        }
+        ok(&c.output().unwrap());
+    }
+    let cfg = read_to(&vid.join("export/config.toml"));
+    assert!(cfg.contains("reference.clip]") && cfg.contains(s(&clip)) && cfg.contains("hash = "), "{cfg}");
+    let names: Vec<String> =
+        candle_core::safetensors::load(vid.join("export/model.safetensors"), &candle_core::Device::Cpu)
+            .unwrap()
+            .into_keys()
+            .filter(|k| k.contains("image_encoder."))
+            .collect();
+    assert!(
+        !names.is_empty() && names.iter().all(|k| k.ends_with("proj.weight") || k.ends_with("proj.bias")),
+        "{names:?}"
+    );
+    let decoder = |out: &str| {
+        h2r()
+            .args(["train", "decoder", "--preset", "tiny", "--vpm", s(&vid.join("export")), "--dataset", s(tr)])
+            .args(["--validation", s(va), "--out", s(&tmp.path().join(out)), "--steps", "2"])
+            .args(["--checkpoint-every", "2", "--val-every", "2"])
+            .output()
+            .unwrap()
+    };
+    ok(&decoder("d1"));
+    std::fs::write(clip.join("config.json"), read_to(&clip.join("config.json")) + "\n").unwrap();
+    let e = fails(&decoder("d2"));
+    assert!(e.contains(s(&clip)) && e.contains("hash"), "{e}");
+    let e = fails(
+        &h2r()
+            .args(["train", "vpm", "--preset", "tiny", "--stage", "image", "--dataset", s(tr), "--validation", s(va)])
+            .args(["--out", s(&tmp.path().join("bad")), "--clip-image", s(&tmp.path().join("nowhere"))])
+            .output()
+            .unwrap(),
+    );
+    assert!(e.contains("--clip-image") && e.contains("nowhere"), "{e}");
+}
+
+#[test]
 fn diffusion_policy_trains_resumes_and_is_scored_on_held_out_instructions() {
     let (_, tr, va, vpm) = setup();
     let tmp = tempfile::tempdir().unwrap();

@@ -2,7 +2,11 @@
 //! UNet's grid, SiLU between, and a zero-initialised last projection to the UNet's first width, so
 //! that at the start of training the human video adds nothing. Its output is added to the noisy
 //! input's features after `conv_in`. Also the reference-frame encoder that stands in for the
-//! frozen CLIP image embedding (no CLIP weights can be had here).
+//! frozen CLIP image embedding (no CLIP weights can be had here), or, for a user who has them, is
+//! that CLIP embedding ([`ReferenceEncoderConfig::clip`]).
+
+use std::path::Path;
+use std::sync::Arc;
 
 use candle_core::{bail, Result, Tensor};
 use candle_nn::VarBuilder;
@@ -75,22 +79,63 @@ pub struct ReferenceEncoderConfig {
     pub channels: Vec<usize>,
     /// Width of the one output token (the UNets' `cross_attention_dim`).
     pub embed_dim: usize,
+    /// Published CLIP image weights read instead of the convolutions (whose widths are then
+    /// unused), frozen, as the authors run it: CLIP's `image_embeds`, then a trained `proj` to
+    /// `embed_dim`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub clip: Option<ClipImageSource>,
+}
+
+/// A CLIP image folder ([`crate::clip::ClipImage`]) by path and the hash of its files, as a
+/// checkpoint records it: building the encoder loads it again and refuses other files.
+#[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ClipImageSource {
+    pub dir: String,
+    pub hash: String,
+}
+
+impl ClipImageSource {
+    pub fn read(dir: &Path) -> Result<Self> {
+        let clip = crate::clip::ClipImage::load(dir)?;
+        Ok(Self { dir: dir.display().to_string(), hash: clip.hash })
+    }
 }
 
 /// One condition token from the reference robot frame: stride-2 convolutions, global average
 /// pooling, a linear projection. It plays the part of the authors' frozen CLIP ViT-L/14 image
-/// embedding (one 768-d token), trained here with the rest. Input RGB in [0, 1].
+/// embedding (one 768-d token), trained here with the rest; or, with
+/// [`ReferenceEncoderConfig::clip`], it is that embedding followed by `proj`. Input RGB in [0, 1].
 #[derive(Clone, Debug)]
 pub struct ReferenceEncoder {
+    /// Empty with CLIP.
     pub convs: Vec<Conv2d>,
+    pub clip: Option<Arc<crate::clip::ClipImage>>,
     pub proj: Linear,
     pub kernels: Kernels,
 }
 
 impl ReferenceEncoder {
     pub fn new(cfg: &ReferenceEncoderConfig, kernels: Kernels, vb: VarBuilder) -> Result<Self> {
-        if cfg.channels.is_empty() || cfg.embed_dim == 0 {
-            bail!("reference encoder: needs at least one width and a positive embedding width");
+        if cfg.embed_dim == 0 {
+            bail!("reference encoder: needs a positive embedding width");
+        }
+        if let Some(src) = &cfg.clip {
+            let clip = crate::clip::ClipImage::load(Path::new(&src.dir))
+                .map_err(|e| candle_core::Error::Msg(format!("reference encoder (CLIP): {e}")))?;
+            if clip.hash != src.hash {
+                bail!(
+                    "reference encoder (CLIP): the files in {} hash to {}, the model was made with {} (other CLIP weights)",
+                    src.dir,
+                    clip.hash,
+                    src.hash
+                );
+            }
+            let proj = Linear::new(vb.pp("proj"), clip.model.embed_dim(), cfg.embed_dim)?;
+            return Ok(Self { convs: Vec::new(), clip: Some(Arc::new(clip)), proj, kernels });
+        }
+        if cfg.channels.is_empty() {
+            bail!("reference encoder: needs at least one width");
         }
         let mut convs = Vec::new();
         let mut cin = 3;
@@ -98,17 +143,22 @@ impl ReferenceEncoder {
             convs.push(Conv2d::new(vb.pp("convs").pp(i), cin, c, 3, 2, 1)?);
             cin = c;
         }
-        Ok(Self { convs, proj: Linear::new(vb.pp("proj"), cin, cfg.embed_dim)?, kernels })
+        Ok(Self { convs, clip: None, proj: Linear::new(vb.pp("proj"), cin, cfg.embed_dim)?, kernels })
     }
 
     /// `[N, 3, H, W]` → `[N, 1, embed_dim]`.
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
         let k = self.kernels;
-        let mut h = x.clone();
-        for c in &self.convs {
-            h = c.forward(&h, k)?.silu()?;
-        }
-        let pooled = h.flatten_from(2)?.mean(2)?;
+        let pooled = match &self.clip {
+            Some(clip) => clip.model.embed(&x.detach())?.detach(),
+            None => {
+                let mut h = x.clone();
+                for c in &self.convs {
+                    h = c.forward(&h, k)?.silu()?;
+                }
+                h.flatten_from(2)?.mean(2)?
+            }
+        };
         self.proj.forward(&pooled, k)?.unsqueeze(1)
     }
 }

@@ -152,7 +152,7 @@ impl VpmConfig {
             },
             codec,
             behavior: BehaviorExtractorConfig { block_out_channels: vec![16, 32, 64], conditioning_channels: 96 },
-            reference: ReferenceEncoderConfig { channels: vec![16, 32, 64, 128], embed_dim: 128 },
+            reference: ReferenceEncoderConfig { channels: vec![16, 32, 64, 128], embed_dim: 128, clip: None },
             // Pixel space: the clean frame lies in [−1, 1] and its difference to the reference in
             // [−2, 2], so the sampler clamps its x₀ there.
             schedule: NoiseScheduleConfig { clip_sample: Some(2.0), ..NoiseScheduleConfig::default() },
@@ -211,7 +211,7 @@ impl VpmConfig {
             },
             codec,
             behavior: BehaviorExtractorConfig { block_out_channels: vec![8, 16, 16], conditioning_channels: 48 },
-            reference: ReferenceEncoderConfig { channels: vec![8, 16, 32], embed_dim: 32 },
+            reference: ReferenceEncoderConfig { channels: vec![8, 16, 32], embed_dim: 32, clip: None },
             ..Self::cpu()
         }
     }
@@ -237,7 +237,7 @@ impl VpmConfig {
             },
             codec: CodecConfig::SdVae(vae),
             behavior: BehaviorExtractorConfig { block_out_channels: vec![16, 32, 96, 256], conditioning_channels: 320 },
-            reference: ReferenceEncoderConfig { channels: vec![32, 64, 128, 256, 512], embed_dim: 768 },
+            reference: ReferenceEncoderConfig { channels: vec![32, 64, 128, 256, 512], embed_dim: 768, clip: None },
             schedule: NoiseScheduleConfig::default(),
             clip_frames: 30,
             clip_stride: 4,

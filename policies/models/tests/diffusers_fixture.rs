@@ -112,7 +112,8 @@ fn the_vpm_loads_a_diffusers_unet_and_vae_into_its_parts() {
         block_out_channels: vec![8, 16],
         conditioning_channels: 32,
     };
-    cfg.reference = h2r_models::behavior_extractor::ReferenceEncoderConfig { channels: vec![8, 16], embed_dim: 32 };
+    cfg.reference =
+        h2r_models::behavior_extractor::ReferenceEncoderConfig { channels: vec![8, 16], embed_dim: 32, clip: None };
     (cfg.width, cfg.height) = (32, 32);
     let vs = VarStore::new(0, &dev);
     let vpm = Vpm::new(&cfg, true, vs.var_builder()).unwrap();

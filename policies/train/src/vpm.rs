@@ -195,6 +195,9 @@ pub struct TrainArgs {
     /// With `language`: published CLIP weights for the instruction (`--clip-text`,
     /// [`h2r_models::clip`]), frozen, in place of the text encoder trained here.
     pub clip_text: Option<PathBuf>,
+    /// Published CLIP image weights for the reference frame (`--clip-image`), frozen, in place of
+    /// the trained reference encoder, as the authors run it.
+    pub clip_image: Option<PathBuf>,
 }
 
 /// Per episode of a set, its task (what a language-conditioned VPM's instruction is drawn for).
@@ -338,6 +341,13 @@ pub fn train_vpm(args: &TrainArgs, on_checkpoint: OnCheckpoint) -> Result<TrainS
     } else {
         vpm_cfg
     };
+    let mut vpm_cfg = vpm_cfg;
+    if let Some(dir) = &args.clip_image {
+        vpm_cfg.reference.clip = Some(
+            h2r_models::behavior_extractor::ClipImageSource::read(dir)
+                .map_err(|e| anyhow::anyhow!("--clip-image: {e}"))?,
+        );
+    }
     let mut train = TrainConfig::preset(&args.preset, args.stage);
     if let Some(v) = args.steps {
         train.steps = v;
