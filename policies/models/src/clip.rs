@@ -52,24 +52,32 @@ pub enum ClipActivation {
     Gelu,
 }
 
+/// `t[k]`, a positive integer, or `default` where absent.
+fn positive(t: &Value, k: &str, default: usize, what: &str) -> Result<usize> {
+    match t.get(k) {
+        None | Some(Value::Null) => Ok(default),
+        Some(v) => match v.as_u64() {
+            Some(n) if n > 0 => Ok(n as usize),
+            _ => bail!("{what}: `{k}` must be a positive integer, not {v}"),
+        },
+    }
+}
+
+/// `t["hidden_act"]` (`quick_gelu` where absent, as CLIP's configs default).
+fn activation(t: &Value, what: &str) -> Result<ClipActivation> {
+    match t.get("hidden_act").and_then(Value::as_str).unwrap_or("quick_gelu") {
+        "quick_gelu" => Ok(ClipActivation::QuickGelu),
+        "gelu" => Ok(ClipActivation::Gelu),
+        other => bail!("{what}: `hidden_act` {other:?} is not read here (quick_gelu or gelu)"),
+    }
+}
+
 impl ClipTextConfig {
     /// Reads `config.json`: a `CLIPTextConfig`, or a `CLIPConfig`'s `text_config`.
     pub fn from_json(json: &Value, what: &str) -> Result<Self> {
         let t = json.get("text_config").filter(|v| v.is_object()).unwrap_or(json);
-        let int = |k: &str, default: usize| -> Result<usize> {
-            match t.get(k) {
-                None | Some(Value::Null) => Ok(default),
-                Some(v) => match v.as_u64() {
-                    Some(n) if n > 0 => Ok(n as usize),
-                    _ => bail!("{what}: `{k}` must be a positive integer, not {v}"),
-                },
-            }
-        };
-        let hidden_act = match t.get("hidden_act").and_then(Value::as_str).unwrap_or("quick_gelu") {
-            "quick_gelu" => ClipActivation::QuickGelu,
-            "gelu" => ClipActivation::Gelu,
-            other => bail!("{what}: `hidden_act` {other:?} is not read here (quick_gelu or gelu)"),
-        };
+        let int = |k: &str, default: usize| positive(t, k, default, what);
+        let hidden_act = activation(t, what)?;
         let cfg = Self {
             vocab_size: int("vocab_size", 49408)?,
             hidden_size: int("hidden_size", 512)?,
@@ -493,20 +501,8 @@ pub struct ClipVisionConfig {
 impl ClipVisionConfig {
     pub fn from_json(json: &Value, what: &str) -> Result<Self> {
         let t = json.get("vision_config").filter(|v| v.is_object()).unwrap_or(json);
-        let int = |k: &str, default: usize| -> Result<usize> {
-            match t.get(k) {
-                None | Some(Value::Null) => Ok(default),
-                Some(v) => match v.as_u64() {
-                    Some(n) if n > 0 => Ok(n as usize),
-                    _ => bail!("{what}: `{k}` must be a positive integer, not {v}"),
-                },
-            }
-        };
-        let hidden_act = match t.get("hidden_act").and_then(Value::as_str).unwrap_or("quick_gelu") {
-            "quick_gelu" => ClipActivation::QuickGelu,
-            "gelu" => ClipActivation::Gelu,
-            other => bail!("{what}: `hidden_act` {other:?} is not read here (quick_gelu or gelu)"),
-        };
+        let int = |k: &str, default: usize| positive(t, k, default, what);
+        let hidden_act = activation(t, what)?;
         let cfg = Self {
             hidden_size: int("hidden_size", 768)?,
             intermediate_size: int("intermediate_size", 3072)?,
@@ -669,13 +665,19 @@ impl ClipImage {
         let cfg_path = dir.join("config.json");
         let json = read_json(&cfg_path)?;
         let cfg = ClipVisionConfig::from_json(&json, &cfg_path.display().to_string())?;
-        let weights = weights_file(dir)?;
-        let tensors = candle_core::safetensors::load(&weights, &Device::Cpu)
-            .map_err(|e| candle_core::Error::Msg(format!("{}: not a safetensors file: {e}", weights.display())))?;
+        let (weights, tensors) = read_weights(dir)?;
         let model = ClipVisionModel::from_tensors(&cfg, tensors, &weights.display().to_string())?;
         let hash = hash_files(&[cfg_path, weights])?;
         Ok(Self { dir: dir.to_path_buf(), model, hash })
     }
+}
+
+/// A CLIP folder's weights file and its tensors.
+fn read_weights(dir: &Path) -> Result<(PathBuf, HashMap<String, Tensor>)> {
+    let weights = weights_file(dir)?;
+    let tensors = candle_core::safetensors::load(&weights, &Device::Cpu)
+        .map_err(|e| candle_core::Error::Msg(format!("{}: not a safetensors file: {e}", weights.display())))?;
+    Ok((weights, tensors))
 }
 
 fn read_json(path: &Path) -> Result<Value> {
@@ -741,9 +743,7 @@ impl ClipText {
         let json = read_json(&cfg_path)?;
         let cfg = ClipTextConfig::from_json(&json, &cfg_path.display().to_string())?;
         let tokenizer = ClipTokenizer::load(dir)?;
-        let weights = weights_file(dir)?;
-        let tensors = candle_core::safetensors::load(&weights, &Device::Cpu)
-            .map_err(|e| candle_core::Error::Msg(format!("{}: not a safetensors file: {e}", weights.display())))?;
+        let (weights, tensors) = read_weights(dir)?;
         let model = ClipTextModel::from_tensors(&cfg, tensors, &weights.display().to_string())?;
         let hash = hash_files(&[cfg_path, weights, dir.join("vocab.json"), dir.join("merges.txt")])?;
         Ok(Self { dir: dir.to_path_buf(), tokenizer, model, hash })
