@@ -204,6 +204,9 @@ impl ClipTokenizer {
 
     /// The token ids of `text`, `<|startoftext|>` first and `<|endoftext|>` last, unpadded.
     /// A piece missing from the vocabulary becomes `<|endoftext|>`, `CLIPTokenizer`'s unknown token.
+    /// Unlike `transformers`' tokenizers-backed `CLIPTokenizer`, the text is not NFC-normalised
+    /// first: precomposed text (what keyboards type) gives the same tokens, decomposed accents
+    /// other ones.
     #[must_use]
     pub fn encode(&self, text: &str) -> Vec<u32> {
         let clean = text.split_whitespace().collect::<Vec<_>>().join(" ").to_lowercase();
