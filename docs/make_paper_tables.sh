@@ -24,6 +24,8 @@ methods=(
   # Further runs, after the paper's methods (the report's agreement reads each method's first):
   # DP trained again under another seed (`--seed 6`), for the size of training noise.
   "dp dp_seed6 assets/checkpoints/dp_cpu_seed6"
+  # H2R's decoder trained again under another seed (`--seed 4`), on the same VPM.
+  "h2r h2r_seed4 assets/checkpoints/h2r_cpu_seed4"
 )
 dirs=()
 for suite in basic generalization; do
