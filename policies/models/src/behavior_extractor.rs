@@ -123,14 +123,7 @@ impl ReferenceEncoder {
         if let Some(src) = &cfg.clip {
             let clip = crate::clip::ClipImage::load(Path::new(&src.dir))
                 .map_err(|e| candle_core::Error::Msg(format!("reference encoder (CLIP): {e}")))?;
-            if clip.hash != src.hash {
-                bail!(
-                    "reference encoder (CLIP): the files in {} hash to {}, the model was made with {} (other CLIP weights)",
-                    src.dir,
-                    clip.hash,
-                    src.hash
-                );
-            }
+            crate::clip::check_hash("reference encoder", "weights", &src.dir, &clip.hash, &src.hash)?;
             let proj = Linear::new(vb.pp("proj"), clip.model.embed_dim(), cfg.embed_dim)?;
             return Ok(Self { convs: Vec::new(), clip: Some(Arc::new(clip)), proj, kernels });
         }

@@ -689,6 +689,15 @@ fn read_json(path: &Path) -> Result<Value> {
     serde_json::from_slice(&bytes).map_err(|e| candle_core::Error::Msg(format!("{}: not JSON: {e}", path.display())))
 }
 
+/// Refuses a CLIP folder whose files no longer hash to the one a checkpoint recorded; `what`
+/// names the encoder and what the files are (for example "text encoder", "weights or tokenizer").
+pub fn check_hash(what: &str, files: &str, dir: &str, got: &str, recorded: &str) -> Result<()> {
+    if got != recorded {
+        bail!("{what} (CLIP): the files in {dir} hash to {got}, the model was made with {recorded} (other CLIP {files})");
+    }
+    Ok(())
+}
+
 /// FNV-1a over the files' bytes in turn, as 16 hex digits.
 fn hash_files(files: &[PathBuf]) -> Result<String> {
     let mut h = 0xCBF2_9CE4_8422_2325;

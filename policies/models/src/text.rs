@@ -130,14 +130,7 @@ impl TextEncoder {
             Some(src) => {
                 let clip = ClipText::load(Path::new(&src.dir))
                     .map_err(|e| candle_core::Error::Msg(format!("text encoder (CLIP): {e}")))?;
-                if clip.hash != src.hash {
-                    bail!(
-                        "text encoder (CLIP): the files in {} hash to {}, the model was made with {} (other CLIP weights or tokenizer)",
-                        src.dir,
-                        clip.hash,
-                        src.hash
-                    );
-                }
+                crate::clip::check_hash("text encoder", "weights or tokenizer", &src.dir, &clip.hash, &src.hash)?;
                 let width = clip.model.embed_dim();
                 (Body::Clip { clip: Arc::new(clip), memo: Arc::default() }, width)
             }
