@@ -693,7 +693,9 @@ fn read_json(path: &Path) -> Result<Value> {
 /// names the encoder and what the files are (for example "text encoder", "weights or tokenizer").
 pub fn check_hash(what: &str, files: &str, dir: &str, got: &str, recorded: &str) -> Result<()> {
     if got != recorded {
-        bail!("{what} (CLIP): the files in {dir} hash to {got}, the model was made with {recorded} (other CLIP {files})");
+        bail!(
+            "{what} (CLIP): the files in {dir} hash to {got}, the model was made with {recorded} (other CLIP {files})"
+        );
     }
     Ok(())
 }
