@@ -273,7 +273,8 @@ impl Env {
         }
         ep.world.step_frame(&FrameCommand { tcp: *tcp_world, gripper });
         ep.frames += 1;
-        if !ep.world.is_healthy() {
+        if let Some(body) = ep.world.unhealthy_body() {
+            log::warn!("physics_unstable: {body}");
             return Err(Failure::PhysicsUnstable);
         }
         let success = ep.monitor.update(&ep.world);

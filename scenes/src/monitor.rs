@@ -189,7 +189,8 @@ impl GoalMonitor {
             }
             Predicate::Displaced { object, direction, distance } => {
                 let (Some(o), Some(start)) = (world.object(object), self.start.get(object)) else { return false };
-                displacement_along(start, &o.pose(&world.physics), *direction) >= *distance
+                let pose = o.pose(&world.physics);
+                pose.translation.z > 0.0 && displacement_along(start, &pose, *direction) >= *distance
             }
             Predicate::Upright { object, max_tilt_deg } => {
                 world.object(object).is_some_and(|o| tilt_deg(&o.spec.shape, &o.pose(&world.physics)) <= *max_tilt_deg)

@@ -32,7 +32,8 @@ pub enum Predicate {
     /// `support = "table"`: it touches the table, its bottom is within 5 mm of it, and it is still.
     On { object: String, support: String },
     /// `object`'s centre moved at least `distance` metres along `direction` (x, y in the robot base
-    /// frame, normalised when read) since the episode's first frame.
+    /// frame, normalised when read) since the episode's first frame, and it is still above the
+    /// table top's plane (an object pushed off the table onto the floor is not displaced).
     Displaced { object: String, direction: [f64; 2], distance: f64 },
     /// `object`'s long axis (the shape's axis: a capsule's length, a cylinder's or cup's z) is
     /// within `max_tilt_deg` of vertical.

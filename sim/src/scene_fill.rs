@@ -225,16 +225,23 @@ fn push_table_legs(scene: &mut RenderScene, t: &crate::physics::TableSpec, look:
     }
 }
 
-/// A floor and two walls: one behind the robot, one on its right, seen past the table.
+/// Height of the room's walls, metres.
+const WALL_HEIGHT: f64 = 2.6;
+
+/// The room as slabs (full size, centre), in the world frame: the floor, `TABLE_HEIGHT` below the
+/// table top, then two walls, one behind the robot and one on its right, seen past the table. The
+/// renderer draws them ([`push_backdrop`]) and the physics collides objects with them
+/// (`physics::insert_room`), so what falls off the table lands where it is seen to.
+pub const ROOM: [([f64; 3], [f64; 3]); 3] = [
+    ([6.0, 6.0, 0.02], [0.5, 0.0, -TABLE_HEIGHT - 0.01]),
+    ([0.02, 6.0, WALL_HEIGHT], [-0.9, 0.0, -TABLE_HEIGHT + WALL_HEIGHT / 2.0]),
+    ([6.0, 0.02, WALL_HEIGHT], [0.5, -1.6, -TABLE_HEIGHT + WALL_HEIGHT / 2.0]),
+];
+
+/// The room's floor and walls ([`ROOM`]), drawn in the look's materials.
 fn push_backdrop(scene: &mut RenderScene, look: &ResolvedLook) {
-    let floor_z = -TABLE_HEIGHT;
-    let wall_h = 2.6;
-    let slabs = [
-        // (size, centre, material)
-        ([6.0, 6.0, 0.02], [0.5, 0.0, floor_z - 0.01], &look.floor),
-        ([0.02, 6.0, wall_h], [-0.9, 0.0, floor_z + wall_h / 2.0], &look.wall),
-        ([6.0, 0.02, wall_h], [0.5, -1.6, floor_z + wall_h / 2.0], &look.wall),
-    ];
+    let materials = [&look.floor, &look.wall, &look.wall];
+    let slabs = ROOM.iter().zip(materials).map(|(&(size, c), m)| (size, c, m));
     for (size, c, m) in slabs {
         scene.instances.push(Instance {
             geometry: Geometry::Box { size },

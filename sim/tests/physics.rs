@@ -115,3 +115,29 @@ fn gripper_closes_to_its_limit_on_nothing() {
     let f = w.arm.finger_position(&w.physics);
     assert!((f - 0.042).abs() < 2e-3, "finger at {f}");
 }
+
+#[test]
+fn an_object_off_the_table_lands_on_the_floor_and_a_wall_stops_it() {
+    let mut w = world();
+    // Dropped past the table's far edge (the table spans x −0.2 … 1.1): it lands on the room's
+    // floor, 0.76 m below the table top, and lies still there; before the room existed it fell
+    // without end and tripped the blow-up check within about 5 s.
+    let i = w.add_object(&cube(0.04, 0.05), &Iso::translation(1.3, 0.0, 0.1));
+    // Thrown sideways at the wall on the robot's right (y = −1.6): it stays in the room.
+    let j = w.add_object(&ObjectSpec { name: "thrown".into(), ..cube(0.04, 0.05) }, &Iso::translation(0.5, -0.9, 0.1));
+    let thrown = w.objects[j].body;
+    w.physics.bodies[thrown].set_linvel(h2r_sim::math::vec_to_rapier(&nalgebra::Vector3::new(0.0, -6.0, 0.0)), true);
+    for _ in 0..300 {
+        w.step_frame(&FrameCommand { tcp: Kinematics::new(&w.model).fk(&XARM7_HOME), gripper: 0.0 });
+        assert!(w.is_healthy(), "{:?}", w.unhealthy_body());
+    }
+    let p = w.objects[i].pose(&w.physics).translation.vector;
+    assert!((p.z - (-0.76 + 0.02)).abs() < 0.005, "the cube rests on the floor, z = {}", p.z);
+    assert!(w.physics.bodies[w.objects[i].body].linvel().length() < 0.01);
+    let q = w.objects[j].pose(&w.physics).translation.vector;
+    assert!(q.y > -1.6 && (q.z - (-0.74)).abs() < 0.01, "the thrown cube is on the floor inside the walls: {q:?}");
+    // The blow-up check still names what fails it.
+    w.physics.bodies[thrown].set_linvel(h2r_sim::math::vec_to_rapier(&nalgebra::Vector3::new(0.0, 0.0, -60.0)), true);
+    assert!(!w.is_healthy());
+    assert!(w.unhealthy_body().unwrap().starts_with("object `thrown`"), "{:?}", w.unhealthy_body());
+}

@@ -87,6 +87,13 @@ fn on_displaced_and_then_with_placed_poses() {
     let mut m2 = GoalMonitor::new(&g, &w, None);
     place(&mut w, "plate", &Iso::translation(0.66, 0.05, 0.0065));
     assert!(!holds(&mut m2, &w)[2]);
+    // Displaced only while above the table top: the same 12 cm on the floor (under the table) is not.
+    place(&mut w, "plate", &Iso::translation(0.55, 0.05, 0.0065));
+    let mut m3 = GoalMonitor::new(&g, &w, None);
+    place(&mut w, "plate", &Iso::translation(0.43, 0.05, 0.0065));
+    assert!(holds(&mut m3, &w)[2], "pulled 12 cm on the table");
+    place(&mut w, "plate", &Iso::translation(0.43, 0.05, -0.75));
+    assert!(!holds(&mut m3, &w)[2], "the same 12 cm, but down on the floor");
     // The goal as a whole (contradictory on purpose) never held; each `then` did at some frame.
     assert!(!m.success_once());
     assert!(m.values().iter().filter(|v| v.name.starts_with("then")).all(|v| v.once));

@@ -312,6 +312,21 @@ pub fn insert_table(world: &mut PhysicsWorld, table: &TableSpec) -> RigidBodyHan
     body
 }
 
+/// Inserts the room (`scene_fill::ROOM`: the floor under the table and two walls) as one fixed
+/// body where the renderer draws it: an object pushed off the table lands on the floor rather
+/// than falling without end. It touches objects only (the arm and fingers cannot reach it).
+pub fn insert_room(world: &mut PhysicsWorld) -> RigidBodyHandle {
+    let body = world.bodies.insert(RigidBodyBuilder::fixed().build());
+    let only_objects = InteractionGroups::new(groups::TABLE, groups::OBJECT, InteractionTestMode::And);
+    for (size, c) in crate::scene_fill::ROOM {
+        if let Some(b) = collider_for(&Geometry::Box { size }, &Iso::translation(c[0], c[1], c[2])) {
+            let col = b.friction(0.6).collision_groups(only_objects).build();
+            world.colliders.insert_with_parent(col, body, &mut world.bodies);
+        }
+    }
+    body
+}
+
 /// Inserts a free object: one collider per part of its shape, the mass split between them by volume.
 pub fn insert_object(world: &mut PhysicsWorld, spec: &ObjectSpec, pose: &Iso) -> SimObject {
     let body = world.bodies.insert(RigidBodyBuilder::dynamic().pose(to_rapier(pose)).ccd_enabled(false).build());

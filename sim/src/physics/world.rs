@@ -7,7 +7,7 @@ use rapier3d::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use super::arm::{Arm, ArmConfig, ArmError};
-use super::objects::{insert_object, insert_table, ObjectSpec, SimObject, TableSpec};
+use super::objects::{insert_object, insert_room, insert_table, ObjectSpec, SimObject, TableSpec};
 use crate::controller::ArmController;
 use crate::math::Iso;
 use crate::robot::{IkConfig, IkSolver, Kinematics, RobotModel};
@@ -88,6 +88,8 @@ pub struct SimWorld {
     pub controller: ArmController,
     pub table: TableSpec,
     pub table_body: RigidBodyHandle,
+    /// The room's floor and walls ([`insert_room`]).
+    pub room_body: RigidBodyHandle,
     pub objects: Vec<SimObject>,
     pub cfg: SimConfig,
     /// Robot base pose in the world (identity: the base stands at the origin).
@@ -104,6 +106,7 @@ impl SimWorld {
         let table_body = insert_table(&mut physics, table);
         let base = Iso::identity();
         let arm = Arm::build(&mut physics, &model, &cfg.arm, &base, q0)?;
+        let room_body = insert_room(&mut physics);
         let ik = IkSolver::new(Kinematics::new(&model), crate::robot::XARM7_HOME.to_vec(), cfg.ik.clone());
         let controller = ArmController::new(&model, ik, q0);
         Ok(Self {
@@ -113,6 +116,7 @@ impl SimWorld {
             controller,
             table: table.clone(),
             table_body,
+            room_body,
             objects: Vec::new(),
             cfg: cfg.clone(),
             base,
@@ -196,9 +200,39 @@ impl SimWorld {
     /// Whether every body is finite and no velocity is absurd (a physics blow-up check).
     #[must_use]
     pub fn is_healthy(&self) -> bool {
-        self.physics
-            .bodies
-            .iter()
-            .all(|(_, b)| b.translation().is_finite() && b.linvel().is_finite() && b.linvel().length() < 50.0)
+        self.physics.bodies.iter().all(|(_, b)| body_is_healthy(b))
     }
+
+    /// The first body that fails [`SimWorld::is_healthy`], in words: which body (an object by name,
+    /// the table, or the arm's rigid body), where it is and how fast it moves and turns.
+    #[must_use]
+    pub fn unhealthy_body(&self) -> Option<String> {
+        let (h, b) = self.physics.bodies.iter().find(|(_, b)| !body_is_healthy(b))?;
+        let who = if let Some(o) = self.objects.iter().find(|o| o.body == h) {
+            format!("object `{}`", o.spec.name)
+        } else if h == self.table_body {
+            "the table".to_owned()
+        } else if h == self.room_body {
+            "the room (floor or a wall)".to_owned()
+        } else if let Some(l) = (0..self.model.links.len()).find(|&l| self.arm.link_body(l) == h) {
+            format!("link `{}`", self.model.links[l].name)
+        } else {
+            "an unnamed body".to_owned()
+        };
+        let (t, v, w) = (b.translation(), b.linvel(), b.angvel());
+        Some(format!(
+            "{who} at ({:.3}, {:.3}, {:.3}) m, {:.1} m/s, {:.1} rad/s, frame {}",
+            t.x,
+            t.y,
+            t.z,
+            v.length(),
+            w.length(),
+            self.frame
+        ))
+    }
+}
+
+/// Finite, and moving at under 50 m/s.
+fn body_is_healthy(b: &RigidBody) -> bool {
+    b.translation().is_finite() && b.linvel().is_finite() && b.linvel().length() < 50.0
 }
