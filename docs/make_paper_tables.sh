@@ -26,6 +26,8 @@ methods=(
   "dp dp_seed6 assets/checkpoints/dp_cpu_seed6"
   # H2R's decoder trained again under another seed (`--seed 4`), on the same VPM.
   "h2r h2r_seed4 assets/checkpoints/h2r_cpu_seed4"
+  # H2R's decoder trained for twice the budget (5000 steps, `--seed 4`), on the same VPM.
+  "h2r h2r_long assets/checkpoints/h2r_cpu_long"
 )
 dirs=()
 for suite in basic generalization; do
