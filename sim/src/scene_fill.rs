@@ -241,8 +241,7 @@ pub const ROOM: [([f64; 3], [f64; 3]); 3] = [
 /// The room's floor and walls ([`ROOM`]), drawn in the look's materials.
 fn push_backdrop(scene: &mut RenderScene, look: &ResolvedLook) {
     let materials = [&look.floor, &look.wall, &look.wall];
-    let slabs = ROOM.iter().zip(materials).map(|(&(size, c), m)| (size, c, m));
-    for (size, c, m) in slabs {
+    for (&(size, c), m) in ROOM.iter().zip(materials) {
         scene.instances.push(Instance {
             geometry: Geometry::Box { size },
             pose: Iso::translation(c[0], c[1], c[2]),

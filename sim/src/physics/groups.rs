@@ -1,5 +1,6 @@
 //! Collision groups. The arm's links touch only objects (its collision shapes are coarse and would
-//! otherwise scrape the table); the fingers touch objects and the table; objects touch everything.
+//! otherwise scrape the table); the fingers touch objects and the table; objects touch everything;
+//! the room (floor and walls) touches objects only.
 
 use rapier3d::prelude::{Group, InteractionGroups, InteractionTestMode};
 
@@ -23,4 +24,9 @@ pub fn object() -> InteractionGroups {
 #[must_use]
 pub fn table() -> InteractionGroups {
     InteractionGroups::new(TABLE, FINGER.union(OBJECT), InteractionTestMode::And)
+}
+/// The room's floor and walls: objects only (the arm and fingers cannot reach them).
+#[must_use]
+pub fn room() -> InteractionGroups {
+    InteractionGroups::new(TABLE, OBJECT, InteractionTestMode::And)
 }

@@ -317,10 +317,9 @@ pub fn insert_table(world: &mut PhysicsWorld, table: &TableSpec) -> RigidBodyHan
 /// than falling without end. It touches objects only (the arm and fingers cannot reach it).
 pub fn insert_room(world: &mut PhysicsWorld) -> RigidBodyHandle {
     let body = world.bodies.insert(RigidBodyBuilder::fixed().build());
-    let only_objects = InteractionGroups::new(groups::TABLE, groups::OBJECT, InteractionTestMode::And);
     for (size, c) in crate::scene_fill::ROOM {
         if let Some(b) = collider_for(&Geometry::Box { size }, &Iso::translation(c[0], c[1], c[2])) {
-            let col = b.friction(0.6).collision_groups(only_objects).build();
+            let col = b.friction(0.6).collision_groups(groups::room()).build();
             world.colliders.insert_with_parent(col, body, &mut world.bodies);
         }
     }

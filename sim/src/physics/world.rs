@@ -203,8 +203,8 @@ impl SimWorld {
         self.physics.bodies.iter().all(|(_, b)| body_is_healthy(b))
     }
 
-    /// The first body that fails [`SimWorld::is_healthy`], in words: which body (an object by name,
-    /// the table, or the arm's rigid body), where it is and how fast it moves and turns.
+    /// The first body that fails [`SimWorld::is_healthy`], in words: which body (an object or an arm
+    /// link by name, the table or the room), where it is and how fast it moves and turns.
     #[must_use]
     pub fn unhealthy_body(&self) -> Option<String> {
         let (h, b) = self.physics.bodies.iter().find(|(_, b)| !body_is_healthy(b))?;
