@@ -606,6 +606,12 @@ enum TrainWhat {
         /// takes the file's widths and blocks to `layer2` and its BatchNorm, frozen.
         #[arg(long, value_name = "FILE")]
         resnet_weights: Option<PathBuf>,
+        /// Start from a trained decoder's weights (its export folder, e.g. runs/h2r_long/export)
+        /// instead of the seed's initialisation: a fresh optimiser, warm-up and schedule over
+        /// --steps more steps. It must share this run's preset, VPM and dataset (the action
+        /// normalisation); it is recorded in config.toml and meta.json by path, hash and steps.
+        #[arg(long, value_name = "DIR")]
+        init: Option<PathBuf>,
     },
 }
 
@@ -1146,6 +1152,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                     untrained_vpm,
                     human_encoder,
                     resnet_weights,
+                    init,
                 },
         } => {
             let args = h2r_train::decoder::DecoderArgs {
@@ -1168,6 +1175,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 human_encoder,
                 resnet_weights,
                 texts: training_texts()?,
+                init,
             };
             let mut hook = |run: &std::path::Path| h2r_eval::train_cmd::draw_loss_curve(run);
             let s = h2r_train::decoder::train_decoder(&args, &mut hook)?;

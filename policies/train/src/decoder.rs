@@ -170,6 +170,20 @@ pub struct DecoderRunConfig {
     pub actions: ActionNorm,
     pub decoder: DecoderConfig,
     pub train: DecoderTrainConfig,
+    /// The trained decoder this run started from (`--init`), by its folder and weights' hash, with
+    /// the steps that decoder had been trained for; absent for a start from the seed.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub init: Option<InitRef>,
+}
+
+/// A decoder a run was initialised from: its export (or checkpoint) folder, the FNV-1a (hex) of its
+/// weights file and its `meta.json` step count.
+#[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct InitRef {
+    pub path: String,
+    pub hash: String,
+    pub steps: usize,
 }
 
 /// The "Action Decoder w. Human" encoder and the clips it reads: frames of `width` × `height`,
@@ -263,6 +277,10 @@ pub struct DecoderArgs {
     /// Each task's training texts, its canonical instruction first: what a language-conditioned
     /// VPM (VPP) reads for each clip's features.
     pub texts: std::collections::BTreeMap<String, Vec<String>>,
+    /// Start from this trained decoder's weights (an export or checkpoint folder of the same
+    /// decoder, VPM and action normalisation) with a fresh optimiser and schedule: a further
+    /// `steps` of training on top of the ones it had.
+    pub init: Option<PathBuf>,
 }
 
 /// The FNV-1a (hex) of a model folder's weights file (a VPM's, or a decoder's).
@@ -703,7 +721,14 @@ pub fn train_decoder(args: &DecoderArgs, on_checkpoint: crate::vpm::OnCheckpoint
         actions: norm.clone(),
         decoder: decoder_cfg,
         train,
+        init: None,
     };
+    let mut cfg = cfg;
+    let init_dir = args.init.clone();
+    if let Some(dir) = &init_dir {
+        cfg.init = Some(check_init(dir, &cfg)?);
+    }
+    let cfg = cfg;
 
     let cfg_path = args.out.join("config.toml");
     let cfg_text = toml::to_string(&cfg).context("cannot serialise the run config")?;
@@ -808,6 +833,20 @@ pub fn train_decoder(args: &DecoderArgs, on_checkpoint: crate::vpm::OnCheckpoint
             Some(enc) => Ok(enc.forward(&clips.human_frames(set, picks, &dev)?)?),
         }
     };
+    if let Some(dir) = init_dir.as_ref().filter(|_| resume_from.is_none()) {
+        // A fresh start from the trained decoder (a resumed run's checkpoint overwrites it below).
+        let w = weights_file(dir);
+        params.load(&w).with_context(|| format!("--init {}: cannot load {}", dir.display(), w.display()))?;
+    }
+    // With --init the batches and the diffusion noise are drawn afresh (keyed by the start's
+    // hash): the same seed would otherwise replay the start's own draws step for step.
+    let init_key = cfg.init.as_ref().map(|i| i.hash.clone());
+    let step_key = |name: &str, s: usize| -> Rng {
+        match &init_key {
+            None => Rng::derive(cfg.train.seed, &[name, &s.to_string()]),
+            Some(h) => Rng::derive(cfg.train.seed, &[name, h, &s.to_string()]),
+        }
+    };
     let mut opt = FusedAdamW::new(
         params.trainable_vars(),
         ParamsAdamW { lr: cfg.train.lr, weight_decay: cfg.train.weight_decay, ..Default::default() },
@@ -833,6 +872,7 @@ pub fn train_decoder(args: &DecoderArgs, on_checkpoint: crate::vpm::OnCheckpoint
             "step": state.step,
             "steps": cfg.train.steps,
             "seed": cfg.train.seed,
+            "init": cfg.init,
             "best_val": state.best_val.map(|(l, s)| serde_json::json!({"pos_mm": l, "step": s})),
             "selection": "lowest validation position error of sampled chunks",
             "vpm": cfg.vpm.as_ref().map(|v| serde_json::json!({"path": v.path, "hash": v.hash, "preset": vpm_preset, "untrained": v.untrained})),
@@ -873,7 +913,7 @@ pub fn train_decoder(args: &DecoderArgs, on_checkpoint: crate::vpm::OnCheckpoint
         let s = state.step;
         let lr = cfg.train.lr_at(s);
         opt.set_learning_rate(lr);
-        let mut rng = Rng::derive(cfg.train.seed, &["decoder", &s.to_string()]);
+        let mut rng = step_key("decoder", s);
         let picks: Vec<(usize, usize)> = (0..cfg.train.batch)
             .map(|_| train_clips.index[rng.below(train_clips.index.len() as u64) as usize])
             .collect();
@@ -942,6 +982,37 @@ pub fn train_decoder(args: &DecoderArgs, on_checkpoint: crate::vpm::OnCheckpoint
     log_file.flush()?;
     let m = meta(&state, started.elapsed().as_secs_f64(), &errors);
     checkpoint::finish(&args.out, &params, &state, cfg.train.steps, last_loss, |_| false, m, started)
+}
+
+/// `--init DIR`: the trained decoder a run starts from, checked against the run's own settings (the
+/// same decoder, feature source and action normalisation; its training settings may differ).
+fn check_init(dir: &Path, cfg: &DecoderRunConfig) -> Result<InitRef> {
+    let (_, _, old, _) = load_decoder(dir).with_context(|| format!("--init {}", dir.display()))?;
+    let differs = [
+        ("decoder", old.decoder != cfg.decoder),
+        ("vpm", old.vpm != cfg.vpm),
+        ("human_encoder", old.human_encoder != cfg.human_encoder),
+        ("actions (the training dataset's action normalisation)", old.actions != cfg.actions),
+        ("preset", old.preset != cfg.preset),
+    ];
+    if let Some((field, _)) = differs.iter().find(|(_, d)| *d) {
+        bail!(
+            "--init {}: its `{field}` differs from this run's; start from a decoder of the same settings",
+            dir.display()
+        );
+    }
+    let meta_path = dir.join("meta.json");
+    let meta: serde_json::Value = std::fs::read_to_string(&meta_path)
+        .ok()
+        .and_then(|t| serde_json::from_str(&t).ok())
+        .with_context(|| format!("--init {}: no readable meta.json", dir.display()))?;
+    let steps = meta
+        .get("step")
+        .and_then(serde_json::Value::as_u64)
+        .with_context(|| format!("--init {}: meta.json has no `step`", dir.display()))? as usize;
+    let w = weights_file(dir);
+    let bytes = std::fs::read(&w).with_context(|| format!("--init {}: cannot read {}", dir.display(), w.display()))?;
+    Ok(InitRef { path: dir.display().to_string(), hash: format!("{:016x}", h2r_types::fnv1a(&bytes)), steps })
 }
 
 /// A trained decoder from its export (or checkpoint) folder, with its human-video encoder where it
