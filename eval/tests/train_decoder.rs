@@ -770,6 +770,64 @@ fn a_training_episodes_demonstration_re_renders_to_the_datasets_video() {
 }
 
 #[test]
+fn a_decoder_run_started_from_a_trained_one_continues_from_its_weights() {
+    let tmp = tempfile::tempdir().unwrap();
+    let (a, fresh, cont) = (tmp.path().join("a"), tmp.path().join("fresh"), tmp.path().join("cont"));
+    ok(&train(&a, &[]));
+    // Four more steps, checkpointed and validated every two.
+    let (_, tr, va, vpm) = setup();
+    let four = |out: &Path, extra: &[&str]| {
+        h2r()
+            .args(["train", "decoder", "--preset", "tiny", "--vpm", s(vpm), "--dataset", s(tr), "--validation", s(va)])
+            .args(["--out", s(out), "--steps", "4", "--checkpoint-every", "2", "--val-every", "2"])
+            .args(extra)
+            .output()
+            .unwrap()
+    };
+    ok(&four(&fresh, &[]));
+    let start = a.join("export");
+    let init = ["--init", s(&start)];
+    ok(&four(&cont, &init));
+    // Recorded by path, hash and the start's steps, in the config and the export's meta.
+    let cfg = read_to(&cont.join("config.toml"));
+    assert!(cfg.contains("[init]") && cfg.contains("steps = 8"), "{cfg}");
+    let meta: serde_json::Value = serde_json::from_str(&read_to(&cont.join("export/meta.json"))).unwrap();
+    assert_eq!(meta["init"]["hash"].as_str().unwrap().len(), 16);
+    // Its weights are the start's moved by four steps: nearer the start's than a fresh run's are.
+    let dist = |x: &Path, y: &Path| {
+        let (_, _, _, px) = h2r_train::decoder::load_decoder(&x.join("export")).unwrap();
+        let (_, _, _, py) = h2r_train::decoder::load_decoder(&y.join("export")).unwrap();
+        let ny: std::collections::BTreeMap<_, _> = py.named().into_iter().collect();
+        px.named()
+            .iter()
+            .map(|(k, v)| {
+                let d = (v.as_tensor() - ny[k].as_tensor()).unwrap();
+                f64::from(d.sqr().unwrap().sum_all().unwrap().to_scalar::<f32>().unwrap())
+            })
+            .sum::<f64>()
+    };
+    let (near, far) = (dist(&cont, &a), dist(&fresh, &a));
+    assert!(near < 0.1 * far, "continued {near} vs fresh {far}");
+    // Interrupted and resumed, it equals the uninterrupted continuation.
+    let resumed = tmp.path().join("resumed");
+    ok(&four(&resumed, &[&init[..], &["--stop-after", "3"][..]].concat()));
+    ok(&four(&resumed, &[&init[..], &["--resume"][..]].concat()));
+    assert_eq!(read_to(&cont.join("losses.jsonl")), read_to(&resumed.join("losses.jsonl")));
+    // A start of other settings is refused, naming the field: a decoder whose action
+    // normalisation is another dataset's, and a folder that is no decoder.
+    let other = tmp.path().join("other");
+    ok(&h2r()
+        .args(["train", "decoder", "--preset", "tiny", "--vpm", s(vpm), "--dataset", s(va), "--validation", s(tr)])
+        .args(["--out", s(&other), "--steps", "2", "--checkpoint-every", "2", "--val-every", "2"])
+        .output()
+        .unwrap());
+    let e = fails(&train(&tmp.path().join("x1"), &["--init", s(&other.join("export"))]));
+    assert!(e.contains("--init") && e.contains("actions"), "{e}");
+    let e = fails(&train(&tmp.path().join("x2"), &["--init", s(vpm)]));
+    assert!(e.contains("--init") && e.contains("not an action decoder"), "{e}");
+}
+
+#[test]
 fn bad_decoder_inputs_get_one_clear_error() {
     let tmp = tempfile::tempdir().unwrap();
     let a = tmp.path().join("a");
