@@ -28,6 +28,8 @@ methods=(
   "h2r h2r_seed4 assets/checkpoints/h2r_cpu_seed4"
   # H2R's decoder trained for twice the budget (5000 steps, `--seed 4`), on the same VPM.
   "h2r h2r_long assets/checkpoints/h2r_cpu_long"
+  # ... and trained on for 5000 more from its weights (`--init`): 10000 steps in all.
+  "h2r h2r_10k assets/checkpoints/h2r_cpu_10k"
 )
 dirs=()
 for suite in basic generalization; do
