@@ -60,10 +60,15 @@ fn setup() -> &'static (tempfile::TempDir, PathBuf, PathBuf, PathBuf) {
 }
 
 fn train(out: &Path, extra: &[&str]) -> Output {
+    train_for(out, "8", "4", extra)
+}
+
+/// A tiny decoder run of `steps` steps, checkpointed and validated every `every`.
+fn train_for(out: &Path, steps: &str, every: &str, extra: &[&str]) -> Output {
     let (_, tr, va, vpm) = setup();
     h2r()
         .args(["train", "decoder", "--preset", "tiny", "--vpm", s(vpm), "--dataset", s(tr), "--validation", s(va)])
-        .args(["--out", s(out), "--steps", "8", "--checkpoint-every", "4", "--val-every", "4"])
+        .args(["--out", s(out), "--steps", steps, "--checkpoint-every", every, "--val-every", every])
         .args(extra)
         .output()
         .unwrap()
@@ -775,15 +780,7 @@ fn a_decoder_run_started_from_a_trained_one_continues_from_its_weights() {
     let (a, fresh, cont) = (tmp.path().join("a"), tmp.path().join("fresh"), tmp.path().join("cont"));
     ok(&train(&a, &[]));
     // Four more steps, checkpointed and validated every two.
-    let (_, tr, va, vpm) = setup();
-    let four = |out: &Path, extra: &[&str]| {
-        h2r()
-            .args(["train", "decoder", "--preset", "tiny", "--vpm", s(vpm), "--dataset", s(tr), "--validation", s(va)])
-            .args(["--out", s(out), "--steps", "4", "--checkpoint-every", "2", "--val-every", "2"])
-            .args(extra)
-            .output()
-            .unwrap()
-    };
+    let four = |out: &Path, extra: &[&str]| train_for(out, "4", "2", extra);
     ok(&four(&fresh, &[]));
     let start = a.join("export");
     let init = ["--init", s(&start)];
@@ -815,6 +812,7 @@ fn a_decoder_run_started_from_a_trained_one_continues_from_its_weights() {
     assert_eq!(read_to(&cont.join("losses.jsonl")), read_to(&resumed.join("losses.jsonl")));
     // A start of other settings is refused, naming the field: a decoder whose action
     // normalisation is another dataset's, and a folder that is no decoder.
+    let (_, tr, va, vpm) = setup();
     let other = tmp.path().join("other");
     ok(&h2r()
         .args(["train", "decoder", "--preset", "tiny", "--vpm", s(vpm), "--dataset", s(va), "--validation", s(tr)])

@@ -285,8 +285,13 @@ pub struct DecoderArgs {
 
 /// The FNV-1a (hex) of a model folder's weights file (a VPM's, or a decoder's).
 pub fn vpm_hash(dir: &Path) -> Result<String> {
+    weights_hash(dir, "--vpm")
+}
+
+/// The FNV-1a (hex) of the weights file of the folder `dir` given by the flag `flag`.
+fn weights_hash(dir: &Path, flag: &str) -> Result<String> {
     let w = weights_file(dir);
-    let bytes = std::fs::read(&w).with_context(|| format!("--vpm {}: cannot read {}", dir.display(), w.display()))?;
+    let bytes = std::fs::read(&w).with_context(|| format!("{flag} {}: cannot read {}", dir.display(), w.display()))?;
     Ok(format!("{:016x}", h2r_types::fnv1a(&bytes)))
 }
 
@@ -709,7 +714,7 @@ pub fn train_decoder(args: &DecoderArgs, on_checkpoint: crate::vpm::OnCheckpoint
     let train_rows = vector_rows(&args.dataset)?;
     let val_rows = vector_rows(&args.validation)?;
     let norm = ActionNorm::fit(train_rows.iter().flat_map(|(_, a)| a.iter().map(Vec::as_slice)));
-    let cfg = DecoderRunConfig {
+    let mut cfg = DecoderRunConfig {
         model: "decoder".into(),
         preset: args.preset.clone(),
         vpm: vpm.as_ref().zip(args.vpm.as_ref()).map(|((_, _, hash), dir)| VpmRef {
@@ -723,12 +728,9 @@ pub fn train_decoder(args: &DecoderArgs, on_checkpoint: crate::vpm::OnCheckpoint
         train,
         init: None,
     };
-    let mut cfg = cfg;
-    let init_dir = args.init.clone();
-    if let Some(dir) = &init_dir {
+    if let Some(dir) = &args.init {
         cfg.init = Some(check_init(dir, &cfg)?);
     }
-    let cfg = cfg;
 
     let cfg_path = args.out.join("config.toml");
     let cfg_text = toml::to_string(&cfg).context("cannot serialise the run config")?;
@@ -833,16 +835,15 @@ pub fn train_decoder(args: &DecoderArgs, on_checkpoint: crate::vpm::OnCheckpoint
             Some(enc) => Ok(enc.forward(&clips.human_frames(set, picks, &dev)?)?),
         }
     };
-    if let Some(dir) = init_dir.as_ref().filter(|_| resume_from.is_none()) {
+    if let Some(dir) = args.init.as_ref().filter(|_| resume_from.is_none()) {
         // A fresh start from the trained decoder (a resumed run's checkpoint overwrites it below).
         let w = weights_file(dir);
         params.load(&w).with_context(|| format!("--init {}: cannot load {}", dir.display(), w.display()))?;
     }
     // With --init the batches and the diffusion noise are drawn afresh (keyed by the start's
     // hash): the same seed would otherwise replay the start's own draws step for step.
-    let init_key = cfg.init.as_ref().map(|i| i.hash.clone());
     let step_key = |name: &str, s: usize| -> Rng {
-        match &init_key {
+        match cfg.init.as_ref().map(|i| i.hash.as_str()) {
             None => Rng::derive(cfg.train.seed, &[name, &s.to_string()]),
             Some(h) => Rng::derive(cfg.train.seed, &[name, h, &s.to_string()]),
         }
@@ -1010,9 +1011,7 @@ fn check_init(dir: &Path, cfg: &DecoderRunConfig) -> Result<InitRef> {
         .get("step")
         .and_then(serde_json::Value::as_u64)
         .with_context(|| format!("--init {}: meta.json has no `step`", dir.display()))? as usize;
-    let w = weights_file(dir);
-    let bytes = std::fs::read(&w).with_context(|| format!("--init {}: cannot read {}", dir.display(), w.display()))?;
-    Ok(InitRef { path: dir.display().to_string(), hash: format!("{:016x}", h2r_types::fnv1a(&bytes)), steps })
+    Ok(InitRef { path: dir.display().to_string(), hash: weights_hash(dir, "--init")?, steps })
 }
 
 /// A trained decoder from its export (or checkpoint) folder, with its human-video encoder where it
