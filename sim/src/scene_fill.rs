@@ -231,7 +231,8 @@ const WALL_HEIGHT: f64 = 2.6;
 /// The room as slabs (full size, centre), in the world frame: the floor, `TABLE_HEIGHT` below the
 /// table top, then two walls, one behind the robot and one on its right, seen past the table. The
 /// renderer draws them ([`push_backdrop`]) and the physics collides objects with them
-/// (`physics::insert_room`), so what falls off the table lands where it is seen to.
+/// (`physics::insert_room`, the floor there as a plane without edge), so what falls off the table
+/// lands where it is seen to.
 pub const ROOM: [([f64; 3], [f64; 3]); 3] = [
     ([6.0, 6.0, 0.02], [0.5, 0.0, -TABLE_HEIGHT - 0.01]),
     ([0.02, 6.0, WALL_HEIGHT], [-0.9, 0.0, -TABLE_HEIGHT + WALL_HEIGHT / 2.0]),

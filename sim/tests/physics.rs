@@ -141,3 +141,29 @@ fn an_object_off_the_table_lands_on_the_floor_and_a_wall_stops_it() {
     assert!(!w.is_healthy());
     assert!(w.unhealthy_body().unwrap().starts_with("object `thrown`"), "{:?}", w.unhealthy_body());
 }
+
+#[test]
+fn a_ball_rolling_on_the_floor_never_rolls_off_its_edge() {
+    let mut w = world();
+    // An apple-sized ball on the floor near the drawn floor's edge (y = 3), rolling away from the
+    // table at 1 m/s (a background-axis distractor knocked off the table did this): rapier has no
+    // rolling resistance, so it rolls on for metres. Past the edge of a floor slab it fell without
+    // end until the blow-up check failed the episode; the floor is a half-space, so it stays on.
+    let apple = ObjectSpec {
+        name: "apple".into(),
+        shape: Shape::Sphere { radius: 0.035 },
+        mass: 0.15,
+        friction: 0.7,
+        ..cube(0.04, 0.05)
+    };
+    let i = w.add_object(&apple, &Iso::translation(0.5, 2.7, -0.76 + 0.035));
+    let ball = w.objects[i].body;
+    w.physics.bodies[ball].set_linvel(h2r_sim::math::vec_to_rapier(&nalgebra::Vector3::new(0.0, 1.0, 0.0)), true);
+    for _ in 0..300 {
+        w.step_frame(&FrameCommand { tcp: Kinematics::new(&w.model).fk(&XARM7_HOME), gripper: 0.0 });
+        assert!(w.is_healthy(), "{:?}", w.unhealthy_body());
+    }
+    let p = w.objects[i].pose(&w.physics).translation.vector;
+    assert!(p.y > 4.0, "the ball rolled past the drawn floor's edge: {p:?}");
+    assert!((p.z - (-0.76 + 0.035)).abs() < 0.005, "and lies on the floor's plane there: {p:?}");
+}

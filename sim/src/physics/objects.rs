@@ -315,9 +315,20 @@ pub fn insert_table(world: &mut PhysicsWorld, table: &TableSpec) -> RigidBodyHan
 /// Inserts the room (`scene_fill::ROOM`: the floor under the table and two walls) as one fixed
 /// body where the renderer draws it: an object pushed off the table lands on the floor rather
 /// than falling without end. It touches objects only (the arm and fingers cannot reach it).
+/// The floor collides as a half-space at the drawn floor's top, without the drawn slab's edges:
+/// rapier has no rolling resistance, so a ball that falls off the table can roll on for metres,
+/// and off a 6 m slab's edge it fell without end until the blow-up check failed the episode.
 pub fn insert_room(world: &mut PhysicsWorld) -> RigidBodyHandle {
     let body = world.bodies.insert(RigidBodyBuilder::fixed().build());
-    for (size, c) in crate::scene_fill::ROOM {
+    let [(floor_size, floor), walls @ ..] = crate::scene_fill::ROOM;
+    let top = Iso::translation(floor[0], floor[1], floor[2] + floor_size[2] / 2.0);
+    let plane = ColliderBuilder::halfspace(nalgebra::Unit::new_unchecked(Vector::Z)).position(to_rapier(&top));
+    world.colliders.insert_with_parent(
+        plane.friction(0.6).collision_groups(groups::room()).build(),
+        body,
+        &mut world.bodies,
+    );
+    for (size, c) in walls {
         if let Some(b) = collider_for(&Geometry::Box { size }, &Iso::translation(c[0], c[1], c[2])) {
             let col = b.friction(0.6).collision_groups(groups::room()).build();
             world.colliders.insert_with_parent(col, body, &mut world.bodies);
