@@ -30,7 +30,7 @@ methods=(
   "h2r h2r_long assets/checkpoints/h2r_cpu_long"
   # ... and trained on for 5000 more from its weights (`--init`): 10000 steps in all.
   "h2r h2r_10k assets/checkpoints/h2r_cpu_10k"
-  # H2R's decoder trained on twice the data (vk_train_r50, 400 episodes) under h2r_long's recipe,
+  # H2R's decoder trained on twice the data (vk_train_r50, 400 episodes) under h2r_long's recipe.
   "h2r h2r_r50 assets/checkpoints/h2r_cpu_r50"
   # ... and trained on for 5000 more from its weights, as h2r_10k.
   "h2r h2r_r50_10k assets/checkpoints/h2r_cpu_r50_10k"

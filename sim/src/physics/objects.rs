@@ -322,16 +322,17 @@ pub fn insert_room(world: &mut PhysicsWorld) -> RigidBodyHandle {
     let body = world.bodies.insert(RigidBodyBuilder::fixed().build());
     let [(floor_size, floor), walls @ ..] = crate::scene_fill::ROOM;
     let top = Iso::translation(floor[0], floor[1], floor[2] + floor_size[2] / 2.0);
-    let plane = ColliderBuilder::halfspace(nalgebra::Unit::new_unchecked(Vector::Z)).position(to_rapier(&top));
-    world.colliders.insert_with_parent(
-        plane.friction(0.6).collision_groups(groups::room()).build(),
-        body,
-        &mut world.bodies,
-    );
+    let mut add = |b: ColliderBuilder| {
+        world.colliders.insert_with_parent(
+            b.friction(0.6).collision_groups(groups::room()).build(),
+            body,
+            &mut world.bodies,
+        );
+    };
+    add(ColliderBuilder::halfspace(nalgebra::Unit::new_unchecked(Vector::Z)).position(to_rapier(&top)));
     for (size, c) in walls {
         if let Some(b) = collider_for(&Geometry::Box { size }, &Iso::translation(c[0], c[1], c[2])) {
-            let col = b.friction(0.6).collision_groups(groups::room()).build();
-            world.colliders.insert_with_parent(col, body, &mut world.bodies);
+            add(b);
         }
     }
     body
