@@ -42,26 +42,49 @@ impl ArmController {
         let prev = self.q_cmd.clone();
         // Warm start from the last command: a short solve usually suffices; fall back to the full solve.
         let mut sol = self.ik.solve_from(tcp_target, &prev, 30);
+        let mut from_full = false;
         if !sol.converged {
             let full = self.ik.solve(tcp_target, &prev);
             // Prefer the full solution only if it does not jump far away in joint space.
             let jump: f64 = full.q.iter().zip(&prev).map(|(a, b)| (a - b).abs()).fold(0.0, f64::max);
             if full.converged && jump < 1.0 || full.pos_err < sol.pos_err * 0.5 {
                 sol = full;
+                from_full = true;
+            }
+        }
+        let mut next = self.limited(&sol.q, &prev, dt);
+        // A full solve's posture may lie further than one frame's joint travel (its null-space
+        // pull toward home acts on every iteration, and its restarts find other branches); cut off
+        // joint by joint it puts the TCP far off the target (17 cm and 21° seen at the far edge of
+        // the reach, the arm then swinging for a second). Where the velocity limits bind, a solve
+        // from the last command without the pull competes (it stays nearest the last command), and
+        // the command whose pose this frame is nearer the target wins. Elsewhere nothing changes.
+        if from_full && next.iter().zip(&sol.q).any(|(n, q)| (n - q).abs() > 1e-12) {
+            let near = self.ik.solve_from_pulled(tcp_target, &prev, self.ik.cfg.max_iters, 0.0);
+            let near_next = self.limited(&near.q, &prev, dt);
+            let cost = |q: &[f64]| {
+                let (p, r) = self.ik.pose_error(tcp_target, q);
+                p + self.ik.cfg.rot_weight * r
+            };
+            if cost(&near_next) < cost(&next) {
+                sol = near;
+                next = near_next;
             }
         }
         self.last_ik_error = (sol.pos_err, sol.rot_err);
-        let next: Vec<f64> = sol
-            .q
-            .iter()
-            .zip(&prev)
+        self.q_cmd = next.clone();
+        (prev, next)
+    }
+
+    /// `q` moved toward from `prev` by at most each joint's velocity limit over `dt`.
+    fn limited(&self, q: &[f64], prev: &[f64], dt: f64) -> Vec<f64> {
+        q.iter()
+            .zip(prev)
             .zip(&self.vel_limits)
             .map(|((q, p), v)| {
                 let max = v * dt;
                 p + (q - p).clamp(-max, max)
             })
-            .collect();
-        self.q_cmd = next.clone();
-        (prev, next)
+            .collect()
     }
 }

@@ -113,3 +113,32 @@ fn ik_reaches_random_reachable_workspace_poses() {
     println!("IK reached {ok}/1000");
     assert!(ok >= 990, "IK reached only {ok}/1000");
 }
+
+/// The arm controller follows a fast move to the far edge of the reach (a generalization
+/// episode's cup at x 0.58 m) without leaving the path: a full IK solve's posture further than one
+/// frame's joint travel, cut off joint by joint, once put the commanded TCP 3 to 17 cm off its
+/// target and the arm swung for a second (the gripper knocked the cup over).
+#[test]
+fn the_controller_tracks_a_fast_move_to_the_edge_of_the_reach() {
+    use h2r_sim::controller::ArmController;
+    use h2r_sim::math::down_rotation;
+    use nalgebra::Translation3;
+    let m = model();
+    let ik = IkSolver::new(Kinematics::new(&m), XARM7_HOME.to_vec(), IkConfig::default());
+    let mut ctl = ArmController::new(&m, ik, &XARM7_HOME);
+    let dt = 1.0 / 30.0;
+    let start = ctl.ik.kin.fk(&XARM7_HOME);
+    let (a, b) = (start.translation.vector, Vector3::new(0.5814, -0.1144, 0.15));
+    let (ra, rb) = (start.rotation, down_rotation(0.1948));
+    let mut worst: f64 = 0.0;
+    for f in 1..=60 {
+        // 23 frames of minimum-jerk motion (0.3 m/s as the scripted planner moves), then a hold.
+        let s = (f64::from(f) / 23.0).min(1.0);
+        let mj = s * s * s * (10.0 - 15.0 * s + 6.0 * s * s);
+        let target = Iso::from_parts(Translation3::from(a.lerp(&b, mj)), ra.slerp(&rb, mj));
+        let (_, q) = ctl.update(&target, dt);
+        let reached = ctl.ik.kin.fk(&q);
+        worst = worst.max((reached.translation.vector - target.translation.vector).norm());
+    }
+    assert!(worst < 0.01, "the commanded TCP left the path by {:.1} mm", worst * 1000.0);
+}

@@ -79,6 +79,13 @@ impl IkSolver {
     /// One attempt from `seed`, at most `iters` iterations.
     #[must_use]
     pub fn solve_from(&self, target: &Iso, seed: &[f64], iters: usize) -> IkSolution {
+        self.solve_from_pulled(target, seed, iters, self.cfg.nullspace_gain)
+    }
+
+    /// [`IkSolver::solve_from`] with the null-space pull toward home at `nullspace_gain` per
+    /// iteration (0: the least-squares steps alone, which stay nearest the seed).
+    #[must_use]
+    pub fn solve_from_pulled(&self, target: &Iso, seed: &[f64], iters: usize, nullspace_gain: f64) -> IkSolution {
         let n = self.kin.dof();
         let limits = self.kin.limits();
         let mut q: Vec<f64> = seed.iter().zip(limits).map(|(v, (lo, hi))| v.clamp(*lo, *hi)).collect();
@@ -117,7 +124,7 @@ impl IkSolver {
             // Null-space pull toward home.
             let proj = DMatrix::<f64>::identity(n, n) - &jpinv * &jw;
             let pull =
-                DVector::from_iterator(n, q.iter().zip(&self.home).map(|(a, h)| (h - a) * self.cfg.nullspace_gain));
+                DVector::from_iterator(n, q.iter().zip(&self.home).map(|(a, h)| (h - a) * nullspace_gain));
             dq += proj * pull;
             let m = dq.amax();
             if m > self.cfg.max_step {
