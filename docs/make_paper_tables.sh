@@ -34,6 +34,10 @@ methods=(
   "h2r h2r_r50 assets/checkpoints/h2r_cpu_r50"
   # ... and trained on for 5000 more from its weights, as h2r_10k.
   "h2r h2r_r50_10k assets/checkpoints/h2r_cpu_r50_10k"
+  # The committed H2R and its 10,000-step decoder scored again after the arm controller's fix
+  # (52ad868; README, "Tasks, axes and suites"): the same checkpoints, today's physics.
+  "h2r h2r_ctl assets/checkpoints/h2r_cpu"
+  "h2r h2r_10k_ctl assets/checkpoints/h2r_cpu_10k"
 )
 dirs=()
 for suite in basic generalization; do
