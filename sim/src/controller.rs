@@ -76,7 +76,7 @@ impl ArmController {
         (prev, next)
     }
 
-    /// `q` moved toward from `prev` by at most each joint's velocity limit over `dt`.
+    /// The step from `prev` toward `q`, each joint moving at most its velocity limit over `dt`.
     fn limited(&self, q: &[f64], prev: &[f64], dt: f64) -> Vec<f64> {
         q.iter()
             .zip(prev)

@@ -123,8 +123,7 @@ impl IkSolver {
             let mut dq: DVector<f64> = &jpinv * DVector::from_column_slice(e.as_slice());
             // Null-space pull toward home.
             let proj = DMatrix::<f64>::identity(n, n) - &jpinv * &jw;
-            let pull =
-                DVector::from_iterator(n, q.iter().zip(&self.home).map(|(a, h)| (h - a) * nullspace_gain));
+            let pull = DVector::from_iterator(n, q.iter().zip(&self.home).map(|(a, h)| (h - a) * nullspace_gain));
             dq += proj * pull;
             let m = dq.amax();
             if m > self.cfg.max_step {
