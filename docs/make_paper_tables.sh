@@ -40,8 +40,9 @@ methods=(
   "h2r h2r_10k_ctl assets/checkpoints/h2r_cpu_10k"
 )
 dirs=()
+# The ceiling, scored under the arm controller's fix (52ad868) like the learned lines after it.
 for suite in basic generalization; do
-  run "retarget_$suite" - "$suite" --suite "$suite" --policy retarget --no-render
+  run "ctl_retarget_$suite" - "$suite" --suite "$suite" --policy retarget --no-render
 done
 for m in "${methods[@]}"; do
   read -r policy prefix ck <<<"$m"
@@ -59,7 +60,7 @@ out=docs/paper_tables
 # The generated files only (README.md, the written account of these runs, stays).
 rm -rf "$out"/results-*.json "$out"/report.* "$out"/chart.*
 mkdir -p "$out"
-scripts/h2r report "${dirs[@]}" runs/retarget_basic runs/retarget_generalization --out "$out"
-for d in "${dirs[@]}" runs/retarget_basic runs/retarget_generalization; do
+scripts/h2r report "${dirs[@]}" runs/ctl_retarget_basic runs/ctl_retarget_generalization --out "$out"
+for d in "${dirs[@]}" runs/ctl_retarget_basic runs/ctl_retarget_generalization; do
   cp "$d/results.json" "$out/results-$(basename "$d").json"
 done
