@@ -608,8 +608,10 @@ enum TrainWhat {
         resnet_weights: Option<PathBuf>,
         /// Start from a trained decoder's weights (its export folder, e.g. runs/h2r_long/export)
         /// instead of the seed's initialisation: a fresh optimiser, warm-up and schedule over
-        /// --steps more steps. It must share this run's preset, VPM and dataset (the action
-        /// normalisation); it is recorded in config.toml and meta.json by path, hash and steps.
+        /// --steps more steps. It must share this run's preset and VPM; the run keeps its action
+        /// normalisation (the positions' mean and deviation it was trained with) rather than
+        /// fitting this dataset's, so it may continue on other data of the same tasks. It is
+        /// recorded in config.toml and meta.json by path, hash and steps.
         #[arg(long, value_name = "DIR")]
         init: Option<PathBuf>,
     },

@@ -810,8 +810,8 @@ fn a_decoder_run_started_from_a_trained_one_continues_from_its_weights() {
     ok(&four(&resumed, &[&init[..], &["--stop-after", "3"][..]].concat()));
     ok(&four(&resumed, &[&init[..], &["--resume"][..]].concat()));
     assert_eq!(read_to(&cont.join("losses.jsonl")), read_to(&resumed.join("losses.jsonl")));
-    // A start of other settings is refused, naming the field: a decoder whose action
-    // normalisation is another dataset's, and a folder that is no decoder.
+    // A start trained on another dataset is continued in its own action normalisation (not
+    // this dataset's); a folder that is no decoder is refused, naming it.
     let (_, tr, va, vpm) = setup();
     let other = tmp.path().join("other");
     ok(&h2r()
@@ -819,8 +819,14 @@ fn a_decoder_run_started_from_a_trained_one_continues_from_its_weights() {
         .args(["--out", s(&other), "--steps", "2", "--checkpoint-every", "2", "--val-every", "2"])
         .output()
         .unwrap());
-    let e = fails(&train(&tmp.path().join("x1"), &["--init", s(&other.join("export"))]));
-    assert!(e.contains("--init") && e.contains("actions"), "{e}");
+    let actions = |d: &Path| {
+        let c: toml::Value = toml::from_str(&read_to(&d.join("config.toml"))).unwrap();
+        c["actions"].clone()
+    };
+    assert_ne!(actions(&other.join("export")), actions(&a.join("export")), "the two datasets' normalisations");
+    let x1 = tmp.path().join("x1");
+    ok(&train(&x1, &["--init", s(&other.join("export"))]));
+    assert_eq!(actions(&x1.join("export")), actions(&other.join("export")));
     let e = fails(&train(&tmp.path().join("x2"), &["--init", s(vpm)]));
     assert!(e.contains("--init") && e.contains("not an action decoder"), "{e}");
 }

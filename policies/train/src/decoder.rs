@@ -278,8 +278,8 @@ pub struct DecoderArgs {
     /// VPM (VPP) reads for each clip's features.
     pub texts: std::collections::BTreeMap<String, Vec<String>>,
     /// Start from this trained decoder's weights (an export or checkpoint folder of the same
-    /// decoder, VPM and action normalisation) with a fresh optimiser and schedule: a further
-    /// `steps` of training on top of the ones it had.
+    /// decoder and VPM) with a fresh optimiser and schedule: a further `steps` of training on top
+    /// of the ones it had, in its action normalisation (kept, not re-fitted to this dataset).
     pub init: Option<PathBuf>,
 }
 
@@ -713,7 +713,23 @@ pub fn train_decoder(args: &DecoderArgs, on_checkpoint: crate::vpm::OnCheckpoint
     }
     let train_rows = vector_rows(&args.dataset)?;
     let val_rows = vector_rows(&args.validation)?;
-    let norm = ActionNorm::fit(train_rows.iter().flat_map(|(_, a)| a.iter().map(Vec::as_slice)));
+    let mut norm = ActionNorm::fit(train_rows.iter().flat_map(|(_, a)| a.iter().map(Vec::as_slice)));
+    if let Some(dir) = &args.init {
+        // A continued run keeps its start's action space: the decoder's outputs are standardised
+        // by the normalisation it was trained with, not re-fitted to this dataset.
+        let (_, _, old, _) = load_decoder(dir).with_context(|| format!("--init {}", dir.display()))?;
+        if old.actions != norm {
+            log::warn!(
+                "--init {}: keeps its action normalisation (mean {:?}, std {:?}); this dataset's own would be mean {:?}, std {:?}",
+                dir.display(),
+                old.actions.mean,
+                old.actions.std,
+                norm.mean,
+                norm.std
+            );
+            norm = old.actions;
+        }
+    }
     let mut cfg = DecoderRunConfig {
         model: "decoder".into(),
         preset: args.preset.clone(),
@@ -986,7 +1002,8 @@ pub fn train_decoder(args: &DecoderArgs, on_checkpoint: crate::vpm::OnCheckpoint
 }
 
 /// `--init DIR`: the trained decoder a run starts from, checked against the run's own settings (the
-/// same decoder, feature source and action normalisation; its training settings may differ).
+/// same decoder, feature source and action normalisation, which the run has taken from it; its
+/// training settings may differ).
 fn check_init(dir: &Path, cfg: &DecoderRunConfig) -> Result<InitRef> {
     let (_, _, old, _) = load_decoder(dir).with_context(|| format!("--init {}", dir.display()))?;
     let differs = [
