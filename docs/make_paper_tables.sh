@@ -38,6 +38,9 @@ methods=(
   # (52ad868; README, "Tasks, axes and suites"): the same checkpoints, today's physics.
   "h2r h2r_ctl assets/checkpoints/h2r_cpu"
   "h2r h2r_10k_ctl assets/checkpoints/h2r_cpu_10k"
+  # h2r_cpu_10k trained on for 5,000 more steps on the decoder's datasets generated again under
+  # the fix (ctl_train_s100, ctl_val; docs/datasets.md): 15,000 steps in all.
+  "h2r h2r_15k_ctl assets/checkpoints/h2r_cpu_15k"
 )
 dirs=()
 # The ceiling, scored under the arm controller's fix (52ad868) like the learned lines after it.

@@ -1,7 +1,7 @@
 # Sourced by docs/make_*.sh: `run NAME CHECKPOINT|- SUITE EVAL_FLAGS...` scores one run into
 # runs/NAME with 2 workers, resuming an interrupted one and keeping a finished one. A run whose
-# results are committed under $kept_dir (results-NAME.json, or in a folder below) is reused
-# instead while its checkpoint and episode set are still the ones it was scored with
+# results are committed under $kept_dir (results-NAME.json, or in a folder one or two levels
+# below) is reused instead while its checkpoint and episode set are still the ones it was scored with
 # (docs/committed_results.py checks the hashes), so a fresh machine does not score again what the
 # repository already holds.
 run() {
@@ -9,7 +9,8 @@ run() {
   shift 3
   if [ -f "runs/$name/results.json" ]; then return; fi
   local kept
-  kept=$(ls "$kept_dir/results-$name.json" "$kept_dir"/*/"results-$name.json" 2>/dev/null | head -n 1 || true)
+  kept=$(ls "$kept_dir/results-$name.json" "$kept_dir"/*/"results-$name.json" \
+    "$kept_dir"/*/*/"results-$name.json" 2>/dev/null | head -n 1 || true)
   if [ ! -f "runs/$name/run.json" ] && python3 docs/committed_results.py "$kept" "$ck" "$suite"; then
     mkdir -p "runs/$name"
     cp "$kept" "runs/$name/results.json"
