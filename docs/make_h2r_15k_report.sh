@@ -8,8 +8,8 @@
 # docs/datasets.md). The committed checkpoint's full report (h2r_cpu, before the fix) stays in
 # docs/h2r_report/. Runs go to runs/<name>, resume if interrupted, and reuse the committed results
 # under docs/ (docs/runs.sh) while their checkpoint and episodes are unchanged; the basic and
-# generalization runs are the paper tables' (docs/make_paper_tables.sh). About 50 minutes of
-# scoring on this 2-core machine with nothing reused.
+# generalization runs are the paper tables' (docs/make_paper_tables.sh). About 100 minutes of
+# scoring on this 2-core machine with nothing reused (docs/h2r_15k_report/README.md).
 set -euo pipefail
 root="$(cd "$(dirname "$0")/.." && pwd)"
 cd "$root"
@@ -38,17 +38,8 @@ out=docs/h2r_15k_report
 # The generated files only (README.md, the written account of these runs, stays).
 rm -rf "$out/heldout_s300" "$out/controls" "$out"/results-*.json "$out"/report.* "$out"/chart.*
 mkdir -p "$out/heldout_s300" "$out/controls"
-report() { # output folder, then run names
-  local dest=$1
-  shift
-  local dirs=()
-  for n in "$@"; do dirs+=("runs/$n"); done
-  scripts/h2r report "${dirs[@]}" --out "$dest"
-  for n in "$@"; do
-    # The basic, generalization and their ceiling runs are kept by the paper tables.
-    [ -f "docs/paper_tables/results-$n.json" ] || cp "runs/$n/results.json" "$dest/results-$n.json"
-  done
-}
+# The basic, generalization and their ceiling runs are kept by the paper tables.
+kept_elsewhere=docs/paper_tables
 report "$out" h2r_15k_ctl_basic ctl_retarget_basic h2r_15k_ctl_generalization \
   ctl_retarget_generalization h2r_15k_ctl_long_horizon ctl_retarget_long_horizon \
   h2r_15k_ctl_writing ctl_retarget_writing

@@ -33,14 +33,6 @@ out=docs/h2r_report
 # The generated files only (README.md, the written account of these runs, stays).
 rm -rf "$out/heldout_s300" "$out/controls" "$out"/results-*.json "$out"/report.* "$out"/chart.*
 mkdir -p "$out/heldout_s300" "$out/controls"
-report() { # output folder, then run names
-  local dest=$1
-  shift
-  local dirs=()
-  for n in "$@"; do dirs+=("runs/$n"); done
-  scripts/h2r report "${dirs[@]}" --out "$dest"
-  for n in "$@"; do cp "runs/$n/results.json" "$dest/results-$n.json"; done
-}
 report "$out" h2r_basic h2r_knn_basic retarget_basic h2r_generalization h2r_knn_generalization \
   retarget_generalization h2r_long_horizon h2r_knn_long_horizon retarget_long_horizon h2r_writing \
   h2r_knn_writing retarget_writing

@@ -21,3 +21,18 @@ run() {
   if [ -f "runs/$name/run.json" ]; then resume=(--resume); fi
   scripts/h2r eval "$@" --workers 2 --out "runs/$name" "${resume[@]}"
 }
+
+# `report DEST RUN...`: `h2r report` over runs/RUN... into DEST, and a copy of each run's
+# results.json as DEST/results-RUN.json (what `run` reuses), except for the runs already kept under
+# $kept_elsewhere (when set: another script's folder that keeps them).
+report() {
+  local dest=$1
+  shift
+  local dirs=()
+  for n in "$@"; do dirs+=("runs/$n"); done
+  scripts/h2r report "${dirs[@]}" --out "$dest"
+  for n in "$@"; do
+    if [ -n "${kept_elsewhere:-}" ] && [ -f "$kept_elsewhere/results-$n.json" ]; then continue; fi
+    cp "runs/$n/results.json" "$dest/results-$n.json"
+  done
+}

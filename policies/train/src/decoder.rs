@@ -714,10 +714,14 @@ pub fn train_decoder(args: &DecoderArgs, on_checkpoint: crate::vpm::OnCheckpoint
     let train_rows = vector_rows(&args.dataset)?;
     let val_rows = vector_rows(&args.validation)?;
     let mut norm = ActionNorm::fit(train_rows.iter().flat_map(|(_, a)| a.iter().map(Vec::as_slice)));
-    if let Some(dir) = &args.init {
+    // The decoder `--init` names, loaded once (which also checks that its weights fit its config).
+    let start = match &args.init {
+        Some(dir) => Some(load_decoder(dir).with_context(|| format!("--init {}", dir.display()))?.2),
+        None => None,
+    };
+    if let (Some(dir), Some(old)) = (&args.init, &start) {
         // A continued run keeps its start's action space: the decoder's outputs are standardised
         // by the normalisation it was trained with, not re-fitted to this dataset.
-        let (_, _, old, _) = load_decoder(dir).with_context(|| format!("--init {}", dir.display()))?;
         if old.actions != norm {
             log::warn!(
                 "--init {}: keeps its action normalisation (mean {:?}, std {:?}); this dataset's own would be mean {:?}, std {:?}",
@@ -727,7 +731,7 @@ pub fn train_decoder(args: &DecoderArgs, on_checkpoint: crate::vpm::OnCheckpoint
                 norm.mean,
                 norm.std
             );
-            norm = old.actions;
+            norm = old.actions.clone();
         }
     }
     let mut cfg = DecoderRunConfig {
@@ -744,8 +748,8 @@ pub fn train_decoder(args: &DecoderArgs, on_checkpoint: crate::vpm::OnCheckpoint
         train,
         init: None,
     };
-    if let Some(dir) = &args.init {
-        cfg.init = Some(check_init(dir, &cfg)?);
+    if let (Some(dir), Some(old)) = (&args.init, &start) {
+        cfg.init = Some(check_init(dir, old, &cfg)?);
     }
 
     let cfg_path = args.out.join("config.toml");
@@ -1001,16 +1005,14 @@ pub fn train_decoder(args: &DecoderArgs, on_checkpoint: crate::vpm::OnCheckpoint
     checkpoint::finish(&args.out, &params, &state, cfg.train.steps, last_loss, |_| false, m, started)
 }
 
-/// `--init DIR`: the trained decoder a run starts from, checked against the run's own settings (the
-/// same decoder, feature source and action normalisation, which the run has taken from it; its
-/// training settings may differ).
-fn check_init(dir: &Path, cfg: &DecoderRunConfig) -> Result<InitRef> {
-    let (_, _, old, _) = load_decoder(dir).with_context(|| format!("--init {}", dir.display()))?;
+/// `--init DIR`: the trained decoder a run starts from (its config `old`), checked against the
+/// run's own settings (the same decoder and feature source; the action normalisation the run has
+/// taken from it; its training settings may differ).
+fn check_init(dir: &Path, old: &DecoderRunConfig, cfg: &DecoderRunConfig) -> Result<InitRef> {
     let differs = [
         ("decoder", old.decoder != cfg.decoder),
         ("vpm", old.vpm != cfg.vpm),
         ("human_encoder", old.human_encoder != cfg.human_encoder),
-        ("actions (the training dataset's action normalisation)", old.actions != cfg.actions),
         ("preset", old.preset != cfg.preset),
     ];
     if let Some((field, _)) = differs.iter().find(|(_, d)| *d) {
