@@ -1,5 +1,6 @@
-//! The CI success-rate regression tests of committed checkpoints: Human2Robot's
-//! (`assets/checkpoints/h2r_cpu`) and the Diffusion Policy baseline's (`assets/checkpoints/dp_cpu`),
+//! The CI success-rate regression tests of committed checkpoints: Human2Robot's best decoder
+//! (`assets/checkpoints/h2r_cpu_15k`, 15,000 steps, trained on data made under the arm controller's
+//! fix) and the Diffusion Policy baseline's (`assets/checkpoints/dp_cpu`),
 //! 10 episodes each of two seen tasks (seed 0; push & pull tasks, where each scores best), judged by
 //! `h2r gate` against the checkpoint's committed outcomes:
 //!
@@ -9,9 +10,9 @@
 //!   `regression.FINGERPRINT.jsonl` (`h2r gate --exact`) where one was recorded for this machine's
 //!   numerics fingerprint (`h2r fingerprint`): on one machine the simulation and the policies are
 //!   bitwise deterministic, but across CPUs the kernels' and the rasteriser's bits differ, and so
-//!   do borderline episodes (3 of H2R's 20 between the machine that recorded `regression.jsonl`
-//!   and an AVX2 AMD EPYC). On a machine without its file the test says so and checks the
-//!   statistical rule alone.
+//!   do borderline episodes (3 of the earlier `h2r_cpu`'s 20 between the machine that recorded
+//!   its `regression.jsonl` and an AVX2 AMD EPYC). On a machine without its file the test says so
+//!   and checks the statistical rule alone.
 //!
 //! A damaged H2R checkpoint (its action head's output layer zeroed) fails the statistical rule.
 //!
@@ -31,8 +32,11 @@ fn checkpoint_of(name: &str) -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("../assets/checkpoints").join(name)
 }
 
+/// The Human2Robot checkpoint the test holds to its outcomes.
+const H2R: &str = "h2r_cpu_15k";
+
 fn checkpoint() -> PathBuf {
-    checkpoint_of("h2r_cpu")
+    checkpoint_of(H2R)
 }
 
 /// Runs the regression set with the decoder in `ck`; the episodes' lines, task after task.
@@ -131,7 +135,7 @@ fn repeats_its_outcomes(policy: &str, name: &str, tasks: &[&str]) {
 
 #[test]
 fn the_committed_checkpoint_repeats_its_committed_outcomes() {
-    repeats_its_outcomes("h2r", "h2r_cpu", &TASKS);
+    repeats_its_outcomes("h2r", H2R, &TASKS);
 }
 
 #[test]
@@ -143,7 +147,7 @@ fn the_committed_diffusion_policy_repeats_its_committed_outcomes() {
 #[test]
 fn a_damaged_checkpoint_fails_the_regression_test() {
     let tmp = tempfile::tempdir().unwrap();
-    let bad = tmp.path().join("h2r_cpu");
+    let bad = tmp.path().join(H2R);
     std::fs::create_dir_all(&bad).unwrap();
     for f in ["config.toml", "meta.json"] {
         std::fs::copy(checkpoint().join(f), bad.join(f)).unwrap();
