@@ -1,7 +1,7 @@
 #!/usr/bin/env python3
 """Whether a committed results file still describes a committed checkpoint.
 
-Usage: committed_results.py RESULTS_JSON CHECKPOINT_DIR|- SUITE
+Usage: committed_results.py RESULTS_JSON CHECKPOINT_DIR|- SUITE|@RUN_DIR
 
 Exits 0 when RESULTS_JSON (a copy of a finished run's results.json kept under docs/) was scored on
 the committed episode set SUITE as it is now (its hash) and with the checkpoint as it is now: every
@@ -12,6 +12,10 @@ stderr, otherwise. The physics and the renderer are not part of the check: a cha
 alters episodes, and the runs must then be scored again (delete the copies under docs/). The table
 scripts use it to reuse a scored run instead of scoring it again on a machine that has lost its
 runs/ folder.
+
+A sampled episode set (another seed, or a few episodes of each row) is not committed: `@RUN_DIR`
+names a finished run scored on it by this machine's binary (the privileged reference's, which
+takes seconds), and the set's hash is read from its results.json instead.
 """
 import json
 import sys
@@ -40,12 +44,20 @@ def main() -> int:
     if not results.is_file():
         return 1
     r = json.loads(results.read_text())
-    want_set, have_set = r.get("episode_set", {}).get("hash"), episode_set_hash(suite)
+    want_set = r.get("episode_set", {}).get("hash")
+    if suite.startswith("@"):
+        witness = Path(suite[1:]) / "results.json"
+        if not witness.is_file():
+            print(f"{results}: no {witness} to read the sampled episode set from; scoring it", file=sys.stderr)
+            return 1
+        have_set = json.loads(witness.read_text()).get("episode_set", {}).get("hash")
+    else:
+        have_set = episode_set_hash(suite)
     if have_set is None:
         print(f"{results}: `{suite}` is not a committed episode set; scoring it", file=sys.stderr)
         return 1
     if want_set != have_set:
-        print(f"{results}: scored on another `{suite}` episode set ({want_set})", file=sys.stderr)
+        print(f"{results}: scored on another `{suite}` episode set ({want_set}, now {have_set})", file=sys.stderr)
         return 1
     identity = r.get("policy_checkpoint") or ""
     if str(ck) == "-":

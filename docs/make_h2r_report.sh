@@ -19,10 +19,12 @@ for suite in basic generalization long_horizon writing; do
   run "h2r_knn_$suite" "$ck" "$suite" --suite "$suite" --policy h2r-knn --checkpoint "$ck"
 done
 run retarget_basic_s300 - basic_s300 --suite basic --seed 300 --policy retarget --no-render
-run h2r_basic_s300 "$ck" basic_s300 --suite basic --seed 300 --policy h2r --checkpoint "$ck"
-run h2r_knn_basic_s300 "$ck" basic_s300 --suite basic --seed 300 --policy h2r-knn --checkpoint "$ck"
+run h2r_basic_s300 "$ck" @runs/retarget_basic_s300 --suite basic --seed 300 --policy h2r --checkpoint "$ck"
+run h2r_knn_basic_s300 "$ck" @runs/retarget_basic_s300 --suite basic --seed 300 --policy h2r-knn --checkpoint "$ck"
 # The other-task control on the first 5 episodes of every basic row (35 episodes).
-run h2r_basic_othertask5 "$ck" basic_first5 --suite basic --episodes 5 --policy h2r --checkpoint "$ck" --human-video other-task
+# (The reference on the same 35, seconds, is the witness of their episode set for reusing the run.)
+run retarget_basic_first5 - basic_first5 --suite basic --episodes 5 --policy retarget --no-render
+run h2r_basic_othertask5 "$ck" @runs/retarget_basic_first5 --suite basic --episodes 5 --policy h2r --checkpoint "$ck" --human-video other-task
 run h2r_long_horizon_nextep "$ck" long_horizon --suite long_horizon --policy h2r --checkpoint "$ck" --human-video next-episode
 # The designated-object control: which cube is meant is drawn per episode; own and next video.
 run retarget_controls - controls --suite controls --policy retarget --no-render

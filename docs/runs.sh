@@ -2,8 +2,8 @@
 # runs/NAME with 2 workers, resuming an interrupted one and keeping a finished one. A run whose
 # results are committed under $kept_dir (results-NAME.json, or in a folder one or two levels
 # below) is reused instead while its checkpoint and episode set are still the ones it was scored with
-# (docs/committed_results.py checks the hashes), so a fresh machine does not score again what the
-# repository already holds.
+# (docs/committed_results.py checks the hashes; SUITE `@runs/RUN` for a sampled set, whose hash
+# that finished run holds), so a fresh machine does not score again what the repository already holds.
 run() {
   local name=$1 ck=$2 suite=$3
   shift 3
