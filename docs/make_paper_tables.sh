@@ -41,6 +41,8 @@ methods=(
   # h2r_cpu_10k trained on for 5,000 more steps on the decoder's datasets generated again under
   # the fix (ctl_train_s100, ctl_val; docs/datasets.md): 15,000 steps in all.
   "h2r h2r_15k_ctl assets/checkpoints/h2r_cpu_15k"
+  # ... and as `h2r-knn`, through its own index (built from ctl_train_s100).
+  "h2r-knn h2r_knn_15k_ctl assets/checkpoints/h2r_cpu_15k"
 )
 dirs=()
 # The ceiling, scored under the arm controller's fix (52ad868) like the learned lines after it.
