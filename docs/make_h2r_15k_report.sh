@@ -9,7 +9,9 @@
 # docs/h2r_report/. Runs go to runs/<name>, resume if interrupted, and reuse the committed results
 # under docs/ (docs/runs.sh) while their checkpoint and episodes are unchanged; the basic and
 # generalization runs are the paper tables' (docs/make_paper_tables.sh). About 100 minutes of
-# scoring on this 2-core machine with nothing reused (docs/h2r_15k_report/README.md).
+# scoring for the `h2r` runs on this 2-core machine with nothing reused, and about 53 more for the
+# `h2r-knn` ones (docs/h2r_15k_report/README.md); with the committed results reused, a fresh
+# machine scores only the references' seconds.
 set -euo pipefail
 root="$(cd "$(dirname "$0")/.." && pwd)"
 cd "$root"
