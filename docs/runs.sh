@@ -36,3 +36,50 @@ report() {
     cp "runs/$n/results.json" "$dest/results-$n.json"
   done
 }
+
+# `checkpoint_runs REF H2R KNN CK`: the runs of one Human2Robot checkpoint's full report. On every
+# suite's committed set: the privileged reference (REF_SUITE, the ceiling), CK as `h2r` (H2R_SUITE)
+# and as `h2r-knn` (KNN_SUITE); the same three on the held-out seed 300 (..._basic_s300); and the
+# human-video controls: the designated-object suite with the episode's own and the next episode's
+# video (REF_controls, H2R_controls, H2R_controls_nextep), the first 5 episodes of every basic row
+# shown another task's video (H2R_basic_othertask5; the reference on the same 35, seconds,
+# REF_basic_first5, is the witness of their episode set for reusing the run) and the long-horizon
+# tasks shown the next episode's video (H2R_long_horizon_nextep).
+checkpoint_runs() {
+  local ref=$1 h2r=$2 knn=$3 ck=$4 suite
+  for suite in basic generalization long_horizon writing; do
+    run "${ref}_$suite" - "$suite" --suite "$suite" --policy retarget --no-render
+    run "${h2r}_$suite" "$ck" "$suite" --suite "$suite" --policy h2r --checkpoint "$ck"
+    run "${knn}_$suite" "$ck" "$suite" --suite "$suite" --policy h2r-knn --checkpoint "$ck"
+  done
+  local s300=(--suite basic --seed 300)
+  run "${ref}_basic_s300" - basic_s300 "${s300[@]}" --policy retarget --no-render
+  run "${h2r}_basic_s300" "$ck" "@runs/${ref}_basic_s300" "${s300[@]}" --policy h2r --checkpoint "$ck"
+  run "${knn}_basic_s300" "$ck" "@runs/${ref}_basic_s300" "${s300[@]}" --policy h2r-knn --checkpoint "$ck"
+  run "${ref}_controls" - controls --suite controls --policy retarget --no-render
+  run "${h2r}_controls" "$ck" controls --suite controls --policy h2r --checkpoint "$ck"
+  run "${h2r}_controls_nextep" "$ck" controls --suite controls --policy h2r --checkpoint "$ck" \
+    --human-video next-episode
+  run "${ref}_basic_first5" - basic_first5 --suite basic --episodes 5 --policy retarget --no-render
+  run "${h2r}_basic_othertask5" "$ck" "@runs/${ref}_basic_first5" --suite basic --episodes 5 \
+    --policy h2r --checkpoint "$ck" --human-video other-task
+  run "${h2r}_long_horizon_nextep" "$ck" long_horizon --suite long_horizon --policy h2r \
+    --checkpoint "$ck" --human-video next-episode
+}
+
+# `checkpoint_reports OUT REF H2R KNN`: the reports of checkpoint_runs' runs: every suite into OUT,
+# the held-out seed into OUT/heldout_s300, the controls into OUT/controls (their generated files
+# replaced; OUT/README.md, the written account, stays).
+checkpoint_reports() {
+  local out=$1 ref=$2 h2r=$3 knn=$4 suite
+  rm -rf "$out/heldout_s300" "$out/controls" "$out"/results-*.json "$out"/report.* "$out"/chart.*
+  mkdir -p "$out/heldout_s300" "$out/controls"
+  local all=()
+  for suite in basic generalization long_horizon writing; do
+    all+=("${h2r}_$suite" "${knn}_$suite" "${ref}_$suite")
+  done
+  report "$out" "${all[@]}"
+  report "$out/heldout_s300" "${h2r}_basic_s300" "${knn}_basic_s300" "${ref}_basic_s300"
+  report "$out/controls" "${h2r}_basic" "${h2r}_basic_othertask5" "${h2r}_long_horizon" \
+    "${h2r}_long_horizon_nextep" "${h2r}_controls" "${h2r}_controls_nextep" "${ref}_controls"
+}
