@@ -547,6 +547,25 @@ enum TrainWhat {
         /// The decoder's training dataset (refused if it is another).
         #[arg(long)]
         dataset: PathBuf,
+        /// How first frames are embedded: `colours` (the vote reads a colour histogram of where
+        /// the frame differs from the training mean frame), `raw` (S-UNet features and a
+        /// thumbnail, each L2-normalised as it is: the first indexes) or `centered` (the same
+        /// less their training mean).
+        #[arg(long, default_value = "colours")]
+        embedding: h2r_train::knn::Embedding,
+        /// The thumbnail part's size, WxH (at most the VPM's frame).
+        #[arg(long, default_value = "28x16", value_parser = parse_thumb)]
+        thumb: [usize; 2],
+        /// Which episode of the winning task is the demonstration: `nearest` (in what the vote
+        /// read) or, with `colours`, `layout` (the nearest centered thumbnail) [default: `layout`
+        /// with `colours`, else `nearest`].
+        #[arg(long)]
+        pick: Option<h2r_train::knn::Pick>,
+        /// A validation dataset (another seed than training's, no scored episode): the share of
+        /// its episodes whose retrieved training episode has their own task is printed and
+        /// recorded in index.json.
+        #[arg(long)]
+        validate: Option<PathBuf>,
     },
     /// Human2Robot's action decoder (Video Former + diffusion-transformer head, EDM) on a frozen
     /// VPM's one-step features, cached on disk in --out/features.
@@ -715,6 +734,13 @@ fn load_camera(path: &std::path::Path) -> anyhow::Result<CameraSpec> {
     let spec: CameraSpec = h2r_types::tomlfile::load(path).map_err(|e| anyhow::anyhow!("--camera {e}"))?;
     spec.validate().map_err(|e| anyhow::anyhow!("--camera {}: {e}", path.display()))?;
     Ok(spec)
+}
+
+/// `--thumb WxH`.
+fn parse_thumb(s: &str) -> Result<[usize; 2], String> {
+    let bad = || format!("`{s}`: expected WxH, e.g. 28x16");
+    let (w, h) = s.split_once('x').ok_or_else(bad)?;
+    Ok([w.trim().parse().map_err(|_| bad())?, h.trim().parse().map_err(|_| bad())?])
 }
 
 fn main() -> ExitCode {
@@ -1131,9 +1157,51 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             let s = h2r_train::xskill::train_skills(&args, &mut hook)?;
             report_trained(&s, "validation loss", |l| format!("{l:.4}"), &out)
         }
-        Command::Train { what: TrainWhat::Index { checkpoint, dataset } } => {
-            let n = h2r_train::knn::write_index(&checkpoint, &dataset)?;
-            eprintln!("indexed {n} training episodes into {}/index.json", checkpoint.display());
+        Command::Train { what: TrainWhat::Index { checkpoint, dataset, embedding, thumb, pick, validate } } => {
+            use h2r_train::knn::{Embedding, Pick};
+            let pick = pick.unwrap_or(if embedding == Embedding::Colours { Pick::Layout } else { Pick::Nearest });
+            let args = h2r_train::knn::IndexArgs { embedding, thumb, pick, validate, assets: h2r_sim::assets_dir() };
+            // The first frames are rendered from the episodes' specs with the harness's camera,
+            // as the policy's own first frame is at evaluation.
+            let mut env = h2r_eval::env::Env::bundled(true)?;
+            let mut tasks: std::collections::BTreeMap<String, h2r_scenes::TaskSpec> = Default::default();
+            let mut render = |task: &str, spec: &serde_json::Value| -> anyhow::Result<h2r_sim::render::RgbImage> {
+                if !tasks.contains_key(task) {
+                    tasks.insert(task.to_string(), h2r_scenes::load_task(&h2r_scenes::tasks_dir(), task)?);
+                }
+                let spec: h2r_scenes::EpisodeSpec = serde_json::from_value(spec.clone())?;
+                env.reset(&tasks[task], &spec).map_err(|e| anyhow::anyhow!("{e}"))?;
+                env.observe()
+                    .map_err(|e| anyhow::anyhow!("{e}"))?
+                    .robot_rgb
+                    .ok_or_else(|| anyhow::anyhow!("the robot camera drew no image"))
+            };
+            let index = h2r_train::knn::write_index(&checkpoint, &dataset, &args, Some(&mut render))?;
+            eprintln!(
+                "indexed {} training episodes ({embedding}, thumbnail {}x{}, pick {pick}) into {}/index.json",
+                index.entries.len(),
+                thumb[0],
+                thumb[1],
+                checkpoint.display()
+            );
+            if let Some(c) = &index.validation {
+                let pct = |a: usize, n: usize| 100.0 * a as f64 / n.max(1) as f64;
+                println!(
+                    "retrieval on {} (hash {}): {}/{} episodes got their own task ({:.1} %); their objects {:.1} cm from the retrieved demonstration's (mean)",
+                    c.dataset,
+                    c.dataset_hash,
+                    c.correct,
+                    c.episodes,
+                    pct(c.correct, c.episodes),
+                    c.mean_offset_cm
+                );
+                for (task, n, ok) in &c.per_task {
+                    println!("  {task:<20} {ok:>3}/{n:<3} {:>5.1} %", pct(*ok, *n));
+                }
+                for (ep, task, got) in &c.wrong {
+                    println!("  episode {ep}: {task} retrieved {got}");
+                }
+            }
             Ok(())
         }
         Command::Train {

@@ -172,6 +172,38 @@ fn a_resumed_decoder_run_equals_the_uninterrupted_one_and_its_export_acts() {
         .unwrap());
     let r: serde_json::Value = serde_json::from_str(&read(&k1.join("results.json"))).unwrap();
     assert!(r.to_string().contains("index fnv1a:"));
+
+    // The centered embedding, measured on the validation set: the training mean and the check are
+    // recorded in the index, and the policy retrieves with them; validating on the training set
+    // itself is refused.
+    let centered = |val: &Path| {
+        h2r()
+            .args(["train", "index", "--checkpoint", s(&a.join("export")), "--dataset", s(tr)])
+            .args(["--embedding", "centered", "--thumb", "56x32", "--validate", s(val)])
+            .output()
+            .unwrap()
+    };
+    assert!(fails(&centered(tr)).contains("also in the training set"));
+    let out = centered(va);
+    ok(&out);
+    let printed = String::from_utf8_lossy(&out.stdout);
+    assert!(printed.contains("retrieval on") && printed.contains("1/1 episodes got their own task"), "{printed}");
+    let idx: serde_json::Value = serde_json::from_str(&read(&a.join("export/index.json"))).unwrap();
+    assert_eq!(idx["embedding"]["embedding"], "centered");
+    assert_eq!(idx["embedding"]["thumb"], serde_json::json!([56, 32]));
+    assert_eq!(idx["validation"]["episodes"], 1);
+    let dims = idx["entries"][0]["embedding"].as_array().unwrap().len();
+    assert_eq!(idx["embedding"]["center"].as_array().unwrap().len(), dims);
+    let bad_thumb = h2r()
+        .args(["train", "index", "--checkpoint", s(&a.join("export")), "--dataset", s(tr), "--thumb", "56by32"])
+        .output()
+        .unwrap();
+    assert!(fails(&bad_thumb).contains("--thumb"));
+    ok(&h2r()
+        .args(["eval", "--task", "push_box", "--episodes", "1", "--policy", "h2r-knn"])
+        .args(["--checkpoint", s(&a.join("export")), "--out", s(&tmp.path().join("k2"))])
+        .output()
+        .unwrap());
 }
 
 #[test]

@@ -3,12 +3,27 @@
 //! frame is nearest, asks the harness for that episode's human demonstration (re-rendered from its
 //! spec, deterministically: the frames `h2r generate` recorded), and then acts as `h2r`.
 //!
-//! - **Embedding** (the paper's DINOv2 and CLIP features are not to be had here): the trained
-//!   S-UNet's deepest recorded features (the middle block's transformer input), averaged over the
-//!   tokens, and a 28×16 RGB thumbnail of the frame, each L2-normalised and concatenated; the
-//!   similarity is their dot product (the mean of the two cosines, times 2).
+//! - **Embedding** (the paper's DINOv2 and CLIP features are not to be had here): two parts. With
+//!   `raw` (the first indexes) and `centered`, the trained S-UNet's deepest recorded features (the
+//!   middle block's transformer input) averaged over the tokens, and an RGB thumbnail of the frame
+//!   (28×16 unless the index says otherwise); `raw` L2-normalises each part as it is, `centered`
+//!   subtracts the index's mean over its training entries first, so that what every first frame
+//!   shares (the arm, the table, the wall) drops out. With `colours` the first part is a colour
+//!   histogram of where the frame differs from the training set's mean frame (4 bins per channel,
+//!   each pixel weighted by its RGB distance from the mean: which colours the objects add, wherever
+//!   they stand), the second the centered thumbnail (where they stand). The similarity is the dot
+//!   product of the parts the vote reads (`colours`: the histogram alone).
+//! - **First frames**: `h2r train index` renders each indexed episode's first frame from its spec
+//!   with the harness's camera, the frame the policy is shown at evaluation (the first indexes
+//!   embedded frame 0 of the dataset's H.264 video, whose colours differ slightly: enough for the
+//!   histogram to confuse pull_plate and push_plate, which differ only in where the plate stands).
+//! - **Validation**: `h2r train index --validate DIR` measures on a validation dataset how often the
+//!   retrieved episode's task is the query's own, and how far its objects stand from the query's.
 //! - **Vote**: the `k` (5) most similar training episodes vote by task; the task with most votes
-//!   wins (ties: the larger summed similarity); its most similar episode is the demonstration.
+//!   wins (ties: the larger summed similarity). The demonstration is its most similar episode
+//!   (`--pick nearest`) or, with `colours`, the task's episode whose centered thumbnail is nearest
+//!   (`--pick layout`: the objects placed most alike, since the decoder follows where the
+//!   demonstration's hand goes).
 //! - **Index** (`h2r train index`, `index.json` beside the decoder): every training episode's
 //!   task, spec and embedding, with the VPM's hash and the dataset's path and hash.
 
@@ -29,8 +44,152 @@ use crate::policy::H2rPolicy;
 
 /// Votes per query.
 pub const K: usize = 5;
-/// The thumbnail's size.
-const THUMB: (usize, usize) = (28, 16);
+/// The thumbnail's size unless the index says otherwise (the size of the first indexes).
+const THUMB: [usize; 2] = [28, 16];
+
+/// How a first frame's two parts become its embedding.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Embedding {
+    /// Each part L2-normalised as it is (the first indexes, which name no embedding).
+    #[default]
+    Raw,
+    /// The index's training mean subtracted from each part before it is normalised.
+    Centered,
+    /// A colour histogram of where the frame differs from the training set's mean frame (4 bins
+    /// per channel, each pixel weighted by its RGB distance from the mean), which the vote reads:
+    /// it does not depend on where the objects stand. Then the centered thumbnail.
+    Colours,
+}
+
+/// Which training episode of the winning task becomes the demonstration.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Pick {
+    /// The most similar in the part the vote read.
+    #[default]
+    Nearest,
+    /// (`colours`) The one of the task's episodes whose centered thumbnail is most similar: the
+    /// objects placed most alike.
+    Layout,
+}
+
+impl std::str::FromStr for Pick {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "nearest" => Ok(Self::Nearest),
+            "layout" => Ok(Self::Layout),
+            _ => Err(format!("unknown pick `{s}`; known: nearest, layout")),
+        }
+    }
+}
+
+impl std::fmt::Display for Pick {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            Self::Nearest => "nearest",
+            Self::Layout => "layout",
+        })
+    }
+}
+
+/// Bins per channel of the `colours` histogram.
+const COLOUR_BINS: usize = 4;
+
+impl std::str::FromStr for Embedding {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "raw" => Ok(Self::Raw),
+            "centered" => Ok(Self::Centered),
+            "colours" => Ok(Self::Colours),
+            _ => Err(format!("unknown embedding `{s}`; known: raw, centered, colours")),
+        }
+    }
+}
+
+impl std::fmt::Display for Embedding {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            Self::Raw => "raw",
+            Self::Centered => "centered",
+            Self::Colours => "colours",
+        })
+    }
+}
+
+/// How the index embeds: the variant, the thumbnail's size, and the training mean of the two
+/// parts, concatenated (`centered`: the S-UNet part and the thumbnail; `colours`: the frame at
+/// the VPM's size and the thumbnail).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct EmbedSpec {
+    pub embedding: Embedding,
+    pub thumb: [usize; 2],
+    pub center: Vec<f32>,
+    /// The leading values of an embedding that the vote reads (0: all of them).
+    #[serde(default)]
+    pub vote_dims: usize,
+    #[serde(default)]
+    pub pick: Pick,
+    /// Whether the indexed first frames were rendered from the episodes' specs by the harness,
+    /// as the policy's query frame is at evaluation (else: frame 0 of the dataset's H.264 video,
+    /// as in the first indexes).
+    #[serde(default)]
+    pub rendered: bool,
+}
+
+impl Default for EmbedSpec {
+    fn default() -> Self {
+        Self {
+            embedding: Embedding::Raw,
+            thumb: THUMB,
+            center: Vec::new(),
+            vote_dims: 0,
+            pick: Pick::Nearest,
+            rendered: false,
+        }
+    }
+}
+
+/// The retrieval measured on a validation dataset: for how many of its episodes the retrieved
+/// training episode's task is the episode's own.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct RetrievalCheck {
+    pub dataset: String,
+    pub dataset_hash: String,
+    pub episodes: usize,
+    pub correct: usize,
+    /// (task, episodes, correct), in the order the tasks first appear.
+    pub per_task: Vec<(String, usize, usize)>,
+    /// (validation episode, its task, the retrieved task), for every wrong retrieval.
+    pub wrong: Vec<(u32, String, String)>,
+    /// Over the right-task retrievals: the mean distance in cm on the table between an object of
+    /// the validation episode and the same object in the retrieved one (what the demonstration
+    /// shows the hand reaching for is that far off).
+    #[serde(default)]
+    pub mean_offset_cm: f64,
+}
+
+/// The mean distance in cm between the objects of the same name in two specs (x, y on the table).
+fn object_offset_cm(a: &serde_json::Value, b: &serde_json::Value) -> Option<f64> {
+    let objects = |s: &serde_json::Value| -> Vec<(String, f64, f64)> {
+        s["objects"]
+            .as_array()
+            .map(|v| {
+                v.iter()
+                    .filter_map(|o| Some((o["name"].as_str()?.to_string(), o["x"].as_f64()?, o["y"].as_f64()?)))
+                    .collect()
+            })
+            .unwrap_or_default()
+    };
+    let (oa, ob) = (objects(a), objects(b));
+    let d: Vec<f64> = oa
+        .iter()
+        .filter_map(|(n, x, y)| ob.iter().find(|o| &o.0 == n).map(|o| 100.0 * (o.1 - x).hypot(o.2 - y)))
+        .collect();
+    (!d.is_empty()).then(|| d.iter().sum::<f64>() / d.len() as f64)
+}
 
 /// One training episode in the index.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -48,14 +207,27 @@ pub struct KnnIndex {
     pub dataset: String,
     pub dataset_hash: String,
     pub k: usize,
+    /// The embedding (absent in the first indexes: `raw`, 28×16).
+    #[serde(default, skip_serializing_if = "is_default_spec")]
+    pub embedding: EmbedSpec,
+    /// `h2r train index --validate`'s measurement, if it was made.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub validation: Option<RetrievalCheck>,
     pub entries: Vec<IndexEntry>,
+}
+
+fn is_default_spec(s: &EmbedSpec) -> bool {
+    *s == EmbedSpec::default()
 }
 
 /// One retrieval: the chosen entry, its similarity and the vote.
 #[derive(Clone, Debug, PartialEq)]
 pub struct Retrieval {
     pub entry: usize,
+    /// The chosen entry's similarity in the part the vote read.
     pub similarity: f32,
+    /// (`layout` pick) its layout similarity.
+    pub layout: Option<f32>,
     pub votes: Vec<(String, usize)>,
 }
 
@@ -64,18 +236,69 @@ fn unit(v: &mut [f32]) {
     v.iter_mut().for_each(|x| *x /= n);
 }
 
-/// The embedding of a packed RGB frame at the VPM's size.
-pub fn embed(vpm: &Vpm, frame: &[u8]) -> Result<Vec<f32>> {
+/// A packed RGB frame's two parts at the VPM's size: the S-UNet's deepest features averaged over
+/// the tokens (`colours`: the frame itself in [0, 1]), and the `thumb`-sized thumbnail in [0, 1].
+fn parts(vpm: &Vpm, frame: &[u8], thumb: [usize; 2], embedding: Embedding) -> Result<(Vec<f32>, Vec<f32>)> {
     let (w, h) = (vpm.cfg.width, vpm.cfg.height);
-    let r = vpm.reference(&to_tensor(&[frame], w, h, &Device::Cpu)?)?;
-    let Some(deep) = r.bank.last() else { bail!("the VPM's S-UNet recorded no features") };
-    let mut a = deep.detach().mean(1)?.flatten_all()?.to_vec1::<f32>()?;
-    unit(&mut a);
+    if frame.len() != w * h * 3 {
+        bail!("a {}-byte frame, not {w}x{h} RGB", frame.len());
+    }
+    let a = if embedding == Embedding::Colours {
+        frame.iter().map(|&v| f32::from(v) / 255.0).collect()
+    } else {
+        let r = vpm.reference(&to_tensor(&[frame], w, h, &Device::Cpu)?)?;
+        let Some(deep) = r.bank.last() else { bail!("the VPM's S-UNet recorded no features") };
+        deep.detach().mean(1)?.flatten_all()?.to_vec1::<f32>()?
+    };
     let img = RgbImage { width: w as u32, height: h as u32, data: frame.to_vec() };
-    let mut b: Vec<f32> = resize_area(&img, THUMB.0, THUMB.1).into_iter().map(|v| f32::from(v) / 255.0).collect();
-    unit(&mut b);
-    a.extend(b);
-    Ok(a)
+    let b = resize_area(&img, thumb[0], thumb[1]).into_iter().map(|v| f32::from(v) / 255.0).collect();
+    Ok((a, b))
+}
+
+impl EmbedSpec {
+    /// The embedding of two parts.
+    fn finish(&self, mut a: Vec<f32>, mut b: Vec<f32>) -> Result<Vec<f32>> {
+        if self.embedding != Embedding::Raw {
+            if self.center.len() != a.len() + b.len() {
+                bail!("the index's mean has {} values, the embedding's parts {}", self.center.len(), a.len() + b.len());
+            }
+            if self.embedding == Embedding::Colours {
+                a = colour_histogram(&a, &self.center[..a.len()]);
+            } else {
+                a.iter_mut().zip(&self.center).for_each(|(x, m)| *x -= m);
+            }
+            let n = self.center.len() - b.len();
+            b.iter_mut().zip(&self.center[n..]).for_each(|(x, m)| *x -= m);
+        }
+        unit(&mut a);
+        unit(&mut b);
+        a.extend(b);
+        Ok(a)
+    }
+
+    /// The embedding of a packed RGB frame at the VPM's size.
+    pub fn embed(&self, vpm: &Vpm, frame: &[u8]) -> Result<Vec<f32>> {
+        let (a, b) = parts(vpm, frame, self.thumb, self.embedding)?;
+        self.finish(a, b)
+    }
+}
+
+/// The `colours` histogram of an RGB frame in [0, 1] against the mean frame: each pixel adds its
+/// RGB distance from the mean to the bin of its colour (`COLOUR_BINS` per channel).
+fn colour_histogram(frame: &[f32], mean: &[f32]) -> Vec<f32> {
+    let b = COLOUR_BINS;
+    let bin = |v: f32| ((v * b as f32) as usize).min(b - 1);
+    let mut h = vec![0f32; b * b * b];
+    for (p, m) in frame.chunks_exact(3).zip(mean.chunks_exact(3)) {
+        let d = p.iter().zip(m).map(|(x, y)| (x - y) * (x - y)).sum::<f32>().sqrt();
+        h[bin(p[0]) * b * b + bin(p[1]) * b + bin(p[2])] += d;
+    }
+    h
+}
+
+/// The `raw` 28×16 embedding of a packed RGB frame at the VPM's size (the first indexes').
+pub fn embed(vpm: &Vpm, frame: &[u8]) -> Result<Vec<f32>> {
+    EmbedSpec::default().embed(vpm, frame)
 }
 
 impl KnnIndex {
@@ -84,12 +307,13 @@ impl KnnIndex {
         if self.entries.is_empty() {
             bail!("the index is empty");
         }
-        let mut sims: Vec<(usize, f32)> = self
-            .entries
-            .iter()
-            .enumerate()
-            .map(|(i, x)| (i, x.embedding.iter().zip(e).map(|(a, b)| a * b).sum::<f32>()))
-            .collect();
+        let v = match self.embedding.vote_dims {
+            0 => e.len(),
+            d => d.min(e.len()),
+        };
+        let dot = |a: &[f32], b: &[f32]| a.iter().zip(b).map(|(x, y)| x * y).sum::<f32>();
+        let mut sims: Vec<(usize, f32)> =
+            self.entries.iter().enumerate().map(|(i, x)| (i, dot(&x.embedding[..v.min(x.embedding.len())], &e[..v]))).collect();
         sims.sort_by(|a, b| b.1.total_cmp(&a.1).then(a.0.cmp(&b.0)));
         let top = &sims[..self.k.clamp(1, sims.len())];
         let mut votes: Vec<(String, usize, f32)> = Vec::new();
@@ -105,15 +329,41 @@ impl KnnIndex {
         }
         votes.sort_by(|a, b| b.1.cmp(&a.1).then(b.2.total_cmp(&a.2)));
         let winner = votes[0].0.clone();
+        let votes = votes.into_iter().map(|(t, n, _)| (t, n)).collect();
+        if self.embedding.pick == Pick::Layout && v < e.len() {
+            // The winning task's episode whose layout (the values after the vote's) is nearest.
+            let (entry, layout) = self
+                .entries
+                .iter()
+                .enumerate()
+                .filter(|(_, x)| x.task == winner)
+                .map(|(i, x)| (i, dot(x.embedding.get(v..).unwrap_or_default(), &e[v..])))
+                .fold((usize::MAX, f32::NEG_INFINITY), |best, c| if c.1 > best.1 { c } else { best });
+            let similarity = sims.iter().find(|s| s.0 == entry).map_or(0.0, |s| s.1);
+            return Ok(Retrieval { entry, similarity, layout: Some(layout), votes });
+        }
         let &(entry, similarity) = top.iter().find(|(i, _)| self.entries[*i].task == winner).unwrap_or(&top[0]);
-        Ok(Retrieval { entry, similarity, votes: votes.into_iter().map(|(t, n, _)| (t, n)).collect() })
+        Ok(Retrieval { entry, similarity, layout: None, votes })
     }
 }
 
-/// Builds the index of a training dataset's episodes (their first robot frames) with a VPM.
-pub fn build_index(vpm: &Vpm, vpm_hash: &str, dataset: &Path, progress: bool) -> Result<KnnIndex> {
+/// Renders an episode's first robot image from its task and spec, with the harness's camera: the
+/// frame the policy is shown at evaluation.
+pub type RenderFirst<'a> = dyn FnMut(&str, &serde_json::Value) -> Result<RgbImage> + 'a;
+
+/// A dataset's episodes with their tasks and specs.
+type Episodes = Vec<(u32, String, serde_json::Value, Vec<u8>)>;
+
+/// Every episode's task, spec and first robot frame in a dataset, at the VPM's size: rendered
+/// from the spec by `render` if given (as at evaluation), else frame 0 of the dataset's video.
+fn first_frames(vpm: &Vpm, dataset: &Path, mut render: Option<&mut RenderFirst<'_>>, progress: bool) -> Result<(u64, Episodes)> {
     let set = FrameSet::load(dataset, vpm.cfg.width, vpm.cfg.height, progress)?;
-    let mut entries = Vec::new();
+    let mut out = Vec::new();
+    let bar = if progress && render.is_some() {
+        indicatif::ProgressBar::new(set.episodes.len() as u64).with_message("rendering first frames")
+    } else {
+        indicatif::ProgressBar::hidden()
+    };
     for ep in &set.episodes {
         let p = dataset.join(format!("h2r/episode_{:06}.json", ep.episode));
         let extras: serde_json::Value =
@@ -122,20 +372,120 @@ pub fn build_index(vpm: &Vpm, vpm_hash: &str, dataset: &Path, progress: bool) ->
         let (Some(task), Some(spec)) = (extras["task"].as_str(), extras.get("spec")) else {
             bail!("{}: no task or spec (not a dataset of h2r generate)", p.display());
         };
-        entries.push(IndexEntry {
-            episode: ep.episode,
-            task: task.to_string(),
-            spec: spec.clone(),
-            embedding: embed(vpm, ep.robot_frame(0))?,
-        });
+        let frame = match render.as_mut() {
+            Some(r) => {
+                let img = r(task, spec).with_context(|| format!("{}: cannot render its first frame", p.display()))?;
+                resize_area(&img, vpm.cfg.width, vpm.cfg.height)
+            }
+            None => ep.robot_frame(0).to_vec(),
+        };
+        bar.inc(1);
+        out.push((ep.episode, task.to_string(), spec.clone(), frame));
+    }
+    bar.finish_and_clear();
+    Ok((set.hash, out))
+}
+
+/// Builds the index of a training dataset's episodes (their first robot frames) with a VPM.
+pub fn build_index(vpm: &Vpm, vpm_hash: &str, dataset: &Path, progress: bool) -> Result<KnnIndex> {
+    build_index_with(vpm, vpm_hash, dataset, Embedding::Raw, THUMB, Pick::Nearest, None, progress)
+}
+
+/// [`build_index`] with a chosen embedding and thumbnail size.
+pub fn build_index_with(
+    vpm: &Vpm,
+    vpm_hash: &str,
+    dataset: &Path,
+    embedding: Embedding,
+    thumb: [usize; 2],
+    pick: Pick,
+    render: Option<&mut RenderFirst<'_>>,
+    progress: bool,
+) -> Result<KnnIndex> {
+    if pick == Pick::Layout && embedding != Embedding::Colours {
+        bail!("--pick layout: only with --embedding colours (whose vote reads the colours and leaves the layout to pick with)");
+    }
+    if thumb[0] == 0 || thumb[1] == 0 || thumb[0] > vpm.cfg.width || thumb[1] > vpm.cfg.height {
+        bail!("--thumb {}x{}: must be at least 1x1 and at most the VPM's frame, {}x{}", thumb[0], thumb[1], vpm.cfg.width, vpm.cfg.height);
+    }
+    let rendered = render.is_some();
+    let (hash, eps) = first_frames(vpm, dataset, render, progress)?;
+    let raw: Vec<(Vec<f32>, Vec<f32>)> =
+        eps.iter().map(|e| parts(vpm, &e.3, thumb, embedding)).collect::<Result<_>>()?;
+    let vote_dims = if embedding == Embedding::Colours { COLOUR_BINS.pow(3) } else { 0 };
+    let mut spec = EmbedSpec { embedding, thumb, center: Vec::new(), vote_dims, pick, rendered };
+    if embedding != Embedding::Raw {
+        let n = raw.len().max(1) as f64;
+        let dims = raw.first().map_or(0, |(a, b)| a.len() + b.len());
+        let mut sum = vec![0f64; dims];
+        for (a, b) in &raw {
+            a.iter().chain(b).zip(sum.iter_mut()).for_each(|(x, s)| *s += f64::from(*x));
+        }
+        spec.center = sum.into_iter().map(|s| (s / n) as f32).collect();
+    }
+    let mut entries = Vec::new();
+    for ((episode, task, spec_json, _), (a, b)) in eps.into_iter().zip(raw) {
+        entries.push(IndexEntry { episode, task, spec: spec_json, embedding: spec.finish(a, b)? });
     }
     Ok(KnnIndex {
         vpm_hash: vpm_hash.into(),
         dataset: dataset.display().to_string(),
-        dataset_hash: format!("{:016x}", set.hash),
+        dataset_hash: format!("{hash:016x}"),
         k: K,
+        embedding: spec,
+        validation: None,
         entries,
     })
+}
+
+impl KnnIndex {
+    /// Retrieves for every episode of a validation dataset from its first robot frame and counts
+    /// the retrievals of the episode's own task.
+    pub fn check(
+        &self,
+        vpm: &Vpm,
+        dataset: &Path,
+        render: Option<&mut RenderFirst<'_>>,
+        progress: bool,
+    ) -> Result<RetrievalCheck> {
+        if render.is_some() != self.embedding.rendered {
+            bail!("the index's first frames are {}, the validation's would not be", if self.embedding.rendered { "rendered" } else { "the dataset's" });
+        }
+        let (hash, eps) = first_frames(vpm, dataset, render, progress)?;
+        if format!("{hash:016x}") == self.dataset_hash {
+            bail!("--validate {}: this is the index's own training set; validate on another seed", dataset.display());
+        }
+        let mut c = RetrievalCheck {
+            dataset: dataset.display().to_string(),
+            dataset_hash: format!("{hash:016x}"),
+            episodes: eps.len(),
+            correct: 0,
+            per_task: Vec::new(),
+            wrong: Vec::new(),
+            mean_offset_cm: 0.0,
+        };
+        let mut offsets = Vec::new();
+        for (episode, task, spec, frame) in eps {
+            let r = self.query(&self.embedding.embed(vpm, &frame)?)?;
+            let got = &self.entries[r.entry].task;
+            let ok = *got == task;
+            c.correct += usize::from(ok);
+            match c.per_task.iter_mut().find(|t| t.0 == task) {
+                Some(t) => {
+                    t.1 += 1;
+                    t.2 += usize::from(ok);
+                }
+                None => c.per_task.push((task.clone(), 1, usize::from(ok))),
+            }
+            if ok {
+                offsets.extend(object_offset_cm(&spec, &self.entries[r.entry].spec));
+            } else {
+                c.wrong.push((episode, task, got.clone()));
+            }
+        }
+        c.mean_offset_cm = offsets.iter().sum::<f64>() / offsets.len().max(1) as f64;
+        Ok(c)
+    }
 }
 
 /// `--policy h2r-knn`.
@@ -193,7 +543,7 @@ impl Policy for KnnPolicy {
         let fail = |e: anyhow::Error| PolicyError::Failed { policy: "h2r-knn".into(), message: format!("{e:#}") };
         let vpm = self.inner.vpm().ok_or_else(|| fail(anyhow::anyhow!("no VPM to retrieve with")))?;
         let frame = resize_area(first_frame, vpm.cfg.width, vpm.cfg.height);
-        let r = embed(vpm, &frame).and_then(|e| self.index.query(&e)).map_err(fail)?;
+        let r = self.index.embedding.embed(vpm, &frame).and_then(|e| self.index.query(&e)).map_err(fail)?;
         let entry = &self.index.entries[r.entry];
         let req = DemoRequest { task: entry.task.clone(), spec_json: entry.spec.to_string() };
         self.last = Some(r);
@@ -219,8 +569,9 @@ impl Policy for KnnPolicy {
             self.noted = true;
             let e = &self.index.entries[r.entry];
             let votes: Vec<String> = r.votes.iter().map(|(task, n)| format!("{task} ×{n}")).collect();
+            let layout = r.layout.map(|l| format!(", layout similarity {l:.4}")).unwrap_or_default();
             t.notes.push(format!(
-                "retrieved training episode {} ({}), similarity {:.4}; votes {}",
+                "retrieved training episode {} ({}), similarity {:.4}{layout}; votes {}",
                 e.episode,
                 e.task,
                 r.similarity,
@@ -239,10 +590,28 @@ impl Policy for KnnPolicy {
     }
 }
 
+/// `h2r train index`'s choices.
+#[derive(Clone, Debug)]
+pub struct IndexArgs {
+    pub embedding: Embedding,
+    pub thumb: [usize; 2],
+    pub pick: Pick,
+    /// A validation dataset to measure the retrieval on (recorded in the index).
+    pub validate: Option<std::path::PathBuf>,
+    /// The assets folder, whose committed episode sets a validation dataset must not hold.
+    pub assets: std::path::PathBuf,
+}
+
 /// `h2r train index`: indexes the decoder's training dataset with its VPM into
-/// `<decoder>/index.json`; returns the episode count. Another dataset than the decoder's is
-/// refused (the index must hold training episodes only).
-pub fn write_index(decoder: &Path, dataset: &Path) -> Result<usize> {
+/// `<decoder>/index.json` and, with `validate`, measures the retrieval on a validation dataset
+/// first (refused if it holds a committed episode or a training scene); returns the index.
+/// Another dataset than the decoder's is refused (the index must hold training episodes only).
+pub fn write_index(
+    decoder: &Path,
+    dataset: &Path,
+    args: &IndexArgs,
+    mut render: Option<&mut RenderFirst<'_>>,
+) -> Result<KnnIndex> {
     let meta_path = decoder.join("meta.json");
     let meta: serde_json::Value = serde_json::from_str(
         &std::fs::read_to_string(&meta_path)
@@ -257,7 +626,16 @@ pub fn write_index(decoder: &Path, dataset: &Path) -> Result<usize> {
             policy.name()
         )
     })?;
-    let index = build_index(vpm, policy.vpm_hash(), dataset, true)?;
+    let mut index = build_index_with(
+        vpm,
+        policy.vpm_hash(),
+        dataset,
+        args.embedding,
+        args.thumb,
+        args.pick,
+        render.as_mut().map(|r| &mut **r as &mut RenderFirst<'_>),
+        true,
+    )?;
     let trained_on = meta["dataset"]["hash"].as_str().unwrap_or_default();
     if index.dataset_hash != trained_on {
         bail!(
@@ -266,8 +644,79 @@ pub fn write_index(decoder: &Path, dataset: &Path) -> Result<usize> {
             index.dataset_hash
         );
     }
+    if let Some(val) = &args.validate {
+        let committed = crate::provenance::committed_scenes(&args.assets)?;
+        let training: std::collections::BTreeSet<u64> =
+            index.entries.iter().map(|e| crate::provenance::scene_hash(&e.spec)).collect();
+        let ids: Vec<u32> = FrameSet::load(val, vpm.cfg.width, vpm.cfg.height, false)?.episodes.iter().map(|e| e.episode).collect();
+        crate::provenance::check_dataset(val, &ids, &committed, &training)
+            .with_context(|| format!("--validate {}", val.display()))?;
+        index.validation = Some(index.check(vpm, val, render, true)?);
+    }
     let text = serde_json::to_string(&index)?;
     let p = decoder.join("index.json");
     h2r_types::fsutil::write_atomic(&p, text.as_bytes()).with_context(|| format!("cannot write {}", p.display()))?;
-    Ok(index.entries.len())
+    Ok(index)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn dot(a: &[f32], b: &[f32]) -> f32 {
+        a.iter().zip(b).map(|(x, y)| x * y).sum()
+    }
+
+    #[test]
+    fn centering_removes_what_every_frame_shares() {
+        // Two frames that differ in one small place on a large common picture: as they are the
+        // two parts' cosines are near 1 each; less their mean, the difference is all that is left.
+        let common: Vec<f32> = (0..64).map(|i| 0.5 + 0.001 * i as f32).collect();
+        let (mut a1, mut a2) = (common.clone(), common.clone());
+        a1[3] += 0.05;
+        a2[40] += 0.05;
+        let raw = EmbedSpec::default();
+        let s_raw = dot(&raw.finish(a1.clone(), a1.clone()).unwrap(), &raw.finish(a2.clone(), a2.clone()).unwrap());
+        assert!(s_raw > 1.99, "{s_raw}");
+        let center: Vec<f32> = a1.iter().zip(&a2).map(|(x, y)| (x + y) / 2.0).collect();
+        let spec = EmbedSpec {
+            embedding: Embedding::Centered,
+            center: [center.clone(), center].concat(),
+            ..EmbedSpec::default()
+        };
+        let (e1, e2) = (spec.finish(a1.clone(), a1.clone()).unwrap(), spec.finish(a2.clone(), a2).unwrap());
+        assert!(dot(&e1, &e2) < -1.99, "{}", dot(&e1, &e2));
+        assert!((dot(&e1, &e1) - 2.0).abs() < 1e-4);
+        // A mean of the wrong length is an error, not a silent truncation.
+        let short = EmbedSpec { center: vec![0.0; 10], ..spec };
+        assert!(short.finish(a1.clone(), a1).is_err());
+    }
+
+    #[test]
+    fn the_vote_picks_the_task_of_most_neighbours_then_its_nearest_episode() {
+        let entry = |episode, task: &str, e: Vec<f32>| IndexEntry {
+            episode,
+            task: task.into(),
+            spec: serde_json::Value::Null,
+            embedding: e,
+        };
+        let index = KnnIndex {
+            vpm_hash: String::new(),
+            dataset: String::new(),
+            dataset_hash: String::new(),
+            k: 3,
+            embedding: EmbedSpec::default(),
+            validation: None,
+            entries: vec![
+                entry(0, "a", vec![1.0, 0.0]),
+                entry(1, "b", vec![0.9, 0.1]),
+                entry(2, "b", vec![0.8, 0.2]),
+                entry(3, "a", vec![0.0, 1.0]),
+            ],
+        };
+        let r = index.query(&[1.0, 0.0]).unwrap();
+        assert_eq!((r.entry, r.votes[0].clone()), (1, ("b".to_string(), 2)));
+        assert_eq!("centered".parse::<Embedding>(), Ok(Embedding::Centered));
+        assert!("cosine".parse::<Embedding>().unwrap_err().contains("known: raw, centered"));
+    }
 }
