@@ -298,6 +298,7 @@ mod tests {
             frames: 10,
             duration_s: 1.0 / 3.0,
             failure,
+            retrieved: None,
         }
     }
 

@@ -31,6 +31,17 @@ pub struct EpisodeResult {
     pub duration_s: f64,
     /// Why the episode failed; `None` on success.
     pub failure: Option<Failure>,
+    /// The training demonstration a retrieval policy (`h2r-knn`) chose from the first frame and
+    /// was shown in place of the episode's own: its task and spec. Absent for every other policy.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub retrieved: Option<Retrieved>,
+}
+
+/// The demonstration a retrieval policy asked for ([`EpisodeResult::retrieved`]).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Retrieved {
+    pub task: String,
+    pub spec: EpisodeSpec,
 }
 
 pub use h2r_scenes::PredicateValue;
@@ -48,6 +59,7 @@ impl EpisodeResult {
             frames: 0,
             duration_s: 0.0,
             failure: Some(reason),
+            retrieved: None,
         }
     }
 }
@@ -309,6 +321,7 @@ fn start_episode(
                 h2r_scenes::load_task(&h2r_scenes::tasks_dir(), &req.task).map_err(|e| bad(e.to_string()))?;
             env.reset(&other_task, &other_spec)?;
             retrieved = Some(env.human_video_every(inputs.human_video_every)?);
+            result.retrieved = Some(Retrieved { task: req.task.clone(), spec: other_spec });
         }
     }
     let human_video = match human_from {

@@ -204,6 +204,22 @@ fn a_resumed_decoder_run_equals_the_uninterrupted_one_and_its_export_acts() {
         .args(["--checkpoint", s(&a.join("export")), "--out", s(&tmp.path().join("k2"))])
         .output()
         .unwrap());
+
+    // The default index (`colours`, pick `layout`) embeds first frames rendered as the policy's
+    // own: scored on the training scenes themselves (seed 920), each episode retrieves its own
+    // demonstration, and episodes.jsonl says which it was.
+    ok(&index(tr));
+    let k3 = tmp.path().join("k3");
+    ok(&h2r()
+        .args(["eval", "--task", "push_box", "--episodes", "2", "--seed", "920", "--policy", "h2r-knn"])
+        .args(["--checkpoint", s(&a.join("export")), "--out", s(&k3)])
+        .output()
+        .unwrap());
+    for line in read(&k3.join("episodes.jsonl")).lines() {
+        let e: serde_json::Value = serde_json::from_str(line).unwrap();
+        assert_eq!(e["retrieved"]["task"], "push_box");
+        assert_eq!(e["retrieved"]["spec"], e["spec"], "another training episode was retrieved for its own scene");
+    }
 }
 
 #[test]
