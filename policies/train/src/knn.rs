@@ -312,8 +312,12 @@ impl KnnIndex {
             d => d.min(e.len()),
         };
         let dot = |a: &[f32], b: &[f32]| a.iter().zip(b).map(|(x, y)| x * y).sum::<f32>();
-        let mut sims: Vec<(usize, f32)> =
-            self.entries.iter().enumerate().map(|(i, x)| (i, dot(&x.embedding[..v.min(x.embedding.len())], &e[..v]))).collect();
+        let mut sims: Vec<(usize, f32)> = self
+            .entries
+            .iter()
+            .enumerate()
+            .map(|(i, x)| (i, dot(&x.embedding[..v.min(x.embedding.len())], &e[..v])))
+            .collect();
         sims.sort_by(|a, b| b.1.total_cmp(&a.1).then(a.0.cmp(&b.0)));
         let top = &sims[..self.k.clamp(1, sims.len())];
         let mut votes: Vec<(String, usize, f32)> = Vec::new();
@@ -356,7 +360,12 @@ type Episodes = Vec<(u32, String, serde_json::Value, Vec<u8>)>;
 
 /// Every episode's task, spec and first robot frame in a dataset, at the VPM's size: rendered
 /// from the spec by `render` if given (as at evaluation), else frame 0 of the dataset's video.
-fn first_frames(vpm: &Vpm, dataset: &Path, mut render: Option<&mut RenderFirst<'_>>, progress: bool) -> Result<(u64, Episodes)> {
+fn first_frames(
+    vpm: &Vpm,
+    dataset: &Path,
+    mut render: Option<&mut RenderFirst<'_>>,
+    progress: bool,
+) -> Result<(u64, Episodes)> {
     let set = FrameSet::load(dataset, vpm.cfg.width, vpm.cfg.height, progress)?;
     let mut out = Vec::new();
     let bar = if progress && render.is_some() {
@@ -406,7 +415,13 @@ pub fn build_index_with(
         bail!("--pick layout: only with --embedding colours (whose vote reads the colours and leaves the layout to pick with)");
     }
     if thumb[0] == 0 || thumb[1] == 0 || thumb[0] > vpm.cfg.width || thumb[1] > vpm.cfg.height {
-        bail!("--thumb {}x{}: must be at least 1x1 and at most the VPM's frame, {}x{}", thumb[0], thumb[1], vpm.cfg.width, vpm.cfg.height);
+        bail!(
+            "--thumb {}x{}: must be at least 1x1 and at most the VPM's frame, {}x{}",
+            thumb[0],
+            thumb[1],
+            vpm.cfg.width,
+            vpm.cfg.height
+        );
     }
     let rendered = render.is_some();
     let (hash, eps) = first_frames(vpm, dataset, render, progress)?;
@@ -449,7 +464,10 @@ impl KnnIndex {
         progress: bool,
     ) -> Result<RetrievalCheck> {
         if render.is_some() != self.embedding.rendered {
-            bail!("the index's first frames are {}, the validation's would not be", if self.embedding.rendered { "rendered" } else { "the dataset's" });
+            bail!(
+                "the index's first frames are {}, the validation's would not be",
+                if self.embedding.rendered { "rendered" } else { "the dataset's" }
+            );
         }
         let (hash, eps) = first_frames(vpm, dataset, render, progress)?;
         if format!("{hash:016x}") == self.dataset_hash {
@@ -648,7 +666,8 @@ pub fn write_index(
         let committed = crate::provenance::committed_scenes(&args.assets)?;
         let training: std::collections::BTreeSet<u64> =
             index.entries.iter().map(|e| crate::provenance::scene_hash(&e.spec)).collect();
-        let ids: Vec<u32> = FrameSet::load(val, vpm.cfg.width, vpm.cfg.height, false)?.episodes.iter().map(|e| e.episode).collect();
+        let ids: Vec<u32> =
+            FrameSet::load(val, vpm.cfg.width, vpm.cfg.height, false)?.episodes.iter().map(|e| e.episode).collect();
         crate::provenance::check_dataset(val, &ids, &committed, &training)
             .with_context(|| format!("--validate {}", val.display()))?;
         index.validation = Some(index.check(vpm, val, render, true)?);
