@@ -74,48 +74,45 @@ pub enum Pick {
     Layout,
 }
 
-impl std::str::FromStr for Pick {
-    type Err = String;
-    fn from_str(s: &str) -> Result<Self, String> {
-        match s {
-            "nearest" => Ok(Self::Nearest),
-            "layout" => Ok(Self::Layout),
-            _ => Err(format!("unknown pick `{s}`; known: nearest, layout")),
-        }
-    }
-}
-
-impl std::fmt::Display for Pick {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.write_str(match self {
-            Self::Nearest => "nearest",
-            Self::Layout => "layout",
-        })
-    }
-}
-
 /// Bins per channel of the `colours` histogram.
 const COLOUR_BINS: usize = 4;
+
+/// `--embedding` and `--pick` read and print the names serde gives the variants (lowercase).
+fn parse_variant<T: serde::de::DeserializeOwned>(s: &str, what: &str, known: &str) -> Result<T, String> {
+    serde_json::from_value(serde_json::Value::String(s.into()))
+        .map_err(|_| format!("unknown {what} `{s}`; known: {known}"))
+}
+
+fn variant_name<T: Serialize>(v: &T, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+    match serde_json::to_value(v) {
+        Ok(serde_json::Value::String(name)) => f.write_str(&name),
+        _ => Err(std::fmt::Error),
+    }
+}
 
 impl std::str::FromStr for Embedding {
     type Err = String;
     fn from_str(s: &str) -> Result<Self, String> {
-        match s {
-            "raw" => Ok(Self::Raw),
-            "centered" => Ok(Self::Centered),
-            "colours" => Ok(Self::Colours),
-            _ => Err(format!("unknown embedding `{s}`; known: raw, centered, colours")),
-        }
+        parse_variant(s, "embedding", "raw, centered, colours")
     }
 }
 
 impl std::fmt::Display for Embedding {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.write_str(match self {
-            Self::Raw => "raw",
-            Self::Centered => "centered",
-            Self::Colours => "colours",
-        })
+        variant_name(self, f)
+    }
+}
+
+impl std::str::FromStr for Pick {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        parse_variant(s, "pick", "nearest, layout")
+    }
+}
+
+impl std::fmt::Display for Pick {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        variant_name(self, f)
     }
 }
 
@@ -296,11 +293,6 @@ fn colour_histogram(frame: &[f32], mean: &[f32]) -> Vec<f32> {
     h
 }
 
-/// The `raw` 28×16 embedding of a packed RGB frame at the VPM's size (the first indexes').
-pub fn embed(vpm: &Vpm, frame: &[u8]) -> Result<Vec<f32>> {
-    EmbedSpec::default().embed(vpm, frame)
-}
-
 impl KnnIndex {
     /// The `k` nearest entries vote by task; the winner's nearest entry.
     pub fn query(&self, e: &[f32]) -> Result<Retrieval> {
@@ -358,15 +350,15 @@ pub type RenderFirst<'a> = dyn FnMut(&str, &serde_json::Value) -> Result<RgbImag
 /// A dataset's episodes with their tasks and specs.
 type Episodes = Vec<(u32, String, serde_json::Value, Vec<u8>)>;
 
-/// Every episode's task, spec and first robot frame in a dataset, at the VPM's size: rendered
-/// from the spec by `render` if given (as at evaluation), else frame 0 of the dataset's video.
+/// Every episode's task, spec and first robot frame in a loaded dataset, at the VPM's size:
+/// rendered from the spec by `render` if given (as at evaluation), else frame 0 of the video.
 fn first_frames(
     vpm: &Vpm,
-    dataset: &Path,
+    set: &FrameSet,
     mut render: Option<&mut RenderFirst<'_>>,
     progress: bool,
-) -> Result<(u64, Episodes)> {
-    let set = FrameSet::load(dataset, vpm.cfg.width, vpm.cfg.height, progress)?;
+) -> Result<Episodes> {
+    let dataset = &set.root;
     let mut out = Vec::new();
     let bar = if progress && render.is_some() {
         indicatif::ProgressBar::new(set.episodes.len() as u64).with_message("rendering first frames")
@@ -392,16 +384,12 @@ fn first_frames(
         out.push((ep.episode, task.to_string(), spec.clone(), frame));
     }
     bar.finish_and_clear();
-    Ok((set.hash, out))
+    Ok(out)
 }
 
-/// Builds the index of a training dataset's episodes (their first robot frames) with a VPM.
-pub fn build_index(vpm: &Vpm, vpm_hash: &str, dataset: &Path, progress: bool) -> Result<KnnIndex> {
-    build_index_with(vpm, vpm_hash, dataset, Embedding::Raw, THUMB, Pick::Nearest, None, progress)
-}
-
-/// [`build_index`] with a chosen embedding and thumbnail size.
-pub fn build_index_with(
+/// Builds the index of a training dataset's episodes (their first robot frames) with a VPM, the
+/// embedding, thumbnail size and pick chosen.
+pub fn build_index(
     vpm: &Vpm,
     vpm_hash: &str,
     dataset: &Path,
@@ -424,7 +412,8 @@ pub fn build_index_with(
         );
     }
     let rendered = render.is_some();
-    let (hash, eps) = first_frames(vpm, dataset, render, progress)?;
+    let set = FrameSet::load(dataset, vpm.cfg.width, vpm.cfg.height, progress)?;
+    let eps = first_frames(vpm, &set, render, progress)?;
     let raw: Vec<(Vec<f32>, Vec<f32>)> =
         eps.iter().map(|e| parts(vpm, &e.3, thumb, embedding)).collect::<Result<_>>()?;
     let vote_dims = if embedding == Embedding::Colours { COLOUR_BINS.pow(3) } else { 0 };
@@ -445,7 +434,7 @@ pub fn build_index_with(
     Ok(KnnIndex {
         vpm_hash: vpm_hash.into(),
         dataset: dataset.display().to_string(),
-        dataset_hash: format!("{hash:016x}"),
+        dataset_hash: format!("{:016x}", set.hash),
         k: K,
         embedding: spec,
         validation: None,
@@ -454,22 +443,24 @@ pub fn build_index_with(
 }
 
 impl KnnIndex {
-    /// Retrieves for every episode of a validation dataset from its first robot frame and counts
-    /// the retrievals of the episode's own task.
+    /// Retrieves for every episode of a loaded validation dataset from its first robot frame and
+    /// counts the retrievals of the episode's own task.
     pub fn check(
         &self,
         vpm: &Vpm,
-        dataset: &Path,
+        set: &FrameSet,
         render: Option<&mut RenderFirst<'_>>,
         progress: bool,
     ) -> Result<RetrievalCheck> {
+        let dataset = &set.root;
         if render.is_some() != self.embedding.rendered {
             bail!(
                 "the index's first frames are {}, the validation's would not be",
                 if self.embedding.rendered { "rendered" } else { "the dataset's" }
             );
         }
-        let (hash, eps) = first_frames(vpm, dataset, render, progress)?;
+        let eps = first_frames(vpm, set, render, progress)?;
+        let hash = set.hash;
         if format!("{hash:016x}") == self.dataset_hash {
             bail!("--validate {}: this is the index's own training set; validate on another seed", dataset.display());
         }
@@ -644,7 +635,7 @@ pub fn write_index(
             policy.name()
         )
     })?;
-    let mut index = build_index_with(
+    let mut index = build_index(
         vpm,
         policy.vpm_hash(),
         dataset,
@@ -666,11 +657,11 @@ pub fn write_index(
         let committed = crate::provenance::committed_scenes(&args.assets)?;
         let training: std::collections::BTreeSet<u64> =
             index.entries.iter().map(|e| crate::provenance::scene_hash(&e.spec)).collect();
-        let ids: Vec<u32> =
-            FrameSet::load(val, vpm.cfg.width, vpm.cfg.height, false)?.episodes.iter().map(|e| e.episode).collect();
+        let set = FrameSet::load(val, vpm.cfg.width, vpm.cfg.height, true)?;
+        let ids: Vec<u32> = set.episodes.iter().map(|e| e.episode).collect();
         crate::provenance::check_dataset(val, &ids, &committed, &training)
             .with_context(|| format!("--validate {}", val.display()))?;
-        index.validation = Some(index.check(vpm, val, render, true)?);
+        index.validation = Some(index.check(vpm, &set, render, true)?);
     }
     let text = serde_json::to_string(&index)?;
     let p = decoder.join("index.json");
