@@ -557,8 +557,10 @@ enum TrainWhat {
         #[arg(long, default_value = "28x16", value_parser = parse_thumb)]
         thumb: [usize; 2],
         /// Which episode of the winning task is the demonstration: `nearest` (in what the vote
-        /// read) or, with `colours`, `layout` (the nearest centered thumbnail) [default: `layout`
-        /// with `colours`, else `nearest`].
+        /// read) or, with `colours`, `layout` (the nearest centered thumbnail) or `objects` (the
+        /// query frame's colours most alike where each of the episode's objects stood, every
+        /// object weighted alike; its patches are found by rendering the first frame without
+        /// each object) [default: `objects` with `colours`, else `nearest`].
         #[arg(long)]
         pick: Option<h2r_train::knn::Pick>,
         /// A validation dataset (another seed than training's, no scored episode): the share of
@@ -1159,7 +1161,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         }
         Command::Train { what: TrainWhat::Index { checkpoint, dataset, embedding, thumb, pick, validate } } => {
             use h2r_train::knn::{Embedding, Pick};
-            let pick = pick.unwrap_or(if embedding == Embedding::Colours { Pick::Layout } else { Pick::Nearest });
+            let pick = pick.unwrap_or(if embedding == Embedding::Colours { Pick::Objects } else { Pick::Nearest });
             let args = h2r_train::knn::IndexArgs { embedding, thumb, pick, validate, assets: h2r_sim::assets_dir() };
             // The first frames are rendered from the episodes' specs with the harness's camera,
             // as the policy's own first frame is at evaluation.

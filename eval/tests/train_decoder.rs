@@ -205,10 +205,13 @@ fn a_resumed_decoder_run_equals_the_uninterrupted_one_and_its_export_acts() {
         .output()
         .unwrap());
 
-    // The default index (`colours`, pick `layout`) embeds first frames rendered as the policy's
+    // The `layout` pick's index (`colours`) embeds first frames rendered as the policy's
     // own: scored on the training scenes themselves (seed 920), each episode retrieves its own
     // demonstration, and episodes.jsonl says which it was.
-    ok(&index(tr));
+    ok(&h2r()
+        .args(["train", "index", "--checkpoint", s(&a.join("export")), "--dataset", s(tr), "--pick", "layout"])
+        .output()
+        .unwrap());
     let k3 = tmp.path().join("k3");
     ok(&h2r()
         .args(["eval", "--task", "push_box", "--episodes", "2", "--seed", "920", "--policy", "h2r-knn"])
@@ -219,6 +222,42 @@ fn a_resumed_decoder_run_equals_the_uninterrupted_one_and_its_export_acts() {
         let e: serde_json::Value = serde_json::from_str(line).unwrap();
         assert_eq!(e["retrieved"]["task"], "push_box");
         assert_eq!(e["retrieved"]["spec"], e["spec"], "another training episode was retrieved for its own scene");
+    }
+
+    // The `objects` pick (the default with `colours`): each indexed object's patch is found by
+    // rendering the first frame without it; on the training scenes each episode again retrieves
+    // its own demonstration. It needs the `colours` vote.
+    let objects = |embedding: &str| {
+        h2r()
+            .args(["train", "index", "--checkpoint", s(&a.join("export")), "--dataset", s(tr), "--pick", "objects"])
+            .args(["--embedding", embedding])
+            .output()
+            .unwrap()
+    };
+    assert!(fails(&objects("raw")).contains("--pick objects: only with --embedding colours"));
+    ok(&index(tr));
+    let by_default = read(&a.join("export/index.json"));
+    ok(&objects("colours"));
+    assert_eq!(by_default, read(&a.join("export/index.json")), "`objects` is the default pick");
+    let idx: serde_json::Value = serde_json::from_str(&by_default).unwrap();
+    assert_eq!(idx["embedding"]["pick"], "objects");
+    for e in idx["entries"].as_array().unwrap() {
+        let o = e["objects"].as_array().unwrap();
+        assert_eq!((o.len(), o[0]["name"].as_str()), (1, Some("box")), "{e}");
+        let cells = o[0]["cells"].as_array().unwrap().len();
+        assert!(cells > 4 && cells < 56 * 32 / 4, "the box's patch is a small part of the frame: {cells} cells");
+        assert_eq!(o[0]["rgb"].as_array().unwrap().len(), 3 * cells);
+        assert!(o[0]["contrast"].as_f64().unwrap() > 100.0, "the box differs from the table under it");
+    }
+    let k4 = tmp.path().join("k4");
+    ok(&h2r()
+        .args(["eval", "--task", "push_box", "--episodes", "2", "--seed", "920", "--policy", "h2r-knn"])
+        .args(["--checkpoint", s(&a.join("export")), "--out", s(&k4)])
+        .output()
+        .unwrap());
+    for line in read(&k4.join("episodes.jsonl")).lines() {
+        let e: serde_json::Value = serde_json::from_str(line).unwrap();
+        assert_eq!(e["retrieved"]["spec"], e["spec"], "the objects pick retrieved another episode for its own scene");
     }
 }
 

@@ -72,6 +72,35 @@ pub enum Pick {
     /// (`colours`) The one of the task's episodes whose centered thumbnail is most similar: the
     /// objects placed most alike.
     Layout,
+    /// (`colours`, rendered) The one of the task's episodes whose every object the query frame
+    /// shows most alike where it stood: each object's pixels (found at indexing by rendering the
+    /// episode's first frame again without it) compared with the query's, blurred, each object
+    /// weighted alike, so that a small grasped object counts as much as the large plate.
+    Objects,
+}
+
+/// The `objects` pick's grid (the VPM's 112×64 halved: about 1 cm a cell on the table), the
+/// radius in cells of its box blur and of each object's mask's dilation, and the least change of
+/// a channel (of 255) that puts a cell in an object's mask. (On the validation seed a blur of 0,
+/// 2, 3, 4 or 6 cells, the VPM's full grid, and a search over shifts of the patch left the grasped
+/// objects farther from the demonstration's: docs/paper_tables/README.md.)
+const PICK_GRID: [usize; 2] = [56, 32];
+const PICK_BLUR: usize = 1;
+const PICK_MASK_MIN: u8 = 6;
+
+/// An indexed episode's object as the `objects` pick compares it: the cells of the pick grid where
+/// the object (or its shadow) changes the first frame, dilated, and the first frame's blurred
+/// colours there.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct ObjectPatch {
+    pub name: String,
+    pub cells: Vec<u16>,
+    pub rgb: Vec<u8>,
+    /// The mean squared colour difference per cell between the patch and the same cells of the
+    /// frame rendered without the object (blurred alike): what a query that shows no object there
+    /// scores, by which the object's score is divided (so that a white plate on a dark table and a
+    /// small cube count alike).
+    pub contrast: f32,
 }
 
 /// Bins per channel of the `colours` histogram.
@@ -106,7 +135,7 @@ impl std::fmt::Display for Embedding {
 impl std::str::FromStr for Pick {
     type Err = String;
     fn from_str(s: &str) -> Result<Self, String> {
-        parse_variant(s, "pick", "nearest, layout")
+        parse_variant(s, "pick", "nearest, layout, objects")
     }
 }
 
@@ -166,6 +195,9 @@ pub struct RetrievalCheck {
     /// shows the hand reaching for is that far off).
     #[serde(default)]
     pub mean_offset_cm: f64,
+    /// (validation episode, the retrieved training episode), for every validation episode.
+    #[serde(default)]
+    pub retrieved: Vec<(u32, u32)>,
 }
 
 /// The mean distance in cm between the objects of the same name in two specs (x, y on the table).
@@ -195,6 +227,9 @@ pub struct IndexEntry {
     pub task: String,
     pub spec: serde_json::Value,
     pub embedding: Vec<f32>,
+    /// (`objects` pick) each of its objects' patch.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub objects: Vec<ObjectPatch>,
 }
 
 /// `index.json`.
@@ -225,6 +260,8 @@ pub struct Retrieval {
     pub similarity: f32,
     /// (`layout` pick) its layout similarity.
     pub layout: Option<f32>,
+    /// (`objects` pick) its objects' mean squared colour difference from the query's, per cell.
+    pub objects: Option<f32>,
     pub votes: Vec<(String, usize)>,
 }
 
@@ -336,11 +373,149 @@ impl KnnIndex {
                 .map(|(i, x)| (i, dot(x.embedding.get(v..).unwrap_or_default(), &e[v..])))
                 .fold((usize::MAX, f32::NEG_INFINITY), |best, c| if c.1 > best.1 { c } else { best });
             let similarity = sims.iter().find(|s| s.0 == entry).map_or(0.0, |s| s.1);
-            return Ok(Retrieval { entry, similarity, layout: Some(layout), votes });
+            return Ok(Retrieval { entry, similarity, layout: Some(layout), objects: None, votes });
         }
         let &(entry, similarity) = top.iter().find(|(i, _)| self.entries[*i].task == winner).unwrap_or(&top[0]);
-        Ok(Retrieval { entry, similarity, layout: None, votes })
+        Ok(Retrieval { entry, similarity, layout: None, objects: None, votes })
     }
+}
+
+impl KnnIndex {
+    /// Retrieves for a first frame at the VPM's size (packed RGB): embeds it, votes, and picks the
+    /// demonstration (`objects`: by the frame's colours where each candidate's objects stood).
+    pub fn retrieve(&self, vpm: &Vpm, frame: &[u8]) -> Result<Retrieval> {
+        let e = self.embedding.embed(vpm, frame)?;
+        let mut r = self.query(&e)?;
+        if self.embedding.pick == Pick::Objects {
+            let q = pick_grid(frame, vpm.cfg.width, vpm.cfg.height);
+            let winner = &self.entries[r.entry].task;
+            let (entry, score) = self
+                .entries
+                .iter()
+                .enumerate()
+                .filter(|(_, x)| &x.task == winner)
+                .map(|(i, x)| (i, objects_score(&x.objects, &q)))
+                .fold((usize::MAX, f32::INFINITY), |best, c| if c.1 < best.1 { c } else { best });
+            if entry != usize::MAX {
+                let v = self.embedding.vote_dims.min(e.len());
+                let x = &self.entries[entry].embedding;
+                r.similarity = x.iter().zip(&e[..v]).map(|(a, b)| a * b).sum();
+                r.entry = entry;
+                r.objects = Some(score);
+            }
+        }
+        Ok(r)
+    }
+}
+
+/// A packed RGB frame at `w`×`h` on the `objects` pick's grid: area-resized, then box-blurred.
+fn pick_grid(frame: &[u8], w: usize, h: usize) -> Vec<u8> {
+    let img = RgbImage { width: w as u32, height: h as u32, data: frame.to_vec() };
+    blur(&resize_area(&img, PICK_GRID[0], PICK_GRID[1]), PICK_GRID[0], PICK_GRID[1], PICK_BLUR)
+}
+
+/// A box blur of radius `r` (the window clipped at the edges).
+fn blur(img: &[u8], w: usize, h: usize, r: usize) -> Vec<u8> {
+    let mut out = vec![0u8; img.len()];
+    for y in 0..h {
+        for x in 0..w {
+            let (mut sum, mut n) = ([0u32; 3], 0u32);
+            for yy in y.saturating_sub(r)..(y + r + 1).min(h) {
+                for xx in x.saturating_sub(r)..(x + r + 1).min(w) {
+                    let i = 3 * (yy * w + xx);
+                    (0..3).for_each(|c| sum[c] += u32::from(img[i + c]));
+                    n += 1;
+                }
+            }
+            (0..3).for_each(|c| out[3 * (y * w + x) + c] = ((sum[c] + n / 2) / n) as u8);
+        }
+    }
+    out
+}
+
+/// The `objects` pick's distance of a query (on the pick grid) from an indexed episode: for each
+/// of its objects the mean squared colour difference per cell of its patch from the query's same
+/// cells, divided by the patch's contrast (about 0 where the query shows the object there, about 1
+/// where it shows none), averaged over the objects weighted by the inverse of their patch's size:
+/// a small object, which the gripper must meet more exactly, counts more than the large plate it
+/// is placed on. Infinite for an episode without patches.
+fn objects_score(objects: &[ObjectPatch], q: &[u8]) -> f32 {
+    let (mut sum, mut weights) = (0f32, 0f32);
+    for o in objects.iter().filter(|o| !o.cells.is_empty()) {
+        let w = 1.0 / o.cells.len() as f32;
+        sum += w * patch_score(o, q);
+        weights += w;
+    }
+    if weights == 0.0 {
+        return f32::INFINITY;
+    }
+    sum / weights
+}
+
+/// One object's term of [`objects_score`]: its patch's mean squared colour difference per cell
+/// from `q`'s same cells, over its contrast.
+fn patch_score(o: &ObjectPatch, q: &[u8]) -> f32 {
+    let sum: f32 = o
+        .cells
+        .iter()
+        .zip(o.rgb.chunks_exact(3))
+        .map(|(&c, rgb)| {
+            let i = 3 * usize::from(c);
+            (0..3).map(|k| (f32::from(q[i + k]) - f32::from(rgb[k])).powi(2)).sum::<f32>()
+        })
+        .sum();
+    sum / o.cells.len().max(1) as f32 / o.contrast.max(1.0)
+}
+
+/// The patches of an episode's objects: its first frame (`frame`, at `w`×`h`) against the same
+/// frame rendered without each object in turn (moved far off the table, out of the camera's
+/// view), on the pick grid; a cell is the object's where a channel changes by `PICK_MASK_MIN` or
+/// more, dilated by the blur's radius.
+fn object_patches(
+    task: &str,
+    spec: &serde_json::Value,
+    frame: &[u8],
+    (w, h): (usize, usize),
+    render: &mut RenderFirst<'_>,
+) -> Result<Vec<ObjectPatch>> {
+    let [gw, gh] = PICK_GRID;
+    let full_img = RgbImage { width: w as u32, height: h as u32, data: frame.to_vec() };
+    let full = resize_area(&full_img, gw, gh);
+    let blurred = blur(&full, gw, gh, PICK_BLUR);
+    let n = spec["objects"].as_array().map_or(0, Vec::len);
+    let mut out = Vec::new();
+    for i in 0..n {
+        let mut without = spec.clone();
+        let o = &mut without["objects"][i];
+        let name = o["name"].as_str().unwrap_or_default().to_string();
+        o["x"] = serde_json::json!(10.0);
+        o["y"] = serde_json::json!(10.0);
+        let img = render(task, &without).with_context(|| format!("cannot render it without its {name}"))?;
+        let img = RgbImage { width: w as u32, height: h as u32, data: resize_area(&img, w, h) };
+        let other = resize_area(&img, gw, gh);
+        let changed: Vec<bool> = full
+            .chunks_exact(3)
+            .zip(other.chunks_exact(3))
+            .map(|(a, b)| a.iter().zip(b).any(|(x, y)| x.abs_diff(*y) >= PICK_MASK_MIN))
+            .collect();
+        let mut cells = Vec::new();
+        for y in 0..gh {
+            for x in 0..gw {
+                let near = (y.saturating_sub(PICK_BLUR)..(y + PICK_BLUR + 1).min(gh))
+                    .any(|yy| (x.saturating_sub(PICK_BLUR)..(x + PICK_BLUR + 1).min(gw)).any(|xx| changed[yy * gw + xx]));
+                if near {
+                    cells.push((y * gw + x) as u16);
+                }
+            }
+        }
+        let rgb: Vec<u8> =
+            cells.iter().flat_map(|&c| blurred[3 * usize::from(c)..3 * usize::from(c) + 3].to_vec()).collect();
+        let bare = blur(&other, gw, gh, PICK_BLUR);
+        let contrast =
+            patch_score(&ObjectPatch { name: String::new(), cells: cells.clone(), rgb: rgb.clone(), contrast: 1.0 }, &bare);
+        out.push(ObjectPatch { name, cells, rgb, contrast });
+    }
+    Ok(out)
 }
 
 /// Renders an episode's first robot image from its task and spec, with the harness's camera: the
@@ -396,11 +571,14 @@ pub fn build_index(
     embedding: Embedding,
     thumb: [usize; 2],
     pick: Pick,
-    render: Option<&mut RenderFirst<'_>>,
+    mut render: Option<&mut RenderFirst<'_>>,
     progress: bool,
 ) -> Result<KnnIndex> {
-    if pick == Pick::Layout && embedding != Embedding::Colours {
-        bail!("--pick layout: only with --embedding colours (whose vote reads the colours and leaves the layout to pick with)");
+    if pick != Pick::Nearest && embedding != Embedding::Colours {
+        bail!("--pick {pick}: only with --embedding colours (whose vote reads the colours and leaves the layout to pick with)");
+    }
+    if pick == Pick::Objects && render.is_none() {
+        bail!("--pick objects: the first frames must be rendered (each object's patch is found by rendering without it)");
     }
     if thumb[0] == 0 || thumb[1] == 0 || thumb[0] > vpm.cfg.width || thumb[1] > vpm.cfg.height {
         bail!(
@@ -413,7 +591,24 @@ pub fn build_index(
     }
     let rendered = render.is_some();
     let set = FrameSet::load(dataset, vpm.cfg.width, vpm.cfg.height, progress)?;
-    let eps = first_frames(vpm, &set, render, progress)?;
+    let eps = first_frames(vpm, &set, render.as_mut().map(|r| &mut **r as &mut RenderFirst<'_>), progress)?;
+    let mut patches = Vec::new();
+    if let (Pick::Objects, Some(r)) = (pick, render.as_mut()) {
+        let bar = if progress {
+            indicatif::ProgressBar::new(eps.len() as u64).with_message("rendering without each object")
+        } else {
+            indicatif::ProgressBar::hidden()
+        };
+        for (episode, task, spec, frame) in &eps {
+            let size = (vpm.cfg.width, vpm.cfg.height);
+            patches.push(
+                object_patches(task, spec, frame, size, &mut **r)
+                    .with_context(|| format!("{}: episode {episode}", dataset.display()))?,
+            );
+            bar.inc(1);
+        }
+        bar.finish_and_clear();
+    }
     let raw: Vec<(Vec<f32>, Vec<f32>)> =
         eps.iter().map(|e| parts(vpm, &e.3, thumb, embedding)).collect::<Result<_>>()?;
     let vote_dims = if embedding == Embedding::Colours { COLOUR_BINS.pow(3) } else { 0 };
@@ -428,8 +623,10 @@ pub fn build_index(
         spec.center = sum.into_iter().map(|s| (s / n) as f32).collect();
     }
     let mut entries = Vec::new();
+    let mut patches = patches.into_iter();
     for ((episode, task, spec_json, _), (a, b)) in eps.into_iter().zip(raw) {
-        entries.push(IndexEntry { episode, task, spec: spec_json, embedding: spec.finish(a, b)? });
+        let objects = patches.next().unwrap_or_default();
+        entries.push(IndexEntry { episode, task, spec: spec_json, embedding: spec.finish(a, b)?, objects });
     }
     Ok(KnnIndex {
         vpm_hash: vpm_hash.into(),
@@ -472,10 +669,12 @@ impl KnnIndex {
             per_task: Vec::new(),
             wrong: Vec::new(),
             mean_offset_cm: 0.0,
+            retrieved: Vec::new(),
         };
         let mut offsets = Vec::new();
         for (episode, task, spec, frame) in eps {
-            let r = self.query(&self.embedding.embed(vpm, &frame)?)?;
+            let r = self.retrieve(vpm, &frame)?;
+            c.retrieved.push((episode, self.entries[r.entry].episode));
             let got = &self.entries[r.entry].task;
             let ok = *got == task;
             c.correct += usize::from(ok);
@@ -552,7 +751,7 @@ impl Policy for KnnPolicy {
         let fail = |e: anyhow::Error| PolicyError::Failed { policy: "h2r-knn".into(), message: format!("{e:#}") };
         let vpm = self.inner.vpm().ok_or_else(|| fail(anyhow::anyhow!("no VPM to retrieve with")))?;
         let frame = resize_area(first_frame, vpm.cfg.width, vpm.cfg.height);
-        let r = self.index.embedding.embed(vpm, &frame).and_then(|e| self.index.query(&e)).map_err(fail)?;
+        let r = self.index.retrieve(vpm, &frame).map_err(fail)?;
         let entry = &self.index.entries[r.entry];
         let req = DemoRequest { task: entry.task.clone(), spec_json: entry.spec.to_string() };
         self.last = Some(r);
@@ -578,7 +777,8 @@ impl Policy for KnnPolicy {
             self.noted = true;
             let e = &self.index.entries[r.entry];
             let votes: Vec<String> = r.votes.iter().map(|(task, n)| format!("{task} ×{n}")).collect();
-            let layout = r.layout.map(|l| format!(", layout similarity {l:.4}")).unwrap_or_default();
+            let layout = r.layout.map(|l| format!(", layout similarity {l:.4}")).unwrap_or_default()
+                + &r.objects.map(|d| format!(", objects' colour distance {d:.1}")).unwrap_or_default();
             t.notes.push(format!(
                 "retrieved training episode {} ({}), similarity {:.4}{layout}; votes {}",
                 e.episode,
@@ -709,6 +909,7 @@ mod tests {
             task: task.into(),
             spec: serde_json::Value::Null,
             embedding: e,
+            objects: Vec::new(),
         };
         let index = KnnIndex {
             vpm_hash: String::new(),
@@ -728,5 +929,35 @@ mod tests {
         assert_eq!((r.entry, r.votes[0].clone()), (1, ("b".to_string(), 2)));
         assert_eq!("centered".parse::<Embedding>(), Ok(Embedding::Centered));
         assert!("cosine".parse::<Embedding>().unwrap_err().contains("known: raw, centered"));
+    }
+
+    #[test]
+    fn the_objects_pick_scores_where_each_object_stood_small_ones_most() {
+        let [w, h] = PICK_GRID;
+        let grey = vec![100u8; w * h * 3];
+        // A patch of colour c over grey: its contrast is what a grey query scores before division.
+        let patch = |cells: Vec<u16>, c: u8| ObjectPatch {
+            name: "o".into(),
+            rgb: cells.iter().flat_map(|_| [c, c, c]).collect(),
+            contrast: 3.0 * (f32::from(c) - 100.0).powi(2),
+            cells,
+        };
+        let (small, large) = (patch(vec![0, 1], 200), patch((100..140).collect(), 30));
+        let mut q = grey.clone();
+        q[..6].fill(200);
+        assert!(patch_score(&small, &q) < 1e-6, "the query shows the small object where it stood");
+        assert!((patch_score(&large, &q) - 1.0).abs() < 1e-4, "and nothing where the large one stood");
+        // Weighted by the inverse of their patches' sizes: (0 / 2 + 1 / 40) / (1 / 2 + 1 / 40).
+        let both = objects_score(&[small.clone(), large.clone()], &q);
+        assert!((both - 1.0 / 21.0).abs() < 1e-4, "{both}");
+        // The other way round: the large object shown, the small one not, scores far worse.
+        let mut q2 = grey.clone();
+        (100..140).for_each(|c| q2[3 * c..3 * c + 3].fill(30));
+        assert!(objects_score(&[small, large], &q2) > 0.9);
+        assert!(objects_score(&[], &q).is_infinite(), "an episode without patches is never picked");
+        // The blur keeps a flat picture as it is and spreads a point over its radius.
+        assert_eq!(blur(&grey, w, h, PICK_BLUR), grey);
+        let b = blur(&q, w, h, 1);
+        assert!(b[0] > 100 && b[3 * 2] > 100 && b[3 * 3] == 100, "{:?}", &b[..12]);
     }
 }
