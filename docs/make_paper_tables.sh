@@ -43,6 +43,9 @@ methods=(
   "h2r h2r_15k_ctl assets/checkpoints/h2r_cpu_15k"
   # ... and as `h2r-knn`, through its own index (built from ctl_train_s100).
   "h2r-knn h2r_knn_15k_ctl assets/checkpoints/h2r_cpu_15k"
+  # VPP's decoder trained on for 2,500 more steps (`--init`) on ctl_train_s100: 5,000 in all, the
+  # budget of h2r_cpu_long.
+  "vpp vpp_5k_ctl assets/checkpoints/vpp_cpu_5k"
 )
 dirs=()
 # The ceiling, scored under the arm controller's fix (52ad868) like the learned lines after it.

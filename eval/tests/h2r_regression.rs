@@ -1,6 +1,7 @@
 //! The CI success-rate regression tests of committed checkpoints: Human2Robot's best decoder
 //! (`assets/checkpoints/h2r_cpu_15k`, 15,000 steps, trained on data made under the arm controller's
-//! fix) and the Diffusion Policy baseline's (`assets/checkpoints/dp_cpu`),
+//! fix), the VPP baseline's (`assets/checkpoints/vpp_cpu_5k`, 5,000 steps: 15 of its 20 episodes
+//! succeed) and the Diffusion Policy baseline's (`assets/checkpoints/dp_cpu`),
 //! 10 episodes each of two seen tasks (seed 0; push & pull tasks, where each scores best), judged by
 //! `h2r gate` against the checkpoint's committed outcomes:
 //!
@@ -142,6 +143,13 @@ fn the_committed_checkpoint_repeats_its_committed_outcomes() {
 fn the_committed_diffusion_policy_repeats_its_committed_outcomes() {
     // DP's two best tasks on the committed basic set (push_plate 35 %, push_box 5 %).
     repeats_its_outcomes("dp", "dp_cpu", &["push_plate", "push_box"]);
+}
+
+#[test]
+fn the_committed_vpp_repeats_its_committed_outcomes() {
+    // VPP's decoder at 5,000 steps, on the instruction (a held-out paraphrase) and no human video:
+    // 15 of these 20 episodes (push_box 5, pull_plate 10), the baseline above 50 % on its set.
+    repeats_its_outcomes("vpp", "vpp_cpu_5k", &TASKS);
 }
 
 #[test]
