@@ -501,8 +501,9 @@ fn object_patches(
         let mut cells = Vec::new();
         for y in 0..gh {
             for x in 0..gw {
-                let near = (y.saturating_sub(PICK_BLUR)..(y + PICK_BLUR + 1).min(gh))
-                    .any(|yy| (x.saturating_sub(PICK_BLUR)..(x + PICK_BLUR + 1).min(gw)).any(|xx| changed[yy * gw + xx]));
+                let near = (y.saturating_sub(PICK_BLUR)..(y + PICK_BLUR + 1).min(gh)).any(|yy| {
+                    (x.saturating_sub(PICK_BLUR)..(x + PICK_BLUR + 1).min(gw)).any(|xx| changed[yy * gw + xx])
+                });
                 if near {
                     cells.push((y * gw + x) as u16);
                 }
@@ -511,8 +512,10 @@ fn object_patches(
         let rgb: Vec<u8> =
             cells.iter().flat_map(|&c| blurred[3 * usize::from(c)..3 * usize::from(c) + 3].to_vec()).collect();
         let bare = blur(&other, gw, gh, PICK_BLUR);
-        let contrast =
-            patch_score(&ObjectPatch { name: String::new(), cells: cells.clone(), rgb: rgb.clone(), contrast: 1.0 }, &bare);
+        let contrast = patch_score(
+            &ObjectPatch { name: String::new(), cells: cells.clone(), rgb: rgb.clone(), contrast: 1.0 },
+            &bare,
+        );
         out.push(ObjectPatch { name, cells, rgb, contrast });
     }
     Ok(out)
@@ -578,7 +581,9 @@ pub fn build_index(
         bail!("--pick {pick}: only with --embedding colours (whose vote reads the colours and leaves the layout to pick with)");
     }
     if pick == Pick::Objects && render.is_none() {
-        bail!("--pick objects: the first frames must be rendered (each object's patch is found by rendering without it)");
+        bail!(
+            "--pick objects: the first frames must be rendered (each object's patch is found by rendering without it)"
+        );
     }
     if thumb[0] == 0 || thumb[1] == 0 || thumb[0] > vpm.cfg.width || thumb[1] > vpm.cfg.height {
         bail!(
