@@ -212,14 +212,17 @@ fn a_resumed_decoder_run_equals_the_uninterrupted_one_and_its_export_acts() {
         .args(["train", "index", "--checkpoint", s(&a.join("export")), "--dataset", s(tr), "--pick", "layout"])
         .output()
         .unwrap());
-    let k3 = tmp.path().join("k3");
-    ok(&h2r()
-        .args(["eval", "--task", "push_box", "--episodes", "2", "--seed", "920", "--policy", "h2r-knn"])
-        .args(["--checkpoint", s(&a.join("export")), "--out", s(&k3)])
-        .output()
-        .unwrap());
-    for line in read(&k3.join("episodes.jsonl")).lines() {
-        let e: serde_json::Value = serde_json::from_str(line).unwrap();
+    // Scores h2r-knn on two training scenes (seed 920) into `out`; the episodes' lines.
+    let on_training_scenes = |out: &str| -> Vec<serde_json::Value> {
+        let dir = tmp.path().join(out);
+        ok(&h2r()
+            .args(["eval", "--task", "push_box", "--episodes", "2", "--seed", "920", "--policy", "h2r-knn"])
+            .args(["--checkpoint", s(&a.join("export")), "--out", s(&dir)])
+            .output()
+            .unwrap());
+        read(&dir.join("episodes.jsonl")).lines().map(|l| serde_json::from_str(l).unwrap()).collect()
+    };
+    for e in on_training_scenes("k3") {
         assert_eq!(e["retrieved"]["task"], "push_box");
         assert_eq!(e["retrieved"]["spec"], e["spec"], "another training episode was retrieved for its own scene");
     }
@@ -249,14 +252,7 @@ fn a_resumed_decoder_run_equals_the_uninterrupted_one_and_its_export_acts() {
         assert_eq!(o[0]["rgb"].as_array().unwrap().len(), 3 * cells);
         assert!(o[0]["contrast"].as_f64().unwrap() > 100.0, "the box differs from the table under it");
     }
-    let k4 = tmp.path().join("k4");
-    ok(&h2r()
-        .args(["eval", "--task", "push_box", "--episodes", "2", "--seed", "920", "--policy", "h2r-knn"])
-        .args(["--checkpoint", s(&a.join("export")), "--out", s(&k4)])
-        .output()
-        .unwrap());
-    for line in read(&k4.join("episodes.jsonl")).lines() {
-        let e: serde_json::Value = serde_json::from_str(line).unwrap();
+    for e in on_training_scenes("k4") {
         assert_eq!(e["retrieved"]["spec"], e["spec"], "the objects pick retrieved another episode for its own scene");
     }
 }
