@@ -423,6 +423,14 @@ struct DpCli {
     /// and scoring loads it again. None can be downloaded here: without it the encoder is trained.
     #[arg(long, value_name = "DIR")]
     clip_text: Option<PathBuf>,
+    /// Start from a trained policy's weights (its export folder, e.g. assets/checkpoints/dp_cpu)
+    /// instead of the seed's initialisation: a fresh optimiser, warm-up and schedule over --steps
+    /// more steps. It must share this run's model, preset, widths and skill encoder; the run keeps
+    /// its action normalisation and target scale rather than fitting this dataset's, so it may
+    /// continue on other data of the same tasks. Recorded in config.toml and meta.json by path,
+    /// hash and steps.
+    #[arg(long, value_name = "DIR")]
+    init: Option<PathBuf>,
     /// Stop after this many steps, as an interrupted run would (for trying --resume).
     #[arg(long, hide = true)]
     stop_after: Option<usize>,
@@ -1388,6 +1396,7 @@ fn train_dp(c: DpCli, skills: Option<PathBuf>) -> anyhow::Result<()> {
         skills,
         unet_widths: c.unet_widths,
         clip_text: c.clip_text,
+        init: c.init,
     };
     let mut hook = |run: &std::path::Path| h2r_eval::train_cmd::draw_loss_curve(run);
     let s = h2r_train::dp::train_dp(&args, &mut hook)?;

@@ -915,6 +915,68 @@ fn a_decoder_run_started_from_a_trained_one_continues_from_its_weights() {
 }
 
 #[test]
+fn a_dp_run_started_from_a_trained_one_continues_from_its_weights_and_scale() {
+    let (_, tr, va, vpm) = setup();
+    let tmp = tempfile::tempdir().unwrap();
+    let dp = |out: &Path, data: [&Path; 2], extra: &[&str]| {
+        h2r()
+            .args(["train", "dp", "--preset", "tiny", "--dataset", s(data[0]), "--validation", s(data[1])])
+            .args(["--out", s(out)])
+            .args(extra)
+            .output()
+            .unwrap()
+    };
+    let (a, fresh, cont) = (tmp.path().join("a"), tmp.path().join("fresh"), tmp.path().join("cont"));
+    ok(&dp(&a, [tr, va], &[]));
+    // Both under another seed than the start's, so that only loaded weights can be near its own.
+    ok(&dp(&fresh, [tr, va], &["--steps", "4", "--seed", "6"]));
+    let start_dir = a.join("export");
+    let init = ["--init", s(&start_dir)];
+    ok(&dp(&cont, [tr, va], &[&init[..], &["--steps", "4", "--seed", "6"][..]].concat()));
+    // Recorded by path, hash and the start's steps, in the config and the export's meta.
+    let cfg = read_to(&cont.join("config.toml"));
+    assert!(cfg.contains("[init]"), "{cfg}");
+    let meta: serde_json::Value = serde_json::from_str(&read_to(&cont.join("export/meta.json"))).unwrap();
+    assert_eq!(meta["init"]["hash"].as_str().unwrap().len(), 16);
+    let start: serde_json::Value = serde_json::from_str(&read_to(&a.join("export/meta.json"))).unwrap();
+    assert_eq!(meta["init"]["steps"], start["step"]);
+    // Its weights are the start's moved by four steps: nearer the start's than a fresh run's are.
+    let weights = |d: &Path| {
+        candle_core::safetensors::load(d.join("export/model.safetensors"), &candle_core::Device::Cpu).unwrap()
+    };
+    let dist = |x: &Path, y: &Path| {
+        let (wx, wy) = (weights(x), weights(y));
+        assert_eq!(wx.len(), wy.len());
+        wx.iter()
+            .map(|(k, v)| {
+                let f = |t: &candle_core::Tensor| t.to_dtype(candle_core::DType::F32).unwrap();
+                let d = (f(v) - f(&wy[k])).unwrap();
+                f64::from(d.sqr().unwrap().sum_all().unwrap().to_scalar::<f32>().unwrap())
+            })
+            .sum::<f64>()
+    };
+    let (near, far) = (dist(&cont, &a), dist(&fresh, &a));
+    assert!(near < 0.1 * far, "continued {near} vs fresh {far}");
+    // A start trained on another dataset is continued in its own action normalisation and target
+    // scale (not this dataset's).
+    let other = tmp.path().join("other");
+    ok(&dp(&other, [va, tr], &["--steps", "2"]));
+    let fitted = |d: &Path| {
+        let c: toml::Value = toml::from_str(&read_to(&d.join("config.toml"))).unwrap();
+        (c["actions"].clone(), c["target_scale"].clone())
+    };
+    assert_ne!(fitted(&other.join("export")), fitted(&a.join("export")), "the two datasets' fits");
+    let x1 = tmp.path().join("x1");
+    ok(&dp(&x1, [tr, va], &["--init", s(&other.join("export")), "--steps", "2"]));
+    assert_eq!(fitted(&x1.join("export")), fitted(&other.join("export")));
+    // Another network, or a folder that is no policy, is refused by flag.
+    let e = fails(&dp(&tmp.path().join("x2"), [tr, va], &[&init[..], &["--unet-widths", "8,16"][..]].concat()));
+    assert!(e.contains("--init") && e.contains("`dp` differs"), "{e}");
+    let e = fails(&dp(&tmp.path().join("x3"), [tr, va], &["--init", s(vpm)]));
+    assert!(e.contains("--init"), "{e}");
+}
+
+#[test]
 fn bad_decoder_inputs_get_one_clear_error() {
     let tmp = tempfile::tempdir().unwrap();
     let a = tmp.path().join("a");

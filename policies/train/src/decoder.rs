@@ -1021,6 +1021,12 @@ fn check_init(dir: &Path, old: &DecoderRunConfig, cfg: &DecoderRunConfig) -> Res
             dir.display()
         );
     }
+    init_ref(dir)
+}
+
+/// The [`InitRef`] of a trained model's folder `dir` given by `--init`: its path, the hash of its
+/// weights and its `meta.json` step count.
+pub(crate) fn init_ref(dir: &Path) -> Result<InitRef> {
     let meta_path = dir.join("meta.json");
     let meta: serde_json::Value = std::fs::read_to_string(&meta_path)
         .ok()

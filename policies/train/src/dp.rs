@@ -37,7 +37,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::actions::{self, ActionNorm, ACTION_DIM};
 use crate::checkpoint::{self, TrainState};
-use crate::decoder::vector_rows;
+use crate::decoder::{vector_rows, InitRef};
 use crate::frames::{to_tensor, FrameSet};
 use crate::provenance::{check_dataset, committed_scenes};
 use crate::texts::{episode_task, TextPool};
@@ -138,6 +138,10 @@ pub struct DpRunConfig {
     pub skills: Option<SkillsRef>,
     pub dp: DpConfig,
     pub train: DpTrainConfig,
+    /// The trained policy this run started from (`--init`), by its folder and weights' hash, with
+    /// the steps it had been trained for; absent for a start from the seed.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub init: Option<InitRef>,
 }
 
 /// The skill encoder (`h2r train skills`) an XSkill policy reads: its folder, the FNV-1a of its
@@ -232,6 +236,9 @@ pub struct DpArgs {
     /// Published CLIP weights for the instruction (`--clip-text`, [`h2r_models::clip`]): frozen,
     /// in place of the text encoder trained here; recorded in the run config by path and hash.
     pub clip_text: Option<PathBuf>,
+    /// Start from a trained policy's weights (`--init`, its export folder) with a fresh optimiser
+    /// and schedule; the run keeps that policy's action normalisation and target scale.
+    pub init: Option<PathBuf>,
 }
 
 /// One split in memory: per episode its frames, encoded states and targets, task name.
@@ -514,8 +521,28 @@ pub fn train_dp(args: &DpArgs, on_checkpoint: OnCheckpoint) -> Result<TrainSumma
         );
     }
     let rows = vector_rows(&args.dataset)?;
-    let norm = ActionNorm::fit(rows.iter().flat_map(|(_, a)| a.iter().map(Vec::as_slice)));
+    let mut norm = ActionNorm::fit(rows.iter().flat_map(|(_, a)| a.iter().map(Vec::as_slice)));
     drop(rows);
+    // The policy `--init` names, loaded once (which also checks that its weights fit its config).
+    // A continued run keeps its start's action space: its targets are encoded and scaled as the
+    // start was trained, not re-fitted to this dataset.
+    let start = match &args.init {
+        Some(dir) => Some(load_dp(dir).with_context(|| format!("--init {}", dir.display()))?.2),
+        None => None,
+    };
+    if let (Some(dir), Some(old)) = (&args.init, &start) {
+        if old.actions != norm {
+            log::warn!(
+                "--init {}: keeps its action normalisation (mean {:?}, std {:?}); this dataset's own would be mean {:?}, std {:?}",
+                dir.display(),
+                old.actions.mean,
+                old.actions.std,
+                norm.mean,
+                norm.std
+            );
+            norm = old.actions.clone();
+        }
+    }
     let mut train_split = load_split(&args.dataset, train_frames, &norm, train.start_stride)?;
     let mut val_split = load_split(&args.validation, val_frames, &norm, train.start_stride)?;
     if let Some((enc, scfg, r)) = &skills {
@@ -537,8 +564,11 @@ pub fn train_dp(args: &DpArgs, on_checkpoint: OnCheckpoint) -> Result<TrainSumma
         train_split.skills = Some(split_skills(&train_split, enc, scfg, n, train.start_stride, SnapFrom::Robot)?);
         val_split.skills = Some(split_skills(&val_split, enc, scfg, n, train.start_stride, SnapFrom::Human)?);
     }
-    let target_scale = TargetScale::fit(train_split.actions.iter().flatten());
-    let cfg = DpRunConfig {
+    let target_scale = match &start {
+        Some(old) => old.target_scale.clone(),
+        None => TargetScale::fit(train_split.actions.iter().flatten()),
+    };
+    let mut cfg = DpRunConfig {
         model: model.into(),
         preset: args.preset.clone(),
         width,
@@ -550,7 +580,11 @@ pub fn train_dp(args: &DpArgs, on_checkpoint: OnCheckpoint) -> Result<TrainSumma
         skills: skills.as_ref().map(|s| s.2.clone()),
         dp: dp_cfg,
         train,
+        init: None,
     };
+    if let (Some(dir), Some(old)) = (&args.init, &start) {
+        cfg.init = Some(check_init(dir, old, &cfg)?);
+    }
     if train_split.index.is_empty() || val_split.index.is_empty() {
         bail!("no samples: the datasets are empty");
     }
@@ -597,6 +631,19 @@ pub fn train_dp(args: &DpArgs, on_checkpoint: OnCheckpoint) -> Result<TrainSumma
             ..Default::default()
         },
     )?;
+    if let Some(dir) = args.init.as_ref().filter(|_| resume_from.is_none()) {
+        // A fresh start from the trained policy (a resumed run's checkpoint overwrites it below).
+        let w = weights_file(dir);
+        params.load(&w).with_context(|| format!("--init {}: cannot load {}", dir.display(), w.display()))?;
+    }
+    // With --init the batches and the diffusion noise are drawn afresh (keyed by the start's
+    // hash): the same seed would otherwise replay the start's own draws step for step.
+    let step_key = |s: usize| -> Rng {
+        match cfg.init.as_ref().map(|i| i.hash.as_str()) {
+            None => Rng::derive(cfg.train.seed, &["dp", &s.to_string()]),
+            Some(h) => Rng::derive(cfg.train.seed, &["dp", h, &s.to_string()]),
+        }
+    };
     let mut state = TrainState { step: 0, seed: cfg.train.seed, data_cursor: 0, best_val: None };
     if let Some(dir) = &resume_from {
         let (o, s) = checkpoint::load(dir, &params)?;
@@ -629,6 +676,7 @@ pub fn train_dp(args: &DpArgs, on_checkpoint: OnCheckpoint) -> Result<TrainSumma
             "validation": dataset_meta(&val_prov, &val_split.frames),
             "samples": {"train": train_split.index.len(), "validation": val_split.index.len(), "sampled": sampled.len()},
             "texts": "canonical instruction and assets/instructions.toml `train` paraphrases",
+            "init": cfg.init,
             "commit": args.commit,
             "parameters": params.count(),
             "threads": rayon::current_num_threads(),
@@ -645,7 +693,7 @@ pub fn train_dp(args: &DpArgs, on_checkpoint: OnCheckpoint) -> Result<TrainSumma
         let s = state.step;
         let lr = warmup_cosine(s, cfg.train.lr, cfg.train.warmup, cfg.train.steps, cfg.train.min_lr_ratio);
         opt.set_learning_rate(lr);
-        let mut rng = Rng::derive(cfg.train.seed, &["dp", &s.to_string()]);
+        let mut rng = step_key(s);
         let picks: Vec<(usize, usize)> = (0..cfg.train.batch)
             .map(|_| train_split.index[rng.below(train_split.index.len() as u64) as usize])
             .collect();
@@ -709,6 +757,30 @@ pub fn train_dp(args: &DpArgs, on_checkpoint: OnCheckpoint) -> Result<TrainSumma
     log_file.flush()?;
     let m = meta(&state, started.elapsed().as_secs_f64(), &errors);
     checkpoint::finish(&args.out, &params, &state, cfg.train.steps, last_loss, |_| false, m, started)
+}
+
+/// `--init DIR`: the trained policy a run starts from (its config `old`), checked against the
+/// run's own settings (the same model, networks, frames and skill encoder; the action
+/// normalisation and target scale the run has taken from it; its training settings may differ).
+fn check_init(dir: &Path, old: &DpRunConfig, cfg: &DpRunConfig) -> Result<InitRef> {
+    let differs = [
+        ("model", old.model != cfg.model),
+        ("preset", old.preset != cfg.preset),
+        ("dp", old.dp != cfg.dp),
+        ("skills", old.skills != cfg.skills),
+        (
+            "width",
+            (old.width, old.height, old.crop_width, old.crop_height)
+                != (cfg.width, cfg.height, cfg.crop_width, cfg.crop_height),
+        ),
+    ];
+    if let Some((field, _)) = differs.iter().find(|(_, d)| *d) {
+        bail!(
+            "--init {}: its `{field}` differs from this run's; start from a policy of the same settings",
+            dir.display()
+        );
+    }
+    crate::decoder::init_ref(dir)
 }
 
 /// A trained DP (or XSkill policy, with its skill predictor) from its export (or checkpoint)
