@@ -46,6 +46,9 @@ methods=(
   # VPP's decoder trained on for 2,500 more steps (`--init`) on ctl_train_s100: 5,000 in all, the
   # budget of h2r_cpu_long.
   "vpp vpp_5k_ctl assets/checkpoints/vpp_cpu_5k"
+  # DP and XSkill trained on the same way (2,500 more steps with `--init` on ctl_train_s100).
+  "dp dp_5k_ctl assets/checkpoints/dp_cpu_5k"
+  "xskill xskill_5k_ctl assets/checkpoints/xskill_cpu_5k"
 )
 dirs=()
 # The ceiling, scored under the arm controller's fix (52ad868) like the learned lines after it.
