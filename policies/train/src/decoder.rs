@@ -722,17 +722,7 @@ pub fn train_decoder(args: &DecoderArgs, on_checkpoint: crate::vpm::OnCheckpoint
     if let (Some(dir), Some(old)) = (&args.init, &start) {
         // A continued run keeps its start's action space: the decoder's outputs are standardised
         // by the normalisation it was trained with, not re-fitted to this dataset.
-        if old.actions != norm {
-            log::warn!(
-                "--init {}: keeps its action normalisation (mean {:?}, std {:?}); this dataset's own would be mean {:?}, std {:?}",
-                dir.display(),
-                old.actions.mean,
-                old.actions.std,
-                norm.mean,
-                norm.std
-            );
-            norm = old.actions.clone();
-        }
+        norm = init_norm(dir, &old.actions, norm);
     }
     let mut cfg = DecoderRunConfig {
         model: "decoder".into(),
@@ -1022,6 +1012,22 @@ fn check_init(dir: &Path, old: &DecoderRunConfig, cfg: &DecoderRunConfig) -> Res
         );
     }
     init_ref(dir)
+}
+
+/// The action normalisation of a run started (`--init DIR`) from a model trained with `old`:
+/// `old` itself, with a warning when this dataset's own (`fitted`) differs.
+pub(crate) fn init_norm(dir: &Path, old: &ActionNorm, fitted: ActionNorm) -> ActionNorm {
+    if *old != fitted {
+        log::warn!(
+            "--init {}: keeps its action normalisation (mean {:?}, std {:?}); this dataset's own would be mean {:?}, std {:?}",
+            dir.display(),
+            old.mean,
+            old.std,
+            fitted.mean,
+            fitted.std
+        );
+    }
+    old.clone()
 }
 
 /// The [`InitRef`] of a trained model's folder `dir` given by `--init`: its path, the hash of its

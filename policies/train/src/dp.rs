@@ -531,17 +531,7 @@ pub fn train_dp(args: &DpArgs, on_checkpoint: OnCheckpoint) -> Result<TrainSumma
         None => None,
     };
     if let (Some(dir), Some(old)) = (&args.init, &start) {
-        if old.actions != norm {
-            log::warn!(
-                "--init {}: keeps its action normalisation (mean {:?}, std {:?}); this dataset's own would be mean {:?}, std {:?}",
-                dir.display(),
-                old.actions.mean,
-                old.actions.std,
-                norm.mean,
-                norm.std
-            );
-            norm = old.actions.clone();
-        }
+        norm = crate::decoder::init_norm(dir, &old.actions, norm);
     }
     let mut train_split = load_split(&args.dataset, train_frames, &norm, train.start_stride)?;
     let mut val_split = load_split(&args.validation, val_frames, &norm, train.start_stride)?;
