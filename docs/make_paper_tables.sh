@@ -49,6 +49,8 @@ methods=(
   # DP and XSkill trained on the same way (2,500 more steps with `--init` on ctl_train_s100).
   "dp dp_5k_ctl assets/checkpoints/dp_cpu_5k"
   "xskill xskill_5k_ctl assets/checkpoints/xskill_cpu_5k"
+  # VPP's decoder trained on for 2,500 more (`--init` from vpp_cpu_5k): 7,500 in all.
+  "vpp vpp_7k5_ctl assets/checkpoints/vpp_cpu_7k5"
 )
 dirs=()
 # The ceiling, scored under the arm controller's fix (52ad868) like the learned lines after it.
@@ -75,3 +77,17 @@ scripts/h2r report "${dirs[@]}" runs/ctl_retarget_basic runs/ctl_retarget_genera
 for d in "${dirs[@]}" runs/ctl_retarget_basic runs/ctl_retarget_generalization; do
   cp "$d/results.json" "$out/results-$(basename "$d").json"
 done
+
+# The same two tables with each method's longest-trained line in its place (the agreement reads
+# each method's first run; every run is one of the above, so nothing is scored again).
+longest=(dp_5k_ctl xskill_5k_ctl vpp_7k5_ctl ad_human h2r_no_pretrain h2r_knn_15k_ctl h2r_15k_ctl)
+ldirs=()
+for p in "${longest[@]}"; do
+  for suite in basic generalization; do
+    if [ -f "runs/${p}_$suite/results.json" ]; then ldirs+=("runs/${p}_$suite"); fi
+  done
+done
+rm -rf "$out/longest_trained"
+mkdir -p "$out/longest_trained"
+scripts/h2r report "${ldirs[@]}" runs/ctl_retarget_basic runs/ctl_retarget_generalization \
+  --out "$out/longest_trained"
