@@ -1005,13 +1005,7 @@ fn check_init(dir: &Path, old: &DecoderRunConfig, cfg: &DecoderRunConfig) -> Res
         ("human_encoder", old.human_encoder != cfg.human_encoder),
         ("preset", old.preset != cfg.preset),
     ];
-    if let Some((field, _)) = differs.iter().find(|(_, d)| *d) {
-        bail!(
-            "--init {}: its `{field}` differs from this run's; start from a decoder of the same settings",
-            dir.display()
-        );
-    }
-    init_ref(dir)
+    init_ref(dir, &differs, "decoder")
 }
 
 /// The action normalisation of a run started (`--init DIR`) from a model trained with `old`:
@@ -1030,9 +1024,16 @@ pub(crate) fn init_norm(dir: &Path, old: &ActionNorm, fitted: ActionNorm) -> Act
     old.clone()
 }
 
-/// The [`InitRef`] of a trained model's folder `dir` given by `--init`: its path, the hash of its
-/// weights and its `meta.json` step count.
-pub(crate) fn init_ref(dir: &Path) -> Result<InitRef> {
+/// The [`InitRef`] of a trained model's folder `dir` given by `--init` (a `what`): its path, the
+/// hash of its weights and its `meta.json` step count; refused, naming the first, if any of the
+/// settings `differs` lists (name, whether the start's differs from this run's) is set.
+pub(crate) fn init_ref(dir: &Path, differs: &[(&str, bool)], what: &str) -> Result<InitRef> {
+    if let Some((field, _)) = differs.iter().find(|(_, d)| *d) {
+        bail!(
+            "--init {}: its `{field}` differs from this run's; start from a {what} of the same settings",
+            dir.display()
+        );
+    }
     let meta_path = dir.join("meta.json");
     let meta: serde_json::Value = std::fs::read_to_string(&meta_path)
         .ok()

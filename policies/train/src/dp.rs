@@ -764,13 +764,7 @@ fn check_init(dir: &Path, old: &DpRunConfig, cfg: &DpRunConfig) -> Result<InitRe
                 != (cfg.width, cfg.height, cfg.crop_width, cfg.crop_height),
         ),
     ];
-    if let Some((field, _)) = differs.iter().find(|(_, d)| *d) {
-        bail!(
-            "--init {}: its `{field}` differs from this run's; start from a policy of the same settings",
-            dir.display()
-        );
-    }
-    crate::decoder::init_ref(dir)
+    crate::decoder::init_ref(dir, &differs, "policy")
 }
 
 /// A trained DP (or XSkill policy, with its skill predictor) from its export (or checkpoint)
