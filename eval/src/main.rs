@@ -1307,6 +1307,10 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                     r.video_step_ms, r.video_batch, r.clip_frames
                 );
                 println!("  features    {:8.1} ms  (one clip, batch 1)", r.features_ms);
+                println!(
+                    "    reference {:6.1} ms, behavior {:6.1} ms, ST-UNet {:6.1} ms",
+                    r.reference_ms, r.behavior_ms, r.unet_ms
+                );
             }
             Ok(())
         }

@@ -26,6 +26,11 @@ pub struct VpmBench {
     /// S-UNet on the reference frame, behavior extractors on the clip, and the ST-UNet up to
     /// F_VPM at the noisiest timestep, for one clip (batch 1).
     pub features_ms: f64,
+    /// The parts of `features_ms`: the S-UNet and reference encoder on the reference frame, the
+    /// behavior extractors on the clip, and the ST-UNet pass.
+    pub reference_ms: f64,
+    pub behavior_ms: f64,
+    pub unet_ms: f64,
     pub steps: usize,
     pub threads: usize,
 }
@@ -70,18 +75,23 @@ pub fn run_vpm_bench(preset: &str, image_batch: usize, video_batch: usize, steps
     let video_step_ms =
         time_steps(&vpm, &params, &random_batch(&cfg, video_batch, cfg.clip_frames, &mut rng, &dev)?, steps)?;
     let b = random_batch(&cfg, 1, cfg.clip_frames, &mut rng, &dev)?;
-    let mut total = 0.0;
+    let mut parts = [0.0; 3];
     for i in 0..=steps {
         let t0 = Instant::now();
-        let r = vpm.reference(&b.reference)?;
+        let r = vpm.features_reference(&b.reference)?;
+        let t1 = Instant::now();
         let beh = vpm.behavior(&b.human, &b.human_first, cfg.clip_frames)?;
+        let t2 = Instant::now();
         let noise = vpm.noise(cfg.clip_frames, &mut Rng::new(9), &dev)?;
         let f = vpm.features(&r, &beh, &noise, cfg.clip_frames)?;
         drop(f);
         if i > 0 {
-            total += t0.elapsed().as_secs_f64();
+            for (p, d) in parts.iter_mut().zip([t1 - t0, t2 - t1, t2.elapsed()]) {
+                *p += d.as_secs_f64();
+            }
         }
     }
+    let ms = |t: f64| t / steps as f64 * 1e3;
     Ok(VpmBench {
         preset: preset.into(),
         image_step_ms,
@@ -89,7 +99,10 @@ pub fn run_vpm_bench(preset: &str, image_batch: usize, video_batch: usize, steps
         video_step_ms,
         video_batch,
         clip_frames: cfg.clip_frames,
-        features_ms: total / steps as f64 * 1e3,
+        features_ms: ms(parts.iter().sum()),
+        reference_ms: ms(parts[0]),
+        behavior_ms: ms(parts[1]),
+        unet_ms: ms(parts[2]),
         steps,
         threads: rayon::current_num_threads(),
     })

@@ -280,7 +280,8 @@ impl UNet {
     }
 
     /// The index of the last up block with spatial transformers.
-    fn last_attention_up(&self) -> Option<usize> {
+    /// The last up block with spatial transformers.
+    pub fn last_attention_up(&self) -> Option<usize> {
         self.up.iter().rposition(|b| !b.attentions.is_empty())
     }
 

@@ -497,6 +497,23 @@ impl Vpm {
 
     /// Encodes reference robot frames `[clips, 3, H, W]`: the S-UNet's record and the condition token.
     pub fn reference(&self, rgb: &Tensor) -> Result<Reference> {
+        self.reference_until(rgb, Stop::LastAttention)
+    }
+
+    /// [`Vpm::reference`] for [`Vpm::features`] alone: the S-UNet stops where the ST-UNet's
+    /// truncated pass stops reading its record (after up block `feature_block`), so the record
+    /// lacks the later blocks' entries and serves no full denoising call. The features are the
+    /// same, bit for bit: the entries kept are computed as before.
+    pub fn features_reference(&self, rgb: &Tensor) -> Result<Reference> {
+        match self.reference_unet.last_attention_up() {
+            Some(last) if self.cfg.feature_block < last => {
+                self.reference_until(rgb, Stop::AfterUpBlock(self.cfg.feature_block))
+            }
+            _ => self.reference(rgb),
+        }
+    }
+
+    fn reference_until(&self, rgb: &Tensor, stop: Stop) -> Result<Reference> {
         self.check_frames(rgb, "reference")?;
         let context = self.image_encoder.forward(rgb)?;
         let z = self.codec.encode(rgb)?;
@@ -504,7 +521,7 @@ impl Vpm {
         let mut bank = Vec::new();
         let t = vec![0f32; n];
         let inp = UNetInput { timesteps: &t, context: &context, added: None, frames: 1 };
-        self.reference_unet.forward(&z, &inp, &mut Bank::Write(&mut bank), Stop::LastAttention)?;
+        self.reference_unet.forward(&z, &inp, &mut Bank::Write(&mut bank), stop)?;
         let latent = self.cfg.reference_concat.then_some(z);
         Ok(Reference { bank, context, latent })
     }

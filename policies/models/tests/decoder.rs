@@ -109,6 +109,16 @@ fn sampling_is_seeded_and_the_zero_init_modulation_learns() {
     let z = d.sample(&f, Some(&state), &mut Rng::new(6)).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
     assert_eq!(x, y);
     assert_ne!(x, z);
+    // The policy samples on one thread (h2r_nn::on_one_thread); the chunks are the same bit for bit
+    // as on the process's threads, here for the cpu preset's sizes.
+    let cfg = DecoderConfig::cpu();
+    let vc = VarStore::new(3, &Device::Cpu);
+    let dc = ActionDecoder::new(&cfg, vc.var_builder()).unwrap();
+    let fc = Rng::new(8).randn(&[cfg.frames, cfg.feature_channels, 8, 14], &Device::Cpu).unwrap();
+    let sc = Rng::new(9).randn(&[1, cfg.proprio], &Device::Cpu).unwrap();
+    let run = || dc.sample(&fc, Some(&sc), &mut Rng::new(5)).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
+    let many = run();
+    assert_eq!(h2r_nn::on_one_thread(run), many, "one thread, the same chunk");
     // The AdaLN projections start at zero and get a gradient on the first step.
     let loss = d.loss(&f, Some(&state), &a, &mut Rng::new(1)).unwrap();
     let grads = loss.backward().unwrap();

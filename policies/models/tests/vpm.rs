@@ -94,6 +94,20 @@ fn presets_have_the_stated_shapes() {
     let noise = vpm.noise(8, &mut Rng::new(1), &dev).unwrap();
     let f = vpm.features(&r, &beh, &noise, 8).unwrap();
     assert_eq!(f.dims(), &[8, 128, 8, 14]);
+    // The features' own reference pass stops the S-UNet after up block 0 (up block 1's two records
+    // left out), and the features are the same bit for bit.
+    let (refs, human) = (frames(&cfg, 1, 0.3), frames(&cfg, 8, 0.6));
+    let beh = vpm.behavior(&human, &frames(&cfg, 1, 0.6), 8).unwrap();
+    let short = vpm.features_reference(&refs).unwrap();
+    assert_eq!(short.bank.len(), 1 + 1 + 1 + 2, "down 1, 2, mid, up 0 (x2)");
+    let full = vpm.features(&vpm.reference(&refs).unwrap(), &beh, &noise, 8).unwrap();
+    let d = (vpm.features(&short, &beh, &noise, 8).unwrap() - &full).unwrap().abs().unwrap();
+    assert_eq!(d.max_all().unwrap().to_scalar::<f32>().unwrap(), 0.0, "the same features");
+    let dref = (vpm.features(&vpm.reference(&frames(&cfg, 1, 0.9)).unwrap(), &beh, &noise, 8).unwrap() - &full)
+        .unwrap()
+        .abs()
+        .unwrap();
+    assert!(dref.max_all().unwrap().to_scalar::<f32>().unwrap() > 0.0, "another reference, other features");
     let loss = vpm.loss(&b, &mut Rng::new(2)).unwrap().to_scalar::<f32>().unwrap();
     assert!(loss.is_finite() && loss > 0.0);
     // An image-stage model refuses clips; a frame of the wrong size is named.

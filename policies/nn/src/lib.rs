@@ -39,6 +39,18 @@ pub fn simd_level() -> &'static str {
 /// frees tens of megabytes of activations and gradients, and by default each such buffer is a
 /// fresh `mmap` whose pages the kernel faults in and zeroes again on every step. Process-wide; a
 /// no-op on other C libraries. `h2r bench train` calls it first; so should training loops.
+/// Runs `f` with our kernels (and the `gemm` calls they make) on one thread: a process-wide pool
+/// of one worker, built on first use. Small batch-1 networks (the action decoder's ten head
+/// passes over 8 tokens) run about twice as fast so, as splitting each small op costs more than it
+/// saves. The result is the same bit for bit: no kernel's sums depend on the thread count.
+pub fn on_one_thread<R: Send>(f: impl FnOnce() -> R + Send) -> R {
+    static POOL: std::sync::OnceLock<Option<rayon::ThreadPool>> = std::sync::OnceLock::new();
+    match POOL.get_or_init(|| rayon::ThreadPoolBuilder::new().num_threads(1).build().ok()) {
+        Some(pool) => pool.install(f),
+        None => f(),
+    }
+}
+
 #[allow(unsafe_code)]
 pub fn keep_large_allocations() {
     #[cfg(all(target_os = "linux", target_env = "gnu"))]

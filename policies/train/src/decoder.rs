@@ -310,7 +310,7 @@ pub fn clip_frames(s: usize, len: usize, frames: usize, stride: usize, chunk: us
 /// and first human frames (packed RGB at the VPM's size), on the given noise.
 pub fn clip_features(vpm: &Vpm, reference: &Tensor, cue: Cue<'_>, noise: &Tensor) -> Result<Tensor> {
     let frames = vpm.cfg.clip_frames;
-    let r = vpm.reference(reference)?;
+    let r = vpm.features_reference(reference)?;
     let (r, beh) = vpm.condition(r, cue, frames, false)?;
     // Detached: the VPM is frozen, and a kept tensor would otherwise hold its whole graph.
     Ok(vpm.features(&r, &beh, noise, frames)?.detach())

@@ -244,11 +244,14 @@ impl H2rPolicy {
         let row: Vec<f32> =
             tcp.position.iter().chain(tcp.quat_wxyz.iter()).map(|&v| v as f32).chain([gripper as f32]).collect();
         let state = Tensor::from_vec(actions::encode(&row, &self.norm).to_vec(), (1, actions::ACTION_DIM), &dev)?;
-        let a = self.decoder.sample(
-            &f,
-            (self.decoder.cfg.proprio > 0).then_some(&state),
-            &mut Rng::derive(self.noise_seed, &["h2r-actions", &s.to_string()]),
-        )?;
+        // One thread: the decoder's small ops lose more to splitting than they gain.
+        let a = h2r_nn::on_one_thread(|| {
+            self.decoder.sample(
+                &f,
+                (self.decoder.cfg.proprio > 0).then_some(&state),
+                &mut Rng::derive(self.noise_seed, &["h2r-actions", &s.to_string()]),
+            )
+        })?;
         let a = a.flatten_all()?.to_vec1::<f32>()?;
         let targets: Vec<actions::Target> =
             a.chunks_exact(actions::ACTION_DIM).map(|c| actions::decode(c, &self.norm)).collect();
