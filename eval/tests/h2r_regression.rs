@@ -25,12 +25,19 @@
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
+/// This package's folder: cargo's `CARGO_MANIFEST_DIR` when it runs the test, else the one the
+/// binary was built from (a binary built in another checkout sharing the target folder would
+/// otherwise read that checkout's files).
+fn manifest_dir() -> std::path::PathBuf {
+    std::env::var_os("CARGO_MANIFEST_DIR").map_or_else(|| env!("CARGO_MANIFEST_DIR").into(), std::path::PathBuf::from)
+}
+
 /// The tasks and episodes of the regression set.
 const TASKS: [&str; 2] = ["push_box", "pull_plate"];
 const EPISODES: &str = "10";
 
 fn checkpoint_of(name: &str) -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("../assets/checkpoints").join(name)
+    manifest_dir().join("../assets/checkpoints").join(name)
 }
 
 /// The Human2Robot checkpoint the test holds to its outcomes.
@@ -56,7 +63,7 @@ fn run_policy(policy: &str, ck: &Path, tmp: &Path, tasks: &[&str]) -> Vec<String
             .arg(ck)
             .arg("--out")
             .arg(&out)
-            .current_dir(Path::new(env!("CARGO_MANIFEST_DIR")).join(".."))
+            .current_dir(manifest_dir().join(".."))
             .output()
             .unwrap();
         assert!(o.status.success(), "h2r eval failed: {}", String::from_utf8_lossy(&o.stderr));

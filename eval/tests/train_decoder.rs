@@ -8,6 +8,13 @@ use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 use std::sync::OnceLock;
 
+/// This package's folder: cargo's `CARGO_MANIFEST_DIR` when it runs the test, else the one the
+/// binary was built from (a binary built in another checkout sharing the target folder would
+/// otherwise read that checkout's files).
+fn manifest_dir() -> std::path::PathBuf {
+    std::env::var_os("CARGO_MANIFEST_DIR").map_or_else(|| env!("CARGO_MANIFEST_DIR").into(), std::path::PathBuf::from)
+}
+
 fn h2r() -> Command {
     Command::new(env!("CARGO_BIN_EXE_h2r"))
 }
@@ -361,7 +368,7 @@ fn the_action_decoder_with_human_trains_its_own_encoder_and_reads_no_robot_camer
     // From torchvision's published-weight format (the fixture torchvision itself wrote): the
     // encoder takes the file's widths, its BatchNorm statistics stay as loaded, and the config
     // records the file by path and hash.
-    let tv = Path::new(env!("CARGO_MANIFEST_DIR"))
+    let tv = manifest_dir()
         .join("../policies/models/tests/fixtures/torchvision_resnet/resnet_l2.pth");
     let p = tmp.path().join("p");
     ok(&ad(&p, &["--resnet-weights", s(&tv)]));
@@ -556,7 +563,7 @@ fn vpp_predicts_from_the_instruction_and_is_scored_without_the_human_video() {
     assert!(bytes.windows(12).any(|w| w == b"instruction:"), "the recording does not hold the instruction note");
     // With published CLIP weights for the instruction (a tiny transformers-made CLIP): recorded by
     // folder and hash in the VPM's config, only the projection trained; refused without --language.
-    let clip = Path::new(env!("CARGO_MANIFEST_DIR")).join("../policies/models/tests/fixtures/tiny_clip");
+    let clip = manifest_dir().join("../policies/models/tests/fixtures/tiny_clip");
     let vpp_clip = |out: &Path, language: bool| {
         let mut c = h2r();
         c.args(["train", "vpm", "--preset", "tiny", "--stage", "image", "--dataset", s(tr), "--validation", s(va)])
@@ -584,7 +591,7 @@ fn a_vpm_on_published_clip_image_weights_reads_the_reference_frame_through_froze
     let tmp = tempfile::tempdir().unwrap();
     let clip = tmp.path().join("clip_vision");
     std::fs::create_dir_all(&clip).unwrap();
-    let fixture = Path::new(env!("CARGO_MANIFEST_DIR")).join("../policies/models/tests/fixtures/tiny_clip_vision");
+    let fixture = manifest_dir().join("../policies/models/tests/fixtures/tiny_clip_vision");
     for f in ["config.json", "model.safetensors"] {
         std::fs::copy(fixture.join(f), clip.join(f)).unwrap();
     }
@@ -689,7 +696,7 @@ fn diffusion_policy_trains_resumes_and_is_scored_on_held_out_instructions() {
     // and refuses a folder whose files changed, naming it.
     let clip = tmp.path().join("clip");
     std::fs::create_dir_all(&clip).unwrap();
-    let fixture = Path::new(env!("CARGO_MANIFEST_DIR")).join("../policies/models/tests/fixtures/tiny_clip");
+    let fixture = manifest_dir().join("../policies/models/tests/fixtures/tiny_clip");
     for f in ["config.json", "model.safetensors", "vocab.json", "merges.txt"] {
         std::fs::copy(fixture.join(f), clip.join(f)).unwrap();
     }

@@ -5,12 +5,19 @@
 
 use std::process::Command;
 
+/// This package's folder: cargo's `CARGO_MANIFEST_DIR` when it runs the test, else the one the
+/// binary was built from (a binary built in another checkout sharing the target folder would
+/// otherwise read that checkout's files).
+fn manifest_dir() -> std::path::PathBuf {
+    std::env::var_os("CARGO_MANIFEST_DIR").map_or_else(|| env!("CARGO_MANIFEST_DIR").into(), std::path::PathBuf::from)
+}
+
 const LEARNING_STACK: &[&str] = &["h2r-types", "h2r-policy", "h2r-nn", "h2r-data", "h2r-models", "h2r-train"];
 // The H.264 decoder that training data needs may stay (h2r-data decodes the datasets' videos).
 const FORBIDDEN: &[&str] = &["rapier3d", "parry3d", "wgpu", "rerun", "h2r-sim", "h2r-scenes", "h2r-eval"];
 
 fn tree(package: &str) -> Vec<String> {
-    let manifest = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../Cargo.toml");
+    let manifest = manifest_dir().join("../Cargo.toml");
     let cargo = std::env::var("CARGO").unwrap_or_else(|_| "cargo".into());
     let out = Command::new(cargo)
         .args(["tree", "--offline", "-e", "normal", "--prefix", "none", "--format", "{p}", "-p", package])

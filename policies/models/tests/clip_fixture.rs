@@ -11,8 +11,15 @@ use std::path::PathBuf;
 use candle_core::{Device, Tensor};
 use h2r_models::clip::{ClipText, ClipTextConfig, ClipTextModel};
 
+/// This package's folder: cargo's `CARGO_MANIFEST_DIR` when it runs the test, else the one the
+/// binary was built from (a binary built in another checkout sharing the target folder would
+/// otherwise read that checkout's files).
+fn manifest_dir() -> std::path::PathBuf {
+    std::env::var_os("CARGO_MANIFEST_DIR").map_or_else(|| env!("CARGO_MANIFEST_DIR").into(), std::path::PathBuf::from)
+}
+
 fn fixture() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/tiny_clip")
+    manifest_dir().join("tests/fixtures/tiny_clip")
 }
 
 fn max_diff(a: &Tensor, b: &Tensor) -> f32 {
@@ -145,7 +152,7 @@ fn toml_like(cfg: &h2r_models::text::TextEncoderConfig) -> String {
 }
 
 fn vision_fixture() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/tiny_clip_vision")
+    manifest_dir().join("tests/fixtures/tiny_clip_vision")
 }
 
 #[test]

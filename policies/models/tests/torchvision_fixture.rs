@@ -9,8 +9,15 @@ use candle_core::{Device, Tensor};
 use h2r_models::resnet::{load_torchvision, read_torchvision, ResNet, ResNetConfig, ResNetNorm};
 use h2r_nn::{Kernels, VarStore};
 
+/// This package's folder: cargo's `CARGO_MANIFEST_DIR` when it runs the test, else the one the
+/// binary was built from (a binary built in another checkout sharing the target folder would
+/// otherwise read that checkout's files).
+fn manifest_dir() -> std::path::PathBuf {
+    std::env::var_os("CARGO_MANIFEST_DIR").map_or_else(|| env!("CARGO_MANIFEST_DIR").into(), std::path::PathBuf::from)
+}
+
 fn fixture(name: &str) -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/torchvision_resnet").join(name)
+    manifest_dir().join("tests/fixtures/torchvision_resnet").join(name)
 }
 
 #[test]

@@ -13,8 +13,15 @@ use h2r_nn::Rng;
 use h2r_train::frames::Stage;
 use h2r_train::vpm::{load_vpm, TrainConfig};
 
+/// This package's folder: cargo's `CARGO_MANIFEST_DIR` when it runs the test, else the one the
+/// binary was built from (a binary built in another checkout sharing the target folder would
+/// otherwise read that checkout's files).
+fn manifest_dir() -> std::path::PathBuf {
+    std::env::var_os("CARGO_MANIFEST_DIR").map_or_else(|| env!("CARGO_MANIFEST_DIR").into(), std::path::PathBuf::from)
+}
+
 fn dir() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../assets/checkpoints/vpm_cpu")
+    manifest_dir().join("../../assets/checkpoints/vpm_cpu")
 }
 
 #[test]
