@@ -51,6 +51,8 @@ methods=(
   "xskill xskill_5k_ctl assets/checkpoints/xskill_cpu_5k"
   # VPP's decoder trained on for 2,500 more (`--init` from vpp_cpu_5k): 7,500 in all.
   "vpp vpp_7k5_ctl assets/checkpoints/vpp_cpu_7k5"
+  # The w/o-pretrain decoder trained on the same way (2,500 more with `--init` on ctl_train_s100).
+  "h2r-no-pretrain h2r_no_pretrain_5k_ctl assets/checkpoints/h2r_no_pretrain_cpu_5k"
 )
 dirs=()
 # The ceiling, scored under the arm controller's fix (52ad868) like the learned lines after it.
@@ -80,7 +82,7 @@ done
 
 # The same two tables with each method's longest-trained line in its place (the agreement reads
 # each method's first run; every run is one of the above, so nothing is scored again).
-longest=(dp_5k_ctl xskill_5k_ctl vpp_7k5_ctl ad_human h2r_no_pretrain h2r_knn_15k_ctl h2r_15k_ctl)
+longest=(dp_5k_ctl xskill_5k_ctl vpp_7k5_ctl ad_human h2r_no_pretrain_5k_ctl h2r_knn_15k_ctl h2r_15k_ctl)
 ldirs=()
 for p in "${longest[@]}"; do
   for suite in basic generalization; do
