@@ -178,6 +178,7 @@ pub fn fingerprint() -> Result<Fingerprint> {
 }
 
 #[cfg(test)]
+#[allow(clippy::unwrap_used)]
 mod tests {
     use super::*;
 

@@ -368,8 +368,7 @@ fn the_action_decoder_with_human_trains_its_own_encoder_and_reads_no_robot_camer
     // From torchvision's published-weight format (the fixture torchvision itself wrote): the
     // encoder takes the file's widths, its BatchNorm statistics stay as loaded, and the config
     // records the file by path and hash.
-    let tv = manifest_dir()
-        .join("../policies/models/tests/fixtures/torchvision_resnet/resnet_l2.pth");
+    let tv = manifest_dir().join("../policies/models/tests/fixtures/torchvision_resnet/resnet_l2.pth");
     let p = tmp.path().join("p");
     ok(&ad(&p, &["--resnet-weights", s(&tv)]));
     let cfg = read_to(&p.join("export/config.toml"));

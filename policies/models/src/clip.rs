@@ -89,7 +89,7 @@ impl ClipTextConfig {
             layer_norm_eps: t.get("layer_norm_eps").and_then(Value::as_f64).unwrap_or(1e-5),
             eos_token_id: t.get("eos_token_id").and_then(Value::as_i64).unwrap_or(49407),
         };
-        if cfg.hidden_size % cfg.num_attention_heads != 0 {
+        if !cfg.hidden_size.is_multiple_of(cfg.num_attention_heads) {
             bail!(
                 "{what}: hidden_size {} is not a multiple of num_attention_heads {}",
                 cfg.hidden_size,
@@ -517,7 +517,7 @@ impl ClipVisionConfig {
             hidden_act,
             layer_norm_eps: t.get("layer_norm_eps").and_then(Value::as_f64).unwrap_or(1e-5),
         };
-        if cfg.hidden_size % cfg.num_attention_heads != 0 || cfg.image_size % cfg.patch_size != 0 {
+        if !cfg.hidden_size.is_multiple_of(cfg.num_attention_heads) || !cfg.image_size.is_multiple_of(cfg.patch_size) {
             bail!(
                 "{what}: hidden_size {} must be a multiple of num_attention_heads {}, image_size {} of patch_size {}",
                 cfg.hidden_size,
@@ -561,8 +561,11 @@ fn is_text(name: &str) -> bool {
     name.starts_with("text_model.") || name.starts_with("text_projection.") || name == "logit_scale"
 }
 
-/// OpenAI's CLIP image normalisation (`CLIPImageProcessor`'s `image_mean` and `image_std`).
+/// OpenAI's CLIP image normalisation (`CLIPImageProcessor`'s `image_mean` and `image_std`), the
+/// published digits kept as they are (f32 rounds them).
+#[allow(clippy::excessive_precision)]
 pub const CLIP_MEAN: [f32; 3] = [0.481_454_66, 0.457_827_5, 0.408_210_73];
+#[allow(clippy::excessive_precision)]
 pub const CLIP_STD: [f32; 3] = [0.268_629_54, 0.261_302_58, 0.275_777_11];
 
 impl ClipVisionModel {

@@ -159,10 +159,10 @@ impl SpatialSoftmax {
         };
         let (xs, ys) = (lin(w), lin(h));
         let mut grid = Vec::with_capacity(h * w * 2);
-        for yi in 0..h {
-            for xi in 0..w {
-                grid.push(xs[xi]);
-                grid.push(ys[yi]);
+        for &y in &ys {
+            for &x in &xs {
+                grid.push(x);
+                grid.push(y);
             }
         }
         let grid = Tensor::from_vec(grid, (h * w, 2), x.device())?;

@@ -580,11 +580,14 @@ pub struct ActionError {
     pub grip_acc: f64,
 }
 
+/// The features of a batch of `(episode, clip)` pairs, as [`ClipSet::cached_features`] gives them.
+pub type ClipFeatureFn<'a> = dyn Fn(&[(usize, usize)]) -> Result<Tensor> + 'a;
+
 /// Samples the chunks of `clips` (their features from `features`) and compares them with their
 /// targets.
 pub fn action_error(
     dec: &ActionDecoder,
-    features: &dyn Fn(&[(usize, usize)]) -> Result<Tensor>,
+    features: &ClipFeatureFn<'_>,
     set: &ClipSet,
     clips: &[(usize, usize)],
     norm: &ActionNorm,

@@ -875,6 +875,7 @@ pub fn write_index(
 }
 
 #[cfg(test)]
+#[allow(clippy::unwrap_used)]
 mod tests {
     use super::*;
 

@@ -103,7 +103,9 @@ pub const AD_HUMAN: &str = "ad-human";
 /// [`VpmConfig::text`]: h2r_models::vpm::VpmConfig::text
 pub const VPP: &str = "vpp";
 
-/// Where the decoder's features come from.
+/// Where the decoder's features come from (one per loaded policy, so the variants' sizes do not
+/// matter).
+#[allow(clippy::large_enum_variant)]
 enum Source {
     Vpm(Vpm),
     Human(ResNet),

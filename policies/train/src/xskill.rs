@@ -576,6 +576,7 @@ pub fn load_skills(dir: &Path) -> Result<(SkillEncoder, SkillRunConfig, String)>
 }
 
 #[cfg(test)]
+#[allow(clippy::unwrap_used)]
 mod tests {
     use super::*;
 
