@@ -24,6 +24,10 @@ pub struct PhysicsBench {
     pub physics_steps_per_s_2ms_equiv: f64,
     /// Simulated seconds per wall second, control and IK included.
     pub physics_realtime_factor: f64,
+    /// Physics sub-steps per control frame and solver iterations per step of the timed world
+    /// (the simulation's defaults unless `--substeps` / `--solver-iterations` changed them).
+    pub substeps: u32,
+    pub solver_iterations: usize,
 }
 
 /// One render setting's throughput: `fps` is control frames per second, each frame rendering
@@ -45,11 +49,10 @@ pub struct RenderBench {
     pub adapter: String,
 }
 
-/// The pick-place world after the arm has moved for a while, and the arm's sweep target.
-fn bench_world() -> Result<(h2r_sim::physics::SimWorld, SimConfig)> {
+/// The pick-place world under `cfg`, and the arm's sweep target.
+fn bench_world(cfg: SimConfig) -> Result<(h2r_sim::physics::SimWorld, SimConfig)> {
     let task = load_task(&tasks_dir(), "pick_place_cube")?;
     let model = Arc::new(load_urdf(&h2r_sim::xarm7_urdf())?);
-    let cfg = SimConfig::default();
     let spec = EpisodeSpec::sample(&task, Axis::Seen, 0, 0)?;
     let world = spec.build_world(&task, model, &cfg)?;
     Ok((world, cfg))
@@ -65,9 +68,10 @@ fn sweep_target(f: u32, control_hz: u32) -> Iso {
 }
 
 /// Physics: the arm sweeps a circle above the table for `seconds` of simulated time while the
-/// cube rests.
-pub fn run_physics_bench(seconds: f64) -> Result<PhysicsBench> {
-    let (mut world, cfg) = bench_world()?;
+/// cube rests, under `cfg` (`SimConfig::default()` is what every episode runs; other sub-step and
+/// solver settings are for measuring what they would cost, as docs/benchmarks.md does).
+pub fn run_physics_bench(seconds: f64, cfg: SimConfig) -> Result<PhysicsBench> {
+    let (mut world, cfg) = bench_world(cfg)?;
     let frames = (seconds * f64::from(cfg.control_hz)).ceil() as u32;
     for f in 0..10 {
         world.step_frame(&FrameCommand { tcp: sweep_target(f, cfg.control_hz), gripper: 0.0 });
@@ -84,6 +88,8 @@ pub fn run_physics_bench(seconds: f64) -> Result<PhysicsBench> {
         physics_dt_s: cfg.dt(),
         physics_steps_per_s_2ms_equiv: sim_s / wall * 500.0,
         physics_realtime_factor: sim_s / wall,
+        substeps: cfg.substeps,
+        solver_iterations: cfg.solver_iterations,
     })
 }
 
@@ -91,7 +97,7 @@ pub fn run_physics_bench(seconds: f64) -> Result<PhysicsBench> {
 /// episode, for each of shadows + 4× MSAA, 4× MSAA alone and
 /// neither, with one and two cameras per frame.
 pub fn run_render_bench(frames: u32, width: u32, height: u32, shadow_map_size: u32) -> Result<RenderBench> {
-    let (mut world, cfg) = bench_world()?;
+    let (mut world, cfg) = bench_world(SimConfig::default())?;
     for f in 0..20 {
         world.step_frame(&FrameCommand { tcp: sweep_target(f, cfg.control_hz), gripper: 0.0 });
     }

@@ -669,6 +669,13 @@ enum BenchWhat {
         /// Simulated seconds of arm motion to time.
         #[arg(long, default_value_t = 10.0)]
         seconds: f64,
+        /// Physics sub-steps per 30 Hz control frame (default: the simulation's, 8). Only this
+        /// benchmark's world changes: episodes always run the defaults.
+        #[arg(long)]
+        substeps: Option<u32>,
+        /// Solver iterations per physics step (default: the simulation's, 4). Benchmark only.
+        #[arg(long)]
+        solver_iterations: Option<usize>,
     },
     /// Paired episodes per minute of `h2r generate` (demonstration, retargeting, two cameras
     /// rendered and encoded, dataset written) on this machine.
@@ -1051,20 +1058,35 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             eprintln!("wrote {}", out.display());
             Ok(())
         }
-        Command::Bench { what: BenchWhat::Physics { json, seconds } } => {
+        Command::Bench { what: BenchWhat::Physics { json, seconds, substeps, solver_iterations } } => {
             if !(seconds > 0.0 && seconds <= 600.0) {
                 anyhow::bail!("--seconds {seconds} is out of range: use (0, 600]");
             }
-            let r = run_physics_bench(seconds)?;
+            let mut cfg = h2r_sim::physics::SimConfig::default();
+            if let Some(n) = substeps {
+                if !(1..=64).contains(&n) {
+                    anyhow::bail!("--substeps {n} is out of range: use 1 to 64");
+                }
+                cfg.substeps = n;
+            }
+            if let Some(n) = solver_iterations {
+                if !(1..=64).contains(&n) {
+                    anyhow::bail!("--solver-iterations {n} is out of range: use 1 to 64");
+                }
+                cfg.solver_iterations = n;
+            }
+            let r = run_physics_bench(seconds, cfg)?;
             if json {
                 println!("{}", serde_json::to_string(&r)?);
             } else {
                 println!(
-                    "physics: {:.0} steps/s at dt = {:.3} ms ({:.0} steps/s in 2 ms equivalents, {:.1}x real time incl. IK)",
+                    "physics: {:.0} steps/s at dt = {:.3} ms ({:.0} steps/s in 2 ms equivalents, {:.1}x real time incl. IK; {} substeps, {} solver iterations)",
                     r.physics_steps_per_s,
                     r.physics_dt_s * 1e3,
                     r.physics_steps_per_s_2ms_equiv,
-                    r.physics_realtime_factor
+                    r.physics_realtime_factor,
+                    r.substeps,
+                    r.solver_iterations
                 );
             }
             Ok(())

@@ -140,6 +140,18 @@ fn bench_json_has_the_keys() {
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
     assert!(v["physics_steps_per_s"].as_f64().unwrap() > 0.0);
+    assert_eq!((v["substeps"].as_u64(), v["solver_iterations"].as_u64()), (Some(8), Some(4)));
+    // Other sub-step and solver settings, for measuring what they would cost.
+    let out = h2r(&["bench", "physics", "--json", "--seconds", "0.5", "--substeps", "4", "--solver-iterations", "2"]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!((v["substeps"].as_u64(), v["solver_iterations"].as_u64()), (Some(4), Some(2)));
+    assert!((v["physics_dt_s"].as_f64().unwrap() - 1.0 / 120.0).abs() < 1e-9);
+    for (flag, value) in [("--substeps", "0"), ("--solver-iterations", "65")] {
+        let bad = h2r(&["bench", "physics", "--seconds", "0.5", flag, value]);
+        assert!(!bad.status.success());
+        assert!(String::from_utf8_lossy(&bad.stderr).contains(flag), "{}", String::from_utf8_lossy(&bad.stderr));
+    }
 
     let out = h2r(&["bench", "render", "--json", "--frames", "2"]);
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
