@@ -280,7 +280,6 @@ impl UNet {
     }
 
     /// The index of the last up block with spatial transformers.
-    /// The last up block with spatial transformers.
     pub fn last_attention_up(&self) -> Option<usize> {
         self.up.iter().rposition(|b| !b.attentions.is_empty())
     }

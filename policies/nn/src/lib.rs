@@ -34,15 +34,10 @@ pub fn simd_level() -> &'static str {
     kernels::simd_level()
 }
 
-/// Keeps large freed buffers in the process's heap instead of returning them to the kernel
-/// (glibc's `M_MMAP_THRESHOLD`, `M_TRIM_THRESHOLD`, `M_TOP_PAD`): a training step allocates and
-/// frees tens of megabytes of activations and gradients, and by default each such buffer is a
-/// fresh `mmap` whose pages the kernel faults in and zeroes again on every step. Process-wide; a
-/// no-op on other C libraries. `h2r bench train` calls it first; so should training loops.
 /// Runs `f` with our kernels (and the `gemm` calls they make) on one thread: a process-wide pool
 /// of one worker, built on first use. Small batch-1 networks (the action decoder's ten head
-/// passes over 8 tokens) run about twice as fast so, as splitting each small op costs more than it
-/// saves. The result is the same bit for bit: no kernel's sums depend on the thread count.
+/// passes over 8 tokens) run faster so: splitting each small op costs more than it saves. The
+/// result is the same bit for bit: no kernel's sums depend on the thread count.
 pub fn on_one_thread<R: Send>(f: impl FnOnce() -> R + Send) -> R {
     static POOL: std::sync::OnceLock<Option<rayon::ThreadPool>> = std::sync::OnceLock::new();
     match POOL.get_or_init(|| rayon::ThreadPoolBuilder::new().num_threads(1).build().ok()) {
@@ -51,6 +46,11 @@ pub fn on_one_thread<R: Send>(f: impl FnOnce() -> R + Send) -> R {
     }
 }
 
+/// Keeps large freed buffers in the process's heap instead of returning them to the kernel
+/// (glibc's `M_MMAP_THRESHOLD`, `M_TRIM_THRESHOLD`, `M_TOP_PAD`): a training step allocates and
+/// frees tens of megabytes of activations and gradients, and by default each such buffer is a
+/// fresh `mmap` whose pages the kernel faults in and zeroes again on every step. Process-wide; a
+/// no-op on other C libraries. `h2r bench train` calls it first; so should training loops.
 #[allow(unsafe_code)]
 pub fn keep_large_allocations() {
     #[cfg(all(target_os = "linux", target_env = "gnu"))]
