@@ -27,7 +27,7 @@ pub struct VpmBench {
     /// F_VPM at the noisiest timestep, for one clip (batch 1).
     pub features_ms: f64,
     /// The parts of `features_ms`: the S-UNet and reference encoder on the reference frame, the
-    /// behavior extractors on the clip, and the ST-UNet pass.
+    /// behavior extractors on the clip, and the ST-UNet pass (with its noise draw).
     pub reference_ms: f64,
     pub behavior_ms: f64,
     pub unet_ms: f64,
