@@ -40,6 +40,9 @@ pub struct RenderRow {
     pub width: u32,
     pub height: u32,
     pub fps: f64,
+    /// Of the timed images' pixels, the fraction cleared and drawn again (1 when frames are drawn
+    /// afresh; below 1 when they were drawn over the view's kept frame).
+    pub drawn_fraction: f64,
 }
 
 #[derive(Debug, Serialize)]
@@ -47,6 +50,8 @@ pub struct RenderBench {
     pub rows: Vec<RenderRow>,
     pub shadow_map_size: u32,
     pub adapter: String,
+    /// Whether frames were drawn over kept ones (`Renderer::set_reuse`, as episodes render).
+    pub reuse: bool,
 }
 
 /// The pick-place world under `cfg`, and the arm's sweep target.
@@ -93,15 +98,27 @@ pub fn run_physics_bench(seconds: f64, cfg: SimConfig) -> Result<PhysicsBench> {
     })
 }
 
-/// Render: the default scene at `width`×`height`, re-filled from the world every frame as in an
-/// episode, for each of shadows + 4× MSAA, 4× MSAA alone and
-/// neither, with one and two cameras per frame.
-pub fn run_render_bench(frames: u32, width: u32, height: u32, shadow_map_size: u32) -> Result<RenderBench> {
+/// Render: the default scene at `width`×`height` while the arm sweeps over the table, filled from
+/// the world at every control frame as in an episode (the scenes are made before the clock starts,
+/// so physics is not timed), for each of shadows + 4× MSAA, 4× MSAA alone and neither, with one and
+/// two cameras per frame. `reuse` false draws every frame afresh.
+pub fn run_render_bench(
+    frames: u32,
+    width: u32,
+    height: u32,
+    shadow_map_size: u32,
+    reuse: bool,
+) -> Result<RenderBench> {
     let (mut world, cfg) = bench_world(SimConfig::default())?;
     for f in 0..20 {
         world.step_frame(&FrameCommand { tcp: sweep_target(f, cfg.control_hz), gripper: 0.0 });
     }
     let look = ResolvedLook::default_for(&world)?;
+    let mut scenes = Vec::with_capacity(frames as usize + 1);
+    for f in 20..21 + frames {
+        world.step_frame(&FrameCommand { tcp: sweep_target(f, cfg.control_hz), gripper: 0.0 });
+        scenes.push(robot_scene(&world, &look));
+    }
     let base = Camera::default_third_person();
     let mut k = base.intrinsics;
     let (sx, sy) = (f64::from(width) / f64::from(k.width), f64::from(height) / f64::from(k.height));
@@ -111,22 +128,29 @@ pub fn run_render_bench(frames: u32, width: u32, height: u32, shadow_map_size: u
     // second viewpoint would be).
     let side = Camera::look_at(k, [1.25, -0.45, 0.8], [0.3, 0.0, 0.18]);
     let mut renderer = Renderer::with_settings(RenderSettings { shadows: true, msaa: 4, shadow_map_size })?;
+    renderer.set_reuse(reuse);
     let mut rows = Vec::new();
     for (shadows, msaa) in [(true, 4), (false, 4), (false, 1)] {
         renderer.set_settings(RenderSettings { shadows, msaa, shadow_map_size })?;
         for cams in [vec![front], vec![front, side]] {
-            let scene = robot_scene(&world, &look);
-            renderer.render_cameras(&scene, &cams, Outputs::RGB)?; // warm-up: targets, pipelines
+            // Warm-up (targets, pipelines, the views' first frames), then the sweep timed.
+            renderer.render_cameras(&scenes[0], &cams, Outputs::RGB)?;
+            let before = renderer.reuse_stats();
             let t = Instant::now();
-            for _ in 0..frames {
-                let scene = robot_scene(&world, &look);
-                renderer.render_cameras(&scene, &cams, Outputs::RGB)?;
+            for scene in &scenes[1..] {
+                renderer.render_cameras(scene, &cams, Outputs::RGB)?;
             }
             let fps = f64::from(frames) / t.elapsed().as_secs_f64();
-            rows.push(RenderRow { shadows, msaa, cameras: cams.len() as u32, width, height, fps });
+            let after = renderer.reuse_stats();
+            let drawn_fraction = if renderer.reuses() {
+                (after.pixels_drawn - before.pixels_drawn) as f64 / (after.pixels - before.pixels).max(1) as f64
+            } else {
+                1.0
+            };
+            rows.push(RenderRow { shadows, msaa, cameras: cams.len() as u32, width, height, fps, drawn_fraction });
         }
     }
-    Ok(RenderBench { rows, shadow_map_size, adapter: renderer.adapter().to_string() })
+    Ok(RenderBench { rows, shadow_map_size, adapter: renderer.adapter().to_string(), reuse: renderer.reuses() })
 }
 
 /// Closed-loop evaluation throughput.

@@ -744,6 +744,10 @@ enum BenchWhat {
         /// a larger area).
         #[arg(long, default_value_t = 1024)]
         shadow_map: u32,
+        /// Draw every frame afresh instead of over the view's kept frame (the images are the same
+        /// bit for bit; this measures what drawing over kept frames saves).
+        #[arg(long)]
+        no_reuse: bool,
     },
 }
 
@@ -1358,27 +1362,29 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Bench { what: BenchWhat::Train { json, steps, reference } } => {
             h2r_eval::bench::run_train_bench_cli(json, steps, reference)
         }
-        Command::Bench { what: BenchWhat::Render { json, frames, width, height, shadow_map } } => {
+        Command::Bench { what: BenchWhat::Render { json, frames, width, height, shadow_map, no_reuse } } => {
             if frames == 0 || frames > 100_000 {
                 anyhow::bail!("--frames {frames} is out of range: use 1 to 100000");
             }
             if width == 0 || height == 0 || width > 8192 || height > 8192 {
                 anyhow::bail!("--width/--height {width}x{height} is invalid: both must be between 1 and 8192");
             }
-            let r = run_render_bench(frames, width, height, shadow_map)?;
+            let r = run_render_bench(frames, width, height, shadow_map, !no_reuse)?;
             if json {
                 println!("{}", serde_json::to_string(&r)?);
             } else {
-                println!("render on {} (shadow map {}²):", r.adapter, r.shadow_map_size);
-                println!("{:<8} {:>5} {:>8} {:>10} {:>9}", "shadows", "msaa", "cameras", "size", "fps");
+                let how = if r.reuse { "drawn over kept frames" } else { "every frame drawn afresh" };
+                println!("render on {} (shadow map {}², {how}), the arm sweeping:", r.adapter, r.shadow_map_size);
+                println!("{:<8} {:>5} {:>8} {:>10} {:>9} {:>7}", "shadows", "msaa", "cameras", "size", "fps", "drawn");
                 for row in &r.rows {
                     println!(
-                        "{:<8} {:>5} {:>8} {:>10} {:>9.1}",
+                        "{:<8} {:>5} {:>8} {:>10} {:>9.1} {:>7.2}",
                         row.shadows,
                         row.msaa,
                         row.cameras,
                         format!("{}x{}", row.width, row.height),
-                        row.fps
+                        row.fps,
+                        row.drawn_fraction
                     );
                 }
             }

@@ -162,10 +162,17 @@ fn bench_json_has_the_keys() {
         .map(|r| (r["shadows"].as_bool().unwrap(), r["msaa"].as_u64().unwrap(), r["cameras"].as_u64().unwrap()))
         .collect();
     assert_eq!(settings, vec![(true, 4, 1), (true, 4, 2), (false, 4, 1), (false, 4, 2), (false, 1, 1), (false, 1, 2)]);
+    assert_eq!(v["reuse"].as_bool(), Some(true));
     for r in rows {
         assert_eq!((r["width"].as_u64(), r["height"].as_u64()), (Some(424), Some(240)));
         assert!(r["fps"].as_f64().unwrap() > 0.0);
+        let drawn = r["drawn_fraction"].as_f64().unwrap();
+        assert!(drawn > 0.0 && drawn < 1.0, "{r}");
     }
+    let afresh = h2r(&["bench", "render", "--json", "--frames", "2", "--no-reuse"]);
+    let v: serde_json::Value = serde_json::from_slice(&afresh.stdout).unwrap();
+    assert_eq!(v["reuse"].as_bool(), Some(false));
+    assert!(v["rows"].as_array().unwrap().iter().all(|r| r["drawn_fraction"].as_f64() == Some(1.0)));
     let bad = h2r(&["bench", "render", "--width", "0"]);
     assert!(!bad.status.success());
     assert!(String::from_utf8_lossy(&bad.stderr).contains("--width"));

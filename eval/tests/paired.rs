@@ -94,3 +94,39 @@ fn a_paired_frame_renders_both_views() {
     })
     .unwrap();
 }
+
+/// A paired generation's frames drawn over kept ones (the renderer's default) equal frames drawn
+/// afresh, bit for bit, both views, as `h2r generate` draws them (the human then the robot scene
+/// on one renderer, each episode's camera and look). push_plate #0 of the validation seed had 30
+/// robot frames off by up to 40 levels at the plate's edge while the fill pass was a scissored
+/// full-screen triangle (llvmpipe let it write the column left of the scissor); pick_place_cup #0
+/// had its hand over the table's shadowed part.
+#[test]
+fn paired_frames_drawn_over_kept_ones_equal_frames_drawn_afresh() {
+    let mut env = Env::bundled(false).unwrap();
+    let mut kept = Renderer::new().unwrap();
+    let mut fresh = Renderer::new().unwrap();
+    fresh.set_reuse(false);
+    for (task, i) in [("push_plate", 0), ("pick_place_cup", 0)] {
+        let task = load_task(&tasks_dir(), task).unwrap();
+        let spec = EpisodeSpec::sample(&task, Axis::Seen, i, 200).unwrap();
+        let mut frame = 0;
+        run_paired(&mut env, &task, &spec, |human, env, _| {
+            let (look, cam) = (env.episode_look()?, *env.episode_camera()?);
+            for (side, scene) in [("human", human_scene(human, look)), ("robot", robot_scene(env.world()?, look))] {
+                let k = kept.render_cameras(&scene, &[cam], Outputs::RGB)?;
+                let n = fresh.render_cameras(&scene, &[cam], Outputs::RGB)?;
+                let differ = k[0].rgb.data.iter().zip(&n[0].rgb.data).filter(|(a, b)| a != b).count();
+                assert_eq!(differ, 0, "{} #{i}, frame {frame}, {side}: {differ} bytes differ", task.name);
+            }
+            frame += 1;
+            Ok(())
+        })
+        .unwrap();
+    }
+    let s = kept.reuse_stats();
+    println!("{s:?}: {:.2} of the pixels drawn", s.pixels_drawn as f64 / s.pixels as f64);
+    // The robot views were drawn over kept frames (the human ones are drawn whole: the hand's
+    // capsules change length, so its scene's meshes, every frame).
+    assert!(s.views > 0 && s.pixels_drawn * 10 < s.pixels * 9, "{s:?}");
+}

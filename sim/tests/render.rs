@@ -165,3 +165,76 @@ fn two_cameras_in_one_submission_match_single_renders() {
     assert!(rgb_only[0].ids.is_none() && rgb_only[0].depth.is_none());
     assert_eq!(rgb_only[0].rgb, both[0].rgb);
 }
+
+/// Drawing over kept frames (`Renderer::set_reuse`, on by default) gives the images of drawing every
+/// frame afresh, bit for bit: the arm sweeping over the table (its shadow moving on it), a cube
+/// pushed aside, a material changed, an instance removed, two cameras in one call (one of them
+/// seeing the background colour past the room), and two scenes alternating on one renderer as a
+/// paired generation draws them; at 4× MSAA with and without shadows and single-sampled.
+#[test]
+fn frames_drawn_over_kept_ones_equal_frames_drawn_afresh() {
+    use h2r_sim::math::down_rotation;
+    use h2r_sim::physics::FrameCommand;
+    use h2r_sim::render::{Intrinsics, Outputs};
+    use nalgebra::Translation3;
+    let front = Camera::default_third_person();
+    let sky = Camera::look_at(Intrinsics::d435_424x240(), [1.2, 0.5, 0.9], [0.2, 0.0, 1.6]);
+    let side = Camera::look_at(Intrinsics::d435_424x240(), [1.25, -0.45, 0.8], [0.3, 0.0, 0.18]);
+    // The sky camera sees past the room: its image holds the background colour.
+    {
+        let w = world_with_cube(0.45, 0.1);
+        let f =
+            Renderer::new().unwrap().render(&robot_scene(&w, &ResolvedLook::default_for(&w).unwrap()), &sky).unwrap();
+        let bg = f.ids.unwrap().iter().filter(|i| **i == 0).count();
+        assert!(bg > 1000, "the sky camera sees {bg} background pixels");
+    }
+    for settings in [
+        RenderSettings::default(),
+        RenderSettings { shadows: false, ..RenderSettings::default() },
+        RenderSettings { msaa: 1, ..RenderSettings::default() },
+    ] {
+        let mut kept = Renderer::with_settings(settings).unwrap();
+        let mut fresh = Renderer::with_settings(settings).unwrap();
+        fresh.set_reuse(false);
+        assert!(kept.reuses(), "reuse unavailable on {}", kept.adapter());
+        let mut a = world_with_cube(0.45, 0.1);
+        let mut b = world_with_cube(0.5, -0.15);
+        for f in 0..36 {
+            let t = f64::from(f) * 0.08;
+            let tcp = Iso::from_parts(
+                Translation3::new(0.42 + 0.1 * t.cos(), 0.14 * t.sin(), 0.12 + 0.05 * (2.0 * t).sin()),
+                down_rotation(0.3 * t.sin()),
+            );
+            a.step_frame(&FrameCommand { tcp, gripper: 0.0 });
+            // The second world's arm pushes down and sideways through where its cube stands.
+            let push = Iso::from_parts(Translation3::new(0.5, -0.15 + 0.004 * f64::from(f), 0.03), down_rotation(0.0));
+            b.step_frame(&FrameCommand { tcp: push, gripper: 1.0 });
+            let mut sa = robot_scene(&a, &ResolvedLook::default_for(&a).unwrap());
+            let sb = robot_scene(&b, &ResolvedLook::default_for(&b).unwrap());
+            if (12..20).contains(&f) {
+                let cube = sa.instances.iter_mut().find(|i| i.id == ID_FIRST_OBJECT).unwrap();
+                cube.material.base_color = [0.1, 0.3, 0.9, 1.0];
+            }
+            if f >= 28 {
+                sa.instances.retain(|i| i.id != ID_FIRST_OBJECT);
+            }
+            for (scene, cams) in [(&sa, vec![front, sky]), (&sb, vec![side])] {
+                let k = kept.render_cameras(scene, &cams, Outputs::RGB).unwrap();
+                let n = fresh.render_cameras(scene, &cams, Outputs::RGB).unwrap();
+                for (c, (k, n)) in k.iter().zip(&n).enumerate() {
+                    let differ = k.rgb.data.iter().zip(&n.rgb.data).filter(|(x, y)| x != y).count();
+                    assert!(differ == 0, "{settings:?}, frame {f}, camera {c}: {differ} bytes differ");
+                }
+            }
+        }
+        let s = kept.reuse_stats();
+        println!("{settings:?}: {s:?}, {:.2} of the pixels drawn", s.pixels_drawn as f64 / s.pixels as f64);
+        // Every image went through a kept view; the front and side cameras' were drawn whole only
+        // on their first frame and when an instance went (the sky camera's often: the arm's shadow
+        // reaches down to the floor behind its eye), and far from every pixel was drawn again.
+        assert_eq!(s.views, 36 * 3);
+        assert!(s.drawn_whole <= 36 + 3, "{s:?}");
+        assert!(s.pixels_drawn * 10 < s.pixels * 8, "{s:?}");
+        assert_eq!(fresh.reuse_stats().views, 0);
+    }
+}

@@ -7,12 +7,13 @@ use std::collections::HashMap;
 use std::ops::Range;
 use std::sync::Arc;
 
-use nalgebra::{Matrix4, Vector3};
+use nalgebra::{Matrix4, Point3, Vector3};
 use serde::{Deserialize, Serialize};
 use wgpu::util::DeviceExt;
 
 use super::camera::Camera;
 use super::mesh::{mesh_for, MeshData, Vertex};
+use super::retain::{Aabb, ChangeArea, Changed, PixelRect};
 use super::scene::{RenderScene, MAX_FILL_LIGHTS};
 use super::texture::{TextureImage, TEXTURE_SIZE};
 use crate::robot::Geometry;
@@ -142,6 +143,8 @@ struct GpuMesh {
     vertices: wgpu::Buffer,
     indices: wgpu::Buffer,
     count: u32,
+    /// The vertices' bounds in the object frame.
+    bounds: Aabb,
 }
 
 /// Cache key of a mesh: the geometry with its floats as bits.
@@ -249,9 +252,87 @@ pub struct Renderer {
     /// Per-instance data of the frame and its capacity in instances (grown as scenes need).
     instance_buf: (wgpu::Buffer, usize),
     slots: Vec<CameraSlot>,
+    /// Draw over a view's previous frame where only some instances changed ([`Renderer::set_reuse`]).
+    reuse: bool,
+    /// The device can: reuse needs a second format view of a colour target (not on every GL driver).
+    can_reuse: bool,
+    /// The last frame of each recently drawn view, least recently used first out.
+    retained: Vec<Retained>,
+    /// Frames rendered, for the views' recency.
+    frame: u64,
+    fill: Fill,
+    stats: ReuseStats,
+    /// The bytes a cleared colour target holds, by background colour (the driver's own encoding).
+    clear_bytes: HashMap<[u32; 3], [u8; 4]>,
+}
+
+/// How much drawing the reuse of kept frames saved ([`Renderer::reuse_stats`]).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct ReuseStats {
+    /// Camera images drawn over a kept frame of their view.
+    pub views: u64,
+    /// Of them, those cleared and drawn whole (a new view, or changes reaching every pixel).
+    pub drawn_whole: u64,
+    /// Pixels of those images, and of them the pixels cleared and drawn again.
+    pub pixels: u64,
+    pub pixels_drawn: u64,
+}
+
+/// At most this many views are kept (a paired generation draws two scenes per frame).
+const MAX_RETAINED: usize = 8;
+
+/// The pass that restores a rectangle of a retained view to its cleared state: two triangles
+/// covering exactly the rectangle (and scissored to it) that write the clear colour's bytes through
+/// a linear view of the target, and depth 1.0. (A scissored full-screen triangle would do on paper;
+/// llvmpipe's rasteriser lets such a triangle, three times the view's size, write the column of
+/// samples left of the scissor, so the geometry itself stays inside.)
+struct Fill {
+    module: wgpu::ShaderModule,
+    bg_layout: wgpu::BindGroupLayout,
+    layout: wgpu::PipelineLayout,
+    /// By sample count.
+    pipelines: HashMap<u32, wgpu::RenderPipeline>,
+}
+
+/// A view's last frame, kept to be drawn over: its colour (multisampled when the view is) and depth
+/// as the frame left them, and the instances it was drawn from.
+struct Retained {
+    /// The view: the camera's globals, size, sample count and background, as bytes.
+    view: Vec<u8>,
+    /// Per instance in the scene's order: (textured, mesh, casts a shadow).
+    structure: Vec<GroupKey>,
+    instances: Vec<InstanceRaw>,
+    /// World bounds per instance.
+    bounds: Vec<Aabb>,
+    color: wgpu::Texture,
+    depth: wgpu::Texture,
+    /// The fill pass's clear colour and rectangle for this view's frame.
+    fill_buf: wgpu::Buffer,
+    fill_bg: wgpu::BindGroup,
+    used: u64,
+}
+
+/// How a view's frame is drawn into its retained targets.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+enum Redraw {
+    /// Cleared and drawn whole.
+    All,
+    /// Only this rectangle cleared and drawn again.
+    Within(PixelRect),
+    /// Nothing drawn: the previous frame stands.
+    Nothing,
+}
+
+/// One instance of the frame as the reuse test compares it.
+struct Item {
+    structure: GroupKey,
+    raw: InstanceRaw,
+    bounds: Aabb,
 }
 
 const COLOR_FORMAT: wgpu::TextureFormat = wgpu::TextureFormat::Rgba8UnormSrgb;
+/// The colour targets' linear view, through which the fill pass writes stored bytes unconverted.
+const FILL_VIEW_FORMAT: wgpu::TextureFormat = wgpu::TextureFormat::Rgba8Unorm;
 const ID_FORMAT: wgpu::TextureFormat = wgpu::TextureFormat::R32Uint;
 /// Metric depth is stored as f32 bits in an integer target: R32Float is not renderable on GL downlevel.
 const METRIC_DEPTH_FORMAT: wgpu::TextureFormat = wgpu::TextureFormat::R32Uint;
@@ -319,6 +400,16 @@ fn upload_layer(queue: &wgpu::Queue, texture: &wgpu::Texture, img: &TextureImage
             wgpu::Extent3d { width: side, height: side, depth_or_array_layers: 1 },
         );
     }
+}
+
+/// Reuse of kept frames is on unless `H2R_RENDER_REUSE=0` (the images are the same either way;
+/// the switch is there to measure it or to rule it out).
+fn reuse_from_env() -> bool {
+    std::env::var("H2R_RENDER_REUSE").map_or(true, |v| v.trim() != "0")
+}
+
+fn clear_color_of(bg: [f32; 3]) -> wgpu::Color {
+    wgpu::Color { r: f64::from(bg[0]), g: f64::from(bg[1]), b: f64::from(bg[2]), a: 1.0 }
 }
 
 fn color_target(format: wgpu::TextureFormat) -> Option<wgpu::ColorTargetState> {
@@ -517,6 +608,8 @@ impl Renderer {
             return Err(RenderError::Device { adapter: summary.to_string(), message: e.to_string() });
         }
         let instance_buf = (Self::instance_buffer(&device, 64), 64);
+        let can_reuse = adapter.get_downlevel_capabilities().flags.contains(wgpu::DownlevelFlags::VIEW_FORMATS);
+        let fill = Self::make_fill(&device);
         let mut r = Self {
             device,
             queue,
@@ -538,6 +631,13 @@ impl Renderer {
             meshes: HashMap::new(),
             instance_buf,
             slots: Vec::new(),
+            reuse: reuse_from_env(),
+            can_reuse,
+            retained: Vec::new(),
+            frame: 0,
+            fill,
+            stats: ReuseStats::default(),
+            clear_bytes: HashMap::new(),
         };
         for textured in [false, true] {
             r.ensure_pipeline(PipeKey {
@@ -548,6 +648,141 @@ impl Renderer {
             })?;
         }
         Ok(r)
+    }
+
+    fn make_fill(device: &wgpu::Device) -> Fill {
+        let module = device.create_shader_module(wgpu::ShaderModuleDescriptor {
+            label: Some("fill shader"),
+            source: wgpu::ShaderSource::Wgsl(include_str!("fill.wgsl").into()),
+        });
+        let bg_layout = device.create_bind_group_layout(&wgpu::BindGroupLayoutDescriptor {
+            label: Some("fill"),
+            entries: &[wgpu::BindGroupLayoutEntry {
+                binding: 0,
+                visibility: wgpu::ShaderStages::VERTEX_FRAGMENT,
+                ty: wgpu::BindingType::Buffer {
+                    ty: wgpu::BufferBindingType::Uniform,
+                    has_dynamic_offset: false,
+                    min_binding_size: None,
+                },
+                count: None,
+            }],
+        });
+        let layout = device.create_pipeline_layout(&wgpu::PipelineLayoutDescriptor {
+            label: Some("fill layout"),
+            bind_group_layouts: &[Some(&bg_layout)],
+            immediate_size: 0,
+        });
+        Fill { module, bg_layout, layout, pipelines: HashMap::new() }
+    }
+
+    fn ensure_fill_pipeline(&mut self, samples: u32) {
+        if self.fill.pipelines.contains_key(&samples) {
+            return;
+        }
+        let f = &self.fill;
+        let p = self.device.create_render_pipeline(&wgpu::RenderPipelineDescriptor {
+            label: Some("fill pipeline"),
+            layout: Some(&f.layout),
+            vertex: wgpu::VertexState {
+                module: &f.module,
+                entry_point: Some("vs_fill"),
+                compilation_options: Default::default(),
+                buffers: &[],
+            },
+            primitive: wgpu::PrimitiveState { topology: wgpu::PrimitiveTopology::TriangleList, ..Default::default() },
+            depth_stencil: Some(wgpu::DepthStencilState {
+                format: DEPTH_FORMAT,
+                depth_write_enabled: Some(true),
+                depth_compare: Some(wgpu::CompareFunction::Always),
+                stencil: Default::default(),
+                bias: Default::default(),
+            }),
+            multisample: wgpu::MultisampleState { count: samples, ..Default::default() },
+            fragment: Some(wgpu::FragmentState {
+                module: &f.module,
+                entry_point: Some("fs_fill"),
+                compilation_options: Default::default(),
+                targets: &[color_target(FILL_VIEW_FORMAT)],
+            }),
+            multiview_mask: None,
+            cache: None,
+        });
+        self.fill.pipelines.insert(samples, p);
+    }
+
+    /// The bytes the driver stores for a colour target cleared to `bg` (read back once per colour):
+    /// the fill pass writes exactly these, so a restored rectangle equals a cleared one bit for bit.
+    fn clear_bytes_of(&mut self, bg: [f32; 3]) -> Result<[u8; 4], RenderError> {
+        let key = bg.map(f32::to_bits);
+        if let Some(b) = self.clear_bytes.get(&key) {
+            return Ok(*b);
+        }
+        let tex = self.device.create_texture(&wgpu::TextureDescriptor {
+            label: Some("clear probe"),
+            size: wgpu::Extent3d { width: 1, height: 1, depth_or_array_layers: 1 },
+            mip_level_count: 1,
+            sample_count: 1,
+            dimension: wgpu::TextureDimension::D2,
+            format: COLOR_FORMAT,
+            usage: wgpu::TextureUsages::RENDER_ATTACHMENT | wgpu::TextureUsages::COPY_SRC,
+            view_formats: &[],
+        });
+        let buf = self.device.create_buffer(&wgpu::BufferDescriptor {
+            label: Some("clear probe readback"),
+            size: 256,
+            usage: wgpu::BufferUsages::COPY_DST | wgpu::BufferUsages::MAP_READ,
+            mapped_at_creation: false,
+        });
+        let mut enc =
+            self.device.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some("clear probe") });
+        {
+            let view = tex.create_view(&wgpu::TextureViewDescriptor::default());
+            let _pass = enc.begin_render_pass(&wgpu::RenderPassDescriptor {
+                label: Some("clear probe"),
+                color_attachments: &[Some(wgpu::RenderPassColorAttachment {
+                    view: &view,
+                    depth_slice: None,
+                    resolve_target: None,
+                    ops: wgpu::Operations {
+                        load: wgpu::LoadOp::Clear(clear_color_of(bg)),
+                        store: wgpu::StoreOp::Store,
+                    },
+                })],
+                ..Default::default()
+            });
+        }
+        enc.copy_texture_to_buffer(
+            wgpu::TexelCopyTextureInfo {
+                texture: &tex,
+                mip_level: 0,
+                origin: wgpu::Origin3d::ZERO,
+                aspect: wgpu::TextureAspect::All,
+            },
+            wgpu::TexelCopyBufferInfo {
+                buffer: &buf,
+                layout: wgpu::TexelCopyBufferLayout { offset: 0, bytes_per_row: Some(256), rows_per_image: Some(1) },
+            },
+            wgpu::Extent3d { width: 1, height: 1, depth_or_array_layers: 1 },
+        );
+        self.queue.submit([enc.finish()]);
+        let (tx, rx) = std::sync::mpsc::channel();
+        buf.slice(..).map_async(wgpu::MapMode::Read, move |r| {
+            let _ = tx.send(r);
+        });
+        self.device
+            .poll(wgpu::PollType::Wait { submission_index: None, timeout: None })
+            .map_err(|e| RenderError::Readback(e.to_string()))?;
+        rx.recv()
+            .map_err(|e| RenderError::Readback(e.to_string()))?
+            .map_err(|e| RenderError::Readback(e.to_string()))?;
+        let bytes = {
+            let m = buf.slice(..).get_mapped_range();
+            [m[0], m[1], m[2], m[3]]
+        };
+        buf.unmap();
+        self.clear_bytes.insert(key, bytes);
+        Ok(bytes)
     }
 
     fn vertex_layouts() -> [wgpu::VertexBufferLayout<'static>; 2] {
@@ -721,9 +956,34 @@ impl Renderer {
         self.settings
     }
 
+    /// Whether a view's frame may be drawn over its previous one (on by default). The images are
+    /// the same bit for bit either way: when the camera, the lights and the set of instances are
+    /// those of a frame kept from before, only the pixel rectangle that the changed instances and
+    /// their shadows can reach is cleared and drawn again, with every instance in the same order.
+    /// Off, every frame is cleared and drawn whole (as for measuring what reuse saves).
+    pub fn set_reuse(&mut self, on: bool) {
+        self.reuse = on;
+        if !on {
+            self.retained.clear();
+        }
+    }
+
+    /// Counts since the renderer was made of the images drawn over kept frames.
+    #[must_use]
+    pub fn reuse_stats(&self) -> ReuseStats {
+        self.stats
+    }
+
+    /// Whether frames are drawn over kept ones: [`Renderer::set_reuse`] and a device that can.
+    #[must_use]
+    pub fn reuses(&self) -> bool {
+        self.reuse && self.can_reuse
+    }
+
     /// Changes shadows, MSAA or the shadow-map size; targets are rebuilt on the next frame.
     pub fn set_settings(&mut self, settings: RenderSettings) -> Result<(), RenderError> {
         settings.validate()?;
+        self.retained.clear();
         if settings.shadow_map_size != self.settings.shadow_map_size {
             self.shadow_map = Self::make_shadow_map(&self.device, settings.shadow_map_size);
             self.rebuild_resources();
@@ -789,7 +1049,8 @@ impl Renderer {
                 contents: bytemuck::cast_slice(&data.indices),
                 usage: wgpu::BufferUsages::INDEX,
             });
-            self.meshes.insert(key.clone(), GpuMesh { vertices, indices, count: data.indices.len() as u32 });
+            let bounds = Aabb::around(data.vertices.iter().map(|v| v.position));
+            self.meshes.insert(key.clone(), GpuMesh { vertices, indices, count: data.indices.len() as u32, bounds });
         }
         Ok(key)
     }
@@ -809,6 +1070,8 @@ impl Renderer {
             })
         };
         let rt = wgpu::TextureUsages::RENDER_ATTACHMENT | wgpu::TextureUsages::COPY_SRC;
+        // The colour image also receives a single-sampled retained view's copy.
+        let color_usage = rt | wgpu::TextureUsages::COPY_DST;
         let attach = wgpu::TextureUsages::RENDER_ATTACHMENT;
         let padded_row = (width * 4).div_ceil(256) * 256;
         let rb = |label| {
@@ -835,7 +1098,7 @@ impl Renderer {
             height,
             samples,
             color_ms: (samples > 1).then(|| tex("color msaa", COLOR_FORMAT, attach, samples)),
-            color: tex("color", COLOR_FORMAT, rt, 1),
+            color: tex("color", COLOR_FORMAT, color_usage, 1),
             depth: tex("depth", DEPTH_FORMAT, attach, samples),
             aux_depth: (samples > 1).then(|| tex("aux depth", DEPTH_FORMAT, attach, 1)),
             ids: tex("ids", ID_FORMAT, rt, 1),
@@ -945,9 +1208,11 @@ impl Renderer {
     /// appearance: scenes list near, small things first (robot, objects) and the large backdrop
     /// last, so early depth testing rejects hidden background pixels before they are shaded.
     /// Returns each group's range in the instance buffer.
-    fn upload_instances(&mut self, scene: &RenderScene) -> Result<Vec<(GroupKey, Range<u32>)>, RenderError> {
+    /// Also returns the instances in the scene's order, as the reuse test compares them.
+    fn upload_instances(&mut self, scene: &RenderScene) -> Result<(GroupRanges, Vec<Item>), RenderError> {
         let mut order: Vec<GroupKey> = Vec::new();
         let mut groups: HashMap<GroupKey, Vec<InstanceRaw>> = HashMap::new();
+        let mut items = Vec::with_capacity(scene.instances.len());
         for inst in &scene.instances {
             let key = self.ensure_mesh(&inst.geometry)?;
             let layer = match &inst.material.texture {
@@ -961,10 +1226,12 @@ impl Renderer {
                 params: [m.specular, m.roughness, m.tile_m, layer as f32],
                 id: inst.id,
             };
+            let bounds = self.meshes[&key].bounds.placed(&inst.pose);
             let key = (layer > 0, key, inst.casts_shadow);
             if !groups.contains_key(&key) {
                 order.push(key.clone());
             }
+            items.push(Item { structure: key.clone(), raw, bounds });
             groups.entry(key).or_default().push(raw);
         }
         let mut all: Vec<InstanceRaw> = Vec::with_capacity(scene.instances.len());
@@ -981,7 +1248,162 @@ impl Renderer {
         if !all.is_empty() {
             self.queue.write_buffer(&self.instance_buf.0, 0, bytemuck::cast_slice(&all));
         }
-        Ok(ranges)
+        Ok((ranges, items))
+    }
+
+    /// For each camera, the retained view its frame is drawn into and how much of it is drawn
+    /// again; `None` where the frame is drawn the ordinary way (reuse off or unavailable, or
+    /// single-sampled ids and depth sharing the colour pass). Records this frame's instances in
+    /// the views.
+    fn plan_views(
+        &mut self,
+        scene: &RenderScene,
+        cameras: &[Camera],
+        globals: &[Globals],
+        items: &[Item],
+        plan: &PassPlan,
+    ) -> Vec<Option<(usize, Redraw)>> {
+        if !(self.reuse && self.can_reuse && plan.main == PassKind::Color) {
+            return vec![None; cameras.len()];
+        }
+        let structure: Vec<GroupKey> = items.iter().map(|it| it.structure.clone()).collect();
+        let d = scene.lighting.key.direction.map(f64::from);
+        let light = Vector3::from(d).try_normalize(1e-9).unwrap_or(-Vector3::z());
+        // A point on the shadow map's far plane (as `light_view_proj` places it).
+        let light_far = Point3::from(Vector3::from(SHADOW_CENTER) + light * SHADOW_DISTANCE);
+        let texel_world = 2.0 * SHADOW_HALF_EXTENT / f64::from(self.settings.shadow_map_size);
+        let mut out = Vec::with_capacity(cameras.len());
+        for (c, g) in cameras.iter().zip(globals) {
+            let (w, h) = (c.intrinsics.width, c.intrinsics.height);
+            let mut view = bytemuck::bytes_of(g).to_vec();
+            for v in [w, h, plan.samples].into_iter().chain(scene.background.map(f32::to_bits)) {
+                view.extend_from_slice(&v.to_le_bytes());
+            }
+            let found = self.retained.iter().position(|r| r.view == view && r.structure == structure);
+            let (index, redraw) = match found {
+                Some(j) => {
+                    let r = &self.retained[j];
+                    let vp = c.view_proj();
+                    let mut area = ChangeArea::new(&vp, w, h);
+                    for ((it, old), old_bounds) in items.iter().zip(&r.instances).zip(&r.bounds) {
+                        if bytemuck::bytes_of(&it.raw) == bytemuck::bytes_of(old) {
+                            continue;
+                        }
+                        area.add_box(old_bounds);
+                        area.add_box(&it.bounds);
+                        if plan.shadows && it.structure.2 {
+                            area.add_shadow(old_bounds, &light, &light_far, texel_world);
+                            area.add_shadow(&it.bounds, &light, &light_far, texel_world);
+                        }
+                    }
+                    let redraw = match area.finish() {
+                        Changed::Nothing => Redraw::Nothing,
+                        Changed::Within(rect) => Redraw::Within(rect),
+                        Changed::Everywhere => Redraw::All,
+                    };
+                    (j, redraw)
+                }
+                None => (self.new_retained(view, structure.clone(), w, h, plan.samples), Redraw::All),
+            };
+            let px = u64::from(w) * u64::from(h);
+            self.stats.views += 1;
+            self.stats.pixels += px;
+            match redraw {
+                Redraw::All => {
+                    self.stats.drawn_whole += 1;
+                    self.stats.pixels_drawn += px;
+                }
+                Redraw::Within(rect) => self.stats.pixels_drawn += u64::from(rect.width()) * u64::from(rect.height()),
+                Redraw::Nothing => {}
+            }
+            let r = &mut self.retained[index];
+            r.instances = items.iter().map(|it| it.raw).collect();
+            r.bounds = items.iter().map(|it| it.bounds).collect();
+            r.used = self.frame;
+            out.push(Some((index, redraw)));
+        }
+        out
+    }
+
+    /// A retained view's targets, in place of the least recently used view when the cache is full
+    /// (never one used by this frame).
+    fn new_retained(
+        &mut self,
+        view: Vec<u8>,
+        structure: Vec<GroupKey>,
+        width: u32,
+        height: u32,
+        samples: u32,
+    ) -> usize {
+        let oldest = (0..self.retained.len())
+            .filter(|&i| self.retained[i].used != self.frame)
+            .min_by_key(|&i| self.retained[i].used);
+        if let Some(i) = oldest.filter(|_| self.retained.len() >= MAX_RETAINED) {
+            // The evicted view's targets serve when they fit (a hand whose capsules change length
+            // every frame makes a view per frame).
+            let r = &mut self.retained[i];
+            let fits = r.color.width() == width && r.color.height() == height && r.color.sample_count() == samples;
+            if fits {
+                *r = Retained {
+                    view,
+                    structure,
+                    instances: Vec::new(),
+                    bounds: Vec::new(),
+                    color: r.color.clone(),
+                    depth: r.depth.clone(),
+                    fill_buf: r.fill_buf.clone(),
+                    fill_bg: r.fill_bg.clone(),
+                    used: self.frame,
+                };
+                return i;
+            }
+        }
+        let size = wgpu::Extent3d { width, height, depth_or_array_layers: 1 };
+        let tex = |label, format, usage, view_formats: &[wgpu::TextureFormat]| {
+            self.device.create_texture(&wgpu::TextureDescriptor {
+                label: Some(label),
+                size,
+                mip_level_count: 1,
+                sample_count: samples,
+                dimension: wgpu::TextureDimension::D2,
+                format,
+                usage,
+                view_formats,
+            })
+        };
+        let attach = wgpu::TextureUsages::RENDER_ATTACHMENT;
+        let fill_buf = self.device.create_buffer(&wgpu::BufferDescriptor {
+            label: Some("fill parameters"),
+            size: 32,
+            usage: wgpu::BufferUsages::UNIFORM | wgpu::BufferUsages::COPY_DST,
+            mapped_at_creation: false,
+        });
+        let fill_bg = self.device.create_bind_group(&wgpu::BindGroupDescriptor {
+            label: Some("fill"),
+            layout: &self.fill.bg_layout,
+            entries: &[wgpu::BindGroupEntry { binding: 0, resource: fill_buf.as_entire_binding() }],
+        });
+        let r = Retained {
+            view,
+            structure,
+            instances: Vec::new(),
+            bounds: Vec::new(),
+            color: tex("retained colour", COLOR_FORMAT, attach | wgpu::TextureUsages::COPY_SRC, &[FILL_VIEW_FORMAT]),
+            depth: tex("retained depth", DEPTH_FORMAT, attach, &[]),
+            fill_buf,
+            fill_bg,
+            used: self.frame,
+        };
+        match oldest {
+            Some(i) if self.retained.len() >= MAX_RETAINED => {
+                self.retained[i] = r;
+                i
+            }
+            _ => {
+                self.retained.push(r);
+                self.retained.len() - 1
+            }
+        }
     }
 
     fn render_inner(
@@ -991,12 +1413,14 @@ impl Renderer {
         outputs: Outputs,
     ) -> Result<Vec<Frame>, RenderError> {
         self.ensure_slots(cameras);
-        let ranges = self.upload_instances(scene)?;
+        let (ranges, items) = self.upload_instances(scene)?;
         let light_vp = light_view_proj(scene.lighting.key.direction);
         self.queue.write_buffer(&self.shadow_globals, 0, bytemuck::bytes_of(&self.globals_for(scene, None, &light_vp)));
+        let mut globals = Vec::with_capacity(cameras.len());
         for (i, c) in cameras.iter().enumerate() {
             let g = self.globals_for(scene, Some(c), &light_vp);
             self.queue.write_buffer(&self.slots[i].globals, 0, bytemuck::bytes_of(&g));
+            globals.push(g);
         }
         let plan = PassPlan::new(self.settings.msaa, self.settings.shadows, outputs);
         for textured in [false, true] {
@@ -1005,7 +1429,26 @@ impl Renderer {
                 self.ensure_pipeline(PipeKey { kind: PassKind::Aux, samples: 1, shadows: false, textured: false })?;
             }
         }
-        let enc = self.encode_frame(scene, cameras.len(), &plan, &ranges)?;
+        self.frame += 1;
+        let views = self.plan_views(scene, cameras, &globals, &items, &plan);
+        for (view, c) in views.iter().zip(cameras) {
+            if let Some((index, Redraw::Within(r))) = *view {
+                let bytes = self.clear_bytes_of(scene.background)?;
+                let (w, h) = (c.intrinsics.width as f32, c.intrinsics.height as f32);
+                let params = [
+                    bytes.map(|b| f32::from(b) / 255.0),
+                    [
+                        r.x0 as f32 / w * 2.0 - 1.0,
+                        1.0 - r.y0 as f32 / h * 2.0,
+                        r.x1 as f32 / w * 2.0 - 1.0,
+                        1.0 - r.y1 as f32 / h * 2.0,
+                    ],
+                ];
+                self.queue.write_buffer(&self.retained[index].fill_buf, 0, bytemuck::cast_slice(&params));
+                self.ensure_fill_pipeline(plan.samples);
+            }
+        }
+        let enc = self.encode_frame(scene, cameras.len(), &plan, &ranges, &views)?;
         self.queue.submit([enc.finish()]);
         self.read_back(cameras.len(), outputs)
     }
@@ -1051,6 +1494,7 @@ impl Renderer {
         cameras: usize,
         plan: &PassPlan,
         ranges: &[(GroupKey, Range<u32>)],
+        views: &[Option<(usize, Redraw)>],
     ) -> Result<wgpu::CommandEncoder, RenderError> {
         let mut enc = self.device.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some("frame") });
         if plan.shadows {
@@ -1069,12 +1513,11 @@ impl Renderer {
             pass.set_bind_group(0, &self.shadow_bg, &[]);
             self.draw_groups(&mut pass, ranges, None, plan);
         }
-        let bg = scene.background;
-        let clear_color = wgpu::Color { r: f64::from(bg[0]), g: f64::from(bg[1]), b: f64::from(bg[2]), a: 1.0 };
+        let clear_color = clear_color_of(scene.background);
         let clear_ids = wgpu::Color::TRANSPARENT;
         // Background depth: the bits of f32::INFINITY.
         let clear_depth = wgpu::Color { r: f64::from(f32::INFINITY.to_bits()), g: 0.0, b: 0.0, a: 0.0 };
-        for slot in self.slots.iter().take(cameras) {
+        for (slot, retained) in self.slots.iter().take(cameras).zip(views) {
             let color_view = slot.color.create_view(&wgpu::TextureViewDescriptor::default());
             let ms_view = slot.color_ms.as_ref().map(|t| t.create_view(&wgpu::TextureViewDescriptor::default()));
             let ids_view = slot.ids.create_view(&wgpu::TextureViewDescriptor::default());
@@ -1095,7 +1538,9 @@ impl Renderer {
                     stencil_ops: None,
                 })
             };
-            {
+            if let Some((index, redraw)) = retained {
+                self.encode_retained(&mut enc, slot, &self.retained[*index], *redraw, plan, ranges, clear_color);
+            } else {
                 let color_att = match &ms_view {
                     Some(ms) => attachment(ms, Some(&color_view), clear_color),
                     None => attachment(&color_view, None, clear_color),
@@ -1156,6 +1601,96 @@ impl Renderer {
             }
         }
         Ok(enc)
+    }
+
+    /// A view's colour pass drawn into its retained targets: cleared and drawn whole, or only
+    /// `redraw`'s rectangle restored to the cleared state (the fill pass) and drawn again with every
+    /// instance, or nothing drawn; then resolved (or copied) into the slot's colour image.
+    #[allow(clippy::too_many_arguments)]
+    fn encode_retained(
+        &self,
+        enc: &mut wgpu::CommandEncoder,
+        slot: &CameraSlot,
+        r: &Retained,
+        redraw: Redraw,
+        plan: &PassPlan,
+        ranges: &[(GroupKey, Range<u32>)],
+        clear_color: wgpu::Color,
+    ) {
+        let color_view = r.color.create_view(&wgpu::TextureViewDescriptor::default());
+        let depth_view = r.depth.create_view(&wgpu::TextureViewDescriptor::default());
+        let store = wgpu::StoreOp::Store;
+        if let Redraw::Within(rect) = redraw {
+            let linear = r
+                .color
+                .create_view(&wgpu::TextureViewDescriptor { format: Some(FILL_VIEW_FORMAT), ..Default::default() });
+            let mut pass = enc.begin_render_pass(&wgpu::RenderPassDescriptor {
+                label: Some("fill"),
+                color_attachments: &[Some(wgpu::RenderPassColorAttachment {
+                    view: &linear,
+                    depth_slice: None,
+                    resolve_target: None,
+                    ops: wgpu::Operations { load: wgpu::LoadOp::Load, store },
+                })],
+                depth_stencil_attachment: Some(wgpu::RenderPassDepthStencilAttachment {
+                    view: &depth_view,
+                    depth_ops: Some(wgpu::Operations { load: wgpu::LoadOp::Load, store }),
+                    stencil_ops: None,
+                }),
+                ..Default::default()
+            });
+            pass.set_pipeline(&self.fill.pipelines[&plan.samples]);
+            pass.set_bind_group(0, &r.fill_bg, &[]);
+            pass.set_scissor_rect(rect.x0, rect.y0, rect.width(), rect.height());
+            pass.draw(0..6, 0..1);
+        }
+        let resolve = (plan.samples > 1).then(|| slot.color.create_view(&wgpu::TextureViewDescriptor::default()));
+        let (color_load, depth_load) = match redraw {
+            Redraw::All => (wgpu::LoadOp::Clear(clear_color), wgpu::LoadOp::Clear(1.0)),
+            _ => (wgpu::LoadOp::Load, wgpu::LoadOp::Load),
+        };
+        {
+            let mut pass = enc.begin_render_pass(&wgpu::RenderPassDescriptor {
+                label: Some("main over retained"),
+                color_attachments: &[Some(wgpu::RenderPassColorAttachment {
+                    view: &color_view,
+                    depth_slice: None,
+                    resolve_target: resolve.as_ref(),
+                    ops: wgpu::Operations { load: color_load, store },
+                })],
+                depth_stencil_attachment: Some(wgpu::RenderPassDepthStencilAttachment {
+                    view: &depth_view,
+                    depth_ops: Some(wgpu::Operations { load: depth_load, store }),
+                    stencil_ops: None,
+                }),
+                ..Default::default()
+            });
+            if redraw != Redraw::Nothing {
+                if let Redraw::Within(rect) = redraw {
+                    pass.set_scissor_rect(rect.x0, rect.y0, rect.width(), rect.height());
+                }
+                pass.set_bind_group(0, &slot.globals_bg, &[]);
+                pass.set_bind_group(1, &self.resources_bg, &[]);
+                self.draw_groups(&mut pass, ranges, Some(plan.main), plan);
+            }
+        }
+        if plan.samples == 1 {
+            enc.copy_texture_to_texture(
+                wgpu::TexelCopyTextureInfo {
+                    texture: &r.color,
+                    mip_level: 0,
+                    origin: wgpu::Origin3d::ZERO,
+                    aspect: wgpu::TextureAspect::All,
+                },
+                wgpu::TexelCopyTextureInfo {
+                    texture: &slot.color,
+                    mip_level: 0,
+                    origin: wgpu::Origin3d::ZERO,
+                    aspect: wgpu::TextureAspect::All,
+                },
+                wgpu::Extent3d { width: slot.width, height: slot.height, depth_or_array_layers: 1 },
+            );
+        }
     }
 
     /// Maps every wanted read-back buffer of the first `cameras` slots, waits once, and copies the
@@ -1224,6 +1759,9 @@ impl Renderer {
 
 /// Instances that draw alike: (textured, mesh, casts a shadow).
 type GroupKey = (bool, MeshKey, bool);
+
+/// Each group's range in the instance buffer, in drawing order.
+type GroupRanges = Vec<(GroupKey, Range<u32>)>;
 
 /// Which passes a frame needs for its outputs.
 struct PassPlan {

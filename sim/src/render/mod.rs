@@ -6,11 +6,12 @@ mod camera;
 mod gpu;
 mod material;
 mod mesh;
+mod retain;
 mod scene;
 mod texture;
 
 pub use camera::{Camera, CameraSpec, Intrinsics};
-pub use gpu::{AdapterSummary, Frame, Outputs, RenderError, RenderSettings, Renderer};
+pub use gpu::{AdapterSummary, Frame, Outputs, RenderError, RenderSettings, Renderer, ReuseStats};
 pub use h2r_types::image::RgbImage;
 pub use material::{MaterialError, MaterialLibrary};
 pub use mesh::{mesh_for, primitive_mesh, MeshData, Vertex};
