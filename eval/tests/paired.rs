@@ -126,7 +126,8 @@ fn paired_frames_drawn_over_kept_ones_equal_frames_drawn_afresh() {
     }
     let s = kept.reuse_stats();
     println!("{s:?}: {:.2} of the pixels drawn", s.pixels_drawn as f64 / s.pixels as f64);
-    // The robot views were drawn over kept frames (the human ones are drawn whole: the hand's
-    // capsules change length, so its scene's meshes, every frame).
+    // Both views were drawn over kept frames (the hand's capsules change length, so their
+    // meshes, every frame: they count as changed instances), each episode's first frames whole.
     assert!(s.views > 0 && s.pixels_drawn * 10 < s.pixels * 9, "{s:?}");
+    assert!(s.drawn_whole * 20 < s.views, "{s:?}");
 }

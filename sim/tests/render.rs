@@ -168,7 +168,7 @@ fn two_cameras_in_one_submission_match_single_renders() {
 
 /// Drawing over kept frames (`Renderer::set_reuse`, on by default) gives the images of drawing every
 /// frame afresh, bit for bit: the arm sweeping over the table (its shadow moving on it), a cube
-/// pushed aside, a material changed, an instance removed, two cameras in one call (one of them
+/// pushed aside, a material and a mesh changed, an instance removed, two cameras in one call (one of them
 /// seeing the background colour past the room), and two scenes alternating on one renderer as a
 /// paired generation draws them; at 4× MSAA with and without shadows and single-sampled.
 #[test]
@@ -214,6 +214,11 @@ fn frames_drawn_over_kept_ones_equal_frames_drawn_afresh() {
             if (12..20).contains(&f) {
                 let cube = sa.instances.iter_mut().find(|i| i.id == ID_FIRST_OBJECT).unwrap();
                 cube.material.base_color = [0.1, 0.3, 0.9, 1.0];
+            }
+            if (4..8).contains(&f) {
+                // Another mesh for the same instance (as the hand's capsules change length).
+                let cube = sa.instances.iter_mut().find(|i| i.id == ID_FIRST_OBJECT).unwrap();
+                cube.geometry = h2r_sim::robot::Geometry::Box { size: [0.04 + 0.004 * f64::from(f); 3] };
             }
             if f >= 28 {
                 sa.instances.retain(|i| i.id != ID_FIRST_OBJECT);

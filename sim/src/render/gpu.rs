@@ -299,7 +299,7 @@ struct Fill {
 struct Retained {
     /// The view: the camera's globals, size, sample count and background, as bytes.
     view: Vec<u8>,
-    /// Per instance in the scene's order: (textured, mesh, casts a shadow).
+    /// Per instance of the kept frame in the scene's order: (textured, mesh, casts a shadow).
     structure: Vec<GroupKey>,
     instances: Vec<InstanceRaw>,
     /// World bounds per instance.
@@ -1279,24 +1279,48 @@ impl Renderer {
             for v in [w, h, plan.samples].into_iter().chain(scene.background.map(f32::to_bits)) {
                 view.extend_from_slice(&v.to_le_bytes());
             }
-            let found = self.retained.iter().position(|r| r.view == view && r.structure == structure);
-            let (index, redraw) = match found {
-                Some(j) => {
+            // Of the kept frames of this view with as many instances, the one fewest of them
+            // differ from (a paired generation keeps a human and a robot frame of one camera).
+            let order = draw_order(&structure);
+            let best = self
+                .retained
+                .iter()
+                .enumerate()
+                .filter(|(_, r)| r.view == view && r.instances.len() == items.len())
+                .map(|(j, r)| {
+                    let changed: Vec<bool> = items
+                        .iter()
+                        .zip(&r.instances)
+                        .zip(&r.structure)
+                        .map(|((it, old), key)| {
+                            bytemuck::bytes_of(&it.raw) != bytemuck::bytes_of(old) || it.structure != *key
+                        })
+                        .collect();
+                    (j, changed)
+                })
+                .min_by_key(|(j, changed)| (changed.iter().filter(|c| **c).count(), u64::MAX - self.retained[*j].used));
+            let (index, redraw) = match best {
+                Some((j, changed)) => {
                     let r = &self.retained[j];
+                    // The instances that did not change must be drawn in the same order as in the
+                    // kept frame (equal depths go to the first drawn): a changed mesh can regroup
+                    // the draws.
+                    let unchanged = |o: &Vec<usize>| o.iter().copied().filter(|&i| !changed[i]).collect::<Vec<_>>();
+                    let same_order = unchanged(&order) == unchanged(&draw_order(&r.structure));
                     let vp = c.view_proj();
                     let mut area = ChangeArea::new(&vp, w, h);
-                    for ((it, old), old_bounds) in items.iter().zip(&r.instances).zip(&r.bounds) {
-                        if bytemuck::bytes_of(&it.raw) == bytemuck::bytes_of(old) {
-                            continue;
-                        }
+                    for (k, it) in items.iter().enumerate().filter(|(k, _)| changed[*k]) {
+                        let old_bounds = &r.bounds[k];
                         area.add_box(old_bounds);
                         area.add_box(&it.bounds);
-                        if plan.shadows && it.structure.2 {
+                        // Either frame's caster: this frame's or the kept one's shadow map.
+                        if plan.shadows && (it.structure.2 || r.structure[k].2) {
                             area.add_shadow(old_bounds, &light, &light_far, texel_world);
                             area.add_shadow(&it.bounds, &light, &light_far, texel_world);
                         }
                     }
                     let redraw = match area.finish() {
+                        _ if !same_order => Redraw::All,
                         Changed::Nothing => Redraw::Nothing,
                         Changed::Within(rect) => Redraw::Within(rect),
                         Changed::Everywhere => Redraw::All,
@@ -1319,6 +1343,7 @@ impl Renderer {
             let r = &mut self.retained[index];
             r.instances = items.iter().map(|it| it.raw).collect();
             r.bounds = items.iter().map(|it| it.bounds).collect();
+            r.structure.clone_from(&structure);
             r.used = self.frame;
             out.push(Some((index, redraw)));
         }
@@ -1759,6 +1784,21 @@ impl Renderer {
 
 /// Instances that draw alike: (textured, mesh, casts a shadow).
 type GroupKey = (bool, MeshKey, bool);
+
+/// The instances' indices in the order they are drawn ([`Renderer::upload_instances`]): groups in
+/// order of first appearance, each in the scene's order.
+fn draw_order(structure: &[GroupKey]) -> Vec<usize> {
+    let mut groups: Vec<Vec<usize>> = Vec::new();
+    let mut index: HashMap<&GroupKey, usize> = HashMap::new();
+    for (i, k) in structure.iter().enumerate() {
+        let g = *index.entry(k).or_insert_with(|| {
+            groups.push(Vec::new());
+            groups.len() - 1
+        });
+        groups[g].push(i);
+    }
+    groups.concat()
+}
 
 /// Each group's range in the instance buffer, in drawing order.
 type GroupRanges = Vec<(GroupKey, Range<u32>)>;
