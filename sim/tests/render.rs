@@ -223,7 +223,9 @@ fn frames_drawn_over_kept_ones_equal_frames_drawn_afresh() {
             if f >= 28 {
                 sa.instances.retain(|i| i.id != ID_FIRST_OBJECT);
             }
-            for (scene, cams) in [(&sa, vec![front, sky]), (&sb, vec![side])] {
+            // The second world also from the front camera, with as many instances as the first
+            // until its cube goes: two scenes of one view must keep a frame each.
+            for (scene, cams) in [(&sa, vec![front, sky]), (&sb, vec![front, side])] {
                 let k = kept.render_cameras(scene, &cams, Outputs::RGB).unwrap();
                 let n = fresh.render_cameras(scene, &cams, Outputs::RGB).unwrap();
                 for (c, (k, n)) in k.iter().zip(&n).enumerate() {
@@ -235,10 +237,10 @@ fn frames_drawn_over_kept_ones_equal_frames_drawn_afresh() {
         let s = kept.reuse_stats();
         println!("{settings:?}: {s:?}, {:.2} of the pixels drawn", s.pixels_drawn as f64 / s.pixels as f64);
         // Every image went through a kept view; the front and side cameras' were drawn whole only
-        // on their first frame and when an instance went (the sky camera's often: the arm's shadow
-        // reaches down to the floor behind its eye), and far from every pixel was drawn again.
-        assert_eq!(s.views, 36 * 3);
-        assert!(s.drawn_whole <= 36 + 3, "{s:?}");
+        // on their first frame and when an instance went (the sky camera's every frame: the arm's
+        // shadow sweeps behind its eye), and far from every pixel was drawn again.
+        assert_eq!(s.views, 36 * 4);
+        assert!(s.drawn_whole <= 36 + 5, "{s:?}");
         assert!(s.pixels_drawn * 10 < s.pixels * 8, "{s:?}");
         assert_eq!(fresh.reuse_stats().views, 0);
     }

@@ -299,8 +299,10 @@ struct Fill {
 struct Retained {
     /// The view: the camera's globals, size, sample count and background, as bytes.
     view: Vec<u8>,
-    /// Per instance of the kept frame in the scene's order: (textured, mesh, casts a shadow).
+    /// Per instance of the kept frame in the scene's order: (textured, mesh, casts a shadow)...
     structure: Vec<GroupKey>,
+    /// ...and what the instance is, whatever its size and pose.
+    ident: Vec<Ident>,
     instances: Vec<InstanceRaw>,
     /// World bounds per instance.
     bounds: Vec<Aabb>,
@@ -328,6 +330,23 @@ struct Item {
     structure: GroupKey,
     raw: InstanceRaw,
     bounds: Aabb,
+}
+
+/// What an instance is, whatever its size and pose: (segmentation id, kind of geometry, textured,
+/// casts a shadow).
+type Ident = (u32, u8, bool, bool);
+
+impl Item {
+    fn ident(&self) -> Ident {
+        let kind = match &self.structure.1 {
+            MeshKey::Box(_) => 0,
+            MeshKey::Cylinder(..) => 1,
+            MeshKey::Capsule(..) => 2,
+            MeshKey::Sphere(_) => 3,
+            MeshKey::File(..) => 4,
+        };
+        (self.raw.id, kind, self.structure.0, self.structure.2)
+    }
 }
 
 const COLOR_FORMAT: wgpu::TextureFormat = wgpu::TextureFormat::Rgba8UnormSrgb;
@@ -1279,14 +1298,16 @@ impl Renderer {
             for v in [w, h, plan.samples].into_iter().chain(scene.background.map(f32::to_bits)) {
                 view.extend_from_slice(&v.to_le_bytes());
             }
-            // Of the kept frames of this view with as many instances, the one fewest of them
-            // differ from (a paired generation keeps a human and a robot frame of one camera).
+            // Of the kept frames of this view with the same instances (by segmentation id and
+            // kind of geometry, in the scene's order: a paired generation keeps a human and a
+            // robot frame of one camera), the one fewest of them differ from.
             let order = draw_order(&structure);
+            let ident: Vec<Ident> = items.iter().map(Item::ident).collect();
             let best = self
                 .retained
                 .iter()
                 .enumerate()
-                .filter(|(_, r)| r.view == view && r.instances.len() == items.len())
+                .filter(|(_, r)| r.view == view && r.ident == ident)
                 .map(|(j, r)| {
                     let changed: Vec<bool> = items
                         .iter()
@@ -1319,13 +1340,18 @@ impl Renderer {
                             area.add_shadow(&it.bounds, &light, &light_far, texel_world);
                         }
                     }
-                    let redraw = match area.finish() {
-                        _ if !same_order => Redraw::All,
-                        Changed::Nothing => Redraw::Nothing,
-                        Changed::Within(rect) => Redraw::Within(rect),
-                        Changed::Everywhere => Redraw::All,
-                    };
-                    (j, redraw)
+                    match area.finish() {
+                        _ if !same_order => {
+                            (self.new_retained(view, structure.clone(), w, h, plan.samples), Redraw::All)
+                        }
+                        Changed::Nothing => (j, Redraw::Nothing),
+                        Changed::Within(rect) => (j, Redraw::Within(rect)),
+                        // Drawn whole into a view of its own, so that two scenes of one camera
+                        // with as many instances keep a frame each instead of taking turns.
+                        Changed::Everywhere => {
+                            (self.new_retained(view, structure.clone(), w, h, plan.samples), Redraw::All)
+                        }
+                    }
                 }
                 None => (self.new_retained(view, structure.clone(), w, h, plan.samples), Redraw::All),
             };
@@ -1344,6 +1370,7 @@ impl Renderer {
             r.instances = items.iter().map(|it| it.raw).collect();
             r.bounds = items.iter().map(|it| it.bounds).collect();
             r.structure.clone_from(&structure);
+            r.ident = items.iter().map(Item::ident).collect();
             r.used = self.frame;
             out.push(Some((index, redraw)));
         }
@@ -1372,6 +1399,7 @@ impl Renderer {
                 *r = Retained {
                     view,
                     structure,
+                    ident: Vec::new(),
                     instances: Vec::new(),
                     bounds: Vec::new(),
                     color: r.color.clone(),
@@ -1411,6 +1439,7 @@ impl Renderer {
         let r = Retained {
             view,
             structure,
+            ident: Vec::new(),
             instances: Vec::new(),
             bounds: Vec::new(),
             color: tex("retained colour", COLOR_FORMAT, attach | wgpu::TextureUsages::COPY_SRC, &[FILL_VIEW_FORMAT]),
