@@ -427,6 +427,23 @@ fn reuse_from_env() -> bool {
     std::env::var("H2R_RENDER_REUSE").map_or(true, |v| v.trim() != "0")
 }
 
+/// A bind group layout of one uniform buffer at binding 0, for both shader stages.
+fn uniform_layout(device: &wgpu::Device, label: &str) -> wgpu::BindGroupLayout {
+    device.create_bind_group_layout(&wgpu::BindGroupLayoutDescriptor {
+        label: Some(label),
+        entries: &[wgpu::BindGroupLayoutEntry {
+            binding: 0,
+            visibility: wgpu::ShaderStages::VERTEX_FRAGMENT,
+            ty: wgpu::BindingType::Buffer {
+                ty: wgpu::BufferBindingType::Uniform,
+                has_dynamic_offset: false,
+                min_binding_size: None,
+            },
+            count: None,
+        }],
+    })
+}
+
 fn clear_color_of(bg: [f32; 3]) -> wgpu::Color {
     wgpu::Color { r: f64::from(bg[0]), g: f64::from(bg[1]), b: f64::from(bg[2]), a: 1.0 }
 }
@@ -496,19 +513,7 @@ impl Renderer {
             label: Some("h2r shader"),
             source: wgpu::ShaderSource::Wgsl(include_str!("shader.wgsl").into()),
         });
-        let globals_layout = device.create_bind_group_layout(&wgpu::BindGroupLayoutDescriptor {
-            label: Some("globals"),
-            entries: &[wgpu::BindGroupLayoutEntry {
-                binding: 0,
-                visibility: wgpu::ShaderStages::VERTEX_FRAGMENT,
-                ty: wgpu::BindingType::Buffer {
-                    ty: wgpu::BufferBindingType::Uniform,
-                    has_dynamic_offset: false,
-                    min_binding_size: None,
-                },
-                count: None,
-            }],
-        });
+        let globals_layout = uniform_layout(&device, "globals");
         let frag = wgpu::ShaderStages::FRAGMENT;
         let resources_layout = device.create_bind_group_layout(&wgpu::BindGroupLayoutDescriptor {
             label: Some("resources"),
@@ -674,19 +679,7 @@ impl Renderer {
             label: Some("fill shader"),
             source: wgpu::ShaderSource::Wgsl(include_str!("fill.wgsl").into()),
         });
-        let bg_layout = device.create_bind_group_layout(&wgpu::BindGroupLayoutDescriptor {
-            label: Some("fill"),
-            entries: &[wgpu::BindGroupLayoutEntry {
-                binding: 0,
-                visibility: wgpu::ShaderStages::VERTEX_FRAGMENT,
-                ty: wgpu::BindingType::Buffer {
-                    ty: wgpu::BufferBindingType::Uniform,
-                    has_dynamic_offset: false,
-                    min_binding_size: None,
-                },
-                count: None,
-            }],
-        });
+        let bg_layout = uniform_layout(device, "fill");
         let layout = device.create_pipeline_layout(&wgpu::PipelineLayoutDescriptor {
             label: Some("fill layout"),
             bind_group_layouts: &[Some(&bg_layout)],
@@ -1291,6 +1284,8 @@ impl Renderer {
         // A point on the shadow map's far plane (as `light_view_proj` places it).
         let light_far = Point3::from(Vector3::from(SHADOW_CENTER) + light * SHADOW_DISTANCE);
         let texel_world = 2.0 * SHADOW_HALF_EXTENT / f64::from(self.settings.shadow_map_size);
+        let order = draw_order(&structure);
+        let ident: Vec<Ident> = items.iter().map(Item::ident).collect();
         let mut out = Vec::with_capacity(cameras.len());
         for (c, g) in cameras.iter().zip(globals) {
             let (w, h) = (c.intrinsics.width, c.intrinsics.height);
@@ -1301,8 +1296,6 @@ impl Renderer {
             // Of the kept frames of this view with the same instances (by segmentation id and
             // kind of geometry, in the scene's order: a paired generation keeps a human and a
             // robot frame of one camera), the one fewest of them differ from.
-            let order = draw_order(&structure);
-            let ident: Vec<Ident> = items.iter().map(Item::ident).collect();
             let best = self
                 .retained
                 .iter()
@@ -1320,41 +1313,36 @@ impl Renderer {
                     (j, changed)
                 })
                 .min_by_key(|(j, changed)| (changed.iter().filter(|c| **c).count(), u64::MAX - self.retained[*j].used));
-            let (index, redraw) = match best {
-                Some((j, changed)) => {
-                    let r = &self.retained[j];
-                    // The instances that did not change must be drawn in the same order as in the
-                    // kept frame (equal depths go to the first drawn): a changed mesh can regroup
-                    // the draws.
-                    let unchanged = |o: &Vec<usize>| o.iter().copied().filter(|&i| !changed[i]).collect::<Vec<_>>();
-                    let same_order = unchanged(&order) == unchanged(&draw_order(&r.structure));
-                    let vp = c.view_proj();
-                    let mut area = ChangeArea::new(&vp, w, h);
-                    for (k, it) in items.iter().enumerate().filter(|(k, _)| changed[*k]) {
-                        let old_bounds = &r.bounds[k];
-                        area.add_box(old_bounds);
-                        area.add_box(&it.bounds);
-                        // Either frame's caster: this frame's or the kept one's shadow map.
-                        if plan.shadows && (it.structure.2 || r.structure[k].2) {
-                            area.add_shadow(old_bounds, &light, &light_far, texel_world);
-                            area.add_shadow(&it.bounds, &light, &light_far, texel_world);
-                        }
-                    }
-                    match area.finish() {
-                        _ if !same_order => {
-                            (self.new_retained(view, structure.clone(), w, h, plan.samples), Redraw::All)
-                        }
-                        Changed::Nothing => (j, Redraw::Nothing),
-                        Changed::Within(rect) => (j, Redraw::Within(rect)),
-                        // Drawn whole into a view of its own, so that two scenes of one camera
-                        // with as many instances keep a frame each instead of taking turns.
-                        Changed::Everywhere => {
-                            (self.new_retained(view, structure.clone(), w, h, plan.samples), Redraw::All)
-                        }
+            let kept = best.and_then(|(j, changed)| {
+                let r = &self.retained[j];
+                // The instances that did not change must be drawn in the same order as in the
+                // kept frame (equal depths go to the first drawn): a changed mesh can regroup
+                // the draws.
+                let unchanged = |o: &Vec<usize>| o.iter().copied().filter(|&i| !changed[i]).collect::<Vec<_>>();
+                if unchanged(&order) != unchanged(&draw_order(&r.structure)) {
+                    return None;
+                }
+                let vp = c.view_proj();
+                let mut area = ChangeArea::new(&vp, w, h);
+                for (k, it) in items.iter().enumerate().filter(|(k, _)| changed[*k]) {
+                    let old_bounds = &r.bounds[k];
+                    area.add_box(old_bounds);
+                    area.add_box(&it.bounds);
+                    // (Whether it casts is part of its identity: the same in both frames.)
+                    if plan.shadows && it.structure.2 {
+                        area.add_shadow(old_bounds, &light, &light_far, texel_world);
+                        area.add_shadow(&it.bounds, &light, &light_far, texel_world);
                     }
                 }
-                None => (self.new_retained(view, structure.clone(), w, h, plan.samples), Redraw::All),
-            };
+                match area.finish() {
+                    Changed::Nothing => Some((j, Redraw::Nothing)),
+                    Changed::Within(rect) => Some((j, Redraw::Within(rect))),
+                    // Drawn whole into a view of its own, so that two scenes of one camera
+                    // with the same instances keep a frame each instead of taking turns.
+                    Changed::Everywhere => None,
+                }
+            });
+            let (index, redraw) = kept.unwrap_or_else(|| (self.new_retained(view, w, h, plan.samples), Redraw::All));
             let px = u64::from(w) * u64::from(h);
             self.stats.views += 1;
             self.stats.pixels += px;
@@ -1370,7 +1358,7 @@ impl Renderer {
             r.instances = items.iter().map(|it| it.raw).collect();
             r.bounds = items.iter().map(|it| it.bounds).collect();
             r.structure.clone_from(&structure);
-            r.ident = items.iter().map(Item::ident).collect();
+            r.ident.clone_from(&ident);
             r.used = self.frame;
             out.push(Some((index, redraw)));
         }
@@ -1379,14 +1367,8 @@ impl Renderer {
 
     /// A retained view's targets, in place of the least recently used view when the cache is full
     /// (never one used by this frame).
-    fn new_retained(
-        &mut self,
-        view: Vec<u8>,
-        structure: Vec<GroupKey>,
-        width: u32,
-        height: u32,
-        samples: u32,
-    ) -> usize {
+    /// The caller fills in the frame's instances.
+    fn new_retained(&mut self, view: Vec<u8>, width: u32, height: u32, samples: u32) -> usize {
         let oldest = (0..self.retained.len())
             .filter(|&i| self.retained[i].used != self.frame)
             .min_by_key(|&i| self.retained[i].used);
@@ -1396,18 +1378,8 @@ impl Renderer {
             let r = &mut self.retained[i];
             let fits = r.color.width() == width && r.color.height() == height && r.color.sample_count() == samples;
             if fits {
-                *r = Retained {
-                    view,
-                    structure,
-                    ident: Vec::new(),
-                    instances: Vec::new(),
-                    bounds: Vec::new(),
-                    color: r.color.clone(),
-                    depth: r.depth.clone(),
-                    fill_buf: r.fill_buf.clone(),
-                    fill_bg: r.fill_bg.clone(),
-                    used: self.frame,
-                };
+                r.view = view;
+                r.used = self.frame;
                 return i;
             }
         }
@@ -1438,7 +1410,7 @@ impl Renderer {
         });
         let r = Retained {
             view,
-            structure,
+            structure: Vec::new(),
             ident: Vec::new(),
             instances: Vec::new(),
             bounds: Vec::new(),
